@@ -1,0 +1,27 @@
+"""The ``forensic`` command line.
+
+Each command is a thin function in a module of this package that calls one library
+function; library code never prints or exits. Errors of the project's own type become one
+line on stderr and exit code 3 (input errors) in :func:`main`; usage errors exit 2.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from forensic.cli.app import app, console_err  # noqa: F401  (re-exported)
+
+# Command modules register themselves on import.
+from forensic.cli import simulate as _simulate  # noqa: F401,E402
+from forensic.cli import inspect as _inspect  # noqa: F401,E402
+
+
+def main() -> None:
+    """Console-script entry point."""
+    from forensic.errors import ForensicError
+
+    try:
+        app(standalone_mode=True)
+    except ForensicError as err:  # pragma: no cover - app already handles these
+        console_err.print(f"error: {err}", markup=False, highlight=False)
+        sys.exit(3)

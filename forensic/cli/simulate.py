@@ -1,0 +1,89 @@
+"""``forensic scenarios`` and ``forensic simulate``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.errors import ConfigError
+from forensic.profiles import builtin_profile, profile_from_trace
+from forensic.provenance import dumps_deterministic, input_record
+from forensic.scenarios import BUILTIN_SCENARIOS, get_scenario
+from forensic.simulator import simulate
+from forensic.trace import read_trace, write_trace
+
+
+@app.command("scenarios")
+@handle_errors
+def scenarios_command(
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+) -> None:
+    """List the built-in attack scenarios."""
+    if as_json:
+        write_stdout(dumps_deterministic([s.to_json() for s in BUILTIN_SCENARIOS.values()]))
+        return
+    table = Table(title="built-in scenarios")
+    for col in ("name", "profile", "duration s", "attacks", "paper's result"):
+        table.add_column(col)
+    for s in BUILTIN_SCENARIOS.values():
+        attacks = "; ".join(
+            f"{a.channel}/{a.kind} on {','.join(map(str, a.vehicles))} from {a.start_s:g} s"
+            for a in s.attacks
+        ) or "none"
+        table.add_row(s.name, s.profile, f"{s.duration_s:g}", attacks, s.paper_claim)
+    Console().print(table)
+
+
+@app.command("simulate")
+@handle_errors
+def simulate_command(
+    scenario: Annotated[str, typer.Argument(help="Built-in scenario name or a scenario .toml file.")],
+    out: Annotated[Path, typer.Option("--out", help="Trace file to write (.parquet).")],
+    profile: Annotated[
+        Path | None,
+        typer.Option("--profile", help="Leader drive: a trace (its vehicle 0), e.g. an ingested UDDS or NGSIM leader."),
+    ] = None,
+    seed: Annotated[int | None, typer.Option("--seed", help="Seed of the uncertainty.")] = None,
+    duration: Annotated[float | None, typer.Option("--duration", help="Simulated time in s.")] = None,
+    rate: Annotated[float | None, typer.Option("--rate", help="Sample rate in Hz (default 10).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+) -> None:
+    """Simulate a scenario and write a trace with ground truth."""
+    sc = get_scenario(scenario)
+    provenance = []
+    if profile is not None:
+        leader_trace = read_trace(profile)
+        leader = profile_from_trace(leader_trace)
+        provenance.append(input_record(profile, "forensic.profile", {"vehicle": 0}))
+        if duration is None:
+            duration = leader.duration_s
+    else:
+        leader = None
+    sc = sc.with_options(duration_s=duration, seed=seed, rate_hz=rate)
+    if leader is None:
+        leader = builtin_profile(sc.profile, sc.duration_s)
+    if out.exists() and out.is_dir():
+        raise ConfigError(f"--out {out}: is a directory")
+    trace = simulate(sc, leader, provenance=provenance)
+    write_trace(trace, out)
+    summary = {
+        "out": str(out),
+        "scenario": sc.name,
+        "rows": trace.frame.height,
+        "n_vehicles": sc.n_vehicles,
+        "duration_s": sc.duration_s,
+        "rate_hz": sc.rate_hz,
+        "seed": sc.seed,
+        "attacks": [a.to_json() for a in sc.attacks],
+    }
+    if as_json:
+        write_stdout(dumps_deterministic(summary))
+    console_err.print(
+        f"wrote {out}: {sc.name}, {sc.n_vehicles} vehicles, {sc.duration_s:g} s at "
+        f"{sc.rate_hz:g} Hz, {len(sc.attacks)} attack(s), seed {sc.seed}"
+    )

@@ -1,0 +1,305 @@
+"""Attack scenarios: the paper's case studies built in, custom ones from TOML.
+
+A scenario is a platoon (size, model), a leader profile, the infrastructure's mode
+schedule, the uncertainty, and a list of attacks.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from forensic.attacks import Attack, parse_attack
+from forensic.errors import ConfigError
+from forensic.model import PlatoonModel
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """The paper's uncertainty ``w_i ~ N(0,1)[1,1]``, at most +-5 % of velocity.
+
+    Our reading (PAPER_NOTES item 5, documented in docs/trace-format.md): a Gaussian
+    disturbance with standard deviation ``std`` enters the speed and acceleration channels
+    of each follower's dynamics (the "[1,1]"), each draw clipped to +-``cap_fraction`` of
+    the vehicle's current speed, and held for ``hold_s`` seconds so that the disturbance
+    does not depend on the simulation step.
+
+    Attributes:
+        std: standard deviation (m/s^2 on the speed channel, m/s^3 on the acceleration one).
+        cap_fraction: clip at this fraction of the current speed (0.05 = 5 %).
+        hold_s: correlation time of the disturbance in s.
+        measurement_std_mps: optional GNSS speed noise in the recorded trace (m/s).
+    """
+
+    std: float = 1.0
+    cap_fraction: float = 0.05
+    hold_s: float = 0.1
+    measurement_std_mps: float = 0.0
+
+    def to_json(self) -> dict[str, float]:
+        return {
+            "std": self.std,
+            "cap_fraction": self.cap_fraction,
+            "hold_s": self.hold_s,
+            "measurement_std_mps": self.measurement_std_mps,
+        }
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A platoon drive with its attacks.
+
+    Attributes:
+        name: short name.
+        description: one line.
+        n_vehicles: platoon size including the leader.
+        profile: built-in leader profile name (``highway``, ``urban``).
+        mode: the infrastructure's initial mode index.
+        mode_schedule: later mode switches as ``(time s, mode index)``.
+        duration_s: simulated time in s.
+        rate_hz: sample rate of the trace in Hz.
+        attacks: the attacks.
+        uncertainty: the process uncertainty.
+        model: the platoon model (mode table, Sigma, standstill distance).
+        seed: default random seed.
+        paper_claim: the paper's result for this scenario (for docs and reports).
+    """
+
+    name: str
+    description: str
+    n_vehicles: int = 12
+    profile: str = "highway"
+    mode: int = 1
+    mode_schedule: tuple[tuple[float, int], ...] = ()
+    duration_s: float = 60.0
+    rate_hz: float = 10.0
+    attacks: tuple[Attack, ...] = ()
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)
+    model: PlatoonModel = field(default_factory=PlatoonModel)
+    seed: int = 0
+    paper_claim: str = ""
+
+    def with_options(self, duration_s: float | None = None, seed: int | None = None,
+                     rate_hz: float | None = None) -> Scenario:
+        """A copy with some options overridden.
+
+        Raises:
+            ConfigError: a non-positive duration or rate.
+        """
+        if duration_s is not None and not duration_s > 0:
+            raise ConfigError(f"--duration must be > 0, got {duration_s}")
+        if rate_hz is not None and not rate_hz > 0:
+            raise ConfigError(f"--rate must be > 0, got {rate_hz}")
+        return replace(
+            self,
+            duration_s=self.duration_s if duration_s is None else float(duration_s),
+            seed=self.seed if seed is None else int(seed),
+            rate_hz=self.rate_hz if rate_hz is None else float(rate_hz),
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "description": self.description,
+            "n_vehicles": self.n_vehicles,
+            "profile": self.profile,
+            "mode": self.mode,
+            "mode_schedule": [list(m) for m in self.mode_schedule],
+            "duration_s": self.duration_s,
+            "rate_hz": self.rate_hz,
+            "attacks": [a.to_json() for a in self.attacks],
+            "uncertainty": self.uncertainty.to_json(),
+            "seed": self.seed,
+            "paper_claim": self.paper_claim,
+        }
+
+
+def _builtin() -> dict[str, Scenario]:
+    hw, ur = 1, 2
+    return {
+        s.name: s
+        for s in (
+            Scenario(
+                "nominal-highway", "No attack; highway mode, synthetic highway leader.",
+                profile="highway", mode=hw, duration_s=300.0,
+                paper_claim="no flag",
+            ),
+            Scenario(
+                "nominal-urban", "No attack; urban mode, synthetic UDDS-length urban leader.",
+                profile="urban", mode=ur, duration_s=1369.0,
+                paper_claim="no flag",
+            ),
+            Scenario(
+                "paper-v2v-replay",
+                "Vehicle 3's V2V link from 2: u_2 recorded over 18-25 s, replayed in a loop from 25 s.",
+                profile="highway", mode=hw, duration_s=60.0,
+                attacks=(Attack("v2v", "replay", (3,), 25.0, window_s=7.0),),
+                paper_claim="r_c,3 > J_DS within 5 s; psi_3 never crosses J_IS",
+            ),
+            Scenario(
+                "paper-v2i-fdi",
+                "Vehicle 8 receives the urban mode (gains and headway) from 20 s on a highway.",
+                profile="highway", mode=hw, duration_s=60.0,
+                attacks=(Attack("v2i", "fdi", (8,), 20.0, mode=ur),),
+                paper_claim="r_c,8 > J_DS within 2 s; psi_8 > J_IS within 2 s of activation",
+            ),
+            Scenario(
+                "paper-v2x-mixed",
+                "DDoS on the V2V links of vehicles 5-7 and V2I FDI (highway mode) on 6, at 25 s, urban.",
+                profile="urban", mode=ur, duration_s=60.0,
+                attacks=(
+                    Attack("v2v", "dos", (5, 6, 7), 25.0),
+                    Attack("v2i", "fdi", (6,), 25.0, mode=hw),
+                ),
+                paper_claim="detection within 4 s; only psi_6 crosses J_IS, within 2 s of activation",
+            ),
+        )
+    }
+
+
+BUILTIN_SCENARIOS: dict[str, Scenario] = _builtin()
+
+
+def get_scenario(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a custom one from a ``.toml`` file.
+
+    Raises:
+        ConfigError: unknown name, or an invalid TOML file (naming the field).
+    """
+    if name_or_path in BUILTIN_SCENARIOS:
+        return BUILTIN_SCENARIOS[name_or_path]
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.is_file():
+        return load_scenario_toml(path)
+    raise ConfigError(
+        f"unknown scenario {name_or_path!r}; built-in: {', '.join(BUILTIN_SCENARIOS)} "
+        "(or a path to a .toml scenario file)"
+    )
+
+
+def load_scenario_toml(path: Path) -> Scenario:
+    """Read and validate a custom scenario.
+
+    Raises:
+        ConfigError: naming the file and the field.
+    """
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: no such scenario file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid TOML ({err})") from None
+    try:
+        return scenario_from_dict(data)
+    except ConfigError as err:
+        raise ConfigError(f"{path}: {err}") from None
+
+
+def scenario_from_dict(data: dict[str, Any]) -> Scenario:
+    """Validate a scenario mapping (the TOML schema of docs/trace-format.md).
+
+    Raises:
+        ConfigError: naming the field.
+    """
+    known = {"name", "description", "vehicles", "profile", "mode", "mode_schedule",
+             "duration_s", "rate_hz", "attacks", "uncertainty", "model", "seed"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown field (known: {sorted(known)})")
+    model = PlatoonModel()
+    if "model" in data:
+        model = _parse_model(data["model"])
+
+    def mode_lookup(value: Any) -> int:
+        return model.mode_by_name(str(value)).index
+
+    name = data.get("name", "custom")
+    if not isinstance(name, str) or not name:
+        raise ConfigError("name: expected a non-empty string")
+    n = data.get("vehicles", 12)
+    if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= 200:
+        raise ConfigError(f"vehicles: expected an integer in 2..200 (leader included), got {n!r}")
+    profile = data.get("profile", "highway")
+    if profile not in ("highway", "urban"):
+        raise ConfigError(f"profile: expected 'highway' or 'urban' (or use --profile), got {profile!r}")
+    try:
+        mode = mode_lookup(data.get("mode", "highway" if profile == "highway" else "urban"))
+    except ConfigError as err:
+        raise ConfigError(f"mode: {err}") from None
+    schedule = []
+    raw_schedule = data.get("mode_schedule", [])
+    if not isinstance(raw_schedule, list):
+        raise ConfigError("mode_schedule: expected a list of tables {at_s, mode}")
+    for k, item in enumerate(raw_schedule):
+        if not isinstance(item, dict) or "at_s" not in item or "mode" not in item:
+            raise ConfigError(f"mode_schedule[{k}]: expected a table with at_s and mode")
+        at = item["at_s"]
+        if isinstance(at, bool) or not isinstance(at, (int, float)) or at < 0:
+            raise ConfigError(f"mode_schedule[{k}].at_s: expected a number >= 0, got {at!r}")
+        try:
+            schedule.append((float(at), mode_lookup(item["mode"])))
+        except ConfigError as err:
+            raise ConfigError(f"mode_schedule[{k}].mode: {err}") from None
+    duration = _positive(data, "duration_s", 60.0)
+    rate = _positive(data, "rate_hz", 10.0)
+    seed = data.get("seed", 0)
+    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
+        raise ConfigError(f"seed: expected an integer >= 0, got {seed!r}")
+    raw_attacks = data.get("attacks", [])
+    if not isinstance(raw_attacks, list):
+        raise ConfigError("attacks: expected a list of tables ([[attacks]])")
+    attacks = tuple(
+        parse_attack(a, f"attacks[{k}]", n, mode_lookup) for k, a in enumerate(raw_attacks)
+    )
+    uncertainty = _parse_uncertainty(data.get("uncertainty", {}))
+    return Scenario(
+        name=name, description=str(data.get("description", "")), n_vehicles=n,
+        profile=profile, mode=mode, mode_schedule=tuple(sorted(schedule)), duration_s=duration,
+        rate_hz=rate, attacks=attacks, uncertainty=uncertainty, model=model, seed=seed,
+    )
+
+
+def _positive(data: dict, name: str, default: float) -> float:
+    value = data.get(name, default)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
+        raise ConfigError(f"{name}: expected a number > 0, got {value!r}")
+    return float(value)
+
+
+def _parse_uncertainty(data: Any) -> Uncertainty:
+    if not isinstance(data, dict):
+        raise ConfigError("uncertainty: expected a table")
+    known = {"std", "cap_fraction", "hold_s", "measurement_std_mps"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"uncertainty.{unknown[0]}: unknown field (known: {sorted(known)})")
+    values = {}
+    for key in known:
+        if key in data:
+            v = data[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
+                raise ConfigError(f"uncertainty.{key}: expected a number >= 0, got {v!r}")
+            values[key] = float(v)
+    if values.get("hold_s", 0.1) <= 0:
+        raise ConfigError("uncertainty.hold_s: must be > 0")
+    return Uncertainty(**values)
+
+
+def _parse_model(data: Any) -> PlatoonModel:
+    if not isinstance(data, dict):
+        raise ConfigError("model: expected a table")
+    base = PlatoonModel().to_json()
+    merged = {**base, **data}
+    if "modes" in data:
+        if not isinstance(data["modes"], list) or not data["modes"]:
+            raise ConfigError("model.modes: expected a non-empty list of [[model.modes]] tables")
+        for k, m in enumerate(data["modes"]):
+            for key in ("index", "name", "gains", "time_headway_s"):
+                if not isinstance(m, dict) or key not in m:
+                    raise ConfigError(f"model.modes[{k}].{key}: required")
+    try:
+        return PlatoonModel.from_json(merged)
+    except ConfigError as err:
+        raise ConfigError(f"model: {err}") from None

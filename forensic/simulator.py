@@ -1,0 +1,296 @@
+"""Platoon simulator: leader drive + platoon model + attacks -> trace with ground truth.
+
+The whole platoon is one linear system per *configuration* (the mode each follower runs
+and whether its V2V link feeds the true predecessor control), discretised exactly with a
+zero-order hold on the inputs (leader acceleration, exogenous V2V values, disturbance).
+Configurations are cached, so a run costs one small matrix-vector product per step.
+
+State ``X = [x_0, v_0, zeta_1, ..., zeta_n]`` (2 + 4n); inputs
+``W = [a_0, 1, ext_1..ext_n, wv_1..wv_n, wa_1..wa_n]`` (2 + 3n), where ``ext_i`` is the
+V2V value vehicle ``i`` uses in place of (or on top of) ``u_{i-1}``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import polars as pl
+
+from forensic import __version__
+from forensic.attacks import Attack
+from forensic.model import PlatoonModel, discretize, matrices_for
+from forensic.profiles import LeaderProfile
+from forensic.scenarios import Scenario
+from forensic.trace import Trace, new_metadata
+
+
+@dataclass
+class _StepConfig:
+    Ad: np.ndarray
+    Bd: np.ndarray
+
+
+def vehicle_ids(n_vehicles: int) -> list[str]:
+    """Default vehicle ids of simulated platoons: ``cav-00`` (leader) .. ``cav-NN``."""
+    return [f"cav-{i:02d}" for i in range(n_vehicles)]
+
+
+def _system(model: PlatoonModel, modes: tuple[int, ...], links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Continuous-time platoon matrices for one configuration.
+
+    Args:
+        modes: (n,) mode index run by each follower.
+        links: (n,) 1 where follower i's V2V term uses the true ``u_{i-1}``, else 0.
+
+    Returns:
+        ``(A, B)`` of shapes (2+4n, 2+4n) and (2+4n, 2+3n).
+    """
+    n = len(modes)
+    nx, nw = 2 + 4 * n, 2 + 3 * n
+    A = np.zeros((nx, nx))
+    B = np.zeros((nx, nw))
+    A[0, 1] = 1.0  # dx0/dt = v0
+    B[1, 0] = 1.0  # dv0/dt = a0
+    s = model.standstill_m
+    for i in range(1, n + 1):
+        o = 2 + 4 * (i - 1)
+        M = matrices_for(model, modes[i - 1])
+        A[o:o + 4, o:o + 4] = M.A
+        # Predecessor kinematics z_{i-1} = [h, v, a].
+        if i == 1:
+            A[o:o + 4, 1] += M.D[:, 1]  # v0
+            B[o:o + 4, 0] += M.D[:, 2]  # a0 is an input
+            if links[0]:
+                B[o:o + 4, 0] += M.D[:, 3]  # u0 = a0
+        else:
+            p = 2 + 4 * (i - 2)
+            A[o:o + 4, p:p + 3] += M.D[:, :3]
+            if links[i - 1]:
+                A[o:o + 4, p + 3] += M.D[:, 3]
+        B[o:o + 4, 2 + (i - 1)] = M.D[:, 3]  # exogenous V2V value
+        B[o:o + 4, 1] = -M.H * s  # standstill term
+        B[o + 1, 2 + n + (i - 1)] = 1.0  # speed-channel disturbance
+        B[o + 2, 2 + 2 * n + (i - 1)] = 1.0  # acceleration-channel disturbance
+    return A, B
+
+
+def simulate(
+    scenario: Scenario,
+    profile: LeaderProfile,
+    seed: int | None = None,
+    provenance: list[dict] | None = None,
+) -> Trace:
+    """Simulate a scenario over a leader profile.
+
+    Args:
+        scenario: platoon, attacks, uncertainty, duration and rate.
+        profile: the leader's drive (shorter profiles hold their last speed).
+        seed: random seed of the uncertainty (default: the scenario's).
+        provenance: provenance records of the profile's inputs, if any.
+
+    Returns:
+        A trace with the contract columns and the truth columns ``truth_v2v``,
+        ``truth_v2i``, ``truth_u_mps2``, ``truth_mode``, ``truth_v2v_u_used_mps2``.
+    """
+    if seed is not None:
+        scenario = scenario.with_options(seed=seed)
+    model = scenario.model
+    n = scenario.n_vehicles - 1
+    dt = 1.0 / scenario.rate_hz
+    steps = int(round(scenario.duration_s * scenario.rate_hz)) + 1
+    t = np.arange(steps) * dt
+    rng = np.random.default_rng(scenario.seed)
+    unc = scenario.uncertainty
+
+    v0 = profile.speed_at(t)
+    a0 = np.empty(steps)
+    a0[:-1] = np.diff(v0) / dt
+    a0[-1] = 0.0
+
+    mode_ref = np.full(steps, scenario.mode, dtype=np.int8)
+    for at_s, m in scenario.mode_schedule:
+        mode_ref[t >= at_s - 1e-9] = m
+
+    v2v = [a for a in scenario.attacks if a.channel == "v2v"]
+    v2i = [a for a in scenario.attacks if a.channel == "v2i"]
+
+    # Per-step, per-follower received mode (V2I) and attack truth.
+    mode_rx = np.tile(mode_ref[:, None], (1, n)).astype(np.int8)
+    mode_msg = np.ones((steps, n), dtype=bool)
+    truth_v2i = np.zeros((steps, n), dtype=bool)
+    for atk in v2i:
+        act = _active_mask(atk, t)
+        k0 = int(np.argmax(act)) if act.any() else steps
+        for i in atk.vehicles:
+            col = i - 1
+            truth_v2i[act, col] = True
+            if atk.kind == "fdi":
+                mode_rx[act, col] = atk.mode
+            elif atk.kind == "dos":
+                mode_rx[act, col] = mode_rx[max(k0 - 1, 0), col]
+                mode_msg[act, col] = False
+            elif atk.kind == "replay":
+                w = max(int(round(atk.window_s / dt)), 1)
+                idx = np.nonzero(act)[0]
+                src = k0 - w + np.mod(idx - k0, w)
+                mode_rx[idx, col] = mode_rx[src, col]
+
+    truth_v2v = np.zeros((steps, n), dtype=bool)
+    for atk in v2v:
+        act = _active_mask(atk, t)
+        for i in atk.vehicles:
+            truth_v2v[act, i - 1] = True
+
+    # Simulation.
+    x = np.zeros(2 + 4 * n)
+    x[1] = v0[0]
+    for i in range(1, n + 1):
+        o = 2 + 4 * (i - 1)
+        x[o:o + 4] = (model.equilibrium_gap_m(v0[0], int(mode_rx[0, i - 1])), v0[0], 0.0, 0.0)
+    states = np.empty((steps, x.size))
+    u_true = np.empty((steps, n + 1))  # column 0: leader's u0 = a0
+    u_used = np.full((steps, n), np.nan)  # V2V value each follower uses
+    u_rx = np.full((steps, n), np.nan)  # V2V value in the message received (NaN: none)
+    seq_rx = np.full((steps, n), -1, dtype=np.int64)
+    cache: dict[tuple, _StepConfig] = {}
+    hold_steps = max(int(round(unc.hold_s / dt)), 1)
+    noise_v = np.zeros(n)
+    noise_a = np.zeros(n)
+    by_vehicle: dict[int, list[Attack]] = {}
+    for atk in v2v:
+        for i in atk.vehicles:
+            by_vehicle.setdefault(i, []).append(atk)
+
+    for k in range(steps):
+        states[k] = x
+        u_true[k, 0] = a0[k]
+        u_true[k, 1:] = x[5::4]
+        links = []
+        ext = np.zeros(n)
+        for i in range(1, n + 1):
+            true_prev = u_true[k, i - 1]
+            link, e, msg, seq = 1, 0.0, true_prev, k
+            for atk in by_vehicle.get(i, ()):
+                if not atk.active(t[k]):
+                    continue
+                k0 = int(np.ceil(atk.start_s / dt - 1e-9))
+                if atk.kind == "dos":
+                    link, e, msg, seq = 0, u_true[max(k0 - 1, 0), i - 1], np.nan, -1
+                elif atk.kind == "dos-cut":
+                    link, e, msg, seq = 0, 0.0, np.nan, -1
+                elif atk.kind == "fdi":
+                    link, e, msg = 0, float(atk.value), float(atk.value)
+                elif atk.kind == "fdi-offset":
+                    link, e, msg = 1, float(atk.value), true_prev + float(atk.value)
+                elif atk.kind == "replay":
+                    w = max(int(round(atk.window_s / dt)), 1)
+                    src = k0 - w + (k - k0) % w
+                    link, e, msg, seq = 0, u_true[src, i - 1], u_true[src, i - 1], src
+            links.append(link)
+            ext[i - 1] = e
+            u_used[k, i - 1] = (true_prev if link else 0.0) + e
+            u_rx[k, i - 1] = msg
+            seq_rx[k, i - 1] = seq
+        if k == steps - 1:
+            break
+        if unc.std > 0 and k % hold_steps == 0:
+            cap = unc.cap_fraction * np.abs(x[3::4])
+            noise_v = np.clip(rng.normal(0.0, unc.std, n), -cap, cap)
+            noise_a = np.clip(rng.normal(0.0, unc.std, n), -cap, cap)
+        key = (tuple(int(m) for m in mode_rx[k]), tuple(links))
+        cfg = cache.get(key)
+        if cfg is None:
+            A, B = _system(model, key[0], key[1])
+            Ad, Bd = discretize(A, B, dt)
+            cfg = cache[key] = _StepConfig(Ad, Bd)
+        w = np.concatenate(([a0[k], 1.0], ext, noise_v, noise_a))
+        x = cfg.Ad @ x + cfg.Bd @ w
+
+    return _to_trace(scenario, profile, t, states, u_true, u_used, u_rx, seq_rx, mode_ref,
+                     mode_rx, mode_msg, truth_v2v, truth_v2i, a0, rng, provenance or [])
+
+
+def _active_mask(atk: Attack, t: np.ndarray) -> np.ndarray:
+    end = np.inf if atk.end_s is None else atk.end_s
+    return (t >= atk.start_s - 1e-9) & (t < end - 1e-9)
+
+
+def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states: np.ndarray,
+              u_true: np.ndarray, u_used: np.ndarray, u_rx: np.ndarray, seq_rx: np.ndarray,
+              mode_ref: np.ndarray, mode_rx: np.ndarray, mode_msg: np.ndarray,
+              truth_v2v: np.ndarray, truth_v2i: np.ndarray, a0: np.ndarray,
+              rng: np.random.Generator, provenance: list[dict]) -> Trace:
+    model = scenario.model
+    n = scenario.n_vehicles - 1
+    steps = t.size
+    t_ns = profile.t0_ns + np.round(t * 1e9).astype(np.int64)
+    gaps = states[:, 2::4]  # (steps, n)
+    pos = np.empty((steps, n + 1))
+    pos[:, 0] = states[:, 0]
+    pos[:, 1:] = states[:, [0]] - np.cumsum(gaps + model.vehicle_length_m, axis=1)
+    speed = np.column_stack([states[:, 1], states[:, 3::4]])
+    accel = np.column_stack([a0, states[:, 4::4]])
+    if scenario.uncertainty.measurement_std_mps > 0:
+        speed = speed + rng.normal(0.0, scenario.uncertainty.measurement_std_mps, speed.shape)
+    ids = vehicle_ids(n + 1)
+    nan_col = np.full((steps, 1), np.nan)
+    false_col = np.zeros((steps, 1), dtype=bool)
+    rx = np.column_stack([nan_col, u_rx])
+    seq = np.column_stack([np.full((steps, 1), -1), seq_rx])
+    mrx = np.column_stack([np.full((steps, 1), -1), np.where(mode_msg, mode_rx, -1)])
+    truth_mode = np.column_stack([np.full((steps, 1), -1), mode_rx])
+    frame = pl.DataFrame(
+        {
+            "t_ns": np.tile(t_ns, n + 1),
+            "vehicle": np.repeat(np.arange(n + 1, dtype=np.int16), steps),
+            "vehicle_id": np.repeat(np.array(ids), steps),
+            "pos_m": pos.T.ravel(),
+            "speed_mps": speed.T.ravel(),
+            "accel_mps2": accel.T.ravel(),
+            "gap_m": np.column_stack([nan_col, gaps]).T.ravel(),
+            "v2v_u_rx_mps2": rx.T.ravel(),
+            "v2i_mode_rx": mrx.T.ravel(),
+            "mode_ref": np.tile(mode_ref, n + 1),
+            "v2v_seq": seq.T.ravel(),
+            "v2v_sender": np.repeat(np.arange(-1, n, dtype=np.int16), steps),
+            "truth_v2v": np.column_stack([false_col, truth_v2v]).T.ravel(),
+            "truth_v2i": np.column_stack([false_col, truth_v2i]).T.ravel(),
+            "truth_u_mps2": u_true.T.ravel(),
+            "truth_mode": truth_mode.T.ravel(),
+            "truth_v2v_u_used_mps2": np.column_stack([nan_col, u_used]).T.ravel(),
+        }
+    ).with_columns(
+        pl.col("gap_m").fill_nan(None),
+        pl.col("v2v_u_rx_mps2").fill_nan(None),
+        pl.col("truth_v2v_u_used_mps2").fill_nan(None),
+        pl.when(pl.col("v2i_mode_rx") < 0).then(None).otherwise(pl.col("v2i_mode_rx"))
+        .cast(pl.Int8).alias("v2i_mode_rx"),
+        pl.when(pl.col("v2v_seq") < 0).then(None).otherwise(pl.col("v2v_seq"))
+        .cast(pl.Int64).alias("v2v_seq"),
+        pl.when(pl.col("v2v_sender") < 0).then(None).otherwise(pl.col("v2v_sender"))
+        .cast(pl.Int16).alias("v2v_sender"),
+        pl.when(pl.col("truth_mode") < 0).then(None).otherwise(pl.col("truth_mode"))
+        .cast(pl.Int8).alias("truth_mode"),
+    )
+    sim_record = {
+        "path": None,
+        "producer": "forensic.simulator",
+        "producer_version": __version__,
+        "options": {
+            "scenario": scenario.to_json(),
+            "profile": profile.name,
+            "seed": int(scenario.seed),
+        },
+        "rows": {"read": frame.height, "kept": frame.height, "rejected": {}},
+        "integrity": ["simulated: no external evidence"],
+    }
+    meta = new_metadata(
+        ids,
+        model.to_json(),
+        provenance + [sim_record],
+        attacks=[a.to_json() for a in scenario.attacks],
+        extra={"simulation": {"scenario": scenario.name, "rate_hz": scenario.rate_hz,
+                              "paper_claim": scenario.paper_claim}},
+    )
+    return Trace(frame, meta)

@@ -1,0 +1,345 @@
+"""The common trace format: the contract between ingesters and the replayer.
+
+A trace is a Parquet file with one row per (vehicle, sample), SI units, sorted by
+``(vehicle, t_ns)``, and a JSON document in the Parquet key-value metadata under the key
+``forensic.trace``. See ``docs/trace-format.md`` for the full description.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import polars as pl
+import pyarrow.parquet as pq
+
+from forensic import __version__
+from forensic.errors import TraceFormatError
+
+FORMAT_NAME = "forensic.trace"
+FORMAT_VERSION = 1
+OLDEST_READABLE_VERSION = 1
+METADATA_KEY = "forensic.trace"
+
+#: Columns every trace has, with their dtypes (the contract).
+CONTRACT_COLUMNS: dict[str, pl.DataType] = {
+    "t_ns": pl.Int64(),
+    "vehicle": pl.Int16(),
+    "vehicle_id": pl.String(),
+    "pos_m": pl.Float64(),
+    "speed_mps": pl.Float64(),
+    "accel_mps2": pl.Float64(),
+    "gap_m": pl.Float64(),
+    "v2v_u_rx_mps2": pl.Float64(),
+    "v2i_mode_rx": pl.Int8(),
+    "mode_ref": pl.Int8(),
+}
+
+#: Optional columns the project knows; their dtype is checked when present.
+OPTIONAL_COLUMNS: dict[str, pl.DataType] = {
+    "v2v_seq": pl.Int64(),
+    "v2v_sender": pl.Int16(),
+    "truth_v2v": pl.Boolean(),
+    "truth_v2i": pl.Boolean(),
+    "truth_u_mps2": pl.Float64(),
+    "truth_mode": pl.Int8(),
+    "truth_v2v_u_used_mps2": pl.Float64(),
+}
+
+#: Columns that must never be null.
+NON_NULL_COLUMNS = ("t_ns", "vehicle", "vehicle_id", "pos_m", "speed_mps", "accel_mps2")
+
+#: Plausible ranges (inclusive) checked on read: (column, low, high, unit).
+PLAUSIBLE_RANGES = (
+    ("speed_mps", -5.0, 100.0, "m/s"),
+    ("accel_mps2", -50.0, 50.0, "m/s^2"),
+    ("gap_m", -500.0, 20000.0, "m"),
+    ("v2v_u_rx_mps2", -50.0, 50.0, "m/s^2"),
+)
+
+
+@dataclass
+class Trace:
+    """A trace in memory.
+
+    Attributes:
+        frame: the rows, sorted by ``(vehicle, t_ns)``.
+        meta: the metadata document (format, version, platoon, provenance, warnings,
+            attacks, ...).
+        path: where it was read from, if anywhere.
+    """
+
+    frame: pl.DataFrame
+    meta: dict[str, Any] = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def n_vehicles(self) -> int:
+        return int(self.frame["vehicle"].max()) + 1 if self.frame.height else 0
+
+    @property
+    def vehicle_ids(self) -> list[str]:
+        ids = self.meta.get("platoon", {}).get("vehicle_ids")
+        if ids:
+            return [str(v) for v in ids]
+        first = self.frame.group_by("vehicle").agg(pl.col("vehicle_id").first()).sort("vehicle")
+        return first["vehicle_id"].to_list()
+
+    @property
+    def t0_ns(self) -> int:
+        return int(self.frame["t_ns"].min())
+
+    @property
+    def duration_s(self) -> float:
+        return (int(self.frame["t_ns"].max()) - self.t0_ns) / 1e9
+
+    def has_truth(self) -> bool:
+        return "truth_v2v" in self.frame.columns
+
+
+def new_metadata(
+    vehicle_ids: list[str],
+    model_json: dict[str, Any] | None,
+    provenance: list[dict[str, Any]],
+    warnings: list[dict[str, Any]] | None = None,
+    attacks: list[dict[str, Any]] | None = None,
+    extra: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Build a metadata document of the current format version."""
+    meta: dict[str, Any] = {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "tool_version": __version__,
+        "platoon": {
+            "vehicle_ids": list(vehicle_ids),
+            "model": model_json,
+            "v2v_loss_policy": "hold",
+        },
+        "provenance": provenance,
+        "warnings": warnings or [],
+        "attacks": attacks,
+    }
+    if extra:
+        meta.update(extra)
+    return meta
+
+
+def conform(frame: pl.DataFrame) -> pl.DataFrame:
+    """Add missing nullable contract columns, cast to contract dtypes and sort.
+
+    Raises:
+        TraceFormatError: a column that must be present and non-null is missing.
+    """
+    missing = [c for c in NON_NULL_COLUMNS if c not in frame.columns]
+    if missing:
+        raise TraceFormatError(f"trace frame lacks required columns {missing}")
+    exprs = []
+    for name, dtype in CONTRACT_COLUMNS.items():
+        if name in frame.columns:
+            exprs.append(pl.col(name).cast(dtype))
+        else:
+            exprs.append(pl.lit(None, dtype=dtype).alias(name))
+    for name, dtype in OPTIONAL_COLUMNS.items():
+        if name in frame.columns:
+            exprs.append(pl.col(name).cast(dtype))
+    others = [c for c in frame.columns if c not in CONTRACT_COLUMNS and c not in OPTIONAL_COLUMNS]
+    return frame.select(exprs + [pl.col(c) for c in others]).sort(["vehicle", "t_ns"])
+
+
+def write_trace(trace: Trace, path: str | os.PathLike[str]) -> Path:
+    """Validate and write a trace as Parquet with its metadata.
+
+    Raises:
+        TraceFormatError: the trace does not validate.
+    """
+    out = Path(path)
+    frame = conform(trace.frame)
+    validate_frame(frame, str(out))
+    meta = dict(trace.meta)
+    meta.setdefault("format", FORMAT_NAME)
+    meta.setdefault("version", FORMAT_VERSION)
+    frame.write_parquet(
+        out,
+        compression="zstd",
+        statistics=True,
+        metadata={METADATA_KEY: json.dumps(meta, sort_keys=True, allow_nan=False)},
+    )
+    return out
+
+
+def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read and check the metadata document of a trace file.
+
+    Raises:
+        TraceFormatError: not a Parquet file, no metadata, wrong format or version.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise TraceFormatError(f"{p}: no such trace file")
+    try:
+        kv = pq.read_metadata(p).metadata or {}
+    except Exception as err:  # pyarrow raises several types for non-Parquet input
+        raise TraceFormatError(f"{p}: not a Parquet trace ({type(err).__name__}: {err})") from None
+    raw = kv.get(METADATA_KEY.encode())
+    if raw is None:
+        raise TraceFormatError(f"{p}: Parquet file has no '{METADATA_KEY}' metadata; not a trace")
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError as err:
+        raise TraceFormatError(f"{p}: metadata is not valid JSON ({err})") from None
+    if meta.get("format") != FORMAT_NAME:
+        raise TraceFormatError(f"{p}: metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+    version = meta.get("version")
+    if not isinstance(version, int) or not OLDEST_READABLE_VERSION <= version <= FORMAT_VERSION:
+        raise TraceFormatError(
+            f"{p}: trace format version {version!r} is not readable "
+            f"(this tool reads {OLDEST_READABLE_VERSION}..{FORMAT_VERSION})"
+        )
+    return meta
+
+
+def read_trace(path: str | os.PathLike[str]) -> Trace:
+    """Read and validate a trace file.
+
+    Raises:
+        TraceFormatError: the file is not a valid trace (message names file and place).
+    """
+    p = Path(path)
+    meta = read_metadata(p)
+    try:
+        frame = pl.read_parquet(p)
+    except Exception as err:
+        raise TraceFormatError(f"{p}: cannot read Parquet rows ({type(err).__name__}: {err})") from None
+    validate_frame(frame, str(p))
+    return Trace(frame.sort(["vehicle", "t_ns"]), meta, p)
+
+
+def validate_frame(frame: pl.DataFrame, where: str) -> None:
+    """Check columns, dtypes, nulls, NaN, vehicle numbering, time order and ranges.
+
+    Raises:
+        TraceFormatError: the first problem found, naming ``where``, column and row.
+    """
+    for name, dtype in CONTRACT_COLUMNS.items():
+        if name not in frame.columns:
+            raise TraceFormatError(f"{where}: missing contract column {name!r}")
+        if frame.schema[name] != dtype:
+            raise TraceFormatError(
+                f"{where}: column {name!r} has dtype {frame.schema[name]}, expected {dtype}"
+            )
+    for name, dtype in OPTIONAL_COLUMNS.items():
+        if name in frame.columns and frame.schema[name] != dtype:
+            raise TraceFormatError(
+                f"{where}: column {name!r} has dtype {frame.schema[name]}, expected {dtype}"
+            )
+    if frame.height == 0:
+        raise TraceFormatError(f"{where}: trace has no rows")
+    for name in NON_NULL_COLUMNS:
+        nulls = frame[name].null_count()
+        if nulls:
+            row = int(frame.with_row_index().filter(pl.col(name).is_null())["index"][0])
+            raise TraceFormatError(f"{where}: column {name!r} has {nulls} nulls (first at row {row})")
+    for name in ("pos_m", "speed_mps", "accel_mps2", "gap_m", "v2v_u_rx_mps2"):
+        bad = frame.with_row_index().filter(pl.col(name).is_nan())
+        if bad.height:
+            raise TraceFormatError(
+                f"{where}: column {name!r} has {bad.height} NaN values (first at row {bad['index'][0]})"
+            )
+    vehicles = frame["vehicle"].unique().sort().to_list()
+    if vehicles != list(range(len(vehicles))):
+        raise TraceFormatError(
+            f"{where}: vehicle indices must be 0..n without holes (0 = leader), got {vehicles}"
+        )
+    ids = frame.group_by("vehicle").agg(pl.col("vehicle_id").n_unique().alias("n"))
+    multi = ids.filter(pl.col("n") > 1)
+    if multi.height:
+        raise TraceFormatError(
+            f"{where}: vehicle {multi['vehicle'][0]} has more than one vehicle_id"
+        )
+    order = frame.with_row_index().with_columns(
+        (pl.col("t_ns").diff().over("vehicle")).alias("dt")
+    ).filter(pl.col("dt") <= 0)
+    if order.height:
+        r = order.row(0, named=True)
+        raise TraceFormatError(
+            f"{where}: t_ns not strictly increasing for vehicle {r['vehicle']} at row {r['index']} "
+            f"(t_ns={r['t_ns']}); sort and de-duplicate first"
+        )
+    for name, low, high, unit in PLAUSIBLE_RANGES:
+        bad = frame.with_row_index().filter((pl.col(name) < low) | (pl.col(name) > high))
+        if bad.height:
+            r = bad.row(0, named=True)
+            raise TraceFormatError(
+                f"{where}: column {name!r} value {r[name]} at row {r['index']} is outside the "
+                f"plausible range [{low}, {high}] {unit}"
+            )
+
+
+def summarize(trace: Trace) -> dict[str, Any]:
+    """A JSON-ready summary of a trace (what ``forensic inspect`` prints)."""
+    frame = trace.frame
+    per_vehicle = (
+        frame.group_by("vehicle")
+        .agg(
+            pl.col("vehicle_id").first(),
+            pl.len().alias("samples"),
+            pl.col("t_ns").min().alias("t_first_ns"),
+            pl.col("t_ns").max().alias("t_last_ns"),
+            pl.col("t_ns").diff().median().alias("dt_median_ns"),
+            pl.col("speed_mps").max().alias("speed_max_mps"),
+            pl.col("gap_m").min().alias("gap_min_m"),
+            pl.col("v2v_u_rx_mps2").is_not_null().sum().alias("v2v_messages"),
+        )
+        .sort("vehicle")
+    )
+    dt_med = per_vehicle["dt_median_ns"].drop_nulls()
+    rate = 1e9 / float(dt_med.median()) if len(dt_med) and float(dt_med.median()) > 0 else None
+    vehicles = []
+    for r in per_vehicle.iter_rows(named=True):
+        vehicles.append(
+            {
+                "index": r["vehicle"],
+                "id": r["vehicle_id"],
+                "samples": r["samples"],
+                "start_s": (r["t_first_ns"] - trace.t0_ns) / 1e9,
+                "end_s": (r["t_last_ns"] - trace.t0_ns) / 1e9,
+                "speed_max_mps": r["speed_max_mps"],
+                "gap_min_m": r["gap_min_m"],
+                "v2v_messages": r["v2v_messages"],
+            }
+        )
+    truth = None
+    if trace.has_truth():
+        truth = []
+        for col, channel in (("truth_v2v", "v2v"), ("truth_v2i", "v2i")):
+            hit = (
+                frame.filter(pl.col(col))
+                .group_by("vehicle")
+                .agg(pl.col("t_ns").min())
+                .sort("vehicle")
+            )
+            for r in hit.iter_rows(named=True):
+                truth.append(
+                    {"vehicle": r["vehicle"], "channel": channel,
+                     "from_s": (r["t_ns"] - trace.t0_ns) / 1e9}
+                )
+    return {
+        "path": str(trace.path) if trace.path else None,
+        "format": trace.meta.get("format"),
+        "version": trace.meta.get("version"),
+        "rows": frame.height,
+        "n_vehicles": trace.n_vehicles,
+        "vehicle_ids": trace.vehicle_ids,
+        "t0_ns": trace.t0_ns,
+        "duration_s": trace.duration_s,
+        "sample_rate_hz": rate,
+        "columns": frame.columns,
+        "vehicles": vehicles,
+        "provenance": trace.meta.get("provenance", []),
+        "warnings": trace.meta.get("warnings", []),
+        "attacks": trace.meta.get("attacks"),
+        "truth_attack_onsets": truth,
+    }

@@ -1,0 +1,1 @@
+"""The reporter: incident timelines in the terminal, JSON and self-contained HTML reports."""
