@@ -156,6 +156,7 @@ def write_trace(trace: Trace, path: str | os.PathLike[str]) -> Path:
         TraceFormatError: the trace does not validate.
     """
     out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
     frame = conform(trace.frame)
     validate_frame(frame, str(out))
     meta = dict(trace.meta)

@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import sys
 
-from forensic.cli.app import app, console_err  # noqa: F401  (re-exported)
+from forensic.cli import inspect as _inspect  # noqa: F401,E402
 
 # Command modules register themselves on import.
 from forensic.cli import simulate as _simulate  # noqa: F401,E402
-from forensic.cli import inspect as _inspect  # noqa: F401,E402
+from forensic.cli.app import app, console_err  # noqa: F401  (re-exported)
 
 
 def main() -> None:

@@ -1,0 +1,171 @@
+"""The registry of ingesters and ``--format auto`` sniffing.
+
+Each ingester module defines one :class:`Ingester` subclass and registers an instance with
+:func:`register` at import time. :data:`INGESTER_MODULES` lists every module of the family;
+a test checks that each of them registers (a forgotten import silently drops a parser).
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from forensic.errors import IngestError
+from forensic.trace import Trace
+
+#: Every module of the ingester family, imported by :func:`load_all`.
+INGESTER_MODULES: tuple[str, ...] = (
+    "ingest.ngsim",
+    "ingest.epa",
+    "ingest.mcap_log",
+    "ingest.rosbag_log",
+)
+
+#: Bytes read from the start of a file for sniffing.
+SNIFF_BYTES = 64 * 1024
+
+
+@dataclass(frozen=True)
+class IngestOptions:
+    """Options of ``forensic ingest`` that ingesters may use.
+
+    Attributes:
+        vehicle: NGSIM: one vehicle id as a leader profile.
+        platoon: NGSIM: the leader id of a platoon chain.
+        length: NGSIM: the platoon length (vehicles including the leader).
+        topic_map: a TOML file mapping a user's topics and fields to the convention.
+        msg_dir: a folder of ROS ``.msg`` definitions.
+        strict: damaged input is an error instead of salvage with warnings.
+        extra: ingester-specific options.
+    """
+
+    vehicle: str | None = None
+    platoon: str | None = None
+    length: int | None = None
+    topic_map: Path | None = None
+    msg_dir: Path | None = None
+    strict: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "vehicle": self.vehicle,
+            "platoon": self.platoon,
+            "length": self.length,
+            "topic_map": str(self.topic_map) if self.topic_map else None,
+            "msg_dir": str(self.msg_dir) if self.msg_dir else None,
+            "strict": self.strict,
+            **self.extra,
+        }
+
+
+class Ingester:
+    """Base class of ingesters.
+
+    Subclasses set :attr:`name` (the ``--format`` value) and :attr:`description`, and
+    implement :meth:`sniff` and :meth:`ingest`.
+    """
+
+    name: str = ""
+    description: str = ""
+
+    def sniff(self, path: Path, head: bytes) -> bool:
+        """Cheap, content-based check whether ``path`` is in this format.
+
+        Args:
+            path: the input (a file or, for ROS 2 bags, a folder).
+            head: up to :data:`SNIFF_BYTES` first bytes of the file (empty for folders).
+        """
+        raise NotImplementedError
+
+    def ingest(self, paths: Sequence[Path], options: IngestOptions) -> Trace:
+        """Read the inputs into one trace.
+
+        Raises:
+            IngestError: naming the file and the place.
+        """
+        raise NotImplementedError
+
+
+REGISTRY: dict[str, Ingester] = {}
+
+
+def register(ingester: Ingester) -> Ingester:
+    """Add an ingester to the registry.
+
+    Raises:
+        ValueError: the name is empty or already registered.
+    """
+    if not ingester.name:
+        raise ValueError(f"{type(ingester).__name__}: ingester has no name")
+    if ingester.name in REGISTRY:
+        raise ValueError(f"ingester {ingester.name!r} is already registered")
+    REGISTRY[ingester.name] = ingester
+    return ingester
+
+
+def load_all() -> dict[str, Ingester]:
+    """Import every ingester module and return the registry."""
+    for module in INGESTER_MODULES:
+        importlib.import_module(module)
+    return REGISTRY
+
+
+def read_head(path: Path) -> bytes:
+    """The first :data:`SNIFF_BYTES` of a file (empty for a folder).
+
+    Raises:
+        IngestError: the path does not exist or cannot be read.
+    """
+    if path.is_dir():
+        return b""
+    try:
+        with open(path, "rb") as handle:
+            return handle.read(SNIFF_BYTES)
+    except FileNotFoundError:
+        raise IngestError(f"{path}: no such file") from None
+    except OSError as err:
+        raise IngestError(f"{path}: cannot read ({err.strerror or err})") from None
+
+
+def detect_format(path: Path) -> str:
+    """The name of the one ingester whose sniffer accepts ``path``.
+
+    Raises:
+        IngestError: no ingester, or more than one, accepts it (lists the formats tried).
+    """
+    registry = load_all()
+    if not path.exists():
+        raise IngestError(f"{path}: no such file or folder")
+    head = read_head(path)
+    hits = [name for name, ing in registry.items() if ing.sniff(path, head)]
+    if len(hits) == 1:
+        return hits[0]
+    tried = ", ".join(sorted(registry))
+    if not hits:
+        raise IngestError(f"{path}: unknown input format (tried: {tried}); pass --format")
+    raise IngestError(f"{path}: ambiguous input format, matches {', '.join(hits)}; pass --format")
+
+
+def ingest_sources(paths: Sequence[Path], fmt: str = "auto",
+                   options: IngestOptions | None = None) -> Trace:
+    """Ingest one or more inputs of one format into a trace.
+
+    Raises:
+        IngestError: unknown format, mixed formats, or an ingester's own error.
+    """
+    registry = load_all()
+    options = options or IngestOptions()
+    if not paths:
+        raise IngestError("no input given")
+    if fmt == "auto":
+        formats = {detect_format(Path(p)) for p in paths}
+        if len(formats) > 1:
+            raise IngestError(f"inputs are of several formats ({', '.join(sorted(formats))}); ingest them separately")
+        fmt = formats.pop()
+    if fmt not in registry:
+        raise IngestError(f"unknown --format {fmt!r}; known: auto, {', '.join(sorted(registry))}")
+    return registry[fmt].ingest([Path(p) for p in paths], options)
