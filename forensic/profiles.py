@@ -66,10 +66,11 @@ def highway_profile(duration_s: float = 1369.0, rate_hz: float = 10.0) -> Leader
 def urban_profile(duration_s: float = 1369.0, rate_hz: float = 10.0) -> LeaderProfile:
     """Synthetic urban stop-and-go drive in the spirit of EPA's UDDS (1369 s, up to 25 m/s).
 
-    A repeating sequence of micro-trips (idle, accelerate, cruise, brake). Deterministic.
+    A repeating sequence of micro-trips (idle, accelerate, cruise with speed fluctuations,
+    brake); like the UDDS it starts with 20 s at rest. Deterministic.
     """
     trips = (  # (idle s, accelerate s, cruise s, brake s, peak m/s)
-        (3.0, 12.0, 10.0, 10.0, 9.0),
+        (20.0, 9.0, 25.0, 10.0, 10.0),
         (6.0, 15.0, 30.0, 12.0, 13.0),
         (8.0, 20.0, 60.0, 18.0, 25.0),
         (10.0, 10.0, 15.0, 8.0, 7.0),
@@ -85,8 +86,10 @@ def urban_profile(duration_s: float = 1369.0, rate_hz: float = 10.0) -> LeaderPr
         t_go = t_start + idle
         up = _smooth_step((t - t_go) / acc)
         down = _smooth_step((t - t_go - acc - cruise) / brake)
+        # Speed fluctuations while moving, as in real stop-and-go traffic (+-15 % of peak).
+        wobble = 0.15 * peak * np.sin(2 * np.pi * (t - t_go) / 11.0) * up * (1.0 - down)
         window = (t >= t_go) & (t < t_go + acc + cruise + brake)
-        v = np.where(window, peak * (up - down), v)
+        v = np.where(window, np.maximum(peak * (up - down) + wobble, 0.0), v)
         t_start = t_go + acc + cruise + brake
         i += 1
     return LeaderProfile("urban", t, v)

@@ -6,6 +6,7 @@ schedule, the uncertainty, and a list of attacks.
 
 from __future__ import annotations
 
+import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -33,7 +34,7 @@ class Uncertainty:
         measurement_std_mps: optional GNSS speed noise in the recorded trace (m/s).
     """
 
-    std: float = 1.0
+    std: float = 0.1
     cap_fraction: float = 0.05
     hold_s: float = 0.1
     measurement_std_mps: float = 0.0
@@ -235,8 +236,11 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     for k, item in enumerate(raw_schedule):
         if not isinstance(item, dict) or "at_s" not in item or "mode" not in item:
             raise ConfigError(f"mode_schedule[{k}]: expected a table with at_s and mode")
+        extra = sorted(set(item) - {"at_s", "mode"})
+        if extra:
+            raise ConfigError(f"mode_schedule[{k}].{extra[0]}: unknown field (known: ['at_s', 'mode'])")
         at = item["at_s"]
-        if isinstance(at, bool) or not isinstance(at, (int, float)) or at < 0:
+        if isinstance(at, bool) or not isinstance(at, (int, float)) or not 0 <= at < math.inf:
             raise ConfigError(f"mode_schedule[{k}].at_s: expected a number >= 0, got {at!r}")
         try:
             schedule.append((float(at), mode_lookup(item["mode"])))
@@ -263,8 +267,8 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
 
 def _positive(data: dict, name: str, default: float) -> float:
     value = data.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not value > 0:
-        raise ConfigError(f"{name}: expected a number > 0, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
+        raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
     return float(value)
 
 
@@ -279,8 +283,8 @@ def _parse_uncertainty(data: Any) -> Uncertainty:
     for key in known:
         if key in data:
             v = data[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
-                raise ConfigError(f"uncertainty.{key}: expected a number >= 0, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < math.inf:
+                raise ConfigError(f"uncertainty.{key}: expected a finite number >= 0, got {v!r}")
             values[key] = float(v)
     if values.get("hold_s", 0.1) <= 0:
         raise ConfigError("uncertainty.hold_s: must be > 0")
@@ -290,16 +294,45 @@ def _parse_uncertainty(data: Any) -> Uncertainty:
 def _parse_model(data: Any) -> PlatoonModel:
     if not isinstance(data, dict):
         raise ConfigError("model: expected a table")
+    known = {"modes", "engine_time_constant_s", "standstill_m", "vehicle_length_m"}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"model.{unknown[0]}: unknown field (known: {sorted(known)})")
+    for key in sorted(known - {"modes"}):
+        if key in data:
+            _finite_number(data[key], f"model.{key}")
     base = PlatoonModel().to_json()
     merged = {**base, **data}
     if "modes" in data:
         if not isinstance(data["modes"], list) or not data["modes"]:
             raise ConfigError("model.modes: expected a non-empty list of [[model.modes]] tables")
+        mode_fields = ("index", "name", "gains", "time_headway_s")
         for k, m in enumerate(data["modes"]):
-            for key in ("index", "name", "gains", "time_headway_s"):
-                if not isinstance(m, dict) or key not in m:
-                    raise ConfigError(f"model.modes[{k}].{key}: required")
+            where = f"model.modes[{k}]"
+            if not isinstance(m, dict):
+                raise ConfigError(f"{where}: expected a table")
+            extra = sorted(set(m) - set(mode_fields))
+            if extra:
+                raise ConfigError(f"{where}.{extra[0]}: unknown field (known: {list(mode_fields)})")
+            for key in mode_fields:
+                if key not in m:
+                    raise ConfigError(f"{where}.{key}: required")
+            if isinstance(m["index"], bool) or not isinstance(m["index"], int):
+                raise ConfigError(f"{where}.index: expected an integer, got {m['index']!r}")
+            if not isinstance(m["name"], str) or not m["name"]:
+                raise ConfigError(f"{where}.name: expected a non-empty string, got {m['name']!r}")
+            if not isinstance(m["gains"], list) or len(m["gains"]) != 3:
+                raise ConfigError(f"{where}.gains: expected a list [kp, kd, kdd], got {m['gains']!r}")
+            for j, g in enumerate(m["gains"]):
+                _finite_number(g, f"{where}.gains[{j}]")
+            _finite_number(m["time_headway_s"], f"{where}.time_headway_s")
     try:
         return PlatoonModel.from_json(merged)
     except ConfigError as err:
         raise ConfigError(f"model: {err}") from None
+
+
+def _finite_number(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}: expected a finite number, got {value!r}")
+    return float(value)

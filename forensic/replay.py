@@ -1,0 +1,171 @@
+"""The replayer: a trace -> bank inputs on a common grid -> the observer bank -> findings.
+
+The grid is the union of all sample times of the trace. A vehicle's kinematics are taken
+at its own samples and interpolated linearly between them when they are at most
+``config.gap_s`` apart; farther apart, or outside its first/last sample, the vehicle has no
+data (a data gap, or it left the platoon). V2V messages are never interpolated: a message
+counts at its own sample; between messages the controller holds the last one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from forensic.errors import ConfigError, TraceFormatError
+from forensic.model import PlatoonModel
+from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
+from forensic.trace import Trace
+
+
+@dataclass
+class ReplayResult:
+    """What one replay produced.
+
+    Attributes:
+        t_ns: (K,) the grid.
+        inputs: the bank inputs (B = 1).
+        outputs: the bank outputs (B = 1).
+        config: the bank configuration used.
+        vehicle_ids: ids by platoon index.
+    """
+
+    t_ns: np.ndarray
+    inputs: BankInputs
+    outputs: BankOutputs
+    config: BankConfig
+    vehicle_ids: list[str]
+
+
+def model_of(trace: Trace) -> PlatoonModel:
+    """The platoon model recorded in the trace metadata, else the paper's defaults.
+
+    Raises:
+        TraceFormatError: the recorded model is invalid.
+    """
+    data = (trace.meta.get("platoon") or {}).get("model")
+    if not data:
+        return PlatoonModel()
+    try:
+        return PlatoonModel.from_json(data)
+    except ConfigError as err:
+        raise TraceFormatError(f"{trace.path or 'trace'}: platoon.model in metadata: {err}") from None
+
+
+def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None) -> tuple[np.ndarray, BankInputs]:
+    """Put the trace on a common grid.
+
+    Args:
+        trace: a validated trace.
+        gap_s: the longest step between samples that is interpolated over, s.
+        default_mode: mode index to use where ``mode_ref`` is null (None: such a trace is
+            an error).
+
+    Returns:
+        ``(t_ns, inputs)`` with inputs of batch size 1.
+
+    Raises:
+        ConfigError: no ``mode_ref`` anywhere and no default mode.
+    """
+    frame = trace.frame
+    n1 = trace.n_vehicles
+    t_ns = np.unique(frame["t_ns"].to_numpy())
+    K = t_ns.size
+    t_s = (t_ns - t_ns[0]) / 1e9
+    shape = (1, K, n1)
+    gap = np.full(shape, np.nan)
+    speed = np.full(shape, np.nan)
+    accel = np.full(shape, np.nan)
+    u_rx = np.full(shape, np.nan)
+    truth_u = np.full(shape, np.nan) if "truth_u_mps2" in frame.columns else None
+    valid = np.zeros(shape, dtype=bool)
+    gap_ns = int(gap_s * 1e9)
+    for veh, rows in frame.partition_by("vehicle", as_dict=True, maintain_order=True).items():
+        i = int(veh[0]) if isinstance(veh, tuple) else int(veh)
+        tv = rows["t_ns"].to_numpy()
+        pos = np.searchsorted(tv, t_ns)
+        exact = (pos < tv.size) & (tv[np.minimum(pos, tv.size - 1)] == t_ns)
+        lo = np.clip(pos - 1, 0, tv.size - 1)
+        hi = np.clip(pos, 0, tv.size - 1)
+        inside = (pos > 0) & (pos < tv.size) & ((tv[hi] - tv[lo]) <= gap_ns)
+        ok = exact | inside
+        valid[0, :, i] = ok
+        for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
+            col = rows[name].to_numpy().astype(float)
+            if np.all(np.isnan(col)):
+                continue
+            good = ~np.isnan(col)
+            vals = np.interp(t_ns.astype(float), tv[good].astype(float), col[good]) if good.sum() > 1 else np.full(K, col[good][0] if good.any() else np.nan)
+            target[0, :, i] = np.where(ok, vals, np.nan)
+        rx = rows["v2v_u_rx_mps2"].to_numpy().astype(float)
+        u_rx[0, exact, i] = rx[pos[exact]]
+        if truth_u is not None:
+            tu = rows["truth_u_mps2"].to_numpy().astype(float)
+            truth_u[0, exact, i] = tu[pos[exact]]
+    mode = _mode_on_grid(frame, t_ns, default_mode, trace)
+    # A follower without a gap value has no data (the headway is its main measurement).
+    valid[:, :, 1:] &= ~np.isnan(gap[:, :, 1:])
+    inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
+    return t_ns, inputs
+
+
+def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | None, trace: Trace) -> np.ndarray:
+    modes = (
+        frame.filter(pl.col("mode_ref").is_not_null())
+        .group_by("t_ns")
+        .agg(pl.col("mode_ref").first())
+        .sort("t_ns")
+    )
+    if modes.height == 0:
+        if default_mode is None:
+            raise ConfigError(
+                f"{trace.path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
+                "pass --mode to say which mode the platoon ran"
+            )
+        return np.full(t_ns.size, default_mode, dtype=np.int64)
+    mt = modes["t_ns"].to_numpy()
+    mv = modes["mode_ref"].to_numpy().astype(np.int64)
+    idx = np.searchsorted(mt, t_ns, side="right") - 1
+    first = mv[0] if default_mode is None else default_mode
+    return np.where(idx >= 0, mv[np.maximum(idx, 0)], first)
+
+
+def replay(trace: Trace, config: BankConfig, default_mode: int | None = None) -> ReplayResult:
+    """Run the observer bank over a trace.
+
+    Raises:
+        ConfigError, ModelError: invalid configuration.
+    """
+    config.validate()
+    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode)
+    outputs = run_bank(inputs, config)
+    return ReplayResult(t_ns, inputs, outputs, config, trace.vehicle_ids)
+
+
+def excursions(t_s: np.ndarray, values: np.ndarray, threshold: float) -> list[dict[str, Any]]:
+    """Maximal runs of ``values > threshold`` (NaN counts as not over).
+
+    Returns:
+        ``[{start_s, end_s, peak, peak_s}]``; ``end_s`` is the first sample back under the
+        threshold, or None if still over at the end.
+    """
+    over = np.nan_to_num(values, nan=-np.inf) > threshold
+    if not over.any():
+        return []
+    edges = np.diff(np.concatenate([[0], over.astype(np.int8), [0]]))
+    starts = np.nonzero(edges == 1)[0]
+    ends = np.nonzero(edges == -1)[0]
+    out = []
+    for s, e in zip(starts, ends, strict=True):
+        seg = values[s:e]
+        j = int(np.nanargmax(seg))
+        out.append({
+            "start_s": float(t_s[s]),
+            "end_s": float(t_s[e]) if e < t_s.size else None,
+            "peak": float(seg[j]),
+            "peak_s": float(t_s[s + j]),
+        })
+    return out
