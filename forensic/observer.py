@@ -272,7 +272,6 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
     t = np.asarray(inputs.t_s, dtype=float)
     disc = _Discretizer(config)
     C = disc.C
-    q = disc.q
     sigma = config.model.engine_time_constant_s
     modes = np.asarray(inputs.mode)
     if np.any(~np.isin(modes, list(config.model.modes))):
@@ -308,15 +307,12 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
     x_det = np.nan_to_num(np.stack([h[:, 0, 1:], v[:, 0, 1:], a[:, 0, 1:], a[:, 0, 1:]], axis=-1))
     x_iso = x_det.copy()
     iso_active = np.zeros((B, n), dtype=bool)
-    det_hat = np.empty((B, K, n, 4))
-    iso_hat = np.empty((B, K, n, 4))
     detected_k = np.full((B, n), -1, dtype=np.int64)
     isolated_k = np.full((B, n), -1, dtype=np.int64)
     r_m = np.full((B, K, n), np.nan)
     psi_m = np.full((B, K, n), np.nan)
     r_c = np.full((B, K, n), np.nan)
     ones = np.ones((B, n))
-    leader_ctx = None
     mode_groups = _mode_groups(modes)
 
     for k in range(K):
@@ -326,8 +322,6 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
             init = np.stack([h[:, k, 1:], v[:, k, 1:], a[:, k, 1:], a[:, k, 1:]], axis=-1)
             x_det[rs] = np.nan_to_num(init[rs])
             x_iso[rs] = np.nan_to_num(init[rs])
-        det_hat[:, k] = x_det
-        iso_hat[:, k] = x_iso
         ok = present[:, k]
         r_k = h[:, k, 1:] - x_det[..., 0]
         r_m[:, k] = np.where(ok, r_k, np.nan)
@@ -348,7 +342,6 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
             detected_k[newly] = k
             iso_active |= newly
             x_iso[newly] = x_det[newly]
-            iso_hat[:, k][newly] = x_det[newly]
         psi_k = h[:, k, 1:] - x_iso[..., 0]
         psi_ok = ok & iso_active
         psi_m[:, k] = np.where(psi_ok, psi_k, np.nan)
@@ -390,7 +383,6 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
             else:
                 x_det[rows] = x_det[rows] @ Pd.T + w_det[rows] @ G0d.T + w_det1[rows] @ G1d.T
                 x_iso[rows] = x_iso[rows] @ Pi.T + w_iso[rows] @ G0i.T + w_iso1[rows] @ G1i.T
-    del leader_ctx, det_hat, iso_hat
     return BankOutputs(r_m, r_c, psi_m, present, detected_k, isolated_k, gap_step)
 
 

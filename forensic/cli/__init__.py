@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 
 from forensic.cli import inspect as _inspect  # noqa: F401,E402
+from forensic.cli import replay as _replay  # noqa: F401,E402
 
 # Command modules register themselves on import.
 from forensic.cli import simulate as _simulate  # noqa: F401,E402

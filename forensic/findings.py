@@ -1,0 +1,194 @@
+"""Findings: verdicts, events and residual series from a replay (docs/findings-format.md)."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from forensic import __version__
+from forensic.provenance import dumps_deterministic, sha256_file
+from forensic.replay import ReplayResult, excursions
+from forensic.trace import Trace, summarize
+
+FINDINGS_FORMAT = "forensic.findings/1"
+RESIDUALS_FORMAT = "forensic.residuals/1"
+RESIDUALS_KEY = "forensic.residuals"
+
+
+def residuals_path_for(findings_path: str | os.PathLike[str]) -> Path:
+    """``X.json`` -> ``X.residuals.parquet`` beside it."""
+    p = Path(findings_path)
+    return p.with_name(p.stem + ".residuals.parquet")
+
+
+def _round(x: float | None, digits: int = 6) -> float | None:
+    if x is None or not np.isfinite(x):
+        return None
+    return float(round(float(x), digits))
+
+
+def truth_onsets(trace: Trace) -> list[dict[str, Any]] | None:
+    """True attack onsets per vehicle and channel of a simulated trace (None without truth)."""
+    if not trace.has_truth():
+        return None
+    out = []
+    t0 = trace.t0_ns
+    for col, channel in (("truth_v2v", "v2v"), ("truth_v2i", "v2i")):
+        hit = trace.frame.filter(pl.col(col)).group_by("vehicle").agg(pl.col("t_ns").min()).sort("vehicle")
+        for r in hit.iter_rows(named=True):
+            out.append({"vehicle": int(r["vehicle"]), "channel": channel,
+                        "from_s": _round((r["t_ns"] - t0) / 1e9)})
+    return sorted(out, key=lambda d: (d["vehicle"], d["channel"]))
+
+
+def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
+                   residuals_file: Path | None = None) -> dict[str, Any]:
+    """The findings document of one replay (B = 1).
+
+    Args:
+        result: the replay.
+        trace: the replayed trace.
+        trace_path: where the trace was read from (hashed into ``inputs``).
+        residuals_file: the residual series written beside the findings, if any.
+    """
+    out = result.outputs
+    cfg = result.config
+    t_s = result.inputs.t_s
+    n = out.r_c.shape[2]
+    vehicles: list[dict[str, Any]] = [{
+        "index": 0, "id": result.vehicle_ids[0], "monitored": False, "verdict": "nominal",
+        "v2x_detected_s": None, "v2i_isolated_s": None, "events": [],
+    }]
+    detected, isolated = [], []
+    valid_all = result.inputs.valid[0]
+    end_s = float(t_s[-1])
+    for j in range(n):
+        i = j + 1
+        k_det = int(out.detected_k[0, j])
+        k_iso = int(out.isolated_k[0, j])
+        det_s = _round(t_s[k_det]) if k_det >= 0 else None
+        iso_s = _round(t_s[k_iso]) if k_iso >= 0 else None
+        verdict = "v2i" if iso_s is not None else ("v2v" if det_s is not None else "nominal")
+        events: list[dict[str, Any]] = []
+        for ex in excursions(t_s, out.r_c[0, :, j], cfg.J_DS):
+            events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.J_DS, **_rounded(ex)})
+        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.J_IS):
+            events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.J_IS, **_rounded(ex)})
+        events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
+        own = valid_all[:, i]
+        if own.any() and not own[-1]:
+            last = int(np.nonzero(own)[0][-1])
+            if end_s - t_s[last] > cfg.gap_s:
+                events.append({"type": "left_platoon", "start_s": _round(t_s[last]), "end_s": None,
+                               "column": "t_ns"})
+        events.sort(key=lambda e: (e["start_s"] if e["start_s"] is not None else -1.0, e["type"]))
+        r_c = out.r_c[0, :, j]
+        psi = out.psi_m[0, :, j]
+        vehicles.append({
+            "index": i, "id": result.vehicle_ids[i], "monitored": True, "verdict": verdict,
+            "v2x_detected_s": det_s, "v2i_isolated_s": iso_s,
+            "peak_r_c": _round(np.nanmax(r_c)) if np.isfinite(r_c).any() else None,
+            "peak_psi": _round(np.nanmax(np.abs(psi))) if np.isfinite(psi).any() else None,
+            "events": events,
+        })
+        if det_s is not None:
+            detected.append(i)
+        if iso_s is not None:
+            isolated.append(i)
+    firsts = [v["v2x_detected_s"] for v in vehicles if v["v2x_detected_s"] is not None]
+    summary = summarize(trace)
+    inputs = []
+    if trace_path is not None:
+        p = Path(trace_path)
+        inputs.append({"path": str(p), "sha256": sha256_file(p), "size_bytes": p.stat().st_size,
+                       "role": "trace"})
+    doc: dict[str, Any] = {
+        "format": FINDINGS_FORMAT,
+        "tool_version": __version__,
+        "generated_at": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "inputs": inputs,
+        "trace": {
+            "t0_ns": int(result.t_ns[0]),
+            "duration_s": _round(end_s),
+            "sample_rate_hz": _round(summary["sample_rate_hz"]) if summary["sample_rate_hz"] else None,
+            "n_vehicles": len(result.vehicle_ids),
+            "vehicle_ids": result.vehicle_ids,
+            "warnings": len(trace.meta.get("warnings") or []),
+            "source_provenance": trace.meta.get("provenance", []),
+            "attacks_recorded": trace.meta.get("attacks"),
+        },
+        "config": cfg.to_json(),
+        "residuals": None,
+        "summary": {
+            "attacked": bool(detected),
+            "v2x_detected": detected,
+            "v2i_isolated": isolated,
+            "v2v_only": [i for i in detected if i not in isolated],
+            "first_detection_s": min(firsts) if firsts else None,
+        },
+        "vehicles": vehicles,
+        "truth": truth_onsets(trace),
+    }
+    if residuals_file is not None:
+        doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
+    return doc
+
+
+def _rounded(ex: dict[str, Any]) -> dict[str, Any]:
+    return {k: _round(v) if isinstance(v, float) else v for k, v in ex.items()}
+
+
+def _gap_events(t_s: np.ndarray, valid: np.ndarray, restarts: np.ndarray) -> list[dict[str, Any]]:
+    """Data gaps: runs of invalid samples between valid ones, and long steps (restarts)."""
+    events = []
+    for k in np.nonzero(restarts)[0]:
+        prev_valid = np.nonzero(valid[:k])[0]
+        start = t_s[prev_valid[-1]] if prev_valid.size else t_s[0]
+        events.append({"type": "data_gap", "start_s": _round(start), "end_s": _round(t_s[k]),
+                       "column": "t_ns"})
+    return events
+
+
+def residual_frame(result: ReplayResult) -> pl.DataFrame:
+    """The residual series (docs/findings-format.md), one row per (follower, sample)."""
+    out = result.outputs
+    cfg = result.config
+    K, n = out.r_c.shape[1], out.r_c.shape[2]
+    t_s = result.inputs.t_s
+    psi = out.psi_m[0]
+    frame = pl.DataFrame({
+        "t_ns": np.tile(result.t_ns, n),
+        "t_s": np.tile(t_s, n),
+        "vehicle": np.repeat(np.arange(1, n + 1, dtype=np.int16), K),
+        "r_m": out.r_m[0].T.ravel(),
+        "r_c": out.r_c[0].T.ravel(),
+        "psi_m": psi.T.ravel(),
+        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.J_DS).T.ravel(),
+        "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.J_IS).T.ravel(),
+        "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
+        "valid": out.valid[0].T.ravel(),
+    })
+    return frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
+                              pl.col("psi_m").fill_nan(None))
+
+
+def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
+                   out_path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Write ``FINDINGS.json`` and the residual series beside it; return the findings."""
+    out = Path(out_path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    res_path = residuals_path_for(out)
+    meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.J_DS, "J_IS": result.config.J_IS},
+            "variant": result.config.variant, "tool_version": __version__}
+    residual_frame(result).write_parquet(
+        res_path, compression="zstd", metadata={RESIDUALS_KEY: json.dumps(meta, sort_keys=True)}
+    )
+    doc = build_findings(result, trace, trace_path, res_path)
+    out.write_text(dumps_deterministic(doc), encoding="utf-8")
+    return doc
