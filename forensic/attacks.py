@@ -28,6 +28,9 @@ from typing import Any
 
 from forensic.errors import ConfigError
 
+#: Tolerance in s on attack start and end times (sample times k * dt carry rounding).
+TIME_TOL_S = 1e-9
+
 V2V_KINDS = ("dos", "dos-cut", "fdi", "fdi-offset", "replay")
 V2I_KINDS = ("dos", "fdi", "replay")
 
@@ -57,8 +60,14 @@ class Attack:
     window_s: float | None = None
 
     def active(self, t_s: float) -> bool:
-        """Whether the attack acts at time ``t_s`` (s from trace start)."""
-        return t_s >= self.start_s and (self.end_s is None or t_s < self.end_s)
+        """Whether the attack acts at time ``t_s`` (s from trace start).
+
+        Over ``[start_s, end_s)``, with a tolerance of :data:`TIME_TOL_S` on both ends so
+        that a sample time ``k * dt`` that misses ``start_s`` by rounding still counts
+        (the simulator's truth columns use the same rule).
+        """
+        end = float("inf") if self.end_s is None else self.end_s
+        return self.start_s - TIME_TOL_S <= t_s < end - TIME_TOL_S
 
     def to_json(self) -> dict[str, Any]:
         return {

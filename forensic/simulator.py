@@ -18,7 +18,7 @@ import numpy as np
 import polars as pl
 
 from forensic import __version__
-from forensic.attacks import Attack
+from forensic.attacks import TIME_TOL_S, Attack
 from forensic.model import PlatoonModel, discretize, matrices_for
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
@@ -157,10 +157,17 @@ def simulate(
     hold_steps = max(int(round(unc.hold_s / dt)), 1)
     noise_v = np.zeros(n)
     noise_a = np.zeros(n)
-    by_vehicle: dict[int, list[Attack]] = {}
+    # Activity of each V2V attack per step, from the same mask as the truth columns (a
+    # per-step ``Attack.active`` test could disagree with it by one sample at rates whose
+    # step is not exact in binary, e.g. 30 Hz), and its first active step k0.
+    by_vehicle: dict[int, list[tuple[Attack, np.ndarray, int]]] = {}
     for atk in v2v:
+        act = _active_mask(atk, t)
+        if not act.any():
+            continue
+        k0 = int(np.argmax(act))
         for i in atk.vehicles:
-            by_vehicle.setdefault(i, []).append(atk)
+            by_vehicle.setdefault(i, []).append((atk, act, k0))
 
     for k in range(steps):
         states[k] = x
@@ -171,10 +178,9 @@ def simulate(
         for i in range(1, n + 1):
             true_prev = u_true[k, i - 1]
             link, e, msg, seq = 1, 0.0, true_prev, k
-            for atk in by_vehicle.get(i, ()):
-                if not atk.active(t[k]):
+            for atk, act, k0 in by_vehicle.get(i, ()):
+                if not act[k]:
                     continue
-                k0 = int(np.ceil(atk.start_s / dt - 1e-9))
                 if atk.kind == "dos":
                     link, e, msg, seq = 0, u_true[max(k0 - 1, 0), i - 1], np.nan, -1
                 elif atk.kind == "dos-cut":
@@ -212,8 +218,9 @@ def simulate(
 
 
 def _active_mask(atk: Attack, t: np.ndarray) -> np.ndarray:
+    """Steps where ``atk`` acts: the vectorised :meth:`Attack.active`."""
     end = np.inf if atk.end_s is None else atk.end_s
-    return (t >= atk.start_s - 1e-9) & (t < end - 1e-9)
+    return (t >= atk.start_s - TIME_TOL_S) & (t < end - TIME_TOL_S)
 
 
 def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states: np.ndarray,
@@ -238,6 +245,9 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
     false_col = np.zeros((steps, 1), dtype=bool)
     rx = np.column_stack([nan_col, u_rx])
     seq = np.column_stack([np.full((steps, 1), -1), seq_rx])
+    # Sender of the message received: the predecessor, none for the leader or without a message.
+    sender = np.tile(np.arange(-1, n, dtype=np.int16), (steps, 1))
+    sender[:, 1:][np.isnan(u_rx)] = -1
     mrx = np.column_stack([np.full((steps, 1), -1), np.where(mode_msg, mode_rx, -1)])
     truth_mode = np.column_stack([np.full((steps, 1), -1), mode_rx])
     frame = pl.DataFrame(
@@ -253,7 +263,7 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
             "v2i_mode_rx": mrx.T.ravel(),
             "mode_ref": np.tile(mode_ref, n + 1),
             "v2v_seq": seq.T.ravel(),
-            "v2v_sender": np.repeat(np.arange(-1, n, dtype=np.int16), steps),
+            "v2v_sender": sender.T.ravel(),
             "truth_v2v": np.column_stack([false_col, truth_v2v]).T.ravel(),
             "truth_v2i": np.column_stack([false_col, truth_v2i]).T.ravel(),
             "truth_u_mps2": u_true.T.ravel(),

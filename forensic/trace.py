@@ -252,13 +252,17 @@ def validate_frame(frame: pl.DataFrame, where: str) -> None:
     vehicles = frame["vehicle"].unique().sort().to_list()
     if vehicles != list(range(len(vehicles))):
         raise TraceFormatError(
-            f"{where}: vehicle indices must be 0..n without holes (0 = leader), got {vehicles}"
+            f"{where}: column 'vehicle': indices must be 0..n without holes (0 = leader), "
+            f"got {vehicles}"
         )
-    ids = frame.group_by("vehicle").agg(pl.col("vehicle_id").n_unique().alias("n"))
-    multi = ids.filter(pl.col("n") > 1)
-    if multi.height:
+    other_id = frame.with_row_index().filter(
+        pl.col("vehicle_id") != pl.col("vehicle_id").first().over("vehicle")
+    )
+    if other_id.height:
+        r = other_id.row(0, named=True)
         raise TraceFormatError(
-            f"{where}: vehicle {multi['vehicle'][0]} has more than one vehicle_id"
+            f"{where}: column 'vehicle_id': vehicle {r['vehicle']} has more than one vehicle_id "
+            f"({r['vehicle_id']!r} at row {r['index']})"
         )
     order = frame.with_row_index().with_columns(
         (pl.col("t_ns").diff().over("vehicle")).alias("dt")
