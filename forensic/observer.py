@@ -224,21 +224,44 @@ class _Discretizer:
         return hit
 
 
-def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float) -> np.ndarray:
+def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
+                      valid: np.ndarray | None = None) -> np.ndarray:
     """The control a vehicle applied, from its measured acceleration: ``u = a + Sigma da/dt``.
 
     Args:
-        accel_mps2: (..., K, V) accelerations on the grid ``t_s`` (K,).
+        accel_mps2: (B, K, V) accelerations on the grid ``t_s`` (K,); NaN where absent.
         t_s: (K,) sample times in s.
         sigma_s: engine time constant in s.
+        valid: (B, K, V) where samples exist (default: where ``accel_mps2`` is finite).
 
     Returns:
-        (..., K, V) control in m/s^2; ``da/dt`` by central differences (one-sided at ends).
+        (B, K, V) control in m/s^2 (0 where absent). ``da/dt`` by central differences
+        (non-uniform steps), one-sided next to a missing neighbour, 0 when both are missing.
     """
-    if t_s.size < 2:
-        return accel_mps2.copy()
-    grad = np.gradient(accel_mps2, t_s, axis=-2)
-    return accel_mps2 + sigma_s * grad
+    a = np.nan_to_num(accel_mps2)
+    ok = np.isfinite(accel_mps2) if valid is None else valid & np.isfinite(accel_mps2)
+    K = t_s.size
+    if K < 2:
+        return np.where(ok, a, 0.0)
+    dt = np.diff(t_s)[None, :, None]
+    slope = (a[:, 1:] - a[:, :-1]) / dt  # (B, K-1, V): slope of step k -> k+1
+    slope_ok = ok[:, 1:] & ok[:, :-1]
+    fwd = np.zeros_like(a)
+    bwd = np.zeros_like(a)
+    fwd_ok = np.zeros_like(ok)
+    bwd_ok = np.zeros_like(ok)
+    fwd[:, :-1], fwd_ok[:, :-1] = slope, slope_ok
+    bwd[:, 1:], bwd_ok[:, 1:] = slope, slope_ok
+    # Central difference on a non-uniform grid = step-length weighted mean of the slopes.
+    h_b = np.zeros((1, K, 1))
+    h_f = np.zeros((1, K, 1))
+    h_b[:, 1:] = dt
+    h_f[:, :-1] = dt
+    both = fwd_ok & bwd_ok
+    with np.errstate(invalid="ignore", divide="ignore"):
+        central = (bwd * h_f + fwd * h_b) / (h_b + h_f)
+    grad = np.where(both, central, np.where(fwd_ok, fwd, np.where(bwd_ok, bwd, 0.0)))
+    return np.where(ok, a + sigma_s * grad, 0.0)
 
 
 def hold_last(values: np.ndarray, axis: int = 1) -> np.ndarray:
@@ -250,6 +273,45 @@ def hold_last(values: np.ndarray, axis: int = 1) -> np.ndarray:
     out = np.take_along_axis(v, idx, axis=-1)
     out[~np.maximum.accumulate(mask, axis=-1)] = np.nan
     return np.moveaxis(out, -1, axis)
+
+
+@dataclass
+class _Prepared:
+    """Signals shared by both bank paths (all (B, K, n) unless said)."""
+
+    h: np.ndarray  # own headway, m
+    y: np.ndarray  # (B, K, n, q) outputs
+    present: np.ndarray  # own and predecessor data
+    restart: np.ndarray  # re-initialise at this sample
+    v_prev: np.ndarray
+    a_prev: np.ndarray
+    u_rec: np.ndarray  # predecessor's recovered control (leader: a_0)
+    u_iso: np.ndarray  # V2V control received (held), else recovered
+    init: np.ndarray  # (B, K, n, 4) re-initialisation state [h, v, a, u_own]
+
+
+def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared:
+    B, K, n = inputs.shape
+    t = np.asarray(inputs.t_s, dtype=float)
+    sigma = config.model.engine_time_constant_s
+    h, v, a = inputs.gap_m, inputs.speed_mps, inputs.accel_mps2
+    valid = inputs.valid & np.isfinite(v) & np.isfinite(a)
+    own = np.stack([h[:, :, 1:], v[:, :, 1:], a[:, :, 1:], np.zeros_like(h[:, :, 1:])], axis=-1)
+    y = np.nan_to_num(own @ C.T)
+    present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(h[:, :, 1:])
+    long_step = np.concatenate([[False], np.diff(t) > config.gap_s])
+    restart = present & ~np.concatenate([np.zeros((B, 1, n), bool), present[:, :-1]], axis=1)
+    restart |= present & long_step[None, :, None]
+    restart[:, 0] = False
+    u_all = recovered_control(a, t, sigma, valid)
+    a0 = np.nan_to_num(a)
+    u_rec = u_all[:, :, :-1].copy()
+    u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
+    u_rx = hold_last(inputs.u_rx_mps2[:, :, 1:], axis=1)
+    u_iso = np.where(np.isnan(u_rx), u_rec, u_rx)
+    init = np.nan_to_num(np.stack([h[:, :, 1:], v[:, :, 1:], a[:, :, 1:], u_all[:, :, 1:]], axis=-1))
+    return _Prepared(np.nan_to_num(h[:, :, 1:]), y, present, restart, np.nan_to_num(v[:, :, :-1]),
+                     a0[:, :, :-1], u_rec, u_iso, init)
 
 
 def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
@@ -268,122 +330,196 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
     config.validate()
     if config.variant == "paper-truth" and inputs.truth_u_mps2 is None:
         raise ConfigError("variant 'paper-truth' needs the true control (a simulated trace with truth_u_mps2)")
-    B, K, n = inputs.shape
-    t = np.asarray(inputs.t_s, dtype=float)
-    disc = _Discretizer(config)
-    C = disc.C
-    sigma = config.model.engine_time_constant_s
     modes = np.asarray(inputs.mode)
     if np.any(~np.isin(modes, list(config.model.modes))):
         bad = sorted(set(np.unique(modes).tolist()) - set(config.model.modes))
         raise ConfigError(f"mode_ref holds modes {bad} that are not in the mode table {sorted(config.model.modes)}")
-    dt = np.diff(t)
+    disc = _Discretizer(config)
+    prep = _prepare(inputs, config, disc.C)
+    run = _run_linear if config.variant == "recovered-control" else _run_coupled
+    h_det, h_iso, detected_k, e_prev_sq = run(inputs, config, disc, prep)
+    return _residuals(config, prep, h_det, h_iso, detected_k, e_prev_sq)
 
-    h, v, a = inputs.gap_m, inputs.speed_mps, inputs.accel_mps2
-    z_meas = np.stack([h[:, :, 1:], v[:, :, 1:], a[:, :, 1:], np.zeros_like(h[:, :, 1:])], axis=-1)
-    y = z_meas @ C.T  # (B, K, n, q)
-    y = np.nan_to_num(y)
-    # Validity of a follower's residual: own and predecessor samples, and no gap before.
-    present = inputs.valid[:, :, 1:] & inputs.valid[:, :, :-1]
-    gap_step = np.zeros((B, K, n), dtype=bool)
-    long_step = np.concatenate([[False], dt > config.gap_s])
-    restart = present & ~np.concatenate([np.zeros((B, 1, n), bool), present[:, :-1]], axis=1)
-    restart |= present & long_step[None, :, None]
-    restart[:, 0] &= False
-    gap_step |= restart
 
-    # Predecessor inputs.
-    v_prev = np.nan_to_num(v[:, :, :-1])
-    a_prev = np.nan_to_num(a[:, :, :-1])
-    u_rec = recovered_control(np.nan_to_num(a), t, sigma)[:, :, :-1]
-    u_rec[:, :, 0] = a_prev[:, :, 0]  # the leader's u_0 = a_0 (paper)
-    u_rx = hold_last(inputs.u_rx_mps2[:, :, 1:], axis=1)
-    u_iso = np.where(np.isnan(u_rx), u_rec, u_rx)
+def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np.ndarray,
+               detected_k: np.ndarray, e_prev_sq: np.ndarray | None) -> BankOutputs:
+    """Residuals from the estimated headways (B, K, n), the detection samples (B, n) and,
+    for the literal scheme, ``||e_{i-1}||^2`` (B, K, n)."""
+    B, K, n = prep.h.shape
+    ok = prep.present
+    r = prep.h - h_det
+    if e_prev_sq is not None:
+        rc = np.maximum(0.0, r**2 - e_prev_sq)
+    else:
+        rc = r**2
+    r_m = np.where(ok, r, np.nan)
+    r_c = np.where(ok, rc, np.nan)
+    k_idx = np.arange(K)[None, :, None]
+    active = ok & (k_idx >= np.where(detected_k < 0, K, detected_k)[:, None, :])
+    psi = np.where(active, prep.h - h_iso, np.nan)
+    over = np.nan_to_num(np.abs(psi), nan=-1.0) > config.J_IS
+    isolated_k = np.where(over.any(axis=1), over.argmax(axis=1), -1)
+    return BankOutputs(r_m, r_c, psi, ok, detected_k, isolated_k, prep.restart.copy())
 
-    coupled = config.variant in ("paper", "paper-truth")
-    uses_estimated_u = config.variant == "measured-inputs"
 
-    # Initial state: the measured kinematics, u = a (no better knowledge).
-    x_det = np.nan_to_num(np.stack([h[:, 0, 1:], v[:, 0, 1:], a[:, 0, 1:], a[:, 0, 1:]], axis=-1))
+def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind: str):
+    """Per (mode, step length) discretisations, batched.
+
+    Returns:
+        ``(mode_list, dt_index (K-1,), Phi (M, D, 4, 4), G0 (M, D, 4, m), G1 (M, D, 4, m))``.
+    """
+    mode_list = sorted(config.model.modes)
+    dt_ns = np.round(np.diff(t_s) * 1e9).astype(np.int64)
+    uniq, dt_index = np.unique(dt_ns, return_inverse=True)
+    mats = [[disc.get(m, kind, d / 1e9) for d in uniq] for m in mode_list]
+    Phi = np.array([[x[0] for x in row] for row in mats])
+    G0 = np.array([[x[1] for x in row] for row in mats])
+    G1 = np.array([[x[2] for x in row] for row in mats])
+    return mode_list, dt_index, Phi, G0, G1
+
+
+def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
+    """The fast path: observers whose inputs are all measured (no coupling between them).
+
+    The input contributions of a block of samples are computed at once; the recursion is
+    one (B*n, 4) x (4, 4) product per sample for each of the detector and the isolator.
+    """
+    B, K, n = prep.h.shape
+    t = np.asarray(inputs.t_s, dtype=float)
+    mode_list, dt_index, Pd, G0d, G1d = _matrix_tables(disc, config, t, "detector")
+    _, _, Pi, G0i, G1i = _matrix_tables(disc, config, t, "isolator")
+    mode_pos = np.searchsorted(mode_list, np.asarray(inputs.mode))  # (B, K)
+    ones = np.ones((B, K, n, 1))
+    feat_common = [prep.v_prev[..., None], prep.a_prev[..., None], prep.y]
+    w_det = np.concatenate(feat_common + [prep.u_rec[..., None], ones], axis=-1)  # (B, K, n, m)
+    w_iso = np.concatenate(feat_common + [prep.u_iso[..., None], ones], axis=-1)
+    x_det = prep.init[:, 0].copy()
     x_iso = x_det.copy()
-    iso_active = np.zeros((B, n), dtype=bool)
+    h_det = np.empty((B, K, n))
+    h_iso = np.empty((B, K, n))
     detected_k = np.full((B, n), -1, dtype=np.int64)
-    isolated_k = np.full((B, n), -1, dtype=np.int64)
-    r_m = np.full((B, K, n), np.nan)
-    psi_m = np.full((B, K, n), np.nan)
-    r_c = np.full((B, K, n), np.nan)
-    ones = np.ones((B, n))
-    mode_groups = _mode_groups(modes)
+    active = np.zeros((B, n), dtype=bool)
+    J = config.J_DS
+    any_restart = prep.restart.any(axis=(0, 2))
+    D = Pd.shape[1]
+    cfg_id = mode_pos[:, :-1] * D + dt_index[None, :]  # (B, K-1) configuration of each step
+    block = 256
+    for k0 in range(0, K, block):
+        k1 = min(k0 + block, K - 1)
+        ids = cfg_id[:, k0:k1]
+        uniform = k1 > k0 and bool(np.all(ids == ids[0, 0]))
+        if uniform:  # one configuration for the whole block: plain matrix products
+            mi, di0 = divmod(int(ids[0, 0]), D)
+            P_d, P_i = Pd[mi, di0].T, Pi[mi, di0].T
+            u_det = w_det[:, k0:k1] @ G0d[mi, di0].T + w_det[:, k0 + 1:k1 + 1] @ G1d[mi, di0].T
+            u_iso = w_iso[:, k0:k1] @ G0i[mi, di0].T + w_iso[:, k0 + 1:k1 + 1] @ G1i[mi, di0].T
+        elif k1 > k0:
+            mp, di = mode_pos[:, k0:k1], dt_index[None, k0:k1]
+            u_det = (np.einsum("bknm,bkjm->bknj", w_det[:, k0:k1], G0d[mp, di])
+                     + np.einsum("bknm,bkjm->bknj", w_det[:, k0 + 1:k1 + 1], G1d[mp, di]))
+            u_iso = (np.einsum("bknm,bkjm->bknj", w_iso[:, k0:k1], G0i[mp, di])
+                     + np.einsum("bknm,bkjm->bknj", w_iso[:, k0 + 1:k1 + 1], G1i[mp, di]))
+        for k in range(k0, min(k0 + block, K)):
+            if any_restart[k]:
+                rs = prep.restart[:, k]
+                x_det[rs] = prep.init[:, k][rs]
+                x_iso[rs] = prep.init[:, k][rs]
+            h_det[:, k] = x_det[..., 0]
+            r = prep.h[:, k] - x_det[..., 0]
+            newly = (r * r > J) & prep.present[:, k] & ~active
+            if newly.any():
+                detected_k[newly] = k
+                active |= newly
+                x_iso[newly] = x_det[newly]
+            h_iso[:, k] = x_iso[..., 0]
+            if k == K - 1:
+                break
+            j = k - k0
+            if uniform:
+                x_det = x_det @ P_d + u_det[:, j]
+                x_iso = x_iso @ P_i + u_iso[:, j]
+            else:
+                mp_k, di_k = mode_pos[:, k], dt_index[k]
+                x_det = np.einsum("bni,bji->bnj", x_det, Pd[mp_k, di_k]) + u_det[:, j]
+                x_iso = np.einsum("bni,bji->bnj", x_iso, Pi[mp_k, di_k]) + u_iso[:, j]
+    return h_det, h_iso, detected_k, None
 
+
+def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
+    """The general path: observers fed with other observers' estimates (paper variants,
+    measured-inputs). One step at a time; estimates enter with a zero-order hold. It also
+    runs ``recovered-control`` step by step, as the reference for :func:`_run_linear`."""
+    B, K, n = prep.h.shape
+    t = np.asarray(inputs.t_s, dtype=float)
+    dt = np.diff(t)
+    h, v, a = inputs.gap_m, inputs.speed_mps, inputs.accel_mps2
+    coupled = config.variant in ("paper", "paper-truth")
+    x_det = prep.init[:, 0].copy()
+    x_iso = x_det.copy()
+    active = np.zeros((B, n), dtype=bool)
+    detected_k = np.full((B, n), -1, dtype=np.int64)
+    h_det = np.empty((B, K, n))
+    h_iso = np.empty((B, K, n))
+    e_prev = np.zeros((B, K, n))
+    ones = np.ones((B, n, 1))
+    groups = _mode_groups(np.asarray(inputs.mode))
     for k in range(K):
-        # Re-initialise observers after a data gap (a gap is not an attack).
-        rs = restart[:, k]
+        rs = prep.restart[:, k]
         if rs.any():
-            init = np.stack([h[:, k, 1:], v[:, k, 1:], a[:, k, 1:], a[:, k, 1:]], axis=-1)
-            x_det[rs] = np.nan_to_num(init[rs])
-            x_iso[rs] = np.nan_to_num(init[rs])
-        ok = present[:, k]
-        r_k = h[:, k, 1:] - x_det[..., 0]
-        r_m[:, k] = np.where(ok, r_k, np.nan)
+            x_det[rs] = prep.init[:, k][rs]
+            x_iso[rs] = prep.init[:, k][rs]
+        h_det[:, k] = x_det[..., 0]
+        r_k = prep.h[:, k] - x_det[..., 0]
         if coupled:
-            e_prev = np.zeros((B, n))
-            meas_prev = np.stack([h[:, k, :-1], v[:, k, :-1], a[:, k, :-1]], axis=-1)[:, 1:]
-            err = meas_prev - x_det[:, :-1, :3]
-            e_prev[:, 1:] = np.nansum(err**2, axis=-1)
+            meas_prev = np.stack([h[:, k, 1:-1], v[:, k, 1:-1], a[:, k, 1:-1]], axis=-1)
+            e_prev[:, k, 1:] = np.nansum((meas_prev - x_det[:, :-1, :3]) ** 2, axis=-1)
             if config.variant == "paper-truth":
                 u_err = inputs.truth_u_mps2[:, k, 1:-1] - x_det[:, :-1, 3]
-                e_prev[:, 1:] += np.nan_to_num(u_err**2)
-            rc_k = np.maximum(0.0, r_k**2 - e_prev)
+                e_prev[:, k, 1:] += np.nan_to_num(u_err**2)
+            rc_k = np.maximum(0.0, r_k**2 - e_prev[:, k])
         else:
             rc_k = r_k**2
-        r_c[:, k] = np.where(ok, rc_k, np.nan)
-        newly = ok & (rc_k > config.J_DS) & (detected_k < 0)
+        newly = prep.present[:, k] & (rc_k > config.J_DS) & ~active
         if newly.any():
             detected_k[newly] = k
-            iso_active |= newly
+            active |= newly
             x_iso[newly] = x_det[newly]
-        psi_k = h[:, k, 1:] - x_iso[..., 0]
-        psi_ok = ok & iso_active
-        psi_m[:, k] = np.where(psi_ok, psi_k, np.nan)
-        first_iso = psi_ok & (np.abs(psi_k) > config.J_IS) & (isolated_k < 0)
-        isolated_k[first_iso] = k
+        h_iso[:, k] = x_iso[..., 0]
         if k == K - 1:
             break
-
-        # Inputs at k and k+1: w = [v_p, a_p, y..., u_p, 1].
+        lead_v, lead_a = prep.v_prev[:, k, :1], prep.a_prev[:, k, :1]
         if coupled:
-            est = x_det
-            vp_d = np.concatenate([v_prev[:, k, :1], est[:, :-1, 1]], axis=1)
-            ap_d = np.concatenate([a_prev[:, k, :1], est[:, :-1, 2]], axis=1)
-            up_d = np.concatenate([a_prev[:, k, :1], est[:, :-1, 3]], axis=1)
-            iso_src = np.where(iso_active[..., None], x_iso, x_det)
-            vp_i = np.concatenate([v_prev[:, k, :1], iso_src[:, :-1, 1]], axis=1)
-            ap_i = np.concatenate([a_prev[:, k, :1], iso_src[:, :-1, 2]], axis=1)
+            src = x_det
+            vp_d = np.concatenate([lead_v, src[:, :-1, 1]], axis=1)
+            ap_d = np.concatenate([lead_a, src[:, :-1, 2]], axis=1)
+            up_d = np.concatenate([lead_a, src[:, :-1, 3]], axis=1)
+            iso_src = np.where(active[..., None], x_iso, x_det)
+            vp_i = np.concatenate([lead_v, iso_src[:, :-1, 1]], axis=1)
+            ap_i = np.concatenate([lead_a, iso_src[:, :-1, 2]], axis=1)
             vp_d1, ap_d1, vp_i1, ap_i1 = vp_d, ap_d, vp_i, ap_i  # estimates: zero-order hold
-        else:
-            vp_d, ap_d = v_prev[:, k], a_prev[:, k]
-            vp_d1, ap_d1 = v_prev[:, k + 1], a_prev[:, k + 1]
+        else:  # measured kinematics (measured-inputs; recovered-control as a reference path)
+            vp_d, ap_d = prep.v_prev[:, k], prep.a_prev[:, k]
+            vp_d1, ap_d1 = prep.v_prev[:, k + 1], prep.a_prev[:, k + 1]
             vp_i, ap_i, vp_i1, ap_i1 = vp_d, ap_d, vp_d1, ap_d1
-            if uses_estimated_u:
-                up_d = np.concatenate([a_prev[:, k, :1], x_det[:, :-1, 3]], axis=1)
+            if config.variant == "recovered-control":
+                up_d = prep.u_rec[:, k]
             else:
-                up_d = u_rec[:, k]
-        up_i = u_iso[:, k]
-        w_det = np.concatenate([vp_d[..., None], ap_d[..., None], y[:, k], up_d[..., None], ones[..., None]], axis=-1)
-        w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], y[:, k + 1], up_d[..., None], ones[..., None]], axis=-1)
-        w_iso = np.concatenate([vp_i[..., None], ap_i[..., None], y[:, k], up_i[..., None], ones[..., None]], axis=-1)
-        w_iso1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y[:, k + 1], up_i[..., None], ones[..., None]], axis=-1)
-        step = dt[k]
-        for mode, rows in mode_groups(k):
-            Pd, G0d, G1d = disc.get(mode, "detector", step)
-            Pi, G0i, G1i = disc.get(mode, "isolator", step)
+                up_d = np.concatenate([lead_a, x_det[:, :-1, 3]], axis=1)
+        up_i = prep.u_iso[:, k]
+        w_det = np.concatenate([vp_d[..., None], ap_d[..., None], prep.y[:, k], up_d[..., None], ones], axis=-1)
+        w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], prep.y[:, k + 1], up_d[..., None], ones], axis=-1)
+        w_iso = np.concatenate([vp_i[..., None], ap_i[..., None], prep.y[:, k], up_i[..., None], ones], axis=-1)
+        w_iso1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], prep.y[:, k + 1], up_i[..., None], ones], axis=-1)
+        for mode, rows in groups(k):
+            Pd, G0d, G1d = disc.get(mode, "detector", dt[k])
+            Pi, G0i, G1i = disc.get(mode, "isolator", dt[k])
             if rows is None:
                 x_det = x_det @ Pd.T + w_det @ G0d.T + w_det1 @ G1d.T
                 x_iso = x_iso @ Pi.T + w_iso @ G0i.T + w_iso1 @ G1i.T
             else:
                 x_det[rows] = x_det[rows] @ Pd.T + w_det[rows] @ G0d.T + w_det1[rows] @ G1d.T
                 x_iso[rows] = x_iso[rows] @ Pi.T + w_iso[rows] @ G0i.T + w_iso1[rows] @ G1i.T
-    return BankOutputs(r_m, r_c, psi_m, present, detected_k, isolated_k, gap_step)
+    return h_det, h_iso, detected_k, (e_prev if coupled else None)
 
 
 def _mode_groups(modes: np.ndarray):
