@@ -229,89 +229,110 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
     """The control a vehicle applied, from its measured acceleration: ``u = a + Sigma da/dt``.
 
     Args:
-        accel_mps2: (B, K, V) accelerations on the grid ``t_s`` (K,); NaN where absent.
+        accel_mps2: (K, ...) accelerations on the grid ``t_s`` (K,), time first; NaN where absent.
         t_s: (K,) sample times in s.
         sigma_s: engine time constant in s.
-        valid: (B, K, V) where samples exist (default: where ``accel_mps2`` is finite).
+        valid: (K, ...) where samples exist (default: where ``accel_mps2`` is finite).
 
     Returns:
-        (B, K, V) control in m/s^2 (0 where absent). ``da/dt`` by central differences
+        (K, ...) control in m/s^2 (0 where absent). ``da/dt`` by central differences
         (non-uniform steps), one-sided next to a missing neighbour, 0 when both are missing.
     """
-    a = np.nan_to_num(accel_mps2)
     ok = np.isfinite(accel_mps2) if valid is None else valid & np.isfinite(accel_mps2)
+    all_ok = bool(ok.all())
+    a = accel_mps2 if all_ok else np.where(ok, accel_mps2, 0.0)
     K = t_s.size
     if K < 2:
-        return np.where(ok, a, 0.0)
-    dt = np.diff(t_s)[None, :, None]
-    slope = (a[:, 1:] - a[:, :-1]) / dt  # (B, K-1, V): slope of step k -> k+1
-    slope_ok = ok[:, 1:] & ok[:, :-1]
-    fwd = np.zeros_like(a)
-    bwd = np.zeros_like(a)
-    fwd_ok = np.zeros_like(ok)
-    bwd_ok = np.zeros_like(ok)
-    fwd[:, :-1], fwd_ok[:, :-1] = slope, slope_ok
-    bwd[:, 1:], bwd_ok[:, 1:] = slope, slope_ok
-    # Central difference on a non-uniform grid = step-length weighted mean of the slopes.
-    h_b = np.zeros((1, K, 1))
-    h_f = np.zeros((1, K, 1))
-    h_b[:, 1:] = dt
-    h_f[:, :-1] = dt
-    both = fwd_ok & bwd_ok
-    with np.errstate(invalid="ignore", divide="ignore"):
-        central = (bwd * h_f + fwd * h_b) / (h_b + h_f)
-    grad = np.where(both, central, np.where(fwd_ok, fwd, np.where(bwd_ok, bwd, 0.0)))
+        return a.copy()
+    extra = (1,) * (a.ndim - 1)
+    dt = np.diff(t_s).reshape((K - 1,) + extra)
+    slope = (a[1:] - a[:-1]) / dt  # slope of step k -> k+1
+    if all_ok:  # the common case: no missing sample, fewer passes over the data
+        out = a.copy()
+        w_b, w_f = dt[1:], dt[:-1]
+        out[1:-1] += sigma_s * (slope[:-1] * (w_b / (w_b + w_f)) + slope[1:] * (w_f / (w_b + w_f)))
+        out[0] += sigma_s * slope[0]
+        out[-1] += sigma_s * slope[-1]
+        return out
+    slope_ok = ok[1:] & ok[:-1]
+    grad = np.zeros_like(a)
+    # Interior: step-length weighted mean of the two slopes (central difference).
+    both = slope_ok[1:] & slope_ok[:-1]
+    w_b, w_f = dt[1:], dt[:-1]  # weight of the backward slope is the forward step, and vice versa
+    central = (slope[:-1] * w_b + slope[1:] * w_f) / (w_b + w_f)
+    grad[1:-1] = np.where(both, central, np.where(slope_ok[1:], slope[1:], np.where(slope_ok[:-1], slope[:-1], 0.0)))
+    grad[0] = np.where(slope_ok[0], slope[0], 0.0)
+    grad[-1] = np.where(slope_ok[-1], slope[-1], 0.0)
     return np.where(ok, a + sigma_s * grad, 0.0)
 
 
-def hold_last(values: np.ndarray, axis: int = 1) -> np.ndarray:
+def hold_last(values: np.ndarray, axis: int = 0) -> np.ndarray:
     """Forward-fill NaN along ``axis`` with the last non-NaN value (NaN before the first)."""
-    v = np.moveaxis(values, axis, -1)
+    v = np.moveaxis(values, axis, 0)
     mask = ~np.isnan(v)
-    idx = np.where(mask, np.arange(v.shape[-1]), 0)
-    np.maximum.accumulate(idx, axis=-1, out=idx)
-    out = np.take_along_axis(v, idx, axis=-1)
-    out[~np.maximum.accumulate(mask, axis=-1)] = np.nan
-    return np.moveaxis(out, -1, axis)
+    idx = np.where(mask, np.arange(v.shape[0]).reshape((-1,) + (1,) * (v.ndim - 1)), 0)
+    np.maximum.accumulate(idx, axis=0, out=idx)
+    out = np.take_along_axis(v, idx, axis=0)
+    out[~np.maximum.accumulate(mask, axis=0)] = np.nan
+    return np.moveaxis(out, 0, axis)
 
 
 @dataclass
 class _Prepared:
-    """Signals shared by both bank paths (all (B, K, n) unless said)."""
+    """Signals shared by both bank paths, time first: (K, B, n) unless said."""
 
-    h: np.ndarray  # own headway, m
-    y: np.ndarray  # (B, K, n, q) outputs
+    h: np.ndarray  # own headway, m (0 where absent)
+    v: np.ndarray  # own speed, m/s
+    a: np.ndarray  # own acceleration, m/s^2
+    u_own: np.ndarray  # own recovered control (initial value of the u estimate), m/s^2
+    y: list[np.ndarray]  # q outputs, each (K, B, n)
     present: np.ndarray  # own and predecessor data
     restart: np.ndarray  # re-initialise at this sample
     v_prev: np.ndarray
     a_prev: np.ndarray
     u_rec: np.ndarray  # predecessor's recovered control (leader: a_0)
     u_iso: np.ndarray  # V2V control received (held), else recovered
-    init: np.ndarray  # (B, K, n, 4) re-initialisation state [h, v, a, u_own]
+
+    def init(self, k: int) -> np.ndarray:
+        """(B, n, 4) observer state from the measurements at sample k: [h, v, a, u]."""
+        return np.stack([self.h[k], self.v[k], self.a[k], self.u_own[k]], axis=-1)
+
+
+def _time_major(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(np.swapaxes(x, 0, 1))
 
 
 def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared:
     B, K, n = inputs.shape
     t = np.asarray(inputs.t_s, dtype=float)
     sigma = config.model.engine_time_constant_s
-    h, v, a = inputs.gap_m, inputs.speed_mps, inputs.accel_mps2
-    valid = inputs.valid & np.isfinite(v) & np.isfinite(a)
-    own = np.stack([h[:, :, 1:], v[:, :, 1:], a[:, :, 1:], np.zeros_like(h[:, :, 1:])], axis=-1)
-    y = np.nan_to_num(own @ C.T)
+    h = _time_major(inputs.gap_m)
+    v = _time_major(inputs.speed_mps)
+    a = _time_major(inputs.accel_mps2)
+    valid = _time_major(inputs.valid) & np.isfinite(v) & np.isfinite(a)
+    v0 = np.where(valid, v, 0.0)
+    a0 = np.where(valid, a, 0.0)
+    h_own = np.nan_to_num(h[:, :, 1:])
+    own = (h_own, v0[:, :, 1:], a0[:, :, 1:])
+    y = []
+    for row in C:
+        out = np.zeros((K, B, n))
+        for c in range(3):
+            if row[c] != 0:
+                out += row[c] * own[c]
+        y.append(out)
     present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(h[:, :, 1:])
     long_step = np.concatenate([[False], np.diff(t) > config.gap_s])
-    restart = present & ~np.concatenate([np.zeros((B, 1, n), bool), present[:, :-1]], axis=1)
-    restart |= present & long_step[None, :, None]
-    restart[:, 0] = False
+    restart = present.copy()
+    restart[1:] &= ~present[:-1] | long_step[1:, None, None]
+    restart[0] = False
     u_all = recovered_control(a, t, sigma, valid)
-    a0 = np.nan_to_num(a)
     u_rec = u_all[:, :, :-1].copy()
     u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
-    u_rx = hold_last(inputs.u_rx_mps2[:, :, 1:], axis=1)
+    u_rx = hold_last(_time_major(inputs.u_rx_mps2)[:, :, 1:], axis=0)
     u_iso = np.where(np.isnan(u_rx), u_rec, u_rx)
-    init = np.nan_to_num(np.stack([h[:, :, 1:], v[:, :, 1:], a[:, :, 1:], u_all[:, :, 1:]], axis=-1))
-    return _Prepared(np.nan_to_num(h[:, :, 1:]), y, present, restart, np.nan_to_num(v[:, :, :-1]),
-                     a0[:, :, :-1], u_rec, u_iso, init)
+    return _Prepared(h_own, v0[:, :, 1:], a0[:, :, 1:], u_all[:, :, 1:], y, present, restart,
+                     v0[:, :, :-1], a0[:, :, :-1], u_rec, u_iso)
 
 
 def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
@@ -343,27 +364,25 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
 
 def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np.ndarray,
                detected_k: np.ndarray, e_prev_sq: np.ndarray | None) -> BankOutputs:
-    """Residuals from the estimated headways (B, K, n), the detection samples (B, n) and,
-    for the literal scheme, ``||e_{i-1}||^2`` (B, K, n)."""
-    B, K, n = prep.h.shape
+    """Residuals from the estimated headways (K, B, n), the detection samples (B, n) and,
+    for the literal scheme, ``||e_{i-1}||^2`` (K, B, n); outputs are (B, K, n)."""
+    K = prep.h.shape[0]
     ok = prep.present
     r = prep.h - h_det
-    if e_prev_sq is not None:
-        rc = np.maximum(0.0, r**2 - e_prev_sq)
-    else:
-        rc = r**2
+    rc = np.maximum(0.0, r**2 - e_prev_sq) if e_prev_sq is not None else r**2
     r_m = np.where(ok, r, np.nan)
     r_c = np.where(ok, rc, np.nan)
-    k_idx = np.arange(K)[None, :, None]
-    active = ok & (k_idx >= np.where(detected_k < 0, K, detected_k)[:, None, :])
+    start = np.where(detected_k < 0, K, detected_k)[None, :, :]
+    active = ok & (np.arange(K)[:, None, None] >= start)
     psi = np.where(active, prep.h - h_iso, np.nan)
-    over = np.nan_to_num(np.abs(psi), nan=-1.0) > config.J_IS
-    isolated_k = np.where(over.any(axis=1), over.argmax(axis=1), -1)
-    return BankOutputs(r_m, r_c, psi, ok, detected_k, isolated_k, prep.restart.copy())
+    over = np.abs(np.nan_to_num(psi)) > config.J_IS
+    isolated_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
+    return BankOutputs(_time_major(r_m), _time_major(r_c), _time_major(psi), _time_major(ok),
+                       detected_k, isolated_k, _time_major(prep.restart))
 
 
 def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind: str):
-    """Per (mode, step length) discretisations, batched.
+    """Per (mode, step length) discretisations.
 
     Returns:
         ``(mode_list, dt_index (K-1,), Phi (M, D, 4, 4), G0 (M, D, 4, m), G1 (M, D, 4, m))``.
@@ -378,70 +397,117 @@ def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind
     return mode_list, dt_index, Phi, G0, G1
 
 
+def _forced(feats_now: list[np.ndarray], feats_next: list[np.ndarray], G0: np.ndarray,
+            G1: np.ndarray) -> np.ndarray:
+    """Input contribution ``G0 w_k + G1 w_{k+1}`` for a block: features (L, B, n) -> (L, B, n, 4).
+
+    ``G0``, ``G1`` are (4, m) (one configuration: a single matrix product) or (L, B, 4, m)
+    (per sample and run).
+    """
+    L, B, n = feats_now[0].shape
+    m = len(feats_now)
+    W = np.empty((L, B, n, 2 * m))
+    for c in range(m):
+        W[..., c] = feats_now[c]
+        W[..., m + c] = feats_next[c]
+    if G0.ndim == 2:
+        G = np.concatenate([G0, G1], axis=1)  # (4, 2m)
+        return (W.reshape(-1, 2 * m) @ G.T).reshape(L, B, n, 4)
+    G = np.concatenate([G0, G1], axis=-1)  # (L, B, 4, 2m)
+    return np.einsum("lbnm,lbjm->lbnj", W, G)
+
+
+def _forced_pair(shared: list[np.ndarray], u_det_in: np.ndarray, u_iso_in: np.ndarray, k0: int,
+                 k1: int, G0d: np.ndarray, G1d: np.ndarray, G0i: np.ndarray, G1i: np.ndarray):
+    """Detector and isolator input contributions of samples ``k0..k1-1`` for one configuration.
+
+    The first-order-hold features (``shared``, each (K, B, n)) feed both observers through one
+    matrix product; the zero-order-hold control columns and the constant are added apart.
+    Returns two (k1-k0, B, n, 4) arrays.
+    """
+    L = k1 - k0
+    _, B, n = shared[0].shape
+    m = len(shared)
+    W = np.empty((L, B, n, 2 * m))
+    for c, f in enumerate(shared):
+        W[..., c] = f[k0:k1]
+        W[..., m + c] = f[k0 + 1:k1 + 1]
+    G = np.concatenate([np.concatenate([G0d[:, :m], G1d[:, :m]], axis=1),
+                        np.concatenate([G0i[:, :m], G1i[:, :m]], axis=1)], axis=0)  # (8, 2m)
+    both = (W.reshape(-1, 2 * m) @ G.T).reshape(L, B, n, 8)
+    # Zero-order-hold columns: u_p (index m) and the standstill constant (index m + 1).
+    u_det = both[..., :4] + u_det_in[k0:k1, ..., None] * G0d[:, m] + G0d[:, m + 1]
+    u_iso = both[..., 4:] + u_iso_in[k0:k1, ..., None] * G0i[:, m] + G0i[:, m + 1]
+    return u_det, u_iso
+
+
 def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
     """The fast path: observers whose inputs are all measured (no coupling between them).
 
     The input contributions of a block of samples are computed at once; the recursion is
     one (B*n, 4) x (4, 4) product per sample for each of the detector and the isolator.
     """
-    B, K, n = prep.h.shape
+    K, B, n = prep.h.shape
     t = np.asarray(inputs.t_s, dtype=float)
     mode_list, dt_index, Pd, G0d, G1d = _matrix_tables(disc, config, t, "detector")
     _, _, Pi, G0i, G1i = _matrix_tables(disc, config, t, "isolator")
-    mode_pos = np.searchsorted(mode_list, np.asarray(inputs.mode))  # (B, K)
-    ones = np.ones((B, K, n, 1))
-    feat_common = [prep.v_prev[..., None], prep.a_prev[..., None], prep.y]
-    w_det = np.concatenate(feat_common + [prep.u_rec[..., None], ones], axis=-1)  # (B, K, n, m)
-    w_iso = np.concatenate(feat_common + [prep.u_iso[..., None], ones], axis=-1)
-    x_det = prep.init[:, 0].copy()
+    mode_pos = np.searchsorted(mode_list, np.asarray(inputs.mode)).T  # (K, B)
+    shared = [prep.v_prev, prep.a_prev, *prep.y]  # inputs common to detector and isolator
+    x_det = prep.init(0)
     x_iso = x_det.copy()
-    h_det = np.empty((B, K, n))
-    h_iso = np.empty((B, K, n))
+    h_det = np.empty((K, B, n))
+    h_iso = np.empty((K, B, n))
     detected_k = np.full((B, n), -1, dtype=np.int64)
     active = np.zeros((B, n), dtype=bool)
     J = config.J_DS
-    any_restart = prep.restart.any(axis=(0, 2))
+    any_restart = prep.restart.any(axis=(1, 2))
     D = Pd.shape[1]
-    cfg_id = mode_pos[:, :-1] * D + dt_index[None, :]  # (B, K-1) configuration of each step
-    block = 256
+    cfg_id = mode_pos[:-1] * D + dt_index[:, None]  # (K-1, B) configuration of each step
+    block = 128
     for k0 in range(0, K, block):
         k1 = min(k0 + block, K - 1)
-        ids = cfg_id[:, k0:k1]
+        ids = cfg_id[k0:k1]
         uniform = k1 > k0 and bool(np.all(ids == ids[0, 0]))
-        if uniform:  # one configuration for the whole block: plain matrix products
-            mi, di0 = divmod(int(ids[0, 0]), D)
-            P_d, P_i = Pd[mi, di0].T, Pi[mi, di0].T
-            u_det = w_det[:, k0:k1] @ G0d[mi, di0].T + w_det[:, k0 + 1:k1 + 1] @ G1d[mi, di0].T
-            u_iso = w_iso[:, k0:k1] @ G0i[mi, di0].T + w_iso[:, k0 + 1:k1 + 1] @ G1i[mi, di0].T
-        elif k1 > k0:
-            mp, di = mode_pos[:, k0:k1], dt_index[None, k0:k1]
-            u_det = (np.einsum("bknm,bkjm->bknj", w_det[:, k0:k1], G0d[mp, di])
-                     + np.einsum("bknm,bkjm->bknj", w_det[:, k0 + 1:k1 + 1], G1d[mp, di]))
-            u_iso = (np.einsum("bknm,bkjm->bknj", w_iso[:, k0:k1], G0i[mp, di])
-                     + np.einsum("bknm,bkjm->bknj", w_iso[:, k0 + 1:k1 + 1], G1i[mp, di]))
+        if k1 > k0:
+            if uniform:  # one configuration for the whole block: plain matrix products
+                mi, di0 = divmod(int(ids[0, 0]), D)
+                P_d, P_i = Pd[mi, di0].T, Pi[mi, di0].T
+                u_det, u_iso = _forced_pair(shared, prep.u_rec, prep.u_iso, k0, k1,
+                                            G0d[mi, di0], G1d[mi, di0], G0i[mi, di0], G1i[mi, di0])
+            else:
+                mp, di = mode_pos[k0:k1], dt_index[k0:k1, None]
+                ones = np.ones_like(prep.u_rec[k0:k1])
+                now_d = [f[k0:k1] for f in shared] + [prep.u_rec[k0:k1], ones]
+                nxt_d = [f[k0 + 1:k1 + 1] for f in shared] + [prep.u_rec[k0:k1], ones]
+                now_i = now_d[:-2] + [prep.u_iso[k0:k1], ones]
+                nxt_i = nxt_d[:-2] + [prep.u_iso[k0:k1], ones]
+                u_det = _forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di])
+                u_iso = _forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di])
         for k in range(k0, min(k0 + block, K)):
             if any_restart[k]:
-                rs = prep.restart[:, k]
-                x_det[rs] = prep.init[:, k][rs]
-                x_iso[rs] = prep.init[:, k][rs]
-            h_det[:, k] = x_det[..., 0]
-            r = prep.h[:, k] - x_det[..., 0]
-            newly = (r * r > J) & prep.present[:, k] & ~active
+                rs = prep.restart[k]
+                init = prep.init(k)
+                x_det[rs] = init[rs]
+                x_iso[rs] = init[rs]
+            hd = x_det[..., 0]
+            h_det[k] = hd
+            r = prep.h[k] - hd
+            newly = (r * r > J) & prep.present[k] & ~active
             if newly.any():
                 detected_k[newly] = k
                 active |= newly
                 x_iso[newly] = x_det[newly]
-            h_iso[:, k] = x_iso[..., 0]
+            h_iso[k] = x_iso[..., 0]
             if k == K - 1:
                 break
             j = k - k0
             if uniform:
-                x_det = x_det @ P_d + u_det[:, j]
-                x_iso = x_iso @ P_i + u_iso[:, j]
+                x_det = x_det @ P_d + u_det[j]
+                x_iso = x_iso @ P_i + u_iso[j]
             else:
-                mp_k, di_k = mode_pos[:, k], dt_index[k]
-                x_det = np.einsum("bni,bji->bnj", x_det, Pd[mp_k, di_k]) + u_det[:, j]
-                x_iso = np.einsum("bni,bji->bnj", x_iso, Pi[mp_k, di_k]) + u_iso[:, j]
+                mp_k, di_k = mode_pos[k], dt_index[k]
+                x_det = np.einsum("bni,bji->bnj", x_det, Pd[mp_k, di_k]) + u_det[j]
+                x_iso = np.einsum("bni,bji->bnj", x_iso, Pi[mp_k, di_k]) + u_iso[j]
     return h_det, h_iso, detected_k, None
 
 
@@ -449,45 +515,46 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
     """The general path: observers fed with other observers' estimates (paper variants,
     measured-inputs). One step at a time; estimates enter with a zero-order hold. It also
     runs ``recovered-control`` step by step, as the reference for :func:`_run_linear`."""
-    B, K, n = prep.h.shape
+    K, B, n = prep.h.shape
     t = np.asarray(inputs.t_s, dtype=float)
     dt = np.diff(t)
-    h, v, a = inputs.gap_m, inputs.speed_mps, inputs.accel_mps2
     coupled = config.variant in ("paper", "paper-truth")
-    x_det = prep.init[:, 0].copy()
+    truth_u = _time_major(inputs.truth_u_mps2) if config.variant == "paper-truth" else None
+    x_det = prep.init(0)
     x_iso = x_det.copy()
     active = np.zeros((B, n), dtype=bool)
     detected_k = np.full((B, n), -1, dtype=np.int64)
-    h_det = np.empty((B, K, n))
-    h_iso = np.empty((B, K, n))
-    e_prev = np.zeros((B, K, n))
+    h_det = np.empty((K, B, n))
+    h_iso = np.empty((K, B, n))
+    e_prev = np.zeros((K, B, n))
     ones = np.ones((B, n, 1))
     groups = _mode_groups(np.asarray(inputs.mode))
     for k in range(K):
-        rs = prep.restart[:, k]
+        rs = prep.restart[k]
         if rs.any():
-            x_det[rs] = prep.init[:, k][rs]
-            x_iso[rs] = prep.init[:, k][rs]
-        h_det[:, k] = x_det[..., 0]
-        r_k = prep.h[:, k] - x_det[..., 0]
+            init = prep.init(k)
+            x_det[rs] = init[rs]
+            x_iso[rs] = init[rs]
+        h_det[k] = x_det[..., 0]
+        r_k = prep.h[k] - x_det[..., 0]
         if coupled:
-            meas_prev = np.stack([h[:, k, 1:-1], v[:, k, 1:-1], a[:, k, 1:-1]], axis=-1)
-            e_prev[:, k, 1:] = np.nansum((meas_prev - x_det[:, :-1, :3]) ** 2, axis=-1)
-            if config.variant == "paper-truth":
-                u_err = inputs.truth_u_mps2[:, k, 1:-1] - x_det[:, :-1, 3]
-                e_prev[:, k, 1:] += np.nan_to_num(u_err**2)
-            rc_k = np.maximum(0.0, r_k**2 - e_prev[:, k])
+            meas_prev = np.stack([prep.h[k, :, :-1], prep.v[k, :, :-1], prep.a[k, :, :-1]], axis=-1)
+            e_prev[k, :, 1:] = np.sum((meas_prev - x_det[:, :-1, :3]) ** 2, axis=-1)
+            if truth_u is not None:
+                u_err = truth_u[k, :, 1:-1] - x_det[:, :-1, 3]
+                e_prev[k, :, 1:] += np.nan_to_num(u_err**2)
+            rc_k = np.maximum(0.0, r_k**2 - e_prev[k])
         else:
             rc_k = r_k**2
-        newly = prep.present[:, k] & (rc_k > config.J_DS) & ~active
+        newly = prep.present[k] & (rc_k > config.J_DS) & ~active
         if newly.any():
             detected_k[newly] = k
             active |= newly
             x_iso[newly] = x_det[newly]
-        h_iso[:, k] = x_iso[..., 0]
+        h_iso[k] = x_iso[..., 0]
         if k == K - 1:
             break
-        lead_v, lead_a = prep.v_prev[:, k, :1], prep.a_prev[:, k, :1]
+        lead_v, lead_a = prep.v_prev[k, :, :1], prep.a_prev[k, :, :1]
         if coupled:
             src = x_det
             vp_d = np.concatenate([lead_v, src[:, :-1, 1]], axis=1)
@@ -498,18 +565,20 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
             ap_i = np.concatenate([lead_a, iso_src[:, :-1, 2]], axis=1)
             vp_d1, ap_d1, vp_i1, ap_i1 = vp_d, ap_d, vp_i, ap_i  # estimates: zero-order hold
         else:  # measured kinematics (measured-inputs; recovered-control as a reference path)
-            vp_d, ap_d = prep.v_prev[:, k], prep.a_prev[:, k]
-            vp_d1, ap_d1 = prep.v_prev[:, k + 1], prep.a_prev[:, k + 1]
+            vp_d, ap_d = prep.v_prev[k], prep.a_prev[k]
+            vp_d1, ap_d1 = prep.v_prev[k + 1], prep.a_prev[k + 1]
             vp_i, ap_i, vp_i1, ap_i1 = vp_d, ap_d, vp_d1, ap_d1
             if config.variant == "recovered-control":
-                up_d = prep.u_rec[:, k]
+                up_d = prep.u_rec[k]
             else:
                 up_d = np.concatenate([lead_a, x_det[:, :-1, 3]], axis=1)
-        up_i = prep.u_iso[:, k]
-        w_det = np.concatenate([vp_d[..., None], ap_d[..., None], prep.y[:, k], up_d[..., None], ones], axis=-1)
-        w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], prep.y[:, k + 1], up_d[..., None], ones], axis=-1)
-        w_iso = np.concatenate([vp_i[..., None], ap_i[..., None], prep.y[:, k], up_i[..., None], ones], axis=-1)
-        w_iso1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], prep.y[:, k + 1], up_i[..., None], ones], axis=-1)
+        up_i = prep.u_iso[k]
+        y_k = np.stack([yy[k] for yy in prep.y], axis=-1)
+        y_k1 = np.stack([yy[k + 1] for yy in prep.y], axis=-1)
+        w_det = np.concatenate([vp_d[..., None], ap_d[..., None], y_k, up_d[..., None], ones], axis=-1)
+        w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], y_k1, up_d[..., None], ones], axis=-1)
+        w_iso = np.concatenate([vp_i[..., None], ap_i[..., None], y_k, up_i[..., None], ones], axis=-1)
+        w_iso1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y_k1, up_i[..., None], ones], axis=-1)
         for mode, rows in groups(k):
             Pd, G0d, G1d = disc.get(mode, "detector", dt[k])
             Pi, G0i, G1i = disc.get(mode, "isolator", dt[k])
