@@ -10,6 +10,7 @@ from __future__ import annotations
 import sys
 
 from forensic.cli import design as _design  # noqa: F401,E402
+from forensic.cli import ingest as _ingest  # noqa: F401,E402
 from forensic.cli import inspect as _inspect  # noqa: F401,E402
 from forensic.cli import replay as _replay  # noqa: F401,E402
 

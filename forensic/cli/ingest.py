@@ -1,0 +1,127 @@
+"""``forensic ingest``: source files (NGSIM, EPA schedules, recorded logs) -> common trace."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.errors import IngestError
+from forensic.provenance import dumps_deterministic
+from forensic.trace import Trace, write_trace
+from ingest.registry import IngestOptions, detect_format, ingest_sources
+
+
+def _check_out(out: Path, sources: list[Path]) -> None:
+    """Refuse an output that would overwrite an input (evidence is never written to).
+
+    Raises:
+        IngestError: ``out`` is one of the sources or a folder.
+    """
+    if out.is_dir():
+        raise IngestError(f"--out {out}: is a folder, expected a trace file path (.parquet)")
+    target = out.resolve()
+    for src in sources:
+        if src.exists() and src.resolve() == target:
+            raise IngestError(f"--out {out}: is an input; inputs are never written to")
+
+
+def _summary(trace: Trace, out: Path, fmt: str) -> dict[str, Any]:
+    """The JSON summary of an ingest (what ``--json`` prints)."""
+    frame = trace.frame
+    inputs = [
+        {"path": p.get("path"), "sha256": p.get("sha256"), "producer": p.get("producer"), "rows": p.get("rows")}
+        for p in trace.meta.get("provenance", [])
+    ]
+    warnings = trace.meta.get("warnings", [])
+    return {
+        "out": str(out),
+        "format": fmt,
+        "rows": frame.height,
+        "n_vehicles": trace.n_vehicles,
+        "vehicle_ids": trace.vehicle_ids,
+        "t0_ns": trace.t0_ns,
+        "duration_s": trace.duration_s,
+        "inputs": inputs,
+        "warnings": len(warnings),
+        "first_warnings": warnings[:10],
+    }
+
+
+def _list_platoons(sources: list[Path], fmt: str, as_json: bool) -> None:
+    """Print the longest chains of NGSIM sources."""
+    from ingest.ngsim import list_platoons
+
+    listing = []
+    for src in sources:
+        found = fmt if fmt != "auto" else detect_format(src)
+        if found != "ngsim":
+            raise IngestError(f"{src}: --list-platoons reads NGSIM trajectories; this input is {found!r}")
+        listing.append({"path": str(src), "chains": [c.to_json() for c in list_platoons(src)]})
+    if as_json:
+        write_stdout(dumps_deterministic(listing))
+        return
+    out = Console()
+    for item in listing:
+        table = Table(title=f"longest platoon chains in {item['path']}")
+        for col in ("--platoon", "vehicles", "ids (leader first)", "lane", "about s"):
+            table.add_column(col)
+        for c in item["chains"]:
+            table.add_row(c["leader"], str(c["length"]), " ".join(map(str, c["vehicle_ids"])),
+                          str(c["lane"]), f"{c['duration_s']:.1f}")
+        out.print(table)
+        if not item["chains"]:
+            out.print("no chain of two or more vehicles found")
+
+
+@app.command("ingest")
+@handle_errors
+def ingest_command(
+    sources: Annotated[list[Path], typer.Argument(metavar="SOURCE...", help="Input files (or ROS 2 bag folders).")],
+    out: Annotated[Path | None, typer.Option("--out", help="Trace file to write (.parquet).")] = None,
+    fmt: Annotated[str, typer.Option("--format", help="Input format: auto (sniffed by content) or a name.")] = "auto",
+    vehicle: Annotated[str | None, typer.Option(
+        "--vehicle", help="NGSIM: one vehicle as a leader-only trace: ID, LOCATION:ID or LOCATION:ID@T_MS.")] = None,
+    platoon: Annotated[str | None, typer.Option(
+        "--platoon", help="NGSIM: the leader of a chain of followers (same forms as --vehicle).")] = None,
+    length: Annotated[int | None, typer.Option(
+        "--length", help="NGSIM: vehicles in the platoon, leader included (default: the longest chain).")] = None,
+    list_platoons: Annotated[bool, typer.Option(
+        "--list-platoons", help="NGSIM: list the longest chains and exit.")] = False,
+    topic_map: Annotated[Path | None, typer.Option(
+        "--topic-map", help="Recorded logs: TOML mapping your topics and fields to the convention.")] = None,
+    msg_dir: Annotated[Path | None, typer.Option(
+        "--msg-dir", help="ROS logs: a folder of .msg definitions.")] = None,
+    strict: Annotated[bool, typer.Option(
+        "--strict", help="Damaged input is an error instead of salvage with warnings.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+) -> None:
+    """Read sources into one trace (SI units, provenance, row accounting, warnings)."""
+    if list_platoons:
+        _list_platoons(sources, fmt, as_json)
+        return
+    if out is None:
+        raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
+    _check_out(out, sources)
+    options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
+                            msg_dir=msg_dir, strict=strict)
+    trace = ingest_sources(sources, fmt, options)
+    write_trace(trace, out)
+    summary = _summary(trace, out, fmt if fmt != "auto" else detect_format(sources[0]))
+    if as_json:
+        write_stdout(dumps_deterministic(summary))
+    for item in summary["inputs"]:
+        rows = item["rows"] or {}
+        rejected = ", ".join(f"{k} {v}" for k, v in (rows.get("rejected") or {}).items()) or "none"
+        console_err.print(f"{item['path']}: read {rows.get('read')} rows, kept {rows.get('kept')}, "
+                          f"rejected: {rejected}", markup=False)
+    console_err.print(
+        f"wrote {out}: {summary['format']}, {summary['n_vehicles']} vehicle(s) "
+        f"[{', '.join(summary['vehicle_ids'])}], {summary['rows']} rows, {summary['duration_s']:.2f} s, "
+        f"{summary['warnings']} warning(s)", markup=False)
+    for w in summary["first_warnings"][:5]:
+        console_err.print(f"  warning: {w.get('location')}: {w.get('message')} (x{w.get('count')})", markup=False)
