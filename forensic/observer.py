@@ -160,7 +160,8 @@ class BankOutputs:
         valid: (B, K, n) residuals evaluated (own and predecessor data present, no gap).
         detected_k: (B, n) first sample index with ``r_c > J_DS`` (-1: never).
         isolated_k: (B, n) first sample index with ``|psi| > J_IS`` (-1: never).
-        gap_starts: (B, K, n) a data gap ends at this sample (observer re-initialised).
+        gap_starts: (B, K, n) a data gap ends at this sample (observer re-initialised);
+            a vehicle's first sample initialises without being a gap.
     """
 
     r_m: np.ndarray
@@ -377,8 +378,11 @@ def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np
     psi = np.where(active, prep.h - h_iso, np.nan)
     over = np.abs(np.nan_to_num(psi)) > config.J_IS
     isolated_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
+    seen_before = np.zeros_like(ok)
+    seen_before[1:] = np.logical_or.accumulate(ok[:-1], axis=0)
+    gaps = prep.restart & seen_before  # a first appearance initialises, it is not a gap
     return BankOutputs(_time_major(r_m), _time_major(r_c), _time_major(psi), _time_major(ok),
-                       detected_k, isolated_k, _time_major(prep.restart))
+                       detected_k, isolated_k, _time_major(gaps))
 
 
 def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind: str):
