@@ -387,9 +387,9 @@ class Collector:
         hit = self._kinds[topic]
         return None if hit is None else hit[0]
 
-    def other(self, file: int, topic: str) -> None:
-        """Count a message on a topic outside the convention (not decoded)."""
-        self.files[file].other_topics[topic] += 1
+    def other(self, file: int, topic: str, count: int = 1) -> None:
+        """Count messages on a topic outside the convention (not decoded)."""
+        self.files[file].other_topics[topic] += count
 
     def damage(self, file: int, location: str, message: str) -> None:
         """Container damage: a located warning, or an IngestError under ``--strict``.
