@@ -118,7 +118,7 @@ def scan_follow_graph(path: Path, layout: Layout) -> FollowGraph:
         .group_by(["loc", "vid", "lane", "pred", "minute"])
         .agg(pl.len().alias("n"), pl.col("t").min().alias("t_min"), pl.col("t").max().alias("t_max"))
     )
-    df = run_lazy(buckets, path)
+    df = run_lazy(buckets, path, layout.kind == "csv")
     file_rows = int(df["n"].sum()) if df.height else 0
     return FollowGraph.from_buckets(df.with_columns(pl.col("n").cast(pl.Int64)), file_rows)
 

@@ -203,36 +203,35 @@ def scan_raw(path: Path, layout: Layout) -> tuple[pl.LazyFrame, Cells, pl.Expr]:
     return lf, Cells(layout), blank
 
 
-def _locate_quote_problem(path: Path) -> str:
-    """Where a CSV quote opens and never closes (line and byte offset), for error messages."""
-    line_no, offset, open_at = 0, 0, None
+def locate_quote_problem(path: Path) -> str | None:
+    """Where a CSV quote opens and is not closed on its line (line and byte offset), if anywhere.
+
+    NGSIM cells never span lines, so a line with an odd number of ``"`` is the culprit.
+    """
+    offset = 0
     with open(path, "rb") as handle:
-        for raw in handle:
-            line_no += 1
+        for line_no, raw in enumerate(handle, start=1):
             if raw.count(b'"') % 2 == 1:
-                open_at = None if open_at is not None else (line_no, offset)
+                return f"line {line_no} (byte offset {offset})"
             offset += len(raw)
-    if open_at is None:
-        return "somewhere in the file"
-    return f"line {open_at[0]} (byte offset {open_at[1]})"
+    return None
 
 
-def run_lazy(lf: pl.LazyFrame, path: Path) -> pl.DataFrame:
+def run_lazy(lf: pl.LazyFrame, path: Path, quoted: bool) -> pl.DataFrame:
     """Collect a scan with the streaming engine, turning reader failures into IngestError.
 
     Raises:
-        IngestError: the CSV reader failed (names the file and, for quoting, the place).
+        IngestError: the reader failed (names the file and, for a broken quote, the place).
     """
     try:
         return lf.collect(engine="streaming")
-    except pl.exceptions.PanicException as err:
-        raise IngestError(f"{path}: the CSV reader failed ({err})") from None
-    except pl.exceptions.PolarsError as err:
+    except (pl.exceptions.PolarsError, pl.exceptions.PanicException) as err:
         text = str(err).split("\n")[0]
-        if "escaped" in str(err):
-            raise IngestError(f"{path}: {_locate_quote_problem(path)}: a quoted cell is never closed "
-                              "(expected a matching '\"')") from None
-        raise IngestError(f"{path}: cannot read as NGSIM CSV ({type(err).__name__}: {text})") from None
+        where = locate_quote_problem(path) if quoted else None
+        if where is not None:
+            raise IngestError(f"{path}: {where}: a quoted cell is never closed (expected a matching '\"' "
+                              "on the same line)") from None
+        raise IngestError(f"{path}: cannot read as NGSIM ({type(err).__name__}: {text})") from None
 
 
 def collect_selected(path: Path, layout: Layout, vehicle_ids: list[int], location: str | None) -> pl.DataFrame:
@@ -259,7 +258,7 @@ def collect_selected(path: Path, layout: Layout, vehicle_ids: list[int], locatio
         cells.field_problem().alias("__fields"),
         *[cells.raw(c).alias(c) for c in USED_COLUMNS],
     )
-    return run_lazy(selected, path)
+    return run_lazy(selected, path, layout.kind == "csv")
 
 
 def validate_rows(raw: pl.DataFrame, layout: Layout, account: RowAccount) -> pl.DataFrame:
