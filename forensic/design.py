@@ -220,6 +220,7 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
         "rho2_v2i": (g0["v2i"] * loss) ** 2,
         "gamma_w": gw,
         "gamma_s": gs,
+        "P": Pv.tolist(),
         "lmi_recheck": recheck,
         "analysis": analyse_gain(config, index, L),
         "paper_gains": evaluate_paper_gains(config, index),
