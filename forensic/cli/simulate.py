@@ -16,6 +16,7 @@ from forensic.provenance import dumps_deterministic, input_record
 from forensic.scenarios import BUILTIN_SCENARIOS, get_scenario
 from forensic.simulator import simulate
 from forensic.trace import read_trace, write_trace
+from ingest.record import record_trace
 
 
 @app.command("scenarios")
@@ -52,6 +53,12 @@ def simulate_command(
     duration: Annotated[float | None, typer.Option("--duration", help="Simulated time in s.")] = None,
     rate: Annotated[float | None, typer.Option("--rate", help="Sample rate in Hz (default 10).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+    record: Annotated[
+        Path | None,
+        typer.Option("--record", help="Also write what a platoon recorder would log, no truth: LOG.mcap (MCAP, "
+                     "JSON), LOG.bag (ROS 1) or a LOG.ros2 / LOG_ros2 folder (ROS 2, sqlite3); "
+                     "see docs/v2x-log-convention.md."),
+    ] = None,
 ) -> None:
     """Simulate a scenario and write a trace with ground truth."""
     sc = get_scenario(scenario)
@@ -71,6 +78,8 @@ def simulate_command(
         raise ConfigError(f"--out {out}: is a directory")
     trace = simulate(sc, leader, provenance=provenance)
     write_trace(trace, out)
+    if record is not None:
+        record_trace(trace, record)
     summary = {
         "out": str(out),
         "scenario": sc.name,
