@@ -425,44 +425,56 @@ def _forced_pair(shared: list[np.ndarray], u_det_in: np.ndarray, u_iso_in: np.nd
                  k1: int, G0d: np.ndarray, G1d: np.ndarray, G0i: np.ndarray, G1i: np.ndarray):
     """Detector and isolator input contributions of samples ``k0..k1-1`` for one configuration.
 
-    The first-order-hold features (``shared``, each (K, B, n)) feed both observers through one
-    matrix product; the zero-order-hold control columns and the constant are added apart.
-    Returns two (k1-k0, B, n, 4) arrays.
+    The first-order-hold features (``shared``, each (K, B, n), time first) feed both
+    observers through one matrix product in feature-major layout; the zero-order-hold control
+    column and the constant are added apart. Returns two (4, L, B*n) arrays (state first).
     """
     L = k1 - k0
     _, B, n = shared[0].shape
     m = len(shared)
-    W = np.empty((L, B, n, 2 * m))
+    F = np.empty((2 * m, L, B, n))
     for c, f in enumerate(shared):
-        W[..., c] = f[k0:k1]
-        W[..., m + c] = f[k0 + 1:k1 + 1]
+        F[c] = f[k0:k1]
+        F[m + c] = f[k0 + 1:k1 + 1]
     G = np.concatenate([np.concatenate([G0d[:, :m], G1d[:, :m]], axis=1),
                         np.concatenate([G0i[:, :m], G1i[:, :m]], axis=1)], axis=0)  # (8, 2m)
-    both = (W.reshape(-1, 2 * m) @ G.T).reshape(L, B, n, 8)
+    both = (G @ F.reshape(2 * m, -1)).reshape(8, L, B * n)
     # Zero-order-hold columns: u_p (index m) and the standstill constant (index m + 1).
-    u_det = both[..., :4] + u_det_in[k0:k1, ..., None] * G0d[:, m] + G0d[:, m + 1]
-    u_iso = both[..., 4:] + u_iso_in[k0:k1, ..., None] * G0i[:, m] + G0i[:, m + 1]
+    ud = u_det_in[k0:k1].reshape(1, L, B * n)
+    ui = u_iso_in[k0:k1].reshape(1, L, B * n)
+    u_det = both[:4]
+    u_det += G0d[:, m, None, None] * ud
+    u_det += G0d[:, m + 1, None, None]
+    u_iso = both[4:]
+    u_iso += G0i[:, m, None, None] * ui
+    u_iso += G0i[:, m + 1, None, None]
     return u_det, u_iso
 
 
 def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
     """The fast path: observers whose inputs are all measured (no coupling between them).
 
-    The input contributions of a block of samples are computed at once; the recursion is
-    one (B*n, 4) x (4, 4) product per sample for each of the detector and the isolator.
+    State-major layout: each observer bank is a (4, B*n) array. The input contributions of a
+    block of samples are one matrix product; the recursion is one (4, 4) x (4, B*n) product
+    per sample for each of the detector and the isolator bank.
     """
     K, B, n = prep.h.shape
+    N = B * n
     t = np.asarray(inputs.t_s, dtype=float)
     mode_list, dt_index, Pd, G0d, G1d = _matrix_tables(disc, config, t, "detector")
     _, _, Pi, G0i, G1i = _matrix_tables(disc, config, t, "isolator")
     mode_pos = np.searchsorted(mode_list, np.asarray(inputs.mode)).T  # (K, B)
-    shared = [prep.v_prev, prep.a_prev, *prep.y]  # inputs common to detector and isolator
-    x_det = prep.init(0)
+    shared = [prep.v_prev, prep.a_prev, *prep.y]  # first-order-hold inputs of both observers
+    x_det = np.ascontiguousarray(prep.init(0).reshape(N, 4).T)  # (4, N)
     x_iso = x_det.copy()
     h_det = np.empty((K, B, n))
     h_iso = np.empty((K, B, n))
-    detected_k = np.full((B, n), -1, dtype=np.int64)
-    active = np.zeros((B, n), dtype=bool)
+    hd_flat = h_det.reshape(K, N)
+    hi_flat = h_iso.reshape(K, N)
+    h_meas = prep.h.reshape(K, N)
+    present = prep.present.reshape(K, N)
+    detected = np.full(N, -1, dtype=np.int64)
+    active = np.zeros(N, dtype=bool)
     J = config.J_DS
     any_restart = prep.restart.any(axis=(1, 2))
     D = Pd.shape[1]
@@ -475,7 +487,7 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
         if k1 > k0:
             if uniform:  # one configuration for the whole block: plain matrix products
                 mi, di0 = divmod(int(ids[0, 0]), D)
-                P_d, P_i = Pd[mi, di0].T, Pi[mi, di0].T
+                P_d, P_i = Pd[mi, di0], Pi[mi, di0]
                 u_det, u_iso = _forced_pair(shared, prep.u_rec, prep.u_iso, k0, k1,
                                             G0d[mi, di0], G1d[mi, di0], G0i[mi, di0], G1i[mi, di0])
             else:
@@ -485,34 +497,34 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 nxt_d = [f[k0 + 1:k1 + 1] for f in shared] + [prep.u_rec[k0:k1], ones]
                 now_i = now_d[:-2] + [prep.u_iso[k0:k1], ones]
                 nxt_i = nxt_d[:-2] + [prep.u_iso[k0:k1], ones]
-                u_det = _forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di])
-                u_iso = _forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di])
+                u_det = np.moveaxis(_forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di]), -1, 0).reshape(4, k1 - k0, N)
+                u_iso = np.moveaxis(_forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di]), -1, 0).reshape(4, k1 - k0, N)
         for k in range(k0, min(k0 + block, K)):
             if any_restart[k]:
-                rs = prep.restart[k]
-                init = prep.init(k)
-                x_det[rs] = init[rs]
-                x_iso[rs] = init[rs]
-            hd = x_det[..., 0]
-            h_det[k] = hd
-            r = prep.h[k] - hd
-            newly = (r * r > J) & prep.present[k] & ~active
+                rs = prep.restart[k].reshape(N)
+                init = prep.init(k).reshape(N, 4).T
+                x_det[:, rs] = init[:, rs]
+                x_iso[:, rs] = init[:, rs]
+            hd = x_det[0]
+            hd_flat[k] = hd
+            r = h_meas[k] - hd
+            newly = (r * r > J) & present[k] & ~active
             if newly.any():
-                detected_k[newly] = k
+                detected[newly] = k
                 active |= newly
-                x_iso[newly] = x_det[newly]
-            h_iso[k] = x_iso[..., 0]
+                x_iso[:, newly] = x_det[:, newly]
+            hi_flat[k] = x_iso[0]
             if k == K - 1:
                 break
             j = k - k0
             if uniform:
-                x_det = x_det @ P_d + u_det[j]
-                x_iso = x_iso @ P_i + u_iso[j]
+                x_det = P_d @ x_det + u_det[:, j]
+                x_iso = P_i @ x_iso + u_iso[:, j]
             else:
-                mp_k, di_k = mode_pos[k], dt_index[k]
-                x_det = np.einsum("bni,bji->bnj", x_det, Pd[mp_k, di_k]) + u_det[j]
-                x_iso = np.einsum("bni,bji->bnj", x_iso, Pi[mp_k, di_k]) + u_iso[j]
-    return h_det, h_iso, detected_k, None
+                runs_P = np.repeat(mode_pos[k], n)  # (N,) mode position of each observer
+                x_det = np.einsum("nij,jn->in", Pd[runs_P, dt_index[k]], x_det) + u_det[:, j]
+                x_iso = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_iso) + u_iso[:, j]
+    return h_det, h_iso, detected.reshape(B, n), None
 
 
 def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):

@@ -28,12 +28,12 @@ def bank_config(trace_model, variant: str, gains: Path | None, thresholds: Path 
         raise ConfigError(f"--variant {variant!r}: known variants: {', '.join(VARIANTS)}")
     kwargs: dict = {"variant": variant, "model": trace_model, "gap_s": gap_s}
     if gains is not None:
-        from forensic.design import load_gains
+        from forensic.gains import load_gains
 
-        C, per_mode = load_gains(gains)
-        kwargs["C"] = C
-        kwargs["detector_gains"] = {m: lm[0] for m, lm in per_mode.items()}
-        kwargs["isolator_gains"] = {m: lm[1] for m, lm in per_mode.items()}
+        loaded = load_gains(gains, trace_model)
+        kwargs["C"] = loaded.C
+        kwargs["detector_gains"] = {m: lm[0] for m, lm in loaded.gains.items()}
+        kwargs["isolator_gains"] = {m: lm[1] for m, lm in loaded.gains.items()}
     if thresholds is not None:
         from forensic.calibration import load_thresholds
 
