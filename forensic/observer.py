@@ -249,7 +249,7 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
     dt = np.diff(t_s).reshape((K - 1,) + extra)
     slope = (a[1:] - a[:-1]) / dt  # slope of step k -> k+1
     if all_ok:  # the common case: no missing sample, fewer passes over the data
-        out = a.copy()
+        out = np.copy(a)
         w_b, w_f = dt[1:], dt[:-1]
         out[1:-1] += sigma_s * (slope[:-1] * (w_b / (w_b + w_f)) + slope[1:] * (w_f / (w_b + w_f)))
         out[0] += sigma_s * slope[0]
@@ -264,23 +264,34 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
     grad[1:-1] = np.where(both, central, np.where(slope_ok[1:], slope[1:], np.where(slope_ok[:-1], slope[:-1], 0.0)))
     grad[0] = np.where(slope_ok[0], slope[0], 0.0)
     grad[-1] = np.where(slope_ok[-1], slope[-1], 0.0)
-    return np.where(ok, a + sigma_s * grad, 0.0)
+    return _select(ok, a + sigma_s * grad, 0.0)
+
+
+def _select(cond: np.ndarray, x: np.ndarray, fill: float) -> np.ndarray:
+    """``where(cond, x, fill)`` keeping the memory layout of ``x`` (np.where makes it C order)."""
+    out = np.full_like(x, fill, dtype=float)
+    np.copyto(out, x, where=cond)
+    return out
 
 
 def hold_last(values: np.ndarray, axis: int = 0) -> np.ndarray:
     """Forward-fill NaN along ``axis`` with the last non-NaN value (NaN before the first)."""
-    v = np.moveaxis(values, axis, 0)
-    mask = ~np.isnan(v)
-    idx = np.where(mask, np.arange(v.shape[0]).reshape((-1,) + (1,) * (v.ndim - 1)), 0)
-    np.maximum.accumulate(idx, axis=0, out=idx)
-    out = np.take_along_axis(v, idx, axis=0)
-    out[~np.maximum.accumulate(mask, axis=0)] = np.nan
-    return np.moveaxis(out, 0, axis)
+    mask = ~np.isnan(values)
+    shape = [1] * values.ndim
+    shape[axis] = values.shape[axis]
+    idx = np.where(mask, np.arange(values.shape[axis]).reshape(shape), 0)
+    np.maximum.accumulate(idx, axis=axis, out=idx)
+    out = np.take_along_axis(values, idx, axis=axis)
+    out[~np.maximum.accumulate(mask, axis=axis)] = np.nan
+    return out
 
 
 @dataclass
 class _Prepared:
-    """Signals shared by both bank paths, time first: (K, B, n) unless said."""
+    """Signals shared by both bank paths, indexed time first: (K, B, n) unless said.
+
+    The arrays are views with the time axis first over run-major memory (the layout of
+    :class:`BankInputs`), so no transposed copy of the inputs is ever made."""
 
     h: np.ndarray  # own headway, m (0 where absent)
     v: np.ndarray  # own speed, m/s
@@ -300,7 +311,8 @@ class _Prepared:
 
 
 def _time_major(x: np.ndarray) -> np.ndarray:
-    return np.ascontiguousarray(np.swapaxes(x, 0, 1))
+    """Swap the run and time axes (a view, no copy)."""
+    return np.swapaxes(x, 0, 1)
 
 
 def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared:
@@ -311,8 +323,8 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
     v = _time_major(inputs.speed_mps)
     a = _time_major(inputs.accel_mps2)
     valid = _time_major(inputs.valid) & np.isfinite(v) & np.isfinite(a)
-    v0 = np.where(valid, v, 0.0)
-    a0 = np.where(valid, a, 0.0)
+    v0 = _select(valid, v, 0.0)
+    a0 = _select(valid, a, 0.0)
     h_own = np.nan_to_num(h[:, :, 1:])
     own = (h_own, v0[:, :, 1:], a0[:, :, 1:])
     y = []
@@ -324,14 +336,15 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
         y.append(out)
     present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(h[:, :, 1:])
     long_step = np.concatenate([[False], np.diff(t) > config.gap_s])
-    restart = present.copy()
+    restart = np.copy(present)
     restart[1:] &= ~present[:-1] | long_step[1:, None, None]
     restart[0] = False
     u_all = recovered_control(a, t, sigma, valid)
-    u_rec = u_all[:, :, :-1].copy()
+    u_rec = np.copy(u_all[:, :, :-1])
     u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
-    u_rx = hold_last(_time_major(inputs.u_rx_mps2)[:, :, 1:], axis=0)
-    u_iso = np.where(np.isnan(u_rx), u_rec, u_rx)
+    u_rx = _time_major(hold_last(inputs.u_rx_mps2[:, :, 1:], axis=1))
+    u_iso = np.copy(u_rx)
+    np.copyto(u_iso, u_rec, where=np.isnan(u_rx))
     return _Prepared(h_own, v0[:, :, 1:], a0[:, :, 1:], u_all[:, :, 1:], y, present, restart,
                      v0[:, :, :-1], a0[:, :, :-1], u_rec, u_iso)
 
@@ -371,11 +384,11 @@ def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np
     ok = prep.present
     r = prep.h - h_det
     rc = np.maximum(0.0, r**2 - e_prev_sq) if e_prev_sq is not None else r**2
-    r_m = np.where(ok, r, np.nan)
-    r_c = np.where(ok, rc, np.nan)
+    r_m = _select(ok, r, np.nan)
+    r_c = _select(ok, rc, np.nan)
     start = np.where(detected_k < 0, K, detected_k)[None, :, :]
     active = ok & (np.arange(K)[:, None, None] >= start)
-    psi = np.where(active, prep.h - h_iso, np.nan)
+    psi = _select(active, prep.h - h_iso, np.nan)
     over = np.abs(np.nan_to_num(psi)) > config.J_IS
     isolated_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
     seen_before = np.zeros_like(ok)
@@ -467,12 +480,8 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
     shared = [prep.v_prev, prep.a_prev, *prep.y]  # first-order-hold inputs of both observers
     x_det = np.ascontiguousarray(prep.init(0).reshape(N, 4).T)  # (4, N)
     x_iso = x_det.copy()
-    h_det = np.empty((K, B, n))
-    h_iso = np.empty((K, B, n))
-    hd_flat = h_det.reshape(K, N)
-    hi_flat = h_iso.reshape(K, N)
-    h_meas = prep.h.reshape(K, N)
-    present = prep.present.reshape(K, N)
+    h_det = _time_major(np.empty((B, K, n)))
+    h_iso = _time_major(np.empty((B, K, n)))
     detected = np.full(N, -1, dtype=np.int64)
     active = np.zeros(N, dtype=bool)
     J = config.J_DS
@@ -506,14 +515,14 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 x_det[:, rs] = init[:, rs]
                 x_iso[:, rs] = init[:, rs]
             hd = x_det[0]
-            hd_flat[k] = hd
-            r = h_meas[k] - hd
-            newly = (r * r > J) & present[k] & ~active
+            h_det[k] = hd.reshape(B, n)
+            r = prep.h[k].reshape(N) - hd
+            newly = (r * r > J) & prep.present[k].reshape(N) & ~active
             if newly.any():
                 detected[newly] = k
                 active |= newly
                 x_iso[:, newly] = x_det[:, newly]
-            hi_flat[k] = x_iso[0]
+            h_iso[k] = x_iso[0].reshape(B, n)
             if k == K - 1:
                 break
             j = k - k0
@@ -540,9 +549,9 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
     x_iso = x_det.copy()
     active = np.zeros((B, n), dtype=bool)
     detected_k = np.full((B, n), -1, dtype=np.int64)
-    h_det = np.empty((K, B, n))
-    h_iso = np.empty((K, B, n))
-    e_prev = np.zeros((K, B, n))
+    h_det = _time_major(np.empty((B, K, n)))
+    h_iso = _time_major(np.empty((B, K, n)))
+    e_prev = _time_major(np.zeros((B, K, n)))
     ones = np.ones((B, n, 1))
     groups = _mode_groups(np.asarray(inputs.mode))
     for k in range(K):
