@@ -85,6 +85,7 @@ class _Scan:
         self.statistics: Statistics | None = None
         self.messages = 0
         self.data_end = "not reached"
+        self.summary = "not reached"
         self.footer = False
         self._fallback: Typestore | None = None
         self._damage_text = ""
@@ -105,7 +106,7 @@ class _Scan:
                 nxt = self._resync(err.offset + 1)
                 tail = (f"; skipped to the next intact chunk at byte {nxt}" if nxt is not None
                         else "; no intact chunk follows, the rest of the file is unread")
-                self.col.damage(self.file, f"byte {err.offset}", err.why + tail)
+                self._damage(f"byte {err.offset}", err.why + tail)
                 self._close_lost()
                 if nxt is None:
                     break
@@ -138,6 +139,8 @@ class _Scan:
             if mm.tell() != start + 9 + length:
                 raise _Broken(start, f"record (opcode 0x{opcode:02x}) fields overrun its declared length {length}")
             yield start, record
+            if isinstance(record, Footer):
+                self._footer(start, record)
             start += 9 + length
             if isinstance(record, Footer):
                 self.footer = True
@@ -145,7 +148,7 @@ class _Scan:
                 if end != MAGIC:
                     raise _Broken(start, f"end magic is {end!r}, expected {MAGIC!r}")
                 if start + 8 != size:
-                    self.col.damage(self.file, f"byte {start + 8}", f"{size - start - 8} bytes after the end magic ignored")
+                    self._damage(f"byte {start + 8}", f"{size - start - 8} bytes after the end magic ignored")
                 return
 
     def _resync(self, pos: int) -> int | None:
@@ -168,6 +171,10 @@ class _Scan:
             if bytes(mm[q + 9 + 32:q + 9 + 32 + clen]) not in (b"", b"zstd", b"lz4"):
                 continue
             return q
+
+    def _damage(self, location: str, message: str) -> None:
+        self.damaged = True
+        self.col.damage(self.file, location, message)
 
     # -- records ------------------------------------------------------------------------
 
@@ -241,24 +248,44 @@ class _Scan:
         self.col.lost(self.file, lost)
         detail = f"{lost} messages lost ({topics})" if lost else "its message count is unknown (no message index)"
         self.lost_by_channel = Counter()
-        self.col.damage(self.file, f"byte {start}, chunk {number}",
+        self._damage(f"byte {start}, chunk {number}",
                         f"chunk skipped ({self._damage_text}); {detail}")
+
+    def _crc(self, begin: int, end: int) -> int:
+        view = memoryview(self.mm)
+        try:
+            return zlib.crc32(view[begin:end])
+        finally:
+            view.release()
+
+    def _footer(self, start: int, record: Footer) -> None:
+        """Check the summary section's CRC (summary start .. the footer's offset fields)."""
+        if record.summary_start == 0:
+            self.summary = "absent"
+        elif record.summary_crc == 0:
+            self.summary = "present, no CRC written"
+        elif record.summary_start > start:
+            self.summary = "mismatch"
+            self._damage(f"byte {start}", f"footer points to a summary at byte {record.summary_start}, "
+                                                         "after the footer")
+        elif self._crc(record.summary_start, start + 25) == record.summary_crc:
+            self.summary = "CRC verified"
+        else:
+            self.summary = "mismatch"
+            self._damage(f"byte {record.summary_start}",
+                            "summary section CRC mismatch: the index, statistics or repeated schemas were altered")
 
     def _data_end(self, start: int, record: DataEnd) -> None:
         if record.data_section_crc == 0:
             self.data_end = "none written"
             return
-        view = memoryview(self.mm)
-        try:
-            crc = zlib.crc32(view[:start])
-        finally:
-            view.release()
+        crc = self._crc(0, start)
         if crc == record.data_section_crc:
             self.data_end = "verified"
         else:
             self.data_end = "mismatch"
             if not self.damaged:
-                self.col.damage(self.file, f"byte {start}",
+                self._damage(f"byte {start}",
                                 f"data section CRC mismatch (expected 0x{record.data_section_crc:08x}, computed "
                                 f"0x{crc:08x}): records outside chunks were altered")
 
@@ -335,7 +362,7 @@ class _Scan:
             self.messages -= 1
         for channel_id, n in sorted(unknown.items()):
             col.lost(f, n)
-            col.damage(f, f"channel id {channel_id}",
+            self._damage(f"channel id {channel_id}",
                        f"{n} messages on a channel whose definition was lost to damage: skipped")
         seen, bad, verified, no_crc = (self.chunks[k] for k in ("seen", "bad", "verified", "no_crc"))
         col.integrity(f, "mcap read through a read-only memory map")
@@ -349,12 +376,17 @@ class _Scan:
         else:
             col.integrity(f, "mcap: no chunks (messages outside chunks carry no CRC)")
         col.integrity(f, f"mcap data section CRC: {self.data_end}")
+        col.integrity(f, f"mcap summary section: {self.summary}")
         if self.statistics is not None:
-            col.integrity(f, f"mcap statistics: {self.statistics.message_count} messages in "
-                             f"{self.statistics.chunk_count} chunks; {self.messages} messages read")
+            stats = self.statistics
+            col.integrity(f, f"mcap statistics: {stats.message_count} messages in {stats.chunk_count} chunks; "
+                             f"{self.messages} messages read")
+            if not self.damaged and (stats.message_count, stats.chunk_count) != (self.messages, seen):
+                self._damage("summary statistics", f"the statistics record counts {stats.message_count} messages "
+                                                    f"in {stats.chunk_count} chunks; the file holds {self.messages} in {seen}")
         if not self.footer:
             col.integrity(f, "mcap footer and end magic: missing (file truncated)")
-            col.damage(f, f"byte {self.size}", "the file has no footer: truncated; everything before was read")
+            self._damage(f"byte {self.size}", "the file has no footer: truncated; everything before was read")
         else:
             col.integrity(f, "mcap footer and end magic: ok")
 

@@ -26,11 +26,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, IndexType
 from mcap.writer import Writer as McapWriter
 from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 from rosbags.rosbag1 import Writer as Ros1Writer
-from rosbags.rosbag2 import StoragePlugin
+from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2 import Writer as Ros2Writer
 
 from forensic import __version__
@@ -169,10 +169,11 @@ class _RosEncoder:
         return bytes(self.store.serialize_ros1(self.message(kind, fields), MSG_TYPES[kind]))
 
 
-def _write_mcap(trace: Trace, path: Path, cdr: bool, chunk_size: int, counts: Counter[str]) -> None:
+def _write_mcap(trace: Trace, path: Path, cdr: bool, chunk_size: int, compact: bool, counts: Counter[str]) -> None:
     enc = _RosEncoder() if cdr else None
+    indexes = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA if compact else IndexType.ALL
     with open(path, "xb") as handle:
-        writer = McapWriter(handle, chunk_size=chunk_size, compression=CompressionType.ZSTD,
+        writer = McapWriter(handle, chunk_size=chunk_size, compression=CompressionType.ZSTD, index_types=indexes,
                             enable_crcs=True, enable_data_crcs=True)
         writer.start(profile="ros2" if cdr else "", library=f"forensic {__version__}")
         channels: dict[str, int] = {}
@@ -202,9 +203,12 @@ def _latched_qos() -> Qos:
                QosTime(0, 0), QosTime(0, 0), QosLiveliness.AUTOMATIC, QosTime(0, 0), False)
 
 
-def _write_ros2(trace: Trace, path: Path, storage: StoragePlugin, counts: Counter[str]) -> None:
+def _write_ros2(trace: Trace, path: Path, storage: StoragePlugin, compact: bool, counts: Counter[str]) -> None:
     enc = _RosEncoder()
-    with Ros2Writer(path, version=9, storage_plugin=storage) as writer:
+    writer = Ros2Writer(path, version=9, storage_plugin=storage)
+    if compact:
+        writer.set_compression(CompressionMode.FILE, CompressionFormat.ZSTD)
+    with writer:
         conns = {kind: writer.add_connection(DEFAULT_TOPICS[kind], MSG_TYPES[kind], typestore=enc.store,
                                              offered_qos_profiles=[_latched_qos()] if kind == "meta" else ())
                  for kind in KINDS}
@@ -213,10 +217,10 @@ def _write_ros2(trace: Trace, path: Path, storage: StoragePlugin, counts: Counte
             counts[kind] += 1
 
 
-def _write_ros1(trace: Trace, path: Path, counts: Counter[str]) -> None:
+def _write_ros1(trace: Trace, path: Path, compact: bool, counts: Counter[str]) -> None:
     enc = _RosEncoder()
     writer = Ros1Writer(path)
-    writer.set_compression(Ros1Writer.CompressionFormat.LZ4)
+    writer.set_compression(Ros1Writer.CompressionFormat.BZ2 if compact else Ros1Writer.CompressionFormat.LZ4)
     with writer:
         conns = {kind: writer.add_connection(DEFAULT_TOPICS[kind], MSG_TYPES[kind], typestore=enc.store,
                                              callerid="/forensic_recorder", latching=1 if kind == "meta" else None)
@@ -232,7 +236,8 @@ def _size(path: Path) -> int:
     return path.stat().st_size
 
 
-def record_trace(trace: Trace, path: Path, fmt: str | None = None, chunk_size: int = CHUNK_BYTES) -> RecordSummary:
+def record_trace(trace: Trace, path: Path, fmt: str | None = None, chunk_size: int = CHUNK_BYTES,
+                 compact: bool = False) -> RecordSummary:
     """Write what a recorder would have logged of ``trace``.
 
     Args:
@@ -240,6 +245,8 @@ def record_trace(trace: Trace, path: Path, fmt: str | None = None, chunk_size: i
         path: the log to create; it must not exist.
         fmt: one of :data:`RECORD_FORMATS`; default from the name (:func:`record_format_for`).
         chunk_size: MCAP chunk size in bytes.
+        compact: smaller files with the same messages: MCAP without message indexes, ROS 1
+            bz2 chunks, ROS 2 database compressed as one zstd file.
 
     Returns:
         The path, format, message counts per topic and size.
@@ -257,11 +264,12 @@ def record_trace(trace: Trace, path: Path, fmt: str | None = None, chunk_size: i
     counts: Counter[str] = Counter()
     try:
         if fmt in ("mcap", "mcap-cdr"):
-            _write_mcap(trace, path, fmt == "mcap-cdr", chunk_size, counts)
+            _write_mcap(trace, path, fmt == "mcap-cdr", chunk_size, compact, counts)
         elif fmt == "ros1":
-            _write_ros1(trace, path, counts)
+            _write_ros1(trace, path, compact, counts)
         else:
-            _write_ros2(trace, path, StoragePlugin.SQLITE3 if fmt == "ros2" else StoragePlugin.MCAP, counts)
+            storage = StoragePlugin.SQLITE3 if fmt == "ros2" else StoragePlugin.MCAP
+            _write_ros2(trace, path, storage, compact, counts)
     except BaseException:
         if path.is_dir():
             shutil.rmtree(path, ignore_errors=True)
