@@ -1,0 +1,384 @@
+"""Batched simulation: B platoon runs on one common grid, straight into :class:`BankInputs`.
+
+:func:`simulate_batch` is the vectorised twin of :func:`forensic.simulator.simulate`
+followed by :func:`forensic.replay.trace_to_inputs`: the same exact zero-order-hold
+discretisation of the whole platoon per *configuration* (the mode each follower runs and
+whether its V2V term uses the true ``u_{i-1}``), the same random streams, the same attack
+semantics, so a run of a batch equals the single-run path to rounding (tests check 1e-9).
+Runs share the platoon model, size, duration, rate and uncertainty; they differ in seed,
+leader profile, mode schedule and attacks.
+
+The state is (B, 2+4n). Configurations only change at attack starts and ends and at mode
+switches; each distinct one is discretised once. At each step the runs are grouped by
+configuration: with few groups each is advanced with one product by its cached
+``(Ad, Bd)``; with many (a chunk of runs with different attacks) every run is advanced by a
+stacked product with its own matrices, refreshed only where its configuration changed. Exogenous V2V values (the DoS hold value,
+the replayed control, FDI values) are gathered from the recorded control history in one
+indexed read per step.
+
+:func:`map_chunks` runs simulation + observer bank(s) + a reducer over a long list of runs in
+chunks (bounding memory) and optionally in worker processes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import TypeVar
+
+import numpy as np
+
+from forensic.errors import ConfigError
+from forensic.model import discretize
+from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
+from forensic.profiles import LeaderProfile
+from forensic.scenarios import Scenario
+from forensic.simulator import _active_mask, _system
+
+#: Codes of the V2V attack kinds in the per-step plan (0: channel intact).
+_V2V_CODE = {"dos": 1, "dos-cut": 2, "fdi": 3, "fdi-offset": 4, "replay": 5}
+
+#: Above this many configurations in one step, runs are advanced with their own stacked
+#: matrices instead of one product per configuration.
+_MAX_GROUPS = 4
+
+R = TypeVar("R")
+
+
+@dataclass
+class BatchSimulation:
+    """A simulated batch on one grid.
+
+    Attributes:
+        t_ns: (K,) sample times in ns from the start of the runs.
+        inputs: bank inputs, arrays (B, K, n+1) (``truth_u_mps2`` filled).
+        truth_v2v: (B, K, n) a V2V attack acts on follower i (column i-1) at sample k.
+        truth_v2i: (B, K, n) a V2I attack acts on follower i at sample k.
+        truth_mode: (B, K, n) mode each follower ran.
+    """
+
+    t_ns: np.ndarray
+    inputs: BankInputs
+    truth_v2v: np.ndarray
+    truth_v2i: np.ndarray
+    truth_mode: np.ndarray
+
+    @property
+    def n_runs(self) -> int:
+        return int(self.inputs.speed_mps.shape[0])
+
+
+def _check_common(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfile]) -> Scenario:
+    """The first scenario, after checking that every run shares its grid and platoon.
+
+    Raises:
+        ConfigError: empty batch, length mismatch, or runs that differ in a shared field.
+    """
+    if not scenarios:
+        raise ConfigError("simulate_batch: the batch is empty")
+    if len(profiles) != len(scenarios):
+        raise ConfigError(f"simulate_batch: {len(scenarios)} scenarios but {len(profiles)} profiles")
+    ref = scenarios[0]
+    for j, sc in enumerate(scenarios):
+        for name in ("n_vehicles", "duration_s", "rate_hz", "uncertainty", "model"):
+            if getattr(sc, name) != getattr(ref, name):
+                raise ConfigError(
+                    f"simulate_batch: run {j} differs from run 0 in {name!r} "
+                    f"({getattr(sc, name)!r} != {getattr(ref, name)!r}); runs share the grid and platoon"
+                )
+    return ref
+
+
+def _mode_plan(sc: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Infrastructure mode (K,), received/run mode (K, n) and V2I truth (K, n) of one run.
+
+    The same rules as :func:`forensic.simulator.simulate`.
+    """
+    steps = t.size
+    dt = 1.0 / sc.rate_hz
+    mode_ref = np.full(steps, sc.mode, dtype=np.int8)
+    for at_s, m in sc.mode_schedule:
+        mode_ref[t >= at_s - 1e-9] = m
+    mode_rx = np.tile(mode_ref[:, None], (1, n)).astype(np.int8)
+    truth_v2i = np.zeros((steps, n), dtype=bool)
+    for atk in (a for a in sc.attacks if a.channel == "v2i"):
+        act = _active_mask(atk, t)
+        k0 = int(np.argmax(act)) if act.any() else steps
+        for i in atk.vehicles:
+            col = i - 1
+            truth_v2i[act, col] = True
+            if atk.kind == "fdi":
+                mode_rx[act, col] = atk.mode
+            elif atk.kind == "dos":
+                mode_rx[act, col] = mode_rx[max(k0 - 1, 0), col]
+            elif atk.kind == "replay":
+                w = max(int(round(atk.window_s / dt)), 1)
+                idx = np.nonzero(act)[0]
+                mode_rx[idx, col] = mode_rx[k0 - w + np.mod(idx - k0, w), col]
+    return mode_ref, mode_rx, truth_v2i
+
+
+def _v2v_plan(sc: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step V2V plan of one run, each (K, n) for followers 1..n.
+
+    Returns:
+        ``(code, src, const, truth)``: the kind acting (0 none, see :data:`_V2V_CODE`; the
+        last active attack in scenario order wins, as in the simulator), the sample whose
+        recorded predecessor control is the exogenous value (-1: use ``const``), the constant
+        exogenous value in m/s^2, and the V2V truth.
+    """
+    steps = t.size
+    dt = 1.0 / sc.rate_hz
+    code = np.zeros((steps, n), dtype=np.int8)
+    src = np.full((steps, n), -1, dtype=np.int64)
+    const = np.zeros((steps, n))
+    truth = np.zeros((steps, n), dtype=bool)
+    ks = np.arange(steps)
+    for atk in (a for a in sc.attacks if a.channel == "v2v"):
+        act = _active_mask(atk, t)
+        if not act.any():
+            continue
+        k0 = int(np.argmax(act))
+        for i in atk.vehicles:
+            col = i - 1
+            truth[act, col] = True
+            code[act, col] = _V2V_CODE[atk.kind]
+            const[act, col] = float(atk.value) if atk.kind in ("fdi", "fdi-offset") else 0.0
+            if atk.kind == "dos":
+                src[act, col] = max(k0 - 1, 0)
+            elif atk.kind == "replay":
+                w = max(int(round(atk.window_s / dt)), 1)
+                src[act, col] = k0 - w + np.mod(ks[act] - k0, w)
+            else:
+                src[act, col] = -1
+    return code, src, const, truth
+
+
+def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfile]) -> BatchSimulation:
+    """Simulate B runs at once, each as :func:`forensic.simulator.simulate` would.
+
+    Args:
+        scenarios: (B,) runs; they must share ``n_vehicles``, ``duration_s``, ``rate_hz``,
+            ``uncertainty`` and ``model``; each uses its own ``seed``, ``mode``,
+            ``mode_schedule`` and ``attacks``.
+        profiles: (B,) leader drive of each run.
+
+    Returns:
+        The batch on the grid ``t = k / rate_hz``, k = 0..round(duration * rate), as
+        :func:`forensic.replay.trace_to_inputs` would put each simulated trace (speeds carry
+        the measurement noise, the leader's headway is NaN, no V2V message is NaN).
+
+    Raises:
+        ConfigError: an empty batch or runs that do not share the grid and platoon.
+    """
+    ref = _check_common(scenarios, profiles)
+    B = len(scenarios)
+    model = ref.model
+    n = ref.n_vehicles - 1
+    dt = 1.0 / ref.rate_hz
+    steps = int(round(ref.duration_s * ref.rate_hz)) + 1
+    t = np.arange(steps) * dt
+    unc = ref.uncertainty
+    hold_steps = max(int(round(unc.hold_s / dt)), 1)
+    n_holds = len(range(0, steps - 1, hold_steps))
+
+    a0 = np.zeros((B, steps))
+    v0 = np.empty((B, steps))
+    mode_ref = np.empty((B, steps), dtype=np.int64)
+    mode_rx = np.empty((B, steps, n), dtype=np.int8)
+    truth_v2i = np.empty((B, steps, n), dtype=bool)
+    code = np.empty((B, steps, n), dtype=np.int8)
+    src = np.empty((B, steps, n), dtype=np.int64)
+    const = np.empty((B, steps, n))
+    truth_v2v = np.empty((B, steps, n), dtype=bool)
+    noise = np.zeros((B, n_holds, 2, n))
+    meas = np.zeros((B, steps, n + 1))
+    for b, (sc, prof) in enumerate(zip(scenarios, profiles, strict=True)):
+        v0[b] = prof.speed_at(t)
+        a0[b, :-1] = np.diff(v0[b]) / dt
+        mode_ref[b], mode_rx[b], truth_v2i[b] = _mode_plan(sc, t, n)
+        code[b], src[b], const[b], truth_v2v[b] = _v2v_plan(sc, t, n)
+        # The simulator's stream: two draws of n per hold, then the measurement noise.
+        rng = np.random.default_rng(sc.seed)
+        if unc.std > 0:
+            noise[b] = rng.normal(0.0, unc.std, (n_holds, 2, n))
+        if unc.measurement_std_mps > 0:
+            meas[b] = rng.normal(0.0, unc.measurement_std_mps, (steps, n + 1))
+    link = (code == 0) | (code == 4)  # fdi-offset keeps the true term and adds to it
+    cfg_id, systems = _configurations(model, mode_rx, link, dt)
+
+    x = np.zeros((B, 2 + 4 * n))
+    x[:, 1] = v0[:, 0]
+    headway_s = np.array([[model.mode(int(m)).time_headway_s for m in row] for row in mode_rx[:, 0]])
+    x[:, 2::4] = model.standstill_m + headway_s * v0[:, :1]  # equilibrium spacing s + T v0
+    x[:, 3::4] = v0[:, :1]
+    gap = np.full((B, steps, n + 1), np.nan)
+    speed = np.empty((B, steps, n + 1))
+    accel = np.empty((B, steps, n + 1))
+    u_true = np.empty((B, steps, n + 1))
+    rows = np.arange(B)[:, None]
+    cols = np.arange(n)[None, :]
+    noise_v = np.zeros((B, n))
+    noise_a = np.zeros((B, n))
+    w = np.zeros((B, 2 + 3 * n))
+    w[:, 1] = 1.0
+    A_all = np.stack([sd[0] for sd in systems])
+    B_all = np.stack([sd[1] for sd in systems])
+    stack_ids = cfg_id[:, 0].copy()
+    A_run = A_all[stack_ids]
+    B_run = B_all[stack_ids]
+    for k in range(steps):
+        gap[:, k, 1:] = x[:, 2::4]
+        speed[:, k, 0] = x[:, 1]
+        speed[:, k, 1:] = x[:, 3::4]
+        accel[:, k, 0] = a0[:, k]
+        accel[:, k, 1:] = x[:, 4::4]
+        u_true[:, k, 0] = a0[:, k]
+        u_true[:, k, 1:] = x[:, 5::4]
+        if k == steps - 1:
+            break
+        s_k = src[:, k]
+        ext = np.where(s_k >= 0, u_true[rows, np.maximum(s_k, 0), cols], const[:, k])
+        if unc.std > 0 and k % hold_steps == 0:
+            cap = unc.cap_fraction * np.abs(x[:, 3::4])
+            h = k // hold_steps
+            noise_v = np.clip(noise[:, h, 0], -cap, cap)
+            noise_a = np.clip(noise[:, h, 1], -cap, cap)
+        w[:, 0] = a0[:, k]
+        w[:, 2:2 + n] = ext
+        w[:, 2 + n:2 + 2 * n] = noise_v
+        w[:, 2 + 2 * n:] = noise_a
+        ids = cfg_id[:, k]
+        uniq = np.unique(ids)
+        if uniq.size <= _MAX_GROUPS:
+            # Few configurations: one matrix product per group.
+            if uniq.size == 1:
+                Ad, Bd = systems[int(uniq[0])]
+                x = x @ Ad.T + w @ Bd.T
+            else:
+                x_new = np.empty_like(x)
+                for g in uniq:
+                    sel = ids == g
+                    Ad, Bd = systems[int(g)]
+                    x_new[sel] = x[sel] @ Ad.T + w[sel] @ Bd.T
+                x = x_new
+        else:
+            # Many: a stacked product with each run's own matrices, refreshed where its
+            # configuration changed.
+            changed = ids != stack_ids
+            if changed.any():
+                A_run[changed] = A_all[ids[changed]]
+                B_run[changed] = B_all[ids[changed]]
+                stack_ids = ids.copy()
+            x = (A_run @ x[:, :, None])[:, :, 0] + (B_run @ w[:, :, None])[:, :, 0]
+
+    # V2V messages received: none under DoS, else the (possibly forged) value used.
+    true_prev = u_true[:, :, :-1]
+    ext_all = np.where(src >= 0, np.take_along_axis(true_prev, np.maximum(src, 0), axis=1), const)
+    used = np.where(link, true_prev, 0.0) + ext_all
+    u_rx = np.full((B, steps, n + 1), np.nan)
+    u_rx[:, :, 1:] = np.where((code == 1) | (code == 2), np.nan, used)
+    speed = speed + meas
+    t_ns = np.round(t * 1e9).astype(np.int64)
+    inputs = BankInputs(
+        t_s=t_ns / 1e9, gap_m=gap, speed_mps=speed, accel_mps2=accel, u_rx_mps2=u_rx,
+        mode=mode_ref, valid=np.ones((B, steps, n + 1), dtype=bool), truth_u_mps2=u_true,
+    )
+    return BatchSimulation(t_ns, inputs, truth_v2v, truth_v2i, mode_rx)
+
+
+def _configurations(model, mode_rx: np.ndarray, link: np.ndarray, dt_s: float
+                    ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
+    """Number the distinct configurations of a batch and discretise each once.
+
+    Args:
+        model: the platoon model.
+        mode_rx: (B, K, n) mode run by each follower.
+        link: (B, K, n) the V2V term uses the true predecessor control.
+        dt_s: step in s.
+
+    Returns:
+        ``(cfg_id, systems)``: (B, K) configuration index per run and step, and
+        ``systems[j] = (Ad, Bd)`` of shapes (2+4n, 2+4n), (2+4n, 2+3n).
+    """
+    B, K, n = mode_rx.shape
+    keys = np.concatenate([mode_rx.astype(np.int16), link.astype(np.int16)], axis=2)
+    flat = np.ascontiguousarray(keys.reshape(B * K, 2 * n))
+    # Configurations change rarely: compare each row with the previous one and only hash
+    # the rows where the key changes.
+    change = np.ones(B * K, dtype=bool)
+    change[1:] = np.any(flat[1:] != flat[:-1], axis=1)
+    starts = np.nonzero(change)[0]
+    index: dict[bytes, int] = {}
+    systems: list[tuple[np.ndarray, np.ndarray]] = []
+    seg_id = np.empty(starts.size, dtype=np.int64)
+    for j, s in enumerate(starts):
+        row = flat[s]
+        key = row.tobytes()
+        g = index.get(key)
+        if g is None:
+            modes = tuple(int(m) for m in row[:n])
+            links = tuple(int(v) for v in row[n:])
+            A, Bm = _system(model, modes, links)
+            systems.append(discretize(A, Bm, dt_s))
+            g = index[key] = len(systems) - 1
+        seg_id[j] = g
+    cfg_id = np.repeat(seg_id, np.diff(np.append(starts, B * K))).reshape(B, K)
+    return cfg_id, systems
+
+
+def _run_chunk(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfile],
+               configs: dict[str, BankConfig],
+               reducer: Callable[[BatchSimulation, dict[str, BankOutputs]], R]) -> R:
+    """Simulate one chunk, run every bank configuration on it and reduce."""
+    sim = simulate_batch(scenarios, profiles)
+    outputs = {name: run_bank(sim.inputs, cfg) for name, cfg in configs.items()}
+    return reducer(sim, outputs)
+
+
+def map_chunks(
+    scenarios: Sequence[Scenario],
+    profiles: Sequence[LeaderProfile],
+    configs: dict[str, BankConfig],
+    reducer: Callable[[BatchSimulation, dict[str, BankOutputs]], R],
+    chunk_runs: int = 120,
+    workers: int = 1,
+) -> list[R]:
+    """Simulate and run the observer bank over many runs, chunk by chunk.
+
+    Memory is bounded by the chunk: a chunk of C runs of K samples and n followers holds
+    about ``C * K * (n+1) * 8 * 14`` bytes in the bank (about 1 GB for C = 120, K = 6001,
+    n = 11), so only the reducer's small per-run results are kept.
+
+    Args:
+        scenarios: (B,) runs sharing the grid and platoon (see :func:`simulate_batch`).
+        profiles: (B,) leader drives.
+        configs: bank configurations by name; each is run on every chunk.
+        reducer: ``reducer(sim, {name: outputs}) -> R``, a picklable top-level function
+            when ``workers > 1``.
+        chunk_runs: runs per chunk (> 0).
+        workers: processes (1: in this process; otherwise a spawned pool of that size).
+
+    Returns:
+        One reducer result per chunk, in run order.
+
+    Raises:
+        ConfigError: bad chunk size or worker count, or an invalid batch or configuration.
+    """
+    if chunk_runs < 1:
+        raise ConfigError(f"chunk size must be >= 1 run, got {chunk_runs}")
+    if workers < 1:
+        raise ConfigError(f"workers must be >= 1, got {workers}")
+    _check_common(scenarios, profiles)
+    for cfg in configs.values():
+        cfg.validate()
+    bounds = [(s, min(s + chunk_runs, len(scenarios))) for s in range(0, len(scenarios), chunk_runs)]
+    jobs = [(list(scenarios[a:b]), list(profiles[a:b])) for a, b in bounds]
+    if workers == 1 or len(jobs) == 1:
+        return [_run_chunk(sc, pr, configs, reducer) for sc, pr in jobs]
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+        futures = [pool.submit(_run_chunk, sc, pr, configs, reducer) for sc, pr in jobs]
+        return [f.result() for f in futures]

@@ -1,0 +1,88 @@
+"""``forensic calibrate``: thresholds J_DS, J_IS from seeded nominal Monte Carlo runs."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from forensic.calibration import UNITS, CalibrationSetup, calibrate
+from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.replay import bank_config
+from forensic.errors import ConfigError
+from forensic.model import PlatoonModel
+from forensic.observer import DEFAULT_VARIANT, VARIANTS
+from forensic.provenance import dumps_deterministic
+
+
+def parse_list(text: str, option: str) -> tuple[str, ...]:
+    """``a,b`` -> ``("a", "b")``.
+
+    Raises:
+        ConfigError: an empty list.
+    """
+    items = tuple(s.strip() for s in text.split(",") if s.strip())
+    if not items:
+        raise ConfigError(f"{option}: expected a comma-separated list, got {text!r}")
+    return items
+
+
+@app.command("calibrate")
+@handle_errors
+def calibrate_command(
+    runs: Annotated[int, typer.Option("--runs", help="Nominal Monte Carlo runs.")] = 400,
+    profiles: Annotated[str, typer.Option("--profiles", help="Leader profiles, used in turn.")] = "highway,urban",
+    duration: Annotated[float, typer.Option("--duration", help="Run length, s.")] = 60.0,
+    rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz.")] = 100.0,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the campaign generator.")] = 0,
+    noise_std: Annotated[float, typer.Option("--noise-std", help="Uncertainty standard deviation.")] = 0.1,
+    pfa: Annotated[float, typer.Option("--pfa", help="Target false-alarm probability per unit.")] = 0.01,
+    unit: Annotated[str, typer.Option("--unit", help=f"Unit of a false alarm: {', '.join(UNITS)}.")] = "run",
+    variant: Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")] = DEFAULT_VARIANT,
+    gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Thresholds file to write (THRESHOLDS.json).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the thresholds document on stdout.")] = False,
+    workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 1,
+    chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
+) -> None:
+    """Derive J_DS and J_IS for a target false-alarm probability from nominal runs."""
+    setup = CalibrationSetup(runs=runs, profiles=parse_list(profiles, "--profiles"), duration_s=duration,
+                             rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
+                             chunk_runs=chunk, workers=workers)
+    setup.validate()
+    config = bank_config(PlatoonModel(), variant, gains, None, None, None, 1.0)
+    if out is not None and out.is_dir():
+        raise ConfigError(f"--out {out}: is a directory")
+    doc = calibrate(setup, config, gains_source=str(gains) if gains else None)
+    text = dumps_deterministic(doc)
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(text, encoding="utf-8")
+        console_err.print(f"wrote {out}")
+    if as_json:
+        write_stdout(text)
+    else:
+        print_thresholds(doc, Console())
+
+
+def print_thresholds(doc: dict, console: Console) -> None:
+    """A summary table of a thresholds document."""
+    table = Table(title=f"thresholds ({doc['config']['bank']['variant']}, {doc['runs']} runs, "
+                        f"pfa {doc['pfa_target']:g} per {doc['unit']})")
+    for col in ("threshold", "value", "CI of threshold", "false alarms", "achieved pfa [CI]",
+                "paper's value", "its pfa [CI]"):
+        table.add_column(col)
+    paper = doc["paper_thresholds"]
+    for name in ("J_DS", "J_IS"):
+        ci = doc["ci"][name]
+        lo, hi = ci["threshold_ci"]
+        ach = ci["achieved"]
+        pp = paper["false_alarms"][name]
+        f = lambda x: "-" if x is None else f"{x:.4g}"  # noqa: E731
+        table.add_row(name, f"{doc[name]:.4g}", f"[{f(lo)}, {f(hi)}]", f"{ach['alarms']}/{ach['units']}",
+                      f"{ach['pfa']:.4f} [{ach['pfa_ci'][0]:.4f}, {ach['pfa_ci'][1]:.4f}]",
+                      f"{paper[name]:g}", f"{pp['pfa']:.4f} [{pp['pfa_ci'][0]:.4f}, {pp['pfa_ci'][1]:.4f}]")
+    console.print(table)

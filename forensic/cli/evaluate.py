@@ -1,0 +1,116 @@
+"""``forensic evaluate``: the seeded Monte Carlo attack campaign (the paper's 720 runs)."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from forensic.calibration import load_cusum, load_thresholds
+from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.calibrate import parse_list
+from forensic.cli.replay import bank_config
+from forensic.errors import ConfigError
+from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, evaluate
+from forensic.model import PlatoonModel
+from forensic.observer import VARIANTS
+from forensic.provenance import dumps_deterministic
+
+
+def thresholds_by_variant(paths: list[Path]) -> dict[str | None, Path]:
+    """Which thresholds file applies to which variant: the variant it was calibrated for
+    (``config.bank.variant``), or every variant (key None) when the file does not say.
+
+    Raises:
+        ConfigError: an invalid file, or two files for one variant.
+    """
+    out: dict[str | None, Path] = {}
+    for p in paths:
+        load_thresholds(p)
+        doc = json.loads(p.read_text(encoding="utf-8"))
+        variant = ((doc.get("config") or {}).get("bank") or {}).get("variant")
+        if variant in out:
+            raise ConfigError(f"--thresholds {p}: a second thresholds file for variant {variant!r}")
+        out[variant] = p
+    return out
+
+
+@app.command("evaluate")
+@handle_errors
+def evaluate_command(
+    runs: Annotated[int, typer.Option("--runs", help="Runs of the campaign (1/6 nominal).")] = 720,
+    seed: Annotated[int, typer.Option("--seed", help="Seed of the campaign generator.")] = 0,
+    duration: Annotated[float, typer.Option("--duration", help="Run length, s.")] = 60.0,
+    rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz.")] = 100.0,
+    noise_std: Annotated[float, typer.Option("--noise-std", help="Uncertainty standard deviation.")] = 0.1,
+    variants: Annotated[str, typer.Option("--variants", help=f"Bank variants to compare ({', '.join(VARIANTS)}).")] = ",".join(DEFAULT_VARIANTS),
+    thresholds: Annotated[list[Path] | None, typer.Option("--thresholds", help="Thresholds file from `forensic calibrate` (repeatable: each applies to the variant it was calibrated for).")] = None,
+    gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Result file to write (RESULT.json).")] = None,
+    html: Annotated[Path | None, typer.Option("--html", help="Self-contained HTML page to write.")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result JSON on stdout.")] = False,
+    workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 1,
+    chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
+) -> None:
+    """Run a seeded attack campaign; compare the bank's variants and a CUSUM baseline."""
+    from forensic.evaluation_html import render_html
+
+    names = parse_list(variants, "--variants")
+    for v in names:
+        if v not in VARIANTS:
+            raise ConfigError(f"--variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+    setup = EvaluationSetup(runs=runs, duration_s=duration, rate_hz=rate, seed=seed, noise_std=noise_std,
+                            chunk_runs=chunk, workers=workers)
+    setup.validate()
+    by_variant = thresholds_by_variant(list(thresholds or []))
+    base = bank_config(PlatoonModel(), names[0], gains, None, None, None, 1.0)
+    overrides = {}
+    for v in names:
+        path = by_variant.get(v, by_variant.get(None))
+        if path is not None:
+            overrides[v] = load_thresholds(path)
+    cusum = None
+    for path in by_variant.values():
+        c = load_cusum(path)
+        if c is not None and (cusum is None or c.source_variant == "recovered-control"):
+            cusum = c
+    source = ", ".join(f"{v or 'all variants'}: {p}" for v, p in sorted(by_variant.items(), key=lambda kv: str(kv[0]))) or None
+    t0 = time.perf_counter()
+    doc = evaluate(setup, base, names, cusum, thresholds_source=source, thresholds=overrides)
+    console_err.print(f"evaluated {setup.runs} runs in {time.perf_counter() - t0:.1f} s "
+                      f"({len(names)} variant(s) + cusum, {workers} worker(s))")
+    text = dumps_deterministic(doc)
+    for path, content in ((out, text), (html, render_html(doc) if html else None)):
+        if path is not None and content is not None:
+            if path.is_dir():
+                raise ConfigError(f"{path}: is a directory")
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(content, encoding="utf-8")
+            console_err.print(f"wrote {path}")
+    if as_json:
+        write_stdout(text)
+    else:
+        print_table(doc, Console())
+
+
+def print_table(doc: dict, console: Console) -> None:
+    """The evaluation table: one row per detector."""
+    table = Table(title=f"evaluation: {doc['runs']['total']} runs ({doc['runs']['attacked']} attacked); "
+                        f"paper: P_D {doc['paper']['detection_probability']:.2f}, mean delay <= "
+                        f"{doc['paper']['mean_delay_s_at_most']:g} s")
+    for col in ("detector", "P_D", "P_FA runs", "P_FA vehicles", "false flags", "isolation acc.",
+                "delay mean s", "median s", "p90 s", "AUC"):
+        table.add_column(col)
+    f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
+    for name, d in doc["detectors"].items():
+        iso = d.get("isolation_accuracy_vehicles", {}).get("p")
+        table.add_row(name, f(d["detection_probability"]["p"]), f(d["false_alarm_probability_runs"]["p"]),
+                      f(d["false_alarm_probability_vehicles"]["p"]), f(d["false_flags_unattacked_vehicles"]["p"]),
+                      f(iso), f(d["delay"]["mean_s"], 2), f(d["delay"]["median_s"], 2), f(d["delay"]["p90_s"], 2),
+                      f(d["auc"]))
+    console.print(table)
