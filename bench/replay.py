@@ -8,7 +8,10 @@ Prints, measured in this run on this machine:
   variant, `recovered-control`) on a subset, checked to give the same residuals, and the
   ratios. Targets (issue 3): >= 10 million vehicle-steps/s for the batch, >= 300x naive.
 
-Run: python bench/replay.py [--runs 720] [--chunk 120] [--naive-runs 2]
+The batch is timed twice: keeping only flags and peaks (what a Monte Carlo campaign
+needs, `run_bank(..., series=False)`) and keeping the full residual series.
+
+Run: python bench/replay.py [--runs 720] [--chunk 240] [--naive-runs 2]
 """
 
 from __future__ import annotations
@@ -114,7 +117,7 @@ def _take(inputs: ob.BankInputs, runs: int) -> ob.BankInputs:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--runs", type=int, default=720)
-    parser.add_argument("--chunk", type=int, default=120, help="runs per bank call")
+    parser.add_argument("--chunk", type=int, default=240, help="runs per bank call")
     parser.add_argument("--naive-runs", type=int, default=2, help="runs of the batch timed with the naive code")
     args = parser.parse_args()
     config = ob.BankConfig()
@@ -140,18 +143,21 @@ def main() -> None:
     base = _inputs_for("paper-v2x-mixed", 60.0, 100.0, range(12))
     chunk = _take(_tile(base, -(-args.chunk // 12)), args.chunk)
     Bc, K, n = chunk.shape
-    done = 0
-    t0 = time.perf_counter()
-    while done < args.runs:
-        take = min(Bc, args.runs - done)
-        ob.run_bank(chunk if take == Bc else _take(chunk, take), config)
-        done += take
-    batch_s = time.perf_counter() - t0
     batch_steps = args.runs * K * n
-    batch_rate = batch_steps / batch_s
-    print(f"    bank: {batch_steps} vehicle-steps in {batch_s:.2f} s = {batch_rate / 1e6:.2f} M vehicle-steps/s "
-          f"(chunks of {Bc} runs)")
-
+    rates = {}
+    for series in (False, True):
+        done = 0
+        t0 = time.perf_counter()
+        while done < args.runs:
+            take = min(Bc, args.runs - done)
+            ob.run_bank(chunk if take == Bc else _take(chunk, take), config, series=series)
+            done += take
+        batch_s = time.perf_counter() - t0
+        rates[series] = batch_steps / batch_s
+        what = "flags and peaks (Monte Carlo)" if not series else "with full residual series"
+        print(f"    bank, {what}: {batch_steps} vehicle-steps in {batch_s:.2f} s = "
+              f"{rates[series] / 1e6:.2f} M vehicle-steps/s (chunks of {Bc} runs)")
+    batch_rate = rates[False]
     nr = max(1, args.naive_runs)
     sub = _take(base, nr)
     t0 = time.perf_counter()
@@ -165,7 +171,7 @@ def main() -> None:
     print(f"    naive per-step, per-vehicle Python: {naive_steps} vehicle-steps in {naive_s:.2f} s = "
           f"{naive_rate / 1e3:.1f} k vehicle-steps/s (max |r_c difference| {diff:.2e}, same isolator activations: {same_flags})")
     ratio = batch_rate / naive_rate
-    print(f"    ratio batch / naive: {ratio:.0f}x")
+    print(f"    ratio batch / naive: {ratio:.0f}x (with series: {rates[True] / naive_rate:.0f}x)")
     print(f"targets: batch >= 10 M vehicle-steps/s: {'met' if batch_rate >= 1e7 else 'NOT met'} "
           f"({batch_rate / 1e6:.1f} M/s); >= 300x naive: {'met' if ratio >= 300 else 'NOT met'} ({ratio:.0f}x)")
 

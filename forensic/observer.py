@@ -151,26 +151,32 @@ class BankInputs:
 
 @dataclass
 class BankOutputs:
-    """Residuals and flags, each (B, K, n) for followers 1..n (NaN where not evaluated).
+    """Residuals and flags for followers 1..n.
 
     Attributes:
-        r_m: ``h - hat h`` of the detectors, m.
-        r_c: V2X DS residual, m^2.
-        psi_m: ``h - hat H`` of the isolators, m (NaN before activation).
+        r_m: (B, K, n) ``h - hat h`` of the detectors, m (NaN where not evaluated); None
+            when the bank ran with ``series=False``.
+        r_c: (B, K, n) V2X DS residual, m^2; None without series.
+        psi_m: (B, K, n) ``h - hat H`` of the isolators, m (NaN before activation); None
+            without series.
         valid: (B, K, n) residuals evaluated (own and predecessor data present, no gap).
         detected_k: (B, n) first sample index with ``r_c > J_DS`` (-1: never).
         isolated_k: (B, n) first sample index with ``|psi| > J_IS`` (-1: never).
         gap_starts: (B, K, n) a data gap ends at this sample (observer re-initialised);
             a vehicle's first sample initialises without being a gap.
+        peak_r_c: (B, n) largest ``r_c`` over the run (0 if never evaluated), m^2.
+        peak_psi: (B, n) largest ``|psi|`` while the isolator was active (0 if never), m.
     """
 
-    r_m: np.ndarray
-    r_c: np.ndarray
-    psi_m: np.ndarray
+    r_m: np.ndarray | None
+    r_c: np.ndarray | None
+    psi_m: np.ndarray | None
     valid: np.ndarray
     detected_k: np.ndarray
     isolated_k: np.ndarray
     gap_starts: np.ndarray
+    peak_r_c: np.ndarray
+    peak_psi: np.ndarray
 
 
 class _Discretizer:
@@ -323,18 +329,24 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
     v = _time_major(inputs.speed_mps)
     a = _time_major(inputs.accel_mps2)
     valid = _time_major(inputs.valid) & np.isfinite(v) & np.isfinite(a)
-    v0 = _select(valid, v, 0.0)
-    a0 = _select(valid, a, 0.0)
-    h_own = np.nan_to_num(h[:, :, 1:])
+    h_ok = np.isfinite(h[:, :, 1:])
+    complete = bool(valid.all()) and bool(h_ok.all())
+    # With complete data (the usual case) the measurements are used as they are, no copies.
+    v0 = v if complete else _select(valid, v, 0.0)
+    a0 = a if complete else _select(valid, a, 0.0)
+    h_own = h[:, :, 1:] if complete else np.nan_to_num(h[:, :, 1:])
     own = (h_own, v0[:, :, 1:], a0[:, :, 1:])
     y = []
     for row in C:
+        nonzero = [c for c in range(3) if row[c] != 0]
+        if len(nonzero) == 1 and row[nonzero[0]] == 1.0:
+            y.append(own[nonzero[0]])
+            continue
         out = np.zeros((K, B, n))
-        for c in range(3):
-            if row[c] != 0:
-                out += row[c] * own[c]
+        for c in nonzero:
+            out += row[c] * own[c]
         y.append(out)
-    present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(h[:, :, 1:])
+    present = valid[:, :, 1:] & valid[:, :, :-1] & h_ok
     long_step = np.concatenate([[False], np.diff(t) > config.gap_s])
     restart = np.copy(present)
     restart[1:] &= ~present[:-1] | long_step[1:, None, None]
@@ -342,19 +354,25 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
     u_all = recovered_control(a, t, sigma, valid)
     u_rec = np.copy(u_all[:, :, :-1])
     u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
-    u_rx = _time_major(hold_last(inputs.u_rx_mps2[:, :, 1:], axis=1))
-    u_iso = np.copy(u_rx)
-    np.copyto(u_iso, u_rec, where=np.isnan(u_rx))
+    rx = inputs.u_rx_mps2[:, :, 1:]
+    missing = np.isnan(rx)
+    if missing.any():  # hold the last message; before the first one, the recovered control
+        u_iso = _time_major(hold_last(rx, axis=1))
+        np.copyto(u_iso, u_rec, where=np.isnan(u_iso))
+    else:
+        u_iso = _time_major(rx)
     return _Prepared(h_own, v0[:, :, 1:], a0[:, :, 1:], u_all[:, :, 1:], y, present, restart,
                      v0[:, :, :-1], a0[:, :, :-1], u_rec, u_iso)
 
 
-def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
+def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> BankOutputs:
     """Run the detector and isolator bank over a batch of runs.
 
     Args:
         inputs: measured signals, (B, K, n+1) arrays on a common grid.
         config: the bank configuration (validated here).
+        series: keep the residual series (what a report needs); ``False`` keeps only
+            flags and peaks (what a Monte Carlo campaign needs), which is faster.
 
     Returns:
         Residuals and flags of every follower of every run.
@@ -371,9 +389,14 @@ def run_bank(inputs: BankInputs, config: BankConfig) -> BankOutputs:
         raise ConfigError(f"mode_ref holds modes {bad} that are not in the mode table {sorted(config.model.modes)}")
     disc = _Discretizer(config)
     prep = _prepare(inputs, config, disc.C)
+    if config.variant == "recovered-control" and not series:
+        return _run_linear(inputs, config, disc, prep, series=False)
     run = _run_linear if config.variant == "recovered-control" else _run_coupled
     h_det, h_iso, detected_k, e_prev_sq = run(inputs, config, disc, prep)
-    return _residuals(config, prep, h_det, h_iso, detected_k, e_prev_sq)
+    out = _residuals(config, prep, h_det, h_iso, detected_k, e_prev_sq)
+    if not series:
+        out.r_m = out.r_c = out.psi_m = None
+    return out
 
 
 def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np.ndarray,
@@ -389,13 +412,16 @@ def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np
     start = np.where(detected_k < 0, K, detected_k)[None, :, :]
     active = ok & (np.arange(K)[:, None, None] >= start)
     psi = _select(active, prep.h - h_iso, np.nan)
-    over = np.abs(np.nan_to_num(psi)) > config.J_IS
+    abs_psi = np.abs(np.nan_to_num(psi))
+    over = abs_psi > config.J_IS
     isolated_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
+    peak_r_c = np.nan_to_num(r_c).max(axis=0)
+    peak_psi = abs_psi.max(axis=0)
     seen_before = np.zeros_like(ok)
     seen_before[1:] = np.logical_or.accumulate(ok[:-1], axis=0)
     gaps = prep.restart & seen_before  # a first appearance initialises, it is not a gap
     return BankOutputs(_time_major(r_m), _time_major(r_c), _time_major(psi), _time_major(ok),
-                       detected_k, isolated_k, _time_major(gaps))
+                       detected_k, isolated_k, _time_major(gaps), peak_r_c, peak_psi)
 
 
 def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind: str):
@@ -464,12 +490,16 @@ def _forced_pair(shared: list[np.ndarray], u_det_in: np.ndarray, u_iso_in: np.nd
     return u_det, u_iso
 
 
-def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
+def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared,
+                series: bool = True):
     """The fast path: observers whose inputs are all measured (no coupling between them).
 
     State-major layout: each observer bank is a (4, B*n) array. The input contributions of a
     block of samples are one matrix product; the recursion is one (4, 4) x (4, B*n) product
     per sample for each of the detector and the isolator bank.
+
+    Returns ``(h_det, h_iso, detected_k, None)`` with series, else the :class:`BankOutputs`
+    (flags and peaks, evaluated online).
     """
     K, B, n = prep.h.shape
     N = B * n
@@ -480,11 +510,16 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
     shared = [prep.v_prev, prep.a_prev, *prep.y]  # first-order-hold inputs of both observers
     x_det = np.ascontiguousarray(prep.init(0).reshape(N, 4).T)  # (4, N)
     x_iso = x_det.copy()
-    h_det = _time_major(np.empty((B, K, n)))
-    h_iso = _time_major(np.empty((B, K, n)))
+    if series:
+        h_det = _time_major(np.empty((B, K, n)))
+        h_iso = _time_major(np.empty((B, K, n)))
     detected = np.full(N, -1, dtype=np.int64)
+    isolated = np.full(N, -1, dtype=np.int64)
+    peak_rc = np.zeros(N)
+    peak_psi = np.zeros(N)
     active = np.zeros(N, dtype=bool)
     J = config.J_DS
+    J_IS = config.J_IS
     any_restart = prep.restart.any(axis=(1, 2))
     D = Pd.shape[1]
     cfg_id = mode_pos[:-1] * D + dt_index[:, None]  # (K-1, B) configuration of each step
@@ -515,14 +550,26 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 x_det[:, rs] = init[:, rs]
                 x_iso[:, rs] = init[:, rs]
             hd = x_det[0]
-            h_det[k] = hd.reshape(B, n)
-            r = prep.h[k].reshape(N) - hd
-            newly = (r * r > J) & prep.present[k].reshape(N) & ~active
+            h_k = prep.h[k].reshape(N)
+            ok_k = prep.present[k].reshape(N)
+            r = h_k - hd
+            rc = r * r
+            newly = (rc > J) & ok_k & ~active
             if newly.any():
                 detected[newly] = k
                 active |= newly
                 x_iso[:, newly] = x_det[:, newly]
-            h_iso[k] = x_iso[0].reshape(B, n)
+            if series:
+                h_det[k] = hd.reshape(B, n)
+                h_iso[k] = x_iso[0].reshape(B, n)
+            else:
+                np.maximum(peak_rc, rc * ok_k, out=peak_rc)
+                if active.any():
+                    psi = np.abs(h_k - x_iso[0]) * (ok_k & active)
+                    np.maximum(peak_psi, psi, out=peak_psi)
+                    first = (psi > J_IS) & (isolated < 0)
+                    if first.any():
+                        isolated[first] = k
             if k == K - 1:
                 break
             j = k - k0
@@ -533,7 +580,13 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 runs_P = np.repeat(mode_pos[k], n)  # (N,) mode position of each observer
                 x_det = np.einsum("nij,jn->in", Pd[runs_P, dt_index[k]], x_det) + u_det[:, j]
                 x_iso = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_iso) + u_iso[:, j]
-    return h_det, h_iso, detected.reshape(B, n), None
+    if series:
+        return h_det, h_iso, detected.reshape(B, n), None
+    seen_before = np.zeros_like(prep.present)
+    seen_before[1:] = np.logical_or.accumulate(prep.present[:-1], axis=0)
+    return BankOutputs(None, None, None, _time_major(prep.present), detected.reshape(B, n),
+                       isolated.reshape(B, n), _time_major(prep.restart & seen_before),
+                       peak_rc.reshape(B, n), peak_psi.reshape(B, n))
 
 
 def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):

@@ -283,3 +283,18 @@ def test_mode_switch_during_a_run_is_followed() -> None:
     result = _replay(simulate(sc, builtin_profile(sc.profile, sc.duration_s)))
     assert set(np.unique(result.inputs.mode).tolist()) == {1, 2}
     assert _flags(result) == ({}, {})
+
+
+@pytest.mark.parametrize("name", sorted(CLAIMS))
+def test_flags_only_mode_equals_series_mode(name: str) -> None:
+    """series=False (Monte Carlo) gives the same flags and peaks as the full series."""
+    sc = BUILTIN_SCENARIOS[name]
+    _, inputs = trace_to_inputs(simulate(sc, builtin_profile(sc.profile, sc.duration_s)), 1.0)
+    full = ob.run_bank(inputs, ob.BankConfig())
+    flags = ob.run_bank(inputs, ob.BankConfig(), series=False)
+    assert flags.r_c is None and flags.psi_m is None
+    np.testing.assert_array_equal(full.detected_k, flags.detected_k)
+    np.testing.assert_array_equal(full.isolated_k, flags.isolated_k)
+    np.testing.assert_allclose(full.peak_r_c, flags.peak_r_c, atol=1e-12)
+    np.testing.assert_allclose(full.peak_psi, flags.peak_psi, atol=1e-12)
+    np.testing.assert_allclose(np.nanmax(full.r_c, axis=1), full.peak_r_c)
