@@ -145,6 +145,8 @@ class _Scan:
             if isinstance(record, Footer):
                 self.footer = True
                 end = bytes(mm[start:start + 8])
+                if len(end) < 8:
+                    raise _Broken(start, f"the file ends inside the end magic ({len(end)} of 8 bytes): truncated file")
                 if end != MAGIC:
                     raise _Broken(start, f"end magic is {end!r}, expected {MAGIC!r}")
                 if start + 8 != size:
@@ -358,7 +360,7 @@ class _Scan:
             if channel is None:
                 unknown[channel_id] += 1
                 continue
-            self._message(Message(channel_id, 0, log_time, log_time, data), where)
+            self._message(Message(channel_id=channel_id, log_time=log_time, data=data, publish_time=log_time, sequence=0), where)
             self.messages -= 1
         for channel_id, n in sorted(unknown.items()):
             col.lost(f, n)

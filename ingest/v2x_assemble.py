@@ -221,8 +221,11 @@ def _states(col: Collector, acc: _Accounts, meta_ids: list[str] | None) -> tuple
         ).drop("first_id")
     ranks = _file_rank(st.filter(pl.col("reason").is_null()), len(col.files))
     st = st.join(ranks, on="file", how="left").sort(["vehicle", "rank", "order"], nulls_last=True)
+    # Within a file: a stamp earlier than the vehicle's previous one is out of order; a
+    # repeated stamp is a duplicate. Across files (overlapping recordings): the first copy of
+    # a (vehicle, stamp) is kept, later ones are duplicates.
     ok = st.filter(pl.col("reason").is_null()).with_columns(
-        pl.col("t_ns").cum_max().shift(1).over("vehicle").alias("prev_max")
+        pl.col("t_ns").cum_max().shift(1).over(["vehicle", "file"]).alias("prev_max")
     ).with_columns(
         pl.when(pl.col("t_ns") < pl.col("prev_max")).then(pl.lit("non_monotonic_time"))
         .when(pl.col("t_ns") == pl.col("prev_max")).then(pl.lit("duplicate")).otherwise(None).alias("reason"),
@@ -231,6 +234,12 @@ def _states(col: Collector, acc: _Accounts, meta_ids: list[str] | None) -> tuple
         .when(pl.col("t_ns") == pl.col("prev_max")).then(pl.format("second message at stamp {} ns", pl.col("t_ns")))
         .otherwise(None).alias("detail"),
     ).drop("prev_max")
+    later = pl.col("reason").is_null() & (pl.int_range(pl.len()).over(["vehicle", "t_ns", "reason"]) > 0)
+    ok = ok.with_columns(
+        pl.when(later).then(pl.lit("duplicate")).otherwise(pl.col("reason")).alias("reason"),
+        pl.when(later).then(pl.format("second message at stamp {} ns (another file)", pl.col("t_ns")))
+        .otherwise(pl.col("detail")).alias("detail"),
+    )
     acc.reject(st.filter(pl.col("reason").is_not_null()))
     acc.reject(ok)
     kept = ok.filter(pl.col("reason").is_null())
@@ -269,11 +278,27 @@ def _nothing_kept(col: Collector) -> str:
     )
 
 
+def _first_copies(df: pl.DataFrame, key: list[str]) -> pl.DataFrame:
+    """Mark rows identical in ``key`` to an earlier one (file rank, then order) ``duplicate``."""
+    df = df.sort(["rank", "order"]).with_columns(pl.int_range(pl.len()).over(key).alias("copy"))
+    return df.with_columns(
+        pl.when(pl.col("copy") > 0).then(pl.lit("duplicate")).otherwise(pl.col("reason")).alias("reason"),
+        pl.when(pl.col("copy") > 0).then(pl.lit("same stamp and values as an earlier message"))
+        .otherwise(pl.col("detail")).alias("detail"),
+    ).drop("copy")
+
+
 def _assign(rx: pl.DataFrame, samples: pl.DataFrame, key: list[str]) -> pl.DataFrame:
-    """Give each received message its sample (``sample_t``), mark outside/duplicate/superseded."""
-    ok = rx.filter(pl.col("reason").is_null()).sort("t_ns")
+    """Give each received message its sample (``sample_t``), mark outside/duplicate/superseded.
+
+    Identical copies (same receiver and ``key``) are ``duplicate`` (the first is kept); of
+    the rest, the last message of each (receiver, sample) is kept, the others ``superseded``.
+    """
+    ok = _first_copies(rx.filter(pl.col("reason").is_null()), ["receiver", *key])
+    copies = ok.filter(pl.col("reason").is_not_null())
+    ok = ok.filter(pl.col("reason").is_null()).sort("t_ns")
     if ok.height == 0:
-        return ok.with_columns(pl.lit(None, pl.Int64).alias("sample_t"))
+        return pl.concat([copies, ok], how="diagonal_relaxed").with_columns(pl.lit(None, pl.Int64).alias("sample_t"))
     ok = ok.join_asof(samples.sort("sample_t"), left_on="t_ns", right_on="sample_t", by_left="receiver",
                       by_right="vehicle", strategy="forward", check_sortedness=False)
     ok = ok.with_columns(
@@ -282,17 +307,13 @@ def _assign(rx: pl.DataFrame, samples: pl.DataFrame, key: list[str]) -> pl.DataF
         .then(pl.format("received by vehicle {} at {} ns", pl.col("receiver"), pl.col("t_ns"))).otherwise(None).alias("detail"),
     )
     inside = ok.filter(pl.col("sample_t").is_not_null()).sort(["receiver", "sample_t", "t_ns", "rank", "order"])
-    last = inside.group_by(["receiver", "sample_t"]).agg(pl.all().last())
-    winners = last.select("order", pl.lit(True).alias("win"))
-    ref = last.select("receiver", "sample_t", *[pl.col(k).alias(f"{k}_win") for k in key])
-    inside = inside.join(winners, on="order", how="left").join(ref, on=["receiver", "sample_t"], how="left")
-    same = pl.all_horizontal([pl.col(k).eq_missing(pl.col(f"{k}_win")) for k in key])
-    inside = inside.with_columns(
-        pl.when(pl.col("win")).then(None).when(same).then(pl.lit("duplicate")).otherwise(pl.lit("superseded")).alias("reason"),
+    winners = inside.group_by(["receiver", "sample_t"]).agg(pl.col("order").last()).select("order", pl.lit(True).alias("win"))
+    inside = inside.join(winners, on="order", how="left").with_columns(
+        pl.when(pl.col("win")).then(None).otherwise(pl.lit("superseded")).alias("reason"),
         pl.when(pl.col("win")).then(None)
         .otherwise(pl.format("for vehicle {}'s sample at {} ns", pl.col("receiver"), pl.col("sample_t"))).alias("detail"),
-    ).drop("win", *[f"{k}_win" for k in key])
-    return pl.concat([ok.filter(pl.col("sample_t").is_null()), inside], how="diagonal_relaxed")
+    ).drop("win")
+    return pl.concat([copies, ok.filter(pl.col("sample_t").is_null()), inside], how="diagonal_relaxed")
 
 
 def _received(col: Collector, acc: _Accounts, kind: str, kept: pl.DataFrame, ranks: pl.DataFrame,
@@ -336,8 +357,10 @@ def _mode_ref(col: Collector, acc: _Accounts, kept: pl.DataFrame, ranks: pl.Data
     """``mode_ref`` per state row: the infrastructure's latest mode at or before the sample."""
     md = _apply(_frame(col, "mode").join(ranks, on="file", how="left"), [_stamp(), _null("mode"), _mode_check(modes)])
     acc.reject(md)
-    ok = md.filter(pl.col("reason").is_null()).sort(["t_ns", "rank", "order"])
-    last = ok.group_by("t_ns", maintain_order=True).agg(pl.col("order").last().alias("win"), pl.col("mode").last().alias("win_mode"))
+    ok = _first_copies(md.filter(pl.col("reason").is_null()), ["t_ns", "mode"])
+    acc.reject(ok)
+    ok = ok.filter(pl.col("reason").is_null()).sort(["t_ns", "rank", "order"])
+    last = ok.group_by("t_ns", maintain_order=True).agg(pl.col("order").last().alias("win"))
     ok = ok.join(last, on="t_ns", how="left")
     t_end = int(kept["t_ns"].max())
     rows = kept.select("vehicle", "t_ns").sort("t_ns")
@@ -346,8 +369,7 @@ def _mode_ref(col: Collector, acc: _Accounts, kept: pl.DataFrame, ranks: pl.Data
     used = set(rows["order"].drop_nulls().to_list())
     ok = ok.with_columns(
         pl.when(pl.col("order").is_in(sorted(used))).then(None)
-        .when(pl.col("order") != pl.col("win")).then(
-            pl.when(pl.col("mode") == pl.col("win_mode")).then(pl.lit("duplicate")).otherwise(pl.lit("superseded")))
+        .when(pl.col("order") != pl.col("win")).then(pl.lit("superseded"))
         .when(pl.col("t_ns") > t_end).then(pl.lit("outside_samples"))
         .otherwise(pl.lit("superseded")).alias("reason"),
         pl.format("mode {} at {} ns", pl.col("mode"), pl.col("t_ns")).alias("detail"),

@@ -236,6 +236,10 @@ def stamp_ns(value: Any) -> int:
     Raises:
         Malformed: anything else.
     """
+    if type(value) is dict and "sec" in value:
+        sec, nsec = value["sec"], value.get("nsec", value.get("nanosec", _MISSING))
+        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < 1_000_000_000:
+            return sec * 1_000_000_000 + nsec
     if isinstance(value, bool):
         raise Malformed(f"a time, got {value!r}")
     if isinstance(value, int):
@@ -262,6 +266,8 @@ def as_int(value: Any) -> int:
     Raises:
         Malformed: a bool, non-integral or non-numeric value.
     """
+    if type(value) is int and _INT64_MIN <= value <= _INT64_MAX:
+        return value
     if isinstance(value, bool) or value is None:
         raise Malformed(f"an integer, got {value!r}")
     integral_float = isinstance(value, float) and value.is_integer()
@@ -280,6 +286,8 @@ def as_float(value: Any) -> float | None:
     Raises:
         Malformed: a bool or a non-numeric value.
     """
+    if type(value) is float:
+        return value
     if value is None:
         return None
     if isinstance(value, bool):
@@ -317,6 +325,10 @@ _CONVERT = {
 
 
 # --- collection -----------------------------------------------------------------------
+
+_FROM_KEY, _FROM_PATH, _FROM_LOG_TIME, _FROM_TOPIC, _ABSENT = range(5)
+#: (value name, how to get it, field path parts, required, converter)
+_Getter = tuple[str, int, tuple[str, ...], bool, Any]
 
 
 @dataclass
@@ -368,7 +380,7 @@ class Collector:
             kind: {name: [] for name in (*FIELDS[kind], "file", "msg", "topic", "where")} for kind in KINDS
         }
         self._kinds: dict[str, tuple[str, int | None] | None] = {}
-        self._getters: dict[str, list[tuple[str, tuple[str, ...] | str, bool]]] = {}
+        self._getters: dict[str, list[_Getter]] = {}
         self._seen: Counter[tuple[int, str]] = Counter()
 
     def open_file(self, path: Path) -> int:
@@ -426,16 +438,20 @@ class Collector:
         self.warnings.add(str(rec.path), loc, f"message does not decode ({err}); rejected",
                           key=f"{topic}|undecodable")
 
-    def _compile(self, kind: str, topic: str) -> list[tuple[str, tuple[str, ...] | str, bool]]:
+    def _compile(self, kind: str) -> list[_Getter]:
+        """Per value of a kind: how to get it (log time, topic index, absent, key or path)."""
         spec = []
         for name, (_default, required) in FIELDS[kind].items():
             path = self.topic_map.fields[kind][name]
-            if path in (LOG_TIME, TOPIC_INDEX):
-                spec.append((name, path, required))
-            elif path:
-                spec.append((name, tuple(path.split(".")), required))
+            if path == LOG_TIME:
+                spec.append((name, _FROM_LOG_TIME, (), required, _CONVERT[name]))
+            elif path == TOPIC_INDEX:
+                spec.append((name, _FROM_TOPIC, (), required, _CONVERT[name]))
+            elif not path:
+                spec.append((name, _ABSENT, (), False, _CONVERT[name]))
             else:
-                spec.append((name, "", False))
+                parts = tuple(path.split("."))
+                spec.append((name, _FROM_KEY if len(parts) == 1 else _FROM_PATH, parts, required, _CONVERT[name]))
         return spec
 
     def add(self, file: int, topic: str, message: Any, log_time_ns: int, where: str = "") -> None:
@@ -447,7 +463,7 @@ class Collector:
         Raises:
             IngestError: a malformed message in strict mode.
         """
-        hit = self._kinds.get(topic) if topic in self._kinds else self.topic_map.kind_of(topic)
+        hit = self._kinds[topic] if topic in self._kinds else self.topic_map.kind_of(topic)
         self._kinds[topic] = hit
         if hit is None:
             self.other(file, topic)
@@ -457,29 +473,33 @@ class Collector:
         self._seen[(file, topic)] += 1
         rec = self.files[file]
         rec.read += 1
-        getters = self._getters.get(topic)
+        getters = self._getters.get(kind)
         if getters is None:
-            getters = self._getters[topic] = self._compile(kind, topic)
+            getters = self._getters[kind] = self._compile(kind)
         values: list[Any] = []
+        is_dict = type(message) is dict
         try:
-            for name, path, required in getters:
-                if path == LOG_TIME:
-                    value: Any = log_time_ns
-                elif path == TOPIC_INDEX:
+            for name, how, parts, required, convert in getters:
+                if how == _FROM_KEY:
+                    value: Any = message.get(parts[0], _MISSING) if is_dict else getattr(message, parts[0], _MISSING)
+                elif how == _FROM_PATH:
+                    value = _get(message, parts)
+                elif how == _FROM_LOG_TIME:
+                    value = log_time_ns
+                elif how == _FROM_TOPIC:
                     value = topic_index
-                elif path == "":
-                    value = None
                 else:
-                    value = _get(message, path)  # type: ignore[arg-type]
-                    if value is _MISSING:
-                        if required:
-                            raise Malformed(f"field {'.'.join(path)!r} ({kind}.{name}) is missing")
-                        value = None
-                    elif value is not None or name == "stamp":
-                        try:
-                            value = _CONVERT[name](value)
-                        except Malformed as err:
-                            raise Malformed(f"field {'.'.join(path)!r} ({kind}.{name}): expected {err}") from None
+                    values.append(None)
+                    continue
+                if value is _MISSING:
+                    if required:
+                        raise Malformed(f"field {'.'.join(parts)!r} ({kind}.{name}) is missing")
+                    value = None
+                elif value is not None or name == "stamp":
+                    try:
+                        value = convert(value)
+                    except Malformed as err:
+                        raise Malformed(f"field {'.'.join(parts) or how!r} ({kind}.{name}): expected {err}") from None
                 values.append(value)
         except Malformed as err:
             loc = self._location(topic, n, where)
@@ -489,8 +509,8 @@ class Collector:
             self.warnings.add(str(rec.path), loc, f"{err}; message rejected", key=f"{topic}|malformed")
             return
         cols = self.rows[kind]
-        for (name, _p, _r), value in zip(getters, values, strict=True):
-            cols[name].append(value)
+        for getter, value in zip(getters, values, strict=True):
+            cols[getter[0]].append(value)
         cols["file"].append(file)
         cols["msg"].append(n)
         cols["topic"].append(topic)
