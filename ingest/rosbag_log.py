@@ -81,8 +81,8 @@ def _verify_ros2_storage(bag: Path, col: Collector, file: int, strict: bool) -> 
             try:
                 with closing(sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro&immutable=1", uri=True)) as db:
                     result = [str(r[0]) for r in db.execute("PRAGMA integrity_check(5)").fetchall()]
-            except sqlite3.Error as err:
-                raise IngestError(f"{p}: damaged bag: sqlite3 cannot read the database ({err})") from None
+            except (sqlite3.Error, UnicodeDecodeError, ValueError) as err:  # bad bytes in sqlite's messages too
+                raise IngestError(f"{p}: damaged bag: sqlite3 cannot read the database ({_describe(err)})") from None
             if result != ["ok"]:
                 raise IngestError(f"{p}: damaged bag: sqlite3 integrity_check failed: {'; '.join(result)}")
             col.integrity(file, f"{p.name}: sqlite3 integrity_check ok (b-tree structure; sqlite3 keeps no data checksums)")
