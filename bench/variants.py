@@ -37,6 +37,7 @@ class Tally:
     runs: int = 0
     exact: int = 0  # flagged set == attacked set and isolated set == V2I set
     det_delays: list[float] = field(default_factory=list)
+    first_delays: list[float] = field(default_factory=list)
     iso_delays: list[float] = field(default_factory=list)
     missed: int = 0
     false_flags: int = 0
@@ -78,20 +79,24 @@ def main() -> None:
                 tally.false_flags += len(set(det) - attacked)
                 tally.false_isolations += len(set(iso) - v2i)
                 tally.det_delays += [det[i] - start for i in attacked if i in det]
+                if attacked & set(det):
+                    tally.first_delays.append(min(det[i] for i in attacked if i in det) - start)
                 tally.iso_delays += [iso[i] - det[i] for i in v2i if i in iso]
     src = "real UDDS for urban" if udds is not None else "synthetic profiles"
     print(f"seeds per scenario: {args.seeds}, rate {args.rate:g} Hz, {src}; "
           f"nominal runs {args.nominal_duration:g} s\n")
-    print("| scenario | paper's claim | variant | exact verdicts | detection delay s (mean / max) | "
-          "isolation delay after detection s (mean / max) | missed | false flags | false isolations |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| scenario | paper's claim | variant | exact verdicts | first detection s (mean / max) | "
+          "per-vehicle detection s (mean / max) | isolation after detection s (mean / max) | missed | "
+          "false flags | false isolations |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for name in list(CASES) + list(NOMINAL):
         claim = CASES[name][3] if name in CASES else "no flag"
         for variant in VARIANTS:
             t = tallies[(name, variant)]
             dd = f"{np.mean(t.det_delays):.2f} / {np.max(t.det_delays):.2f}" if t.det_delays else "-"
+            fd = f"{np.mean(t.first_delays):.2f} / {np.max(t.first_delays):.2f}" if t.first_delays else "-"
             idl = f"{np.mean(t.iso_delays):.2f} / {np.max(t.iso_delays):.2f}" if t.iso_delays else "-"
-            print(f"| {name} | {claim} | {variant} | {t.exact}/{t.runs} | {dd} | {idl} | {t.missed} | "
+            print(f"| {name} | {claim} | {variant} | {t.exact}/{t.runs} | {fd} | {dd} | {idl} | {t.missed} | "
                   f"{t.false_flags} | {t.false_isolations} |")
 
 
