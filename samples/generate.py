@@ -11,6 +11,7 @@ calls every function of :data:`FAMILIES`. A new family adds its function there.
 from __future__ import annotations
 
 import math
+import runpy
 import sys
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -292,6 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     for family in FAMILIES:
         for path in family(out):
             print(f"wrote {path} ({path.stat().st_size} bytes)")
+    runpy.run_path(str(SAMPLES / "generate_logs.py"), run_name="samples_generate_logs")["main"](out)
     return 0
 
 
