@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import sys
 
+from forensic.cli import audit as _audit  # noqa: F401,E402
 from forensic.cli import calibrate as _calibrate  # noqa: F401,E402
 from forensic.cli import design as _design  # noqa: F401,E402
 from forensic.cli import evaluate as _evaluate  # noqa: F401,E402
 from forensic.cli import ingest as _ingest  # noqa: F401,E402
 from forensic.cli import inspect as _inspect  # noqa: F401,E402
 from forensic.cli import replay as _replay  # noqa: F401,E402
+from forensic.cli import report as _report  # noqa: F401,E402
 
 # Command modules register themselves on import.
 from forensic.cli import simulate as _simulate  # noqa: F401,E402

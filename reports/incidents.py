@@ -1,0 +1,287 @@
+"""Per-vehicle incident timelines (``forensic.incidents/1``, docs/reports.md).
+
+Built from what the replay wrote (findings and residual series) and from the trace's
+recorded columns (corroborating evidence, :mod:`reports.evidence`). Nothing here reruns the
+observer bank: detections and isolations are the findings' excursions, annotated with the
+residual values at those times.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import polars as pl
+
+from forensic import __version__
+from forensic.provenance import dumps_deterministic
+from reports.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
+from reports.evidence import EvidenceOptions, forward_fill, log_evidence
+from reports.sources import Bundle
+
+INCIDENTS_FORMAT = "forensic.incidents/1"
+
+#: A V2X excursion "began" after the last sample at or below this fraction of J_DS.
+ONSET_FRACTION = 0.1
+
+
+def utc_now() -> str:
+    """The current UTC time as ``YYYY-MM-DDTHH:MM:SSZ`` (the one ``generated_at``)."""
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def mode_names(findings: dict[str, Any]) -> dict[int, str]:
+    """Mode index -> name from the findings' model (empty if not recorded)."""
+    model = (findings.get("config") or {}).get("model") or {}
+    return {int(m["index"]): str(m["name"]) for m in model.get("modes") or [] if "index" in m and "name" in m}
+
+
+class _Series:
+    """One follower's residual series as arrays."""
+
+    def __init__(self, rows: pl.DataFrame):
+        self.t_ns = rows["t_ns"].to_numpy()
+        self.t_s = rows["t_s"].to_numpy()
+        self.r_c = rows["r_c"].fill_null(np.nan).to_numpy()
+        self.psi = np.abs(rows["psi_m"].fill_null(np.nan).to_numpy())
+        self.row = rows["row"].to_numpy()
+
+    def at(self, t_s: float) -> int | None:
+        k = int(np.searchsorted(self.t_s, t_s - 1e-6))
+        return k if k < self.t_s.size and abs(self.t_s[k] - t_s) < 1e-5 else None
+
+
+def _series_by_vehicle(residuals: pl.DataFrame | None) -> dict[int, _Series]:
+    if residuals is None:
+        return {}
+    frame = residuals.with_row_index("row")
+    return {int(part["vehicle"][0]): _Series(part) for part in frame.partition_by("vehicle", maintain_order=True)}
+
+
+def _t_ns(t0: int, t_s: float | None, series: _Series | None, k: int | None) -> int:
+    if series is not None and k is not None:
+        return int(series.t_ns[k])
+    return t0 + int(round((t_s or 0.0) * 1e9))
+
+
+def _end_ns(t0: int, end_s: float | None) -> int | None:
+    return None if end_s is None else t0 + int(round(end_s * 1e9))
+
+
+def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | None) -> list[dict[str, Any]]:
+    """Detection, isolation and data events of one vehicle, from its findings events."""
+    t0 = int(bundle.findings["trace"]["t0_ns"])
+    res_src = bundle.source("residuals")
+    res_file = res_src.path if res_src else None
+    fnd_file = str(bundle.findings_path)
+    i = int(vrec["index"])
+    out = []
+    seen = {"v2x_excursion": 0, "v2i_excursion": 0}
+    for ev in vrec.get("events") or []:
+        typ = ev.get("type")
+        start, end = ev.get("start_s"), ev.get("end_s")
+        if typ in seen:
+            first = seen[typ] == 0
+            seen[typ] += 1
+            k = series.at(start) if series is not None and start is not None else None
+            if ev.get("threshold") is None:
+                thr = (bundle.findings.get("config") or {}).get("thresholds") or {}
+                ev = dict(ev, threshold=thr.get("J_DS" if typ == "v2x_excursion" else "J_IS"))
+            out.append(_excursion_event(t0, i, typ, first, ev, series, k, res_file))
+        elif typ in ("data_gap", "left_platoon"):
+            col = ev.get("column") or "t_ns"
+            if typ == "data_gap":
+                msg = (f"data gap from {fmt_s(start)} to {fmt_s(end)}: no samples for "
+                       f"{(end or 0) - (start or 0):.2f} s; the observer restarts after it (not an attack)")
+            else:
+                msg = f"samples end at {fmt_s(start)}, before the end of the log (left the platoon or stopped recording)"
+            out.append(make_event(typ, t0 + int(round((start or 0.0) * 1e9)), t0, i, msg,
+                                  source("findings", fnd_file, [col]),
+                                  {"start_s": start, "end_s": end}, _end_ns(t0, end)))
+    return out
+
+
+def _excursion_event(t0: int, i: int, typ: str, first: bool, ev: dict[str, Any], series: _Series | None,
+                     k: int | None, res_file: str | None) -> dict[str, Any]:
+    start, end = ev.get("start_s"), ev.get("end_s")
+    thr = float(ev.get("threshold"))
+    v2x = typ == "v2x_excursion"
+    evidence: dict[str, Any] = {"residual": "r_c" if v2x else "|psi|", "threshold": thr,
+                                "peak": ev.get("peak"), "peak_s": ev.get("peak_s"), "end_s": end,
+                                "ongoing": end is None}
+    value = None
+    row = None
+    extra = ""
+    if series is not None and k is not None:
+        row = int(series.row[k])
+        vals = series.r_c if v2x else series.psi
+        value = round_s(float(vals[k]))
+        if v2x:
+            below = ~(np.nan_to_num(vals[:k], nan=-np.inf) > ONSET_FRACTION * thr)
+            idx = np.nonzero(below)[0]
+            k0 = int(idx[-1]) + 1 if idx.size else 0
+            began = round_s(float(series.t_s[k0]))
+            evidence["excursion_began_s"] = began
+            evidence["since_excursion_began_s"] = round_s(float(series.t_s[k]) - float(series.t_s[k0]))
+            extra = (f"; the excursion began at {fmt_s(began)} ({evidence['since_excursion_began_s']:.2f} s "
+                     f"earlier, r_c over {ONSET_FRACTION:g} J_DS)")
+        else:
+            inactive = np.nonzero(np.isnan(vals[:k]))[0]
+            k0 = int(inactive[-1]) + 1 if inactive.size else 0
+            active = round_s(float(series.t_s[k0]))
+            evidence["isolator_active_s"] = active
+            evidence["since_isolator_active_s"] = round_s(float(series.t_s[k]) - float(series.t_s[k0]))
+            extra = f", {evidence['since_isolator_active_s']:.2f} s after the isolator started at {fmt_s(active)}"
+    evidence["value"] = value
+    name, sym, unit = ("r_c", "J_DS", " m^2") if v2x else ("|psi|", "J_IS", " m")
+    head = ("V2X attack detected" if v2x else "V2I attack isolated") if first else \
+        ("V2X residual over J_DS again" if v2x else "V2I residual over J_IS again")
+    shown = f"{name} = {fmt_v(value)}{unit} > " if value is not None else f"{name} > "
+    tail = f"back under at {fmt_s(end)}" if end is not None else "still over at the end of the log"
+    msg = (f"{head}: {shown}{sym} = {fmt_v(thr)}{extra}; peak {fmt_v(ev.get('peak'))} at "
+           f"{fmt_s(ev.get('peak_s'))}, {tail}")
+    kind = ("v2x_detection" if first else "v2x_excursion") if v2x else ("v2i_isolation" if first else "v2i_excursion")
+    cols = ["r_c", "v2x_flag"] if v2x else ["psi_m", "v2i_flag"]
+    return make_event(kind, _t_ns(t0, start, series, k), t0, i, msg, source("residuals", res_file, cols, row),
+                      evidence, _end_ns(t0, end))
+
+
+def _platoon_modes(bundle: Bundle, names: dict[int, str]) -> tuple[int | None, list[dict[str, Any]]]:
+    """Initial mode and platoon-wide ``mode_change`` events (the grid the replayer ran on)."""
+    t0 = int(bundle.findings["trace"]["t0_ns"])
+    if bundle.trace is not None:
+        frame = bundle.trace.frame.filter(pl.col("mode_ref").is_not_null())
+        role, file = "trace", str(bundle.trace.path) if bundle.trace.path else None
+    elif bundle.residuals is not None:
+        frame = bundle.residuals.filter(pl.col("vehicle") == pl.col("vehicle").min())
+        role, file = "residuals", (bundle.source("residuals").path if bundle.source("residuals") else None)
+    else:
+        return None, []
+    grid = frame.group_by("t_ns").agg(pl.col("mode_ref").first()).sort("t_ns")
+    if grid.height == 0:
+        return None, []
+    t = grid["t_ns"].to_numpy()
+    m = forward_fill(grid["mode_ref"].cast(pl.Float64).to_numpy())
+    out = []
+    for j in (np.nonzero(m[1:] != m[:-1])[0] + 1).tolist():
+        a, b = int(m[j - 1]), int(m[j])
+        fa, fb = (f"{x} ({names[x]})" if x in names else str(x) for x in (a, b))
+        out.append(make_event("mode_change", int(t[j]), t0, None,
+                              f"infrastructure mode changed from {fa} to {fb} (platoon-wide)",
+                              source(role, file, ["mode_ref"]), {"from_mode": a, "to_mode": b}))
+    return int(m[0]), out
+
+
+def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
+                    generated_at: str | None = None) -> dict[str, Any]:
+    """The incidents document of one replay.
+
+    Args:
+        bundle: findings, residual series and trace (:func:`reports.sources.load_bundle`).
+        options: thresholds of the log-evidence rules.
+        generated_at: the one wall-clock field (default: now).
+    """
+    options = options or EvidenceOptions()
+    fnd = bundle.findings
+    names = mode_names(fnd)
+    series = _series_by_vehicle(bundle.residuals)
+    notes: list[str] = []
+    log_events: dict[int, list[dict[str, Any]]] = {}
+    if bundle.trace is not None:
+        log_events, notes = log_evidence(bundle.trace, str(bundle.trace.path) if bundle.trace.path else None,
+                                         names, options)
+    else:
+        notes.append("no trace: corroborating evidence from the log columns not available")
+    vehicles = []
+    counts: dict[str, int] = {}
+    for vrec in sorted(fnd["vehicles"], key=lambda v: int(v["index"])):
+        i = int(vrec["index"])
+        events = _residual_events(bundle, vrec, series.get(i)) + log_events.get(i, [])
+        events.sort(key=sort_key)
+        for ev in events:
+            counts[ev["kind"]] = counts.get(ev["kind"], 0) + 1
+        verdict = vrec.get("verdict", "nominal")
+        vehicles.append({
+            "index": i, "id": str(vrec.get("id")), "monitored": bool(vrec.get("monitored")),
+            "verdict": verdict, "channel": verdict if verdict in ("v2v", "v2i") else None,
+            "detected_s": vrec.get("v2x_detected_s"), "isolated_s": vrec.get("v2i_isolated_s"),
+            "peak_r_c": vrec.get("peak_r_c"), "peak_psi": vrec.get("peak_psi"),
+            "corroboration": sorted({e["kind"] for e in events if e["category"] == "corroboration"}),
+            "events": events,
+        })
+    initial, platoon_events = _platoon_modes(bundle, names)
+    return {
+        "format": INCIDENTS_FORMAT,
+        "tool_version": __version__,
+        "generated_at": generated_at or utc_now(),
+        "sources": [s.to_json() for s in bundle.sources],
+        "findings": {"format": fnd.get("format"), "tool_version": fnd.get("tool_version"),
+                     "variant": (fnd.get("config") or {}).get("variant"),
+                     "thresholds": (fnd.get("config") or {}).get("thresholds")},
+        "trace": {k: fnd["trace"].get(k) for k in ("t0_ns", "duration_s", "sample_rate_hz", "n_vehicles",
+                                                   "vehicle_ids", "warnings")},
+        "config": fnd.get("config"),
+        "evidence_options": options.to_json(),
+        "summary": _summary(fnd, vehicles, counts, names, initial),
+        "platoon": {"initial_mode": initial, "initial_mode_name": names.get(initial) if initial else None,
+                    "events": platoon_events},
+        "vehicles": vehicles,
+        "truth": fnd.get("truth"),
+        "notes": notes,
+        "warnings": list(bundle.warnings),
+    }
+
+
+def _list(ix: list[int]) -> str:
+    return ("vehicle " if len(ix) == 1 else "vehicles ") + ", ".join(str(i) for i in ix)
+
+
+def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[str, int],
+             names: dict[int, str], initial: int | None) -> dict[str, Any]:
+    v2i = [v["index"] for v in vehicles if v["verdict"] == "v2i"]
+    v2v = [v["index"] for v in vehicles if v["verdict"] == "v2v"]
+    attacked = sorted(v2i + v2v)
+    corroborated = [v["index"] for v in vehicles if v["index"] in attacked and v["corroboration"]]
+    unexplained = [v["index"] for v in vehicles if v["index"] not in attacked and v["corroboration"]]
+    first = fnd["summary"].get("first_detection_s")
+    evid = [e["t_s"] for v in vehicles if v["index"] in attacked for e in v["events"]
+            if e["category"] == "corroboration"]
+    monitored = sum(1 for v in vehicles if v["monitored"])
+    if attacked:
+        parts = []
+        if v2i:
+            iso = min(v["isolated_s"] for v in vehicles if v["index"] in v2i)
+            parts.append(f"V2I attack on {_list(v2i)} (first isolated at {fmt_s(iso)})")
+        if v2v:
+            parts.append(f"V2V attack on {_list(v2v)}")
+        headline = f"The platoon was attacked: {'; '.join(parts)}; first detection at {fmt_s(first)}."
+    else:
+        headline = f"No attack detected on the {monitored} monitored vehicles."
+    if unexplained:
+        headline += f" Log evidence without a detection on {_list(unexplained)}."
+    return {
+        "attacked": bool(attacked),
+        "headline": headline,
+        "attacked_vehicles": attacked,
+        "v2i": v2i,
+        "v2v": v2v,
+        "first_detection_s": first,
+        "earliest_evidence_s": min(evid) if evid else None,
+        "corroborated": corroborated,
+        "evidence_without_detection": unexplained,
+        "monitored": monitored,
+        "initial_mode": initial,
+        "initial_mode_name": names.get(initial) if initial else None,
+        "event_counts": dict(sorted(counts.items())),
+    }
+
+
+def write_incidents(doc: dict[str, Any], path: str | os.PathLike[str]) -> Path:
+    """Write the incidents document as deterministic JSON."""
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(dumps_deterministic(doc), encoding="utf-8")
+    return out

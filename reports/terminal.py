@@ -1,0 +1,72 @@
+"""The incident report in the terminal (rich): a summary table and the timelines."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from reports.events import fmt_s
+
+_LEVEL_STYLE = {"error": "bold red", "warning": "yellow", "info": "cyan"}
+
+
+def _cite(src: dict[str, Any]) -> str:
+    cols = ",".join(src.get("columns") or [])
+    row = f" row {src['row']}" if src.get("row") is not None else ""
+    topic = f" {src['topic']}" if src.get("topic") else ""
+    return f"{src.get('role')}:{cols}{row}{topic}"
+
+
+def summary_table(doc: dict[str, Any]) -> Table:
+    """Vehicle, verdict, channel, detected at, isolated at (followers and the leader)."""
+    table = Table(title="verdicts", title_justify="left")
+    for col in ("vehicle", "id", "verdict", "channel", "detected at", "isolated at", "log evidence"):
+        table.add_column(col, overflow="fold", no_wrap=col not in ("id", "log evidence"))
+    for v in doc["vehicles"]:
+        style = {"v2i": "bold red", "v2v": "yellow"}.get(v["verdict"])
+        table.add_row(str(v["index"]), escape(v["id"]), v["verdict"] if v["monitored"] else "leader",
+                      (v["channel"] or "-").upper(), fmt_s(v["detected_s"]), fmt_s(v["isolated_s"]),
+                      escape(", ".join(v["corroboration"]) or "-"), style=style)
+    return table
+
+
+def timeline_table(title: str, events: list[dict[str, Any]]) -> Table:
+    """One timeline: time, until, the event's message (coloured by level), source."""
+    table = Table(title=title, title_justify="left", show_lines=False, expand=True)
+    table.add_column("time", justify="right", no_wrap=True)
+    table.add_column("until", justify="right", no_wrap=True)
+    table.add_column("event", ratio=4, overflow="fold")
+    table.add_column("source", ratio=1, overflow="fold")
+    for e in events:
+        table.add_row(fmt_s(e["t_s"]), fmt_s(e["end_s"]),
+                      f"[{_LEVEL_STYLE.get(e['level'], '')}]{escape(e['message'])}[/]",
+                      escape(_cite(e["source"])))
+    return table
+
+
+def print_warnings(doc: dict[str, Any], console: Console) -> None:
+    """Print the report's warnings (missing or changed input files), one line each."""
+    for w in doc["warnings"]:
+        console.print(f"[yellow]warning[/]: {escape(w['source'])}: {escape(w['location'])}: {escape(w['message'])}")
+
+
+def print_report(doc: dict[str, Any], console: Console) -> None:
+    """Print the headline, notes, the verdict table and the timelines of vehicles with events."""
+    s = doc["summary"]
+    console.print(f"[bold {'red' if s['attacked'] else 'green'}]{escape(s['headline'])}[/]")
+    for n in doc["notes"]:
+        console.print(f"note: {escape(n)}")
+    console.print(summary_table(doc))
+    if doc["platoon"]["events"]:
+        console.print(timeline_table("infrastructure", doc["platoon"]["events"]))
+    quiet = []
+    for v in doc["vehicles"]:
+        if not [e for e in v["events"] if e["kind"] != "mode_change"]:
+            quiet.append(str(v["index"]))
+            continue
+        console.print(timeline_table(f"vehicle {v['index']} ({escape(v['id'])}): {v['verdict']}", v["events"]))
+    if quiet:
+        console.print(f"vehicles without incident events: {', '.join(quiet)}")
