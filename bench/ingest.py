@@ -209,9 +209,82 @@ def measure_ngsim(syn: Synthetic, work: Path) -> list[Measurement]:
     return out
 
 
-#: Further measurements (e.g. MCAP messages/s): functions of the work folder returning
-#: measurements; :func:`extra_measurements` runs each and reports them with the rest.
-EXTRA_MEASUREMENTS: list[Callable[[Path], list[Measurement]]] = []
+RECORD = """
+import sys
+from pathlib import Path
+from forensic.profiles import builtin_profile
+from forensic.scenarios import get_scenario
+from forensic.simulator import simulate
+from ingest.record import record_trace
+sc = get_scenario(sys.argv[1]).with_options(duration_s=float(sys.argv[2]))
+trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s))
+for path, fmt in zip(sys.argv[3::2], sys.argv[4::2]):
+    record_trace(trace, Path(path), fmt)
+"""
+
+#: Times inside the child (best of 3 runs, imports excluded); prints messages and seconds.
+MCAP_RUN = """
+import json, sys, time
+from pathlib import Path
+mode, src = sys.argv[1], Path(sys.argv[2])
+def bare():
+    from mcap.reader import make_reader
+    with open(src, "rb") as f:
+        return sum(1 for _ in make_reader(f).iter_messages())
+def bare_json():
+    from mcap.reader import make_reader
+    with open(src, "rb") as f:
+        return sum(1 for _s, _c, m in make_reader(f).iter_messages() if json.loads(m.data) is not None)
+def bare_cdr():
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+    with open(src, "rb") as f:
+        return sum(1 for _ in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages())
+def ours():
+    from ingest.registry import IngestOptions, ingest_sources
+    return ingest_sources([src], "mcap", IngestOptions()).meta["provenance"][0]["rows"]["read"]
+run = {"bare": bare, "bare-json": bare_json, "bare-cdr": bare_cdr, "ingest": ours}[mode]
+run()
+best, n = float("inf"), 0
+for _ in range(3):
+    start = time.perf_counter()
+    n = run()
+    best = min(best, time.perf_counter() - start)
+print(json.dumps({"messages": n, "seconds": best}))
+"""
+
+
+def measure_mcap(work: Path, scenario: str = "nominal-highway", duration_s: float = 300.0) -> list[Measurement]:
+    """MCAP messages/s of our ingester against bare ``mcap`` iteration of the same file.
+
+    Records ``scenario`` over ``duration_s`` as MCAP with JSON channels and with ROS 2 CDR
+    channels (in a child), then times, per file: bare ``iter_messages`` (no decoding), bare
+    iteration plus decoding (``json.loads`` / mcap-ros2's decoder), and ``ingest_sources``
+    (CRC checks, decoding, checks, assembly into a trace). The detail gives the ratio of our
+    time to the bare iteration's and to the bare decoding's.
+    """
+    files = {"json": work / "bench.mcap", "cdr": work / "bench-cdr.mcap"}
+    _child(RECORD, [scenario, str(duration_s), str(files["json"]), "mcap", str(files["cdr"]), "mcap-cdr"])
+    out: list[Measurement] = []
+    for enc, path in files.items():
+        timed: dict[str, tuple[float, float, int]] = {}
+        decoded = "bare-json" if enc == "json" else "bare-cdr"
+        for mode in ("bare", decoded, "ingest"):
+            _, peak, text = _child(MCAP_RUN, [mode, str(path)])
+            info = json.loads(text)
+            timed[mode] = (info["seconds"], peak, info["messages"])
+        for mode, (seconds, peak, n) in timed.items():
+            detail = f"{path.name}, {path.stat().st_size / 2**20:.1f} MiB"
+            if mode == "ingest":
+                detail += (f"; x{seconds / timed['bare'][0]:.2f} the bare iteration's time, "
+                           f"x{seconds / timed[decoded][0]:.2f} the bare decoding's")
+            out.append(Measurement(f"mcap-{enc}-{mode}", seconds, peak, n, "messages", detail))
+    return out
+
+
+#: Further measurements: functions of the work folder returning measurements;
+#: :func:`extra_measurements` runs each and reports them with the rest.
+EXTRA_MEASUREMENTS: list[Callable[[Path], list[Measurement]]] = [measure_mcap]
 
 
 def extra_measurements(work: Path) -> list[Measurement]:
