@@ -213,6 +213,8 @@ def audit_one(job: dict[str, Any]) -> dict[str, Any]:
         row["error"] = f"ingester registry unavailable ({type(err).__name__}: {err})"
     except Exception as err:  # one bad log never stops the audit
         row["error"] = f"internal error while auditing {job['display']}: {type(err).__name__}: {err}"
+    if row["error"] and job["path"] != job["display"]:
+        row["error"] = row["error"].replace(job["path"], job["display"])
     if row["status"] != "ok":
         out = Path(job["out"])
         if out.is_dir() and not any(out.iterdir()):
