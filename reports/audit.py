@@ -12,8 +12,9 @@ Inputs are found in files and folders recursively, in sorted order:
   ingester recognises is listed with its error.
 
 Skipped: hidden entries (``.*``), the output folder, documents and images (see
-:data:`SKIP_SUFFIXES`), and the tool's own outputs (residual series, findings, incidents
-and audit summaries).
+:data:`SKIP_SUFFIXES`), the tool's own outputs (residual series, findings, incidents
+and audit summaries), and, inside folders, reference drives (NGSIM tables, EPA cycles:
+:data:`REFERENCE_FORMATS`), which have no V2X channels to audit.
 
 Jobs run on a ``concurrent.futures`` executor: local processes by default, or a Dask
 cluster (``distributed.Client(address).get_executor()``); both take the same path.
@@ -118,6 +119,27 @@ def _classify(path: Path) -> str | None:
     return "log"
 
 
+#: Ingester formats that hold reference drives (trajectories, drive cycles), not V2X logs.
+REFERENCE_FORMATS = frozenset({"ngsim", "epa"})
+
+
+def _reference_format(path: Path) -> str | None:
+    """The format name if ``path`` sniffs as a reference drive (NGSIM table, EPA cycle).
+
+    Found in a folder, such a file is skipped with its reason rather than listed as a failed
+    log: it has no V2X channels and no infrastructure mode to audit. Named explicitly on the
+    command line it is still audited (and its error says what is missing).
+    """
+    from ingest.registry import load_all, read_head
+
+    try:
+        head = read_head(path)
+        hits = [name for name, ing in load_all().items() if ing.sniff(path, head)]
+    except ForensicError:
+        return None
+    return hits[0] if len(hits) == 1 and hits[0] in REFERENCE_FORMATS else None
+
+
 def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], list[dict[str, str]]]:
     """Find the inputs under ``paths``.
 
@@ -151,8 +173,13 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
                     walk(entry, root)
             elif entry.is_file():
                 kind = _classify(entry)
+                reference = _reference_format(entry) if kind == "log" else None
                 if kind is None:
                     skipped.append({"path": display, "reason": "not a log (document, code, image or forensic output)"})
+                elif reference is not None:
+                    skipped.append({"path": display, "reason": (
+                        f"reference drive ({reference}): no V2X channels to audit; ingest it with "
+                        "`forensic ingest` and use it as `forensic simulate --profile`")})
                 else:
                     add(entry, display, rel, kind)
 
