@@ -34,6 +34,7 @@ from ingest.v2x_common import KINDS, Collector, TopicMap, convention_topic_map, 
 
 ROS1_MAGIC = b"#ROSBAG V2.0"
 _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
+_SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
 def _describe(err: BaseException) -> str:
@@ -193,7 +194,8 @@ def _ingest_bags(name: str, paths: Sequence[Path], options: IngestOptions, ros1:
 def _check_ros2_folder(path: Path) -> None:
     """Raises IngestError for a path that is not a readable ROS 2 bag folder."""
     if not path.is_dir():
-        raise IngestError(f"{path}: a ROS 2 bag is a folder with metadata.yaml; got a file")
+        hint = f"; pass the bag folder {path.parent}" if (path.parent / "metadata.yaml").is_file() else ""
+        raise IngestError(f"{path}: a ROS 2 bag is a folder with metadata.yaml; got a file{hint}")
     if not (path / "metadata.yaml").is_file():
         mcaps = sorted(p.name for p in path.glob("*.mcap"))
         hint = (f"; its MCAP storage can be read directly: --format mcap {path / mcaps[0]}" if mcaps
@@ -208,8 +210,9 @@ class Ros2BagIngester(Ingester):
     description = "ROS 2 bag folder (sqlite3 or mcap storage) of a platoon recorder"
 
     def sniff(self, path: Path, head: bytes) -> bool:
-        if not path.is_dir():
-            return False
+        if not path.is_dir():  # a storage file of a bag folder: ingest says to pass the folder
+            return path.suffix != ".mcap" and (path.parent / "metadata.yaml").is_file() and (
+                head.startswith(_SQLITE_MAGIC) or head.startswith(_ZSTD_MAGIC))
         try:
             return (path / "metadata.yaml").is_file() or any(p.suffix in (".db3", ".mcap") for p in path.iterdir())
         except OSError:

@@ -148,6 +148,15 @@ def test_damaged_sqlite_bags_are_clear_errors(tmp_path: Path, damage: str) -> No
         Ros2BagIngester().ingest([folder], IngestOptions())
 
 
+def test_a_storage_file_inside_a_bag_folder_points_to_the_folder(tmp_path: Path) -> None:
+    _, files = _good_bags()
+    folder = _ros2_folder(tmp_path, files)
+    db = folder / "b.ros2.db3"
+    assert detect_format(db) == "ros2bag"
+    with pytest.raises(IngestError, match=f"got a file; pass the bag folder {folder}"):
+        ingest_sources([db])
+
+
 def test_ros2_folder_problems_name_the_cause(tmp_path: Path) -> None:
     _, files = _good_bags()
     folder = _ros2_folder(tmp_path, {k: v for k, v in files.items() if k != "metadata.yaml"})
