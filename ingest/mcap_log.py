@@ -49,7 +49,9 @@ MAGIC = b"\x89MCAP0\r\n"
 _CHUNK_OPCODE = 0x06
 #: A chunk claiming to inflate more than this many times its stored size is not trusted.
 _MAX_INFLATION = 1024
-#: Exceptions the mcap library and its decompressors raise on damaged bytes.
+#: Exceptions the mcap library and its decompressors raise on damaged bytes: McapError,
+#: CRCValidationError, struct.error, ZstdError, RuntimeError (lz4), UnicodeDecodeError,
+#: MemoryError/OverflowError on absurd lengths... (LIBRARY_NOTES); all are caught as damage.
 _DAMAGE = (Exception,)
 Decoder = Callable[[bytes], Any]
 

@@ -75,7 +75,7 @@ def _register_texts(store: Typestore, texts: dict[str, str], where: str) -> None
 
 
 @lru_cache(maxsize=8)
-def _fallback_cached(msg_dir: str | None) -> Typestore:
+def _fallback_cached(msg_dir: str | None, _signature: tuple[tuple[str, int, int], ...]) -> Typestore:
     store = get_typestore(Stores.ROS2_HUMBLE)
     _register_texts(store, read_msg_dir(SHIPPED_MSG_DIR), f"shipped definitions {SHIPPED_MSG_DIR}")
     if msg_dir is not None:
@@ -89,7 +89,11 @@ def fallback_typestore(msg_dir: Path | None) -> Typestore:
     Raises:
         IngestError: a ``--msg-dir`` problem (names the file and type).
     """
-    return _fallback_cached(str(msg_dir.resolve()) if msg_dir is not None else None)
+    if msg_dir is None:
+        return _fallback_cached(None, ())
+    # The cache key includes each file's size and mtime: an edited --msg-dir is re-read.
+    signature = tuple(sorted((str(p), p.stat().st_size, p.stat().st_mtime_ns) for p in msg_dir.rglob("*.msg")))
+    return _fallback_cached(str(msg_dir.resolve()), signature)
 
 
 def dependencies(store: Typestore, typename: str) -> list[str]:

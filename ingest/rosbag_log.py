@@ -71,7 +71,7 @@ def _silent_map() -> TopicMap:
     return TopicMap(dict.fromkeys(KINDS, ""), base.fields, "verify")
 
 
-def _verify_ros2_storage(bag: Path, col: Collector, file: int, strict: bool) -> None:
+def _verify_ros2_storage(bag: Path, col: Collector, file: int) -> None:
     """Integrity checks on a ROS 2 bag's storage files; damage is an IngestError.
 
     Raises:
@@ -116,7 +116,7 @@ class _BagReader:
         if self.ros1:
             col.integrity(file, "ros1 bag: the format carries no checksums (record lengths and an index only)")
         else:
-            _verify_ros2_storage(path, col, file, col.strict)
+            _verify_ros2_storage(path, col, file)
         with ExitStack() as stack:
             target = path
             if self.ros1 and path.suffix != ".bag":
