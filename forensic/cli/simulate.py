@@ -16,7 +16,7 @@ from forensic.provenance import dumps_deterministic, input_record
 from forensic.scenarios import BUILTIN_SCENARIOS, get_scenario
 from forensic.simulator import simulate
 from forensic.trace import read_trace, write_trace
-from ingest.record import record_trace
+from ingest.record import record_format_for, record_trace
 
 
 @app.command("scenarios")
@@ -76,6 +76,10 @@ def simulate_command(
         leader = builtin_profile(sc.profile, sc.duration_s)
     if out.exists() and out.is_dir():
         raise ConfigError(f"--out {out}: is a directory")
+    if record is not None:  # refuse before writing anything
+        record_format_for(record)
+        if record.exists():
+            raise ConfigError(f"--record {record}: exists already; a recording is never overwritten")
     trace = simulate(sc, leader, provenance=provenance)
     write_trace(trace, out)
     if record is not None:
