@@ -2,7 +2,9 @@
 100 Hz, through the batched simulator and bank. Prints wall times (and the evaluation
 table of the last configuration) for: the simulation alone, one variant (the default
 ``recovered-control`` plus the CUSUM baseline, which reuses its residual) with 1 and 2
-worker processes, and the three compared variants with 2 workers.
+worker processes, and the three compared variants with 2 workers. Wall time and CPU time
+(this process and its workers) are printed side by side with the load average, because on
+a shared machine the wall time also counts other processes.
 
 Usage: ``python bench/evaluate.py [--runs 720] [--workers 1,2] [--out RESULT.json]``.
 Target: under 60 s for one variant on the project machine (2 cores).
@@ -11,6 +13,8 @@ Target: under 60 s for one variant on the project machine (2 cores).
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import time
 
 import numpy as np
@@ -31,37 +35,47 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="write the three-variant result JSON here")
     args = parser.parse_args()
     setup = EvaluationSetup(runs=args.runs, duration_s=args.duration, rate_hz=args.rate, chunk_runs=args.chunk)
-    timings: list[tuple[str, float]] = []
+    timings: list[tuple[str, float, float]] = []
+
+    def cpu_s() -> float:
+        """CPU time of this process and of its finished children, s."""
+        me = resource.getrusage(resource.RUSAGE_SELF)
+        kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+        return me.ru_utime + me.ru_stime + kids.ru_utime + kids.ru_stime
+
+    load_start = os.getloadavg()[0]
 
     runs = attack_campaign(setup, np.random.default_rng(setup.seed))
     chunk = runs[: args.chunk]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_s()
     sim = simulate_batch([r.scenario for r in chunk], [r.profile for r in chunk])
-    t_sim = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    timings.append((f"simulate_batch, one chunk of {len(chunk)} runs", time.perf_counter() - t0, cpu_s() - c0))
+    t0, c0 = time.perf_counter(), cpu_s()
     run_bank(sim.inputs, BankConfig())
-    t_bank = time.perf_counter() - t0
-    scale = len(runs) / len(chunk)
-    timings.append((f"simulate_batch, one chunk of {len(chunk)} runs (x{scale:.0f} = campaign)", t_sim))
-    timings.append((f"run_bank recovered-control, one chunk of {len(chunk)} runs", t_bank))
+    timings.append((f"run_bank recovered-control, one chunk of {len(chunk)} runs", time.perf_counter() - t0,
+                    cpu_s() - c0))
+    del sim
 
     for w in (int(x) for x in args.workers.split(",")):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), cpu_s()
         evaluate(EvaluationSetup(**{**setup.__dict__, "workers": w}), BankConfig(), ("recovered-control",))
-        timings.append((f"evaluate {args.runs} runs, recovered-control + cusum, {w} worker(s)", time.perf_counter() - t0))
+        timings.append((f"evaluate {args.runs} runs, recovered-control + cusum, {w} worker(s)",
+                        time.perf_counter() - t0, cpu_s() - c0))
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), cpu_s()
     doc = evaluate(EvaluationSetup(**{**setup.__dict__, "workers": 2}), BankConfig(), DEFAULT_VARIANTS)
     timings.append((f"evaluate {args.runs} runs, {', '.join(DEFAULT_VARIANTS)} + cusum, 2 workers",
-                    time.perf_counter() - t0))
+                    time.perf_counter() - t0, cpu_s() - c0))
     if args.out:
         with open(args.out, "w", encoding="utf-8") as fh:
             fh.write(dumps_deterministic(doc))
 
     print(f"campaign: {args.runs} runs, {setup.n_vehicles} vehicles, {args.duration:g} s at {args.rate:g} Hz, "
-          f"chunks of {args.chunk}")
-    for label, sec in timings:
-        print(f"{sec:8.1f} s  {label}")
+          f"chunks of {args.chunk}; {os.cpu_count()} CPUs, load average {load_start:.2f} at start, "
+          f"{os.getloadavg()[0]:.2f} at end (other processes share the CPUs when > 0)")
+    print(f"{'wall s':>8s} {'CPU s':>8s}  what")
+    for label, sec, cpu in timings:
+        print(f"{sec:8.1f} {cpu:8.1f}  {label}")
     print(f"{'detector':20s} {'P_D':>6s} {'P_FA run':>8s} {'P_FA veh':>8s} {'falseflag':>9s} {'iso acc':>7s} "
           f"{'mean s':>6s} {'med s':>6s} {'p90 s':>6s}")
     for name, d in doc["detectors"].items():

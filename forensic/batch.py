@@ -22,6 +22,7 @@ chunks (bounding memory) and optionally in worker processes.
 
 from __future__ import annotations
 
+import json
 import multiprocessing
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -43,6 +44,11 @@ _V2V_CODE = {"dos": 1, "dos-cut": 2, "fdi": 3, "fdi-offset": 4, "replay": 5}
 #: Above this many configurations in one step, runs are advanced with their own stacked
 #: matrices instead of one product per configuration.
 _MAX_GROUPS = 4
+
+#: Discretised platoon systems of this process, by (model, step, configuration key): runs
+#: of later chunks reuse them (each is (2+4n)^2 + (2+4n)(2+3n) floats, 30 KB for n = 11).
+_DISCRETE_CACHE: dict[tuple[str, float, bytes], tuple[np.ndarray, np.ndarray]] = {}
+_DISCRETE_CACHE_SIZE = 4096
 
 R = TypeVar("R")
 
@@ -214,10 +220,10 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
     headway_s = np.array([[model.mode(int(m)).time_headway_s for m in row] for row in mode_rx[:, 0]])
     x[:, 2::4] = model.standstill_m + headway_s * v0[:, :1]  # equilibrium spacing s + T v0
     x[:, 3::4] = v0[:, :1]
-    gap = np.full((B, steps, n + 1), np.nan)
-    speed = np.empty((B, steps, n + 1))
-    accel = np.empty((B, steps, n + 1))
-    u_true = np.empty((B, steps, n + 1))
+    # Time-major history (contiguous per step), rearranged to (B, K, .) once at the end.
+    X = np.empty((steps, B, x.shape[1]))
+    u_hist = np.empty((steps, B, n + 1))  # control of every vehicle (leader: u_0 = a_0)
+    u_hist[:, :, 0] = a0.T
     rows = np.arange(B)[:, None]
     cols = np.arange(n)[None, :]
     noise_v = np.zeros((B, n))
@@ -230,17 +236,12 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
     A_run = A_all[stack_ids]
     B_run = B_all[stack_ids]
     for k in range(steps):
-        gap[:, k, 1:] = x[:, 2::4]
-        speed[:, k, 0] = x[:, 1]
-        speed[:, k, 1:] = x[:, 3::4]
-        accel[:, k, 0] = a0[:, k]
-        accel[:, k, 1:] = x[:, 4::4]
-        u_true[:, k, 0] = a0[:, k]
-        u_true[:, k, 1:] = x[:, 5::4]
+        X[k] = x
+        u_hist[k, :, 1:] = x[:, 5::4]
         if k == steps - 1:
             break
         s_k = src[:, k]
-        ext = np.where(s_k >= 0, u_true[rows, np.maximum(s_k, 0), cols], const[:, k])
+        ext = np.where(s_k >= 0, u_hist[np.maximum(s_k, 0), rows, cols], const[:, k])
         if unc.std > 0 and k % hold_steps == 0:
             cap = unc.cap_fraction * np.abs(x[:, 3::4])
             h = k // hold_steps
@@ -274,6 +275,16 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
                 stack_ids = ids.copy()
             x = (A_run @ x[:, :, None])[:, :, 0] + (B_run @ w[:, :, None])[:, :, 0]
 
+    gap = np.full((B, steps, n + 1), np.nan)
+    gap[:, :, 1:] = X[:, :, 2::4].transpose(1, 0, 2)
+    speed = np.empty((B, steps, n + 1))
+    speed[:, :, 0] = X[:, :, 1].T
+    speed[:, :, 1:] = X[:, :, 3::4].transpose(1, 0, 2)
+    accel = np.empty((B, steps, n + 1))
+    accel[:, :, 0] = a0
+    accel[:, :, 1:] = X[:, :, 4::4].transpose(1, 0, 2)
+    u_true = np.ascontiguousarray(u_hist.transpose(1, 0, 2))
+    del X, u_hist
     # V2V messages received: none under DoS, else the (possibly forged) value used.
     true_prev = u_true[:, :, :-1]
     ext_all = np.where(src >= 0, np.take_along_axis(true_prev, np.maximum(src, 0), axis=1), const)
@@ -304,6 +315,7 @@ def _configurations(model, mode_rx: np.ndarray, link: np.ndarray, dt_s: float
         ``systems[j] = (Ad, Bd)`` of shapes (2+4n, 2+4n), (2+4n, 2+3n).
     """
     B, K, n = mode_rx.shape
+    model_key = (json.dumps(model.to_json(), sort_keys=True), float(dt_s))
     keys = np.concatenate([mode_rx.astype(np.int16), link.astype(np.int16)], axis=2)
     flat = np.ascontiguousarray(keys.reshape(B * K, 2 * n))
     # Configurations change rarely: compare each row with the previous one and only hash
@@ -319,10 +331,15 @@ def _configurations(model, mode_rx: np.ndarray, link: np.ndarray, dt_s: float
         key = row.tobytes()
         g = index.get(key)
         if g is None:
-            modes = tuple(int(m) for m in row[:n])
-            links = tuple(int(v) for v in row[n:])
-            A, Bm = _system(model, modes, links)
-            systems.append(discretize(A, Bm, dt_s))
+            cached = _DISCRETE_CACHE.get((*model_key, key))
+            if cached is None:
+                modes = tuple(int(m) for m in row[:n])
+                links = tuple(int(v) for v in row[n:])
+                A, Bm = _system(model, modes, links)
+                cached = discretize(A, Bm, dt_s)
+                if len(_DISCRETE_CACHE) < _DISCRETE_CACHE_SIZE:
+                    _DISCRETE_CACHE[(*model_key, key)] = cached
+            systems.append(cached)
             g = index[key] = len(systems) - 1
         seg_id[j] = g
     cfg_id = np.repeat(seg_id, np.diff(np.append(starts, B * K))).reshape(B, K)

@@ -20,6 +20,14 @@ Method (docs/design-and-calibration.md, "Calibration and evaluation"):
    most ``a`` of them exceed it. Its distribution-free confidence interval is the pair of
    order statistics that brackets the ``(1 - pfa)`` quantile with the stated confidence
    (binomial ranks).
+5. ``J_IS`` separates V2I attacks from everything else, so its null hypothesis is "no V2I
+   attack", which includes V2V attacks. An isolator starts from the detector's state at the
+   V2X flag (eq. chihat2), so it inherits the detector error ``|r| > sqrt(J_DS)`` of that
+   moment; isolators started at the first sample of nominal runs never see that. By
+   default (``is_null="v2v"``) ``J_IS`` is therefore calibrated on nominal runs *and* as
+   many V2V-only attacked runs (the evaluation's V2V attack recipe), the bank run with the
+   calibrated ``J_DS``: per run the maximum of ``|psi|`` over its activated isolators.
+   ``is_null="nominal"`` is the paper's recipe (nominal runs only).
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ import numpy as np
 from scipy import stats
 
 from forensic import __version__, paper
+from forensic.attacks import Attack
 from forensic.baselines import CusumConfig, cusum_statistic
 from forensic.batch import BatchSimulation, map_chunks
 from forensic.errors import ConfigError
@@ -44,6 +53,7 @@ from forensic.scenarios import Scenario, Uncertainty
 
 THRESHOLDS_FORMAT = "forensic.thresholds/1"
 UNITS = ("run", "vehicle")
+IS_NULLS = ("v2v", "nominal")
 #: Length of the built-in drives that run windows are cut from, s (the UDDS length).
 SOURCE_DRIVE_S = 1369.0
 
@@ -66,6 +76,9 @@ class CalibrationSetup:
         n_vehicles: platoon size including the leader.
         chunk_runs: runs per chunk of the batched bank.
         workers: worker processes.
+        is_null: the runs ``J_IS`` is calibrated on (module docstring, item 5): ``v2v``
+            (nominal runs and as many V2V-only attacked runs, isolators started at the
+            detection by the calibrated ``J_DS``) or ``nominal`` (nominal runs only).
     """
 
     runs: int = 400
@@ -81,6 +94,7 @@ class CalibrationSetup:
     n_vehicles: int = 12
     chunk_runs: int = 120
     workers: int = 1
+    is_null: str = "v2v"
 
     def validate(self) -> None:
         """Raises:
@@ -109,6 +123,10 @@ class CalibrationSetup:
             raise ConfigError(f"switch_fraction must be in [0, 1], got {self.switch_fraction}")
         if not 2 <= self.n_vehicles <= 200:
             raise ConfigError(f"n_vehicles must be in 2..200, got {self.n_vehicles}")
+        if self.is_null not in IS_NULLS:
+            raise ConfigError(f"--is-null must be one of {', '.join(IS_NULLS)}, got {self.is_null!r}")
+        if self.is_null == "v2v" and (self.n_vehicles < 5 or self.duration_s < 10):
+            raise ConfigError("--is-null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)")
 
     def to_json(self) -> dict[str, Any]:
         """The setup, less ``workers`` (which does not change results)."""
@@ -176,6 +194,58 @@ def nominal_runs(setup: CalibrationSetup, rng: np.random.Generator) -> tuple[lis
             sc = replace(sc, mode_schedule=((at, 3 - sc.mode),))
         scenarios.append(sc)
     return scenarios, profiles
+
+
+def random_vehicles(rng: np.random.Generator, n: int) -> tuple[int, ...]:
+    """One follower (half the time) or a contiguous block of 2-4 followers."""
+    if rng.uniform() < 0.5:
+        return (int(rng.integers(1, n + 1)),)
+    size = int(rng.integers(2, 5))
+    first = int(rng.integers(1, n - size + 2))
+    return tuple(range(first, first + size))
+
+
+def random_v2v_attack(rng: np.random.Generator, vehicles: tuple[int, ...], start: float, end: float | None) -> Attack:
+    """A V2V attack of a random kind: FDI value uniform in [-2.5, 2.5] m/s^2, FDI offset
+    log-uniform in [0.01, 1.5] m/s^2 with a random sign, replay window uniform in
+    [1, min(10, start)] s."""
+    kind = str(rng.choice(["dos", "dos-cut", "fdi", "fdi-offset", "replay"]))
+    if kind == "fdi":
+        return Attack("v2v", kind, vehicles, start, end, value=round(float(rng.uniform(-2.5, 2.5)), 3))
+    if kind == "fdi-offset":
+        # Log-uniform magnitude: many low-impact attacks, as in the paper's campaign.
+        value = float(rng.choice([-1.0, 1.0])) * float(np.exp(rng.uniform(np.log(0.01), np.log(1.5))))
+        return Attack("v2v", kind, vehicles, start, end, value=round(value, 3))
+    if kind == "replay":
+        window = round(float(rng.uniform(1.0, min(10.0, start))), 1)
+        return Attack("v2v", kind, vehicles, start, end, window_s=window)
+    return Attack("v2v", kind, vehicles, start, end)
+
+
+
+def v2v_runs(setup: CalibrationSetup, rng: np.random.Generator) -> tuple[list[Scenario], list[LeaderProfile]]:
+    """V2V-only attacked runs: the nominal recipe plus one V2V attack of a random kind on one
+    follower or a block of 2-4, from a start uniform in [0.15, 0.6] of the duration (30 %
+    ending after 2-30 % of it).
+
+    Returns:
+        ``(scenarios, profiles)``, each (runs,).
+    """
+    scenarios, profiles = nominal_runs(setup, rng)
+    D = setup.duration_s
+    out = []
+    for sc in scenarios:
+        start = round(float(rng.uniform(0.15, 0.6)) * D, 2)
+        end = round(start + float(rng.uniform(0.02, 0.3)) * D, 2) if rng.uniform() < 0.3 else None
+        atk = random_v2v_attack(rng, random_vehicles(rng, setup.n_vehicles - 1), start, end)
+        out.append(replace(sc, name=sc.name.replace("nominal", "v2v"), attacks=(atk,)))
+    return out, profiles
+
+
+def _activated_psi(sim: BatchSimulation, outputs: dict[str, BankOutputs]) -> dict[str, np.ndarray]:
+    """Per run and follower: max ``|psi|`` over the activated samples (0: never activated)."""
+    out = next(iter(outputs.values()))
+    return {"psi": np.nan_to_num(np.abs(out.psi_m), nan=0.0).max(axis=1), "activation_k": out.detected_k}
 
 
 def _nominal_maxima(sim: BatchSimulation, outputs: dict[str, BankOutputs], cusum_drift_m: float,
@@ -283,7 +353,29 @@ def calibrate(setup: CalibrationSetup, config: BankConfig, cusum: CusumConfig | 
     setup.validate()
     cusum = cusum or CusumConfig(source_variant=config.variant)
     maxima = nominal_maxima(setup, config, cusum)
+    if setup.is_null == "v2v":
+        j_ds = max(threshold_for(unit_maxima(maxima["r_c"], setup.unit), setup.pfa), float(np.nextafter(0.0, 1.0)))
+        maxima["psi_v2v"] = v2v_psi_maxima(setup, config, j_ds)
     return thresholds_document(setup, config, cusum, maxima, gains_source)
+
+
+def v2v_psi_maxima(setup: CalibrationSetup, config: BankConfig, J_DS: float) -> np.ndarray:
+    """Max ``|psi|`` of the activated isolators of V2V-only attacked runs (:func:`v2v_runs`).
+
+    The campaign generator is seeded with ``seed + 1`` (the nominal runs use ``seed``).
+
+    Args:
+        setup: runs, grid.
+        config: the bank configuration.
+        J_DS: the detection threshold that activates the isolators, m^2.
+
+    Returns:
+        (runs, n) maxima in m (0 where an isolator never started).
+    """
+    scenarios, profiles = v2v_runs(setup, np.random.default_rng(setup.seed + 1))
+    cfg = replace(config, J_DS=J_DS, J_IS=float(np.finfo(float).max))
+    parts = map_chunks(scenarios, profiles, {config.variant: cfg}, _activated_psi, setup.chunk_runs, setup.workers)
+    return np.concatenate([p["psi"] for p in parts])
 
 
 def nominal_maxima(setup: CalibrationSetup, config: BankConfig, cusum: CusumConfig | None = None
@@ -322,8 +414,14 @@ def thresholds_document(setup: CalibrationSetup, config: BankConfig, cusum: Cusu
     """The thresholds document from per-run, per-follower maxima (each (runs, n))."""
     q = 1.0 - setup.pfa
     result: dict[str, Any] = {}
-    for name, key in (("J_DS", "r_c"), ("J_IS", "psi"), ("cusum_h_m_s", "cusum")):
-        u = unit_maxima(maxima[key], setup.unit)
+    units = {key: unit_maxima(maxima[key], setup.unit) for key in ("r_c", "psi", "cusum")}
+    if "psi_v2v" in maxima:
+        # No V2I attack: nominal runs (isolators from the start) and V2V-only attacked runs.
+        units["psi_null"] = np.concatenate([units["psi"], unit_maxima(maxima["psi_v2v"], setup.unit)])
+    else:
+        units["psi_null"] = units["psi"]
+    for name, key in (("J_DS", "r_c"), ("J_IS", "psi_null"), ("cusum_h_m_s", "cusum")):
+        u = units[key]
         # A residual that never leaves 0 in nominal runs (a CUSUM whose drift is above every
         # nominal |r|) gives 0: keep the smallest positive threshold, "any excursion flags".
         j = max(threshold_for(u, setup.pfa), float(np.nextafter(0.0, 1.0)))
@@ -336,7 +434,7 @@ def thresholds_document(setup: CalibrationSetup, config: BankConfig, cusum: Cusu
         }
     paper_rows = {
         "J_DS": exceedance(unit_maxima(maxima["r_c"], setup.unit), paper.J_DS, setup.confidence),
-        "J_IS": exceedance(unit_maxima(maxima["psi"], setup.unit), paper.J_IS, setup.confidence),
+        "J_IS": exceedance(units["psi_null"], paper.J_IS, setup.confidence),
         "cusum_default_h_m_s": exceedance(unit_maxima(maxima["cusum"], setup.unit), CusumConfig().h_m_s,
                                           setup.confidence),
     }
@@ -355,7 +453,9 @@ def thresholds_document(setup: CalibrationSetup, config: BankConfig, cusum: Cusu
             "method": {"pfa": "Clopper-Pearson (exact binomial)",
                        "threshold": "order statistics bracketing the (1 - pfa) quantile (binomial ranks)"},
             "J_DS": {k: v for k, v in result["J_DS"].items() if k != "value"},
-            "J_IS": {k: v for k, v in result["J_IS"].items() if k != "value"},
+            "J_IS": {**{k: v for k, v in result["J_IS"].items() if k != "value"},
+                     "null": "nominal runs and V2V-only attacked runs" if setup.is_null == "v2v"
+                     else "nominal runs"},
         },
         "baselines": {"cusum": {**replace(cusum, h_m_s=result["cusum_h_m_s"]["value"]).to_json(),
                                 "ci": {k: v for k, v in result["cusum_h_m_s"].items() if k != "value"}}},

@@ -37,6 +37,8 @@ from forensic.calibration import (
     base_scenario,
     clopper_pearson,
     nominal_runs,
+    random_v2v_attack,
+    random_vehicles,
     random_window,
     threshold_for,
 )
@@ -130,29 +132,6 @@ class CampaignRun:
 # ----------------------------------------------------------------------------- campaign
 
 
-def _vehicles(rng: np.random.Generator, n: int) -> tuple[int, ...]:
-    """One follower (half the time) or a contiguous block of 2-4 followers."""
-    if rng.uniform() < 0.5:
-        return (int(rng.integers(1, n + 1)),)
-    size = int(rng.integers(2, 5))
-    first = int(rng.integers(1, n - size + 2))
-    return tuple(range(first, first + size))
-
-
-def _v2v_attack(rng: np.random.Generator, vehicles: tuple[int, ...], start: float, end: float | None) -> Attack:
-    kind = str(rng.choice(["dos", "dos-cut", "fdi", "fdi-offset", "replay"]))
-    if kind == "fdi":
-        return Attack("v2v", kind, vehicles, start, end, value=round(float(rng.uniform(-2.5, 2.5)), 3))
-    if kind == "fdi-offset":
-        # Log-uniform magnitude: many low-impact attacks, as in the paper's campaign.
-        value = float(rng.choice([-1.0, 1.0])) * float(np.exp(rng.uniform(np.log(0.01), np.log(1.5))))
-        return Attack("v2v", kind, vehicles, start, end, value=round(value, 3))
-    if kind == "replay":
-        window = round(float(rng.uniform(1.0, min(10.0, start))), 1)
-        return Attack("v2v", kind, vehicles, start, end, window_s=window)
-    return Attack("v2v", kind, vehicles, start, end)
-
-
 def _v2i_attack(rng: np.random.Generator, sc: Scenario, vehicles: tuple[int, ...], start: float,
                 end: float | None) -> tuple[Attack, tuple[tuple[float, int], ...]]:
     """A V2I attack and the mode schedule that gives it an effect."""
@@ -184,7 +163,8 @@ def attack_campaign(setup: EvaluationSetup, rng: np.random.Generator) -> list[Ca
         recipe as the calibration's nominal runs), the others attacked: category V2V-only,
         V2I-only or mixed (weights :data:`V2V_WEIGHTS`), one or several vehicles, start
         uniform in [0.15, 0.6] of the duration, 30 % ending after 2-30 % of the duration,
-        magnitudes as in :func:`_v2v_attack` and :func:`_v2i_attack`.
+        magnitudes as in :func:`forensic.calibration.random_v2v_attack` and
+        :func:`_v2i_attack`.
     """
     n_nominal = max(1, int(round(setup.runs * setup.nominal_fraction)))
     nominal_idx = set(np.sort(rng.permutation(setup.runs)[:n_nominal]).tolist())
@@ -208,11 +188,11 @@ def attack_campaign(setup: EvaluationSetup, rng: np.random.Generator) -> list[Ca
         cat = str(rng.choice(cats, p=weights))
         start = round(float(rng.uniform(0.15, 0.6)) * D, 2)
         end = round(start + float(rng.uniform(0.02, 0.3)) * D, 2) if rng.uniform() < 0.3 else None
-        vehicles = _vehicles(rng, n)
+        vehicles = random_vehicles(rng, n)
         attacks: list[Attack] = []
         schedule: tuple[tuple[float, int], ...] = ()
         if cat in ("v2v", "mixed"):
-            attacks.append(_v2v_attack(rng, vehicles, start, end))
+            attacks.append(random_v2v_attack(rng, vehicles, start, end))
         if cat in ("v2i", "mixed"):
             target = vehicles if cat == "v2i" else (
                 (int(rng.choice(vehicles)),) if rng.uniform() < 0.5 else (int(rng.integers(1, n + 1)),))
@@ -364,6 +344,10 @@ def detector_metrics(s: dict[str, np.ndarray], onset: np.ndarray, v2v: np.ndarra
         dm = detected & m
         by[lab] = {"runs": int(m.sum()), "detection_probability": _r(dm.sum() / m.sum()),
                    "mean_delay_s": _r(((first_det[dm] - onset[dm]) * dt_s).mean()) if dm.any() else None}
+        if isolation:
+            da = (s["detected_k"] >= 0) & att & m[:, None]
+            ok = ((s["isolated_k"] >= 0) == v2i) & da
+            by[lab]["isolation_accuracy_vehicles"] = _r(ok.sum() / da.sum()) if da.any() else None
     res["by_class"] = by
     # ROC from the stored maxima and first crossings.
     score_att = np.where(att, s["max_post"], -np.inf).max(axis=1)[attacked_run]

@@ -66,19 +66,19 @@ at J_DS = {{ doc.paper.J_DS }} over {{ doc.paper.runs }} runs and detection with
 <text x="{{ (plot.left + plot.right) / 2 }}" y="{{ plot.h - 6 }}" text-anchor="middle">{{ plot.xlabel }}</text>
 <text x="12" y="{{ (plot.top + plot.bottom) / 2 }}" text-anchor="middle" transform="rotate(-90 12 {{ (plot.top + plot.bottom) / 2 }})">{{ plot.ylabel }}</text>
 {% for s in plot.series %}
-{% if s.points %}<polyline fill="none" stroke="{{ s.color }}" stroke-width="1.8" points="{{ s.points }}"/>{% endif %}
+{% if s.points %}<polyline fill="none" stroke="{{ s.color }}" stroke-width="1.8"{% if s.dash %} stroke-dasharray="{{ s.dash }}"{% endif %} points="{{ s.points }}"/>{% endif %}
 {% for b in s.bars %}<rect x="{{ b.x }}" y="{{ b.y }}" width="{{ b.w }}" height="{{ b.h }}" fill="{{ s.color }}" fill-opacity="0.75"/>{% endfor %}
 {% if s.marker %}<circle cx="{{ s.marker.x }}" cy="{{ s.marker.y }}" r="4" fill="{{ s.color }}"/>{% endif %}
 {% endfor %}
-{% for s in plot.series %}<rect x="{{ plot.right - 150 }}" y="{{ plot.top + 6 + 14 * loop.index0 }}" width="10" height="10" fill="{{ s.color }}"/>
-<text x="{{ plot.right - 136 }}" y="{{ plot.top + 15 + 14 * loop.index0 }}">{{ s.name }}</text>{% endfor %}
+{% if plot.legend %}{% for s in plot.series %}<rect x="{{ plot.right - 150 }}" y="{{ plot.top + 6 + 14 * loop.index0 }}" width="10" height="10" fill="{{ s.color }}"/>
+<text x="{{ plot.right - 136 }}" y="{{ plot.top + 15 + 14 * loop.index0 }}">{{ s.name }}</text>{% endfor %}{% endif %}
 </svg>
 {% endfor %}
-<h2>Detection probability by attack class</h2>
+<h2>By attack class</h2>
 <table>
-<tr><th>class</th><th>runs</th>{% for d in names %}<th>{{ d }}: P_D</th><th>mean delay s</th>{% endfor %}</tr>
+<tr><th>class</th><th>runs</th>{% for d in names %}<th>{{ d }}: P_D</th><th>mean delay s</th><th>isolation acc.</th>{% endfor %}</tr>
 {% for c in classes %}
-<tr><td>{{ c.label }}</td><td>{{ c.runs }}</td>{% for cell in c.cells %}<td>{{ cell.pd }}</td><td>{{ cell.delay }}</td>{% endfor %}</tr>
+<tr><td>{{ c.label }}</td><td>{{ c.runs }}</td>{% for cell in c.cells %}<td>{{ cell.pd }}</td><td>{{ cell.delay }}</td><td>{{ cell.iso }}</td>{% endfor %}</tr>
 {% endfor %}
 </table>
 <p class="small">Definitions: {% for k, v in doc.definitions | dictsort %}<b>{{ k }}</b>: {{ v }}. {% endfor %}</p>
@@ -136,10 +136,10 @@ def _roc_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
         pts = [(0.0, 0.0), *pts, (1.0, 1.0)]
         op = (d["false_alarm_probability_runs"]["p"], d["detection_probability"]["p"])
         marker = {"x": ax.x(op[0]), "y": ax.y(op[1])} if None not in op else None
-        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": [], "marker": marker,
+        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": [], "marker": marker, "dash": "",
                        "points": " ".join(f"{ax.x(p)},{ax.y(q)}" for p, q in pts)})
     ticks = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
-    return {**ax.frame(), **ax.ticks(ticks, ticks), "series": series}
+    return {**ax.frame(), **ax.ticks(ticks, ticks), "series": series, "legend": True}
 
 
 def _iso_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
@@ -152,15 +152,44 @@ def _iso_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
             continue
         pts = sorted({(p, q) for p, q in zip(roc["fpr"], roc["tpr"], strict=True) if p is not None and q is not None})
         pts = [(0.0, 0.0), *pts, (1.0, 1.0)]
-        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": [], "marker": None,
+        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": [], "marker": None, "dash": "",
                        "points": " ".join(f"{ax.x(p)},{ax.y(q)}" for p, q in pts)})
     ticks = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
-    return {**ax.frame(), **ax.ticks(ticks, ticks), "series": series}
+    return {**ax.frame(), **ax.ticks(ticks, ticks), "series": series, "legend": True}
+
+
+def _sweep_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
+    """P_D (solid) and P_FA (dashed) against log10 J_DS, for the observer variants."""
+    ax = _Axes("Sweep of J_DS: P_D (solid), P_FA nominal runs (dashed)", "log10 J_DS (m^2)",
+               "probability", (-3.0, 3.0), (0.0, 1.0))
+    series = []
+    for j, name in enumerate(names):
+        d = doc["detectors"][name]
+        if d.get("kind") != "observer":
+            continue
+        roc = d["roc"]
+        color = PALETTE[j % len(PALETTE)]
+        for key, dash in (("pd", ""), ("pfa", "5,4")):
+            pts = [(np.log10(t), p) for t, p in zip(roc["thresholds"], roc[key], strict=True) if p is not None]
+            series.append({"name": f"{name} {key}", "color": color, "bars": [], "marker": None, "dash": dash,
+                           "points": " ".join(f"{ax.x(a)},{ax.y(b)}" for a, b in pts)})
+        op = d["operating_threshold"]
+        if op:
+            x = ax.x(float(np.log10(op)))
+            series.append({"name": f"{name} J_DS", "color": color, "bars": [], "marker": None, "dash": "1,3",
+                           "points": f"{x},{ax.y(0.0)} {x},{ax.y(1.0)}"})
+    series = [s for s in series if not s["name"].endswith("J_DS")] + [s for s in series if s["name"].endswith("J_DS")]
+    return {**ax.frame(), **ax.ticks([-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0], [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]),
+            "series": series, "legend": False}
 
 
 def _delay_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
     hists = [doc["detectors"][n]["delay_histogram"] for n in names]
     edges = np.asarray(hists[0]["edges_s"], dtype=float)
+    # Trim the empty tail (keep at least 10 bins).
+    last = max([int(np.max(np.nonzero(h["counts"])[0])) if any(h["counts"]) else 0 for h in hists] + [9])
+    edges = edges[: last + 2]
+    hists = [{"counts": h["counts"][: last + 1]} for h in hists]
     top = max([max(h["counts"]) for h in hists] + [1])
     ymax = float(np.ceil(top / 10.0) * 10)
     ax = _Axes("Detection delay at the operating threshold", "delay from attack start, s",
@@ -175,16 +204,17 @@ def _delay_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
             x0 = ax.x(e0 + (e1 - e0) * j / k)
             x1 = ax.x(e0 + (e1 - e0) * (j + 1) / k)
             bars.append({"x": x0, "y": ax.y(c), "w": round(max(x1 - x0, 0.5), 2), "h": round(ax.y(0) - ax.y(c), 2)})
-        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": bars, "marker": None, "points": ""})
+        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": bars, "marker": None, "points": "", "dash": ""})
     step = max(1.0, float(np.ceil((edges[-1] - edges[0]) / 10.0)))
     xt = list(np.arange(edges[0], edges[-1] + 1e-9, step))
     yt = list(np.linspace(0.0, ymax, 6))
-    return {**ax.frame(), **ax.ticks(xt, yt, "{:g}", "{:.0f}"), "series": series}
+    return {**ax.frame(), **ax.ticks(xt, yt, "{:g}", "{:.0f}"), "series": series, "legend": True}
 
 
 def render_html(doc: dict[str, Any]) -> str:
     """The HTML page of an evaluation document (:func:`forensic.evaluation.evaluate`)."""
-    names = list(doc["detectors"])
+    # Observer variants first, baselines last, each by name (a fixed order for the colours).
+    names = sorted(doc["detectors"], key=lambda k: (doc["detectors"][k].get("kind") == "baseline", k))
     rows = []
     for j, name in enumerate(names):
         d = doc["detectors"][name]
@@ -205,8 +235,9 @@ def render_html(doc: dict[str, Any]) -> str:
         cells = []
         for name in names:
             c = doc["detectors"][name]["by_class"][lab]
-            cells.append({"pd": _fmt(c["detection_probability"]), "delay": _fmt(c["mean_delay_s"], 2)})
+            cells.append({"pd": _fmt(c["detection_probability"]), "delay": _fmt(c["mean_delay_s"], 2),
+                          "iso": _fmt(c.get("isolation_accuracy_vehicles"))})
         classes.append({"label": lab, "runs": doc["runs"]["by_class"].get(lab, 0), "cells": cells})
-    plots = [_roc_plot(doc, names), _iso_plot(doc, names), _delay_plot(doc, names)]
+    plots = [_roc_plot(doc, names), _sweep_plot(doc, names), _iso_plot(doc, names), _delay_plot(doc, names)]
     env = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined)
     return env.from_string(_TEMPLATE).render(doc=doc, rows=rows, plots=plots, names=names, classes=classes)

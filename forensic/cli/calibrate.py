@@ -41,6 +41,7 @@ def calibrate_command(
     noise_std: Annotated[float, typer.Option("--noise-std", help="Uncertainty standard deviation.")] = 0.1,
     pfa: Annotated[float, typer.Option("--pfa", help="Target false-alarm probability per unit.")] = 0.01,
     unit: Annotated[str, typer.Option("--unit", help=f"Unit of a false alarm: {', '.join(UNITS)}.")] = "run",
+    is_null: Annotated[str, typer.Option("--is-null", help="Runs J_IS is calibrated on: v2v (nominal and V2V-only attacked runs) or nominal.")] = "v2v",
     variant: Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")] = DEFAULT_VARIANT,
     gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Thresholds file to write (THRESHOLDS.json).")] = None,
@@ -51,7 +52,7 @@ def calibrate_command(
     """Derive J_DS and J_IS for a target false-alarm probability from nominal runs."""
     setup = CalibrationSetup(runs=runs, profiles=parse_list(profiles, "--profiles"), duration_s=duration,
                              rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
-                             chunk_runs=chunk, workers=workers)
+                             chunk_runs=chunk, workers=workers, is_null=is_null)
     setup.validate()
     config = bank_config(PlatoonModel(), variant, gains, None, None, None, 1.0)
     if out is not None and out.is_dir():

@@ -28,7 +28,7 @@ from forensic.cli import app
 from forensic.errors import ConfigError
 from forensic.observer import BankConfig
 
-SMALL = CalibrationSetup(runs=40, duration_s=20.0, rate_hz=10.0, pfa=0.1, chunk_runs=40)
+SMALL = CalibrationSetup(runs=40, duration_s=20.0, rate_hz=10.0, pfa=0.1, chunk_runs=40, is_null="nominal")
 
 
 def test_clopper_pearson_closed_forms_and_beta_quantiles() -> None:
@@ -80,6 +80,19 @@ def test_thresholds_hold_on_fresh_seeds_within_the_interval() -> None:
     assert doc["isolator_activation"]["activated_fraction"] == 1.0
     # Deterministic.
     assert calibrate(SMALL, config) == doc
+
+
+def test_isolation_threshold_under_v2v_attacks() -> None:
+    """With V2V-only attacked runs in the null set, J_IS bounds their isolator residuals too."""
+    setup = replace(SMALL, is_null="v2v")
+    doc = calibrate(setup, BankConfig())
+    assert doc["J_DS"] == calibrate(SMALL, BankConfig())["J_DS"]
+    achieved = doc["ci"]["J_IS"]["achieved"]
+    assert achieved["units"] == 2 * setup.runs
+    assert achieved["alarms"] <= int(setup.pfa * 2 * setup.runs)
+    assert doc["ci"]["J_IS"]["null"] == "nominal runs and V2V-only attacked runs"
+    with pytest.raises(ConfigError, match="is-null"):
+        replace(SMALL, is_null="v2i").validate()
 
 
 def test_per_vehicle_unit_uses_every_follower() -> None:
