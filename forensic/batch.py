@@ -32,7 +32,7 @@ from typing import TypeVar
 import numpy as np
 
 from forensic.errors import ConfigError
-from forensic.model import discretize
+from forensic.model import PlatoonModel, discretize
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
@@ -300,7 +300,7 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
     return BatchSimulation(t_ns, inputs, truth_v2v, truth_v2i, mode_rx)
 
 
-def _configurations(model, mode_rx: np.ndarray, link: np.ndarray, dt_s: float
+def _configurations(model: PlatoonModel, mode_rx: np.ndarray, link: np.ndarray, dt_s: float
                     ) -> tuple[np.ndarray, list[tuple[np.ndarray, np.ndarray]]]:
     """Number the distinct configurations of a batch and discretise each once.
 

@@ -56,7 +56,7 @@ PAPER_RESULTS = {"runs": 720, "detection_probability": 0.93, "mean_delay_s_at_mo
 RC_GRID = np.logspace(-3, 3, 61)
 PSI_GRID = np.logspace(-2, 2, 41)
 CUSUM_GRID = np.logspace(-3, 3, 61)
-V2V_WEIGHTS = {"v2v": 0.45, "v2i": 0.30, "mixed": 0.25}
+CATEGORY_WEIGHTS = {"v2v": 0.45, "v2i": 0.30, "mixed": 0.25}
 
 
 @dataclass(frozen=True)
@@ -161,7 +161,7 @@ def attack_campaign(setup: EvaluationSetup, rng: np.random.Generator) -> list[Ca
     Returns:
         ``setup.runs`` runs; ``round(runs * nominal_fraction)`` of them nominal (the same
         recipe as the calibration's nominal runs), the others attacked: category V2V-only,
-        V2I-only or mixed (weights :data:`V2V_WEIGHTS`), one or several vehicles, start
+        V2I-only or mixed (weights :data:`CATEGORY_WEIGHTS`), one or several vehicles, start
         uniform in [0.15, 0.6] of the duration, 30 % ending after 2-30 % of the duration,
         magnitudes as in :func:`forensic.calibration.random_v2v_attack` and
         :func:`_v2i_attack`.
@@ -173,8 +173,8 @@ def attack_campaign(setup: EvaluationSetup, rng: np.random.Generator) -> list[Ca
     nominal = iter(zip(nom_sc, nom_pr, strict=True))
     n = setup.n_vehicles - 1
     D = setup.duration_s
-    cats = list(V2V_WEIGHTS)
-    weights = np.array([V2V_WEIGHTS[c] for c in cats])
+    cats = list(CATEGORY_WEIGHTS)
+    weights = np.array([CATEGORY_WEIGHTS[c] for c in cats])
     out: list[CampaignRun] = []
     for r in range(setup.runs):
         if r in nominal_idx:
