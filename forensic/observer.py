@@ -232,44 +232,50 @@ class _Discretizer:
 
 
 def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
-                      valid: np.ndarray | None = None) -> np.ndarray:
+                      valid: np.ndarray | None = None, axis: int = 0) -> np.ndarray:
     """The control a vehicle applied, from its measured acceleration: ``u = a + Sigma da/dt``.
 
     Args:
-        accel_mps2: (K, ...) accelerations on the grid ``t_s`` (K,), time first; NaN where absent.
+        accel_mps2: accelerations, m/s^2, with time along ``axis`` (length K); NaN where absent.
         t_s: (K,) sample times in s.
         sigma_s: engine time constant in s.
-        valid: (K, ...) where samples exist (default: where ``accel_mps2`` is finite).
+        valid: where samples exist, same shape (default: where ``accel_mps2`` is finite).
+        axis: the time axis.
 
     Returns:
-        (K, ...) control in m/s^2 (0 where absent). ``da/dt`` by central differences
+        Control in m/s^2, same shape (0 where absent). ``da/dt`` by central differences
         (non-uniform steps), one-sided next to a missing neighbour, 0 when both are missing.
     """
+    def along(sl: slice) -> tuple[slice, ...]:
+        return (slice(None),) * axis + (sl,)
+
     ok = np.isfinite(accel_mps2) if valid is None else valid & np.isfinite(accel_mps2)
     all_ok = bool(ok.all())
-    a = accel_mps2 if all_ok else np.where(ok, accel_mps2, 0.0)
+    a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
     K = t_s.size
     if K < 2:
-        return a.copy()
-    extra = (1,) * (a.ndim - 1)
-    dt = np.diff(t_s).reshape((K - 1,) + extra)
-    slope = (a[1:] - a[:-1]) / dt  # slope of step k -> k+1
+        return np.copy(a)
+    shape = [1] * a.ndim
+    shape[axis] = K - 1
+    dt = np.diff(t_s).reshape(shape)
+    first, last = along(slice(0, 1)), along(slice(-1, None))
+    inner, head, tail = along(slice(1, -1)), along(slice(None, -1)), along(slice(1, None))
+    slope = (a[tail] - a[head]) / dt  # slope of step k -> k+1
+    w_b, w_f = dt[tail], dt[head]  # the backward slope is weighted by the forward step
     if all_ok:  # the common case: no missing sample, fewer passes over the data
         out = np.copy(a)
-        w_b, w_f = dt[1:], dt[:-1]
-        out[1:-1] += sigma_s * (slope[:-1] * (w_b / (w_b + w_f)) + slope[1:] * (w_f / (w_b + w_f)))
-        out[0] += sigma_s * slope[0]
-        out[-1] += sigma_s * slope[-1]
+        out[inner] += sigma_s * (slope[head] * (w_b / (w_b + w_f)) + slope[tail] * (w_f / (w_b + w_f)))
+        out[first] += sigma_s * slope[first]
+        out[last] += sigma_s * slope[last]
         return out
-    slope_ok = ok[1:] & ok[:-1]
+    slope_ok = ok[tail] & ok[head]
     grad = np.zeros_like(a)
-    # Interior: step-length weighted mean of the two slopes (central difference).
-    both = slope_ok[1:] & slope_ok[:-1]
-    w_b, w_f = dt[1:], dt[:-1]  # weight of the backward slope is the forward step, and vice versa
-    central = (slope[:-1] * w_b + slope[1:] * w_f) / (w_b + w_f)
-    grad[1:-1] = np.where(both, central, np.where(slope_ok[1:], slope[1:], np.where(slope_ok[:-1], slope[:-1], 0.0)))
-    grad[0] = np.where(slope_ok[0], slope[0], 0.0)
-    grad[-1] = np.where(slope_ok[-1], slope[-1], 0.0)
+    both = slope_ok[tail] & slope_ok[head]
+    central = (slope[head] * w_b + slope[tail] * w_f) / (w_b + w_f)
+    grad[inner] = np.where(both, central, np.where(slope_ok[tail], slope[tail],
+                                                   np.where(slope_ok[head], slope[head], 0.0)))
+    grad[first] = np.where(slope_ok[first], slope[first], 0.0)
+    grad[last] = np.where(slope_ok[last], slope[last], 0.0)
     return _select(ok, a + sigma_s * grad, 0.0)
 
 
@@ -328,7 +334,10 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
     h = _time_major(inputs.gap_m)
     v = _time_major(inputs.speed_mps)
     a = _time_major(inputs.accel_mps2)
-    valid = _time_major(inputs.valid) & np.isfinite(v) & np.isfinite(a)
+    # Elementwise work is done in the run-major memory order of the inputs (fast); the
+    # results are viewed time first.
+    valid_rm = inputs.valid & np.isfinite(inputs.speed_mps) & np.isfinite(inputs.accel_mps2)
+    valid = _time_major(valid_rm)
     h_ok = np.isfinite(h[:, :, 1:])
     complete = bool(valid.all()) and bool(h_ok.all())
     # With complete data (the usual case) the measurements are used as they are, no copies.
@@ -348,10 +357,12 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
         y.append(out)
     present = valid[:, :, 1:] & valid[:, :, :-1] & h_ok
     long_step = np.concatenate([[False], np.diff(t) > config.gap_s])
-    restart = np.copy(present)
-    restart[1:] &= ~present[:-1] | long_step[1:, None, None]
-    restart[0] = False
-    u_all = recovered_control(a, t, sigma, valid)
+    present_rm = _time_major(present)
+    restart_rm = np.copy(present_rm)
+    restart_rm[:, 1:] &= ~present_rm[:, :-1] | long_step[None, 1:, None]
+    restart_rm[:, 0] = False
+    restart = _time_major(restart_rm)
+    u_all = _time_major(recovered_control(inputs.accel_mps2, t, sigma, valid_rm, axis=1))
     u_rec = np.copy(u_all[:, :, :-1])
     u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
     rx = inputs.u_rx_mps2[:, :, 1:]
@@ -409,8 +420,8 @@ def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np
     rc = np.maximum(0.0, r**2 - e_prev_sq) if e_prev_sq is not None else r**2
     r_m = _select(ok, r, np.nan)
     r_c = _select(ok, rc, np.nan)
-    start = np.where(detected_k < 0, K, detected_k)[None, :, :]
-    active = ok & (np.arange(K)[:, None, None] >= start)
+    start = np.where(detected_k < 0, K, detected_k)[:, None, :]  # (B, 1, n)
+    active = _time_major(_time_major(ok) & (np.arange(K)[None, :, None] >= start))
     psi = _select(active, prep.h - h_iso, np.nan)
     abs_psi = np.abs(np.nan_to_num(psi))
     over = abs_psi > config.J_IS
@@ -464,29 +475,30 @@ def _forced_pair(shared: list[np.ndarray], u_det_in: np.ndarray, u_iso_in: np.nd
                  k1: int, G0d: np.ndarray, G1d: np.ndarray, G0i: np.ndarray, G1i: np.ndarray):
     """Detector and isolator input contributions of samples ``k0..k1-1`` for one configuration.
 
-    The first-order-hold features (``shared``, each (K, B, n), time first) feed both
-    observers through one matrix product in feature-major layout; the zero-order-hold control
-    column and the constant are added apart. Returns two (4, L, B*n) arrays (state first).
+    The first-order-hold features (``shared``, each (K, B, n) time-first views over
+    run-major memory) feed both observers through one matrix product; the zero-order-hold
+    control column and the constant are added apart. Returns two (4, B, L, n) arrays.
     """
     L = k1 - k0
     _, B, n = shared[0].shape
     m = len(shared)
-    F = np.empty((2 * m, L, B, n))
+    F = np.empty((2 * m, B, L, n))
     for c, f in enumerate(shared):
-        F[c] = f[k0:k1]
-        F[m + c] = f[k0 + 1:k1 + 1]
+        f_rm = _time_major(f)  # (B, K, n), contiguous per run
+        F[c] = f_rm[:, k0:k1]
+        F[m + c] = f_rm[:, k0 + 1:k1 + 1]
     G = np.concatenate([np.concatenate([G0d[:, :m], G1d[:, :m]], axis=1),
                         np.concatenate([G0i[:, :m], G1i[:, :m]], axis=1)], axis=0)  # (8, 2m)
-    both = (G @ F.reshape(2 * m, -1)).reshape(8, L, B * n)
+    both = (G @ F.reshape(2 * m, -1)).reshape(8, B, L, n)
     # Zero-order-hold columns: u_p (index m) and the standstill constant (index m + 1).
-    ud = u_det_in[k0:k1].reshape(1, L, B * n)
-    ui = u_iso_in[k0:k1].reshape(1, L, B * n)
+    ud = _time_major(u_det_in)[None, :, k0:k1]
+    ui = _time_major(u_iso_in)[None, :, k0:k1]
     u_det = both[:4]
-    u_det += G0d[:, m, None, None] * ud
-    u_det += G0d[:, m + 1, None, None]
+    u_det += G0d[:, m, None, None, None] * ud
+    u_det += G0d[:, m + 1, None, None, None]
     u_iso = both[4:]
-    u_iso += G0i[:, m, None, None] * ui
-    u_iso += G0i[:, m + 1, None, None]
+    u_iso += G0i[:, m, None, None, None] * ui
+    u_iso += G0i[:, m + 1, None, None, None]
     return u_det, u_iso
 
 
@@ -518,6 +530,7 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
     peak_rc = np.zeros(N)
     peak_psi = np.zeros(N)
     active = np.zeros(N, dtype=bool)
+    any_active = False
     J = config.J_DS
     J_IS = config.J_IS
     any_restart = prep.restart.any(axis=(1, 2))
@@ -541,45 +554,57 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 nxt_d = [f[k0 + 1:k1 + 1] for f in shared] + [prep.u_rec[k0:k1], ones]
                 now_i = now_d[:-2] + [prep.u_iso[k0:k1], ones]
                 nxt_i = nxt_d[:-2] + [prep.u_iso[k0:k1], ones]
-                u_det = np.moveaxis(_forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di]), -1, 0).reshape(4, k1 - k0, N)
-                u_iso = np.moveaxis(_forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di]), -1, 0).reshape(4, k1 - k0, N)
-        for k in range(k0, min(k0 + block, K)):
+                # (L, B, n, 4) -> (4, B, L, n), as the uniform branch.
+                u_det = np.transpose(_forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di]), (3, 1, 0, 2))
+                u_iso = np.transpose(_forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di]), (3, 1, 0, 2))
+        # Measurements of the block, contiguous per sample: (L, N).
+        kb = min(k0 + block, K)
+        h_blk = np.ascontiguousarray(_time_major(prep.h)[:, k0:kb].swapaxes(0, 1)).reshape(kb - k0, N)
+        ok_blk = np.ascontiguousarray(_time_major(prep.present)[:, k0:kb].swapaxes(0, 1)).reshape(kb - k0, N)
+        for k in range(k0, kb):
             if any_restart[k]:
                 rs = prep.restart[k].reshape(N)
                 init = prep.init(k).reshape(N, 4).T
                 x_det[:, rs] = init[:, rs]
                 x_iso[:, rs] = init[:, rs]
             hd = x_det[0]
-            h_k = prep.h[k].reshape(N)
-            ok_k = prep.present[k].reshape(N)
+            h_k = h_blk[k - k0]
+            ok_k = ok_blk[k - k0]
             r = h_k - hd
             rc = r * r
-            newly = (rc > J) & ok_k & ~active
+            newly = (rc > J) & ok_k
+            newly &= ~active
             if newly.any():
                 detected[newly] = k
                 active |= newly
+                any_active = True
                 x_iso[:, newly] = x_det[:, newly]
             if series:
                 h_det[k] = hd.reshape(B, n)
                 h_iso[k] = x_iso[0].reshape(B, n)
             else:
-                np.maximum(peak_rc, rc * ok_k, out=peak_rc)
-                if active.any():
-                    psi = np.abs(h_k - x_iso[0]) * (ok_k & active)
+                rc *= ok_k
+                np.maximum(peak_rc, rc, out=peak_rc)
+                if any_active:
+                    psi = np.abs(h_k - x_iso[0])
+                    psi *= ok_k & active
                     np.maximum(peak_psi, psi, out=peak_psi)
-                    first = (psi > J_IS) & (isolated < 0)
+                    first = psi > J_IS
+                    first &= isolated < 0
                     if first.any():
                         isolated[first] = k
             if k == K - 1:
                 break
             j = k - k0
             if uniform:
-                x_det = P_d @ x_det + u_det[:, j]
-                x_iso = P_i @ x_iso + u_iso[:, j]
+                x_det = P_d @ x_det
+                x_iso = P_i @ x_iso
             else:
                 runs_P = np.repeat(mode_pos[k], n)  # (N,) mode position of each observer
-                x_det = np.einsum("nij,jn->in", Pd[runs_P, dt_index[k]], x_det) + u_det[:, j]
-                x_iso = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_iso) + u_iso[:, j]
+                x_det = np.einsum("nij,jn->in", Pd[runs_P, dt_index[k]], x_det)
+                x_iso = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_iso)
+            x_det.reshape(4, B, n)[...] += u_det[:, :, j]
+            x_iso.reshape(4, B, n)[...] += u_iso[:, :, j]
     if series:
         return h_det, h_iso, detected.reshape(B, n), None
     seen_before = np.zeros_like(prep.present)
