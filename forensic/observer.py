@@ -58,6 +58,10 @@ class BankConfig:
         J_IS: V2I isolation threshold on ``|psi|`` (m).
         model: the platoon model (mode table, Sigma, standstill distance).
         gap_s: a step between samples longer than this is a data gap (re-initialise).
+        isolator_start: the isolator's state at the V2X flag: ``detector`` (the detector's
+            state, as printed: ``hat xi_i(t0) = hat zeta_i(t0)``) or ``measured`` (the
+            measurements at t0, ``[h, v, a, u recovered]``); None: ``detector`` for the
+            literal variants, ``measured`` for the others.
     """
 
     variant: str = DEFAULT_VARIANT
@@ -68,6 +72,15 @@ class BankConfig:
     J_IS: float = paper.J_IS
     model: PlatoonModel = field(default_factory=PlatoonModel)
     gap_s: float = 1.0
+    isolator_start: str | None = None
+
+    @property
+    def isolator_start_resolved(self) -> str:
+        """``isolator_start``, defaulting to ``detector`` for the literal variants (as printed)
+        and ``measured`` for the others (docs/observer-bank.md has the measurement)."""
+        if self.isolator_start is not None:
+            return self.isolator_start
+        return "detector" if self.variant in ("paper", "paper-truth") else "measured"
 
     def validate(self) -> None:
         """Check shapes, thresholds and stability of every observer in every mode.
@@ -87,6 +100,8 @@ class BankConfig:
             raise ConfigError(f"thresholds must be > 0, got J_DS={self.J_DS}, J_IS={self.J_IS}")
         if not self.gap_s > 0:
             raise ConfigError(f"gap_s must be > 0, got {self.gap_s}")
+        if self.isolator_start not in (None, "detector", "measured"):
+            raise ConfigError(f"isolator_start must be 'detector' or 'measured', got {self.isolator_start!r}")
         for label, gains in (("detector", self.detector_gains), ("isolator", self.isolator_gains)):
             for mode in self.model.modes:
                 if mode not in gains:
@@ -115,6 +130,7 @@ class BankConfig:
             "thresholds": {"J_DS": self.J_DS, "J_IS": self.J_IS},
             "model": self.model.to_json(),
             "gap_s": self.gap_s,
+            "isolator_start": self.isolator_start_resolved,
             "input_hold": {"v_p, a_p, y": "first-order", "u_p": "zero-order"},
         }
 
@@ -531,6 +547,7 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
     peak_psi = np.zeros(N)
     active = np.zeros(N, dtype=bool)
     any_active = False
+    from_detector = config.isolator_start_resolved == "detector"
     J = config.J_DS
     J_IS = config.J_IS
     any_restart = prep.restart.any(axis=(1, 2))
@@ -578,7 +595,8 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 detected[newly] = k
                 active |= newly
                 any_active = True
-                x_iso[:, newly] = x_det[:, newly]
+                start = x_det if from_detector else prep.init(k).reshape(N, 4).T
+                x_iso[:, newly] = start[:, newly]
             if series:
                 h_det[k] = hd.reshape(B, n)
                 h_iso[k] = x_iso[0].reshape(B, n)
@@ -653,7 +671,7 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
         if newly.any():
             detected_k[newly] = k
             active |= newly
-            x_iso[newly] = x_det[newly]
+            x_iso[newly] = (x_det if config.isolator_start_resolved == "detector" else prep.init(k))[newly]
         h_iso[k] = x_iso[..., 0]
         if k == K - 1:
             break

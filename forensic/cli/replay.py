@@ -18,7 +18,8 @@ from forensic.trace import read_trace
 
 
 def bank_config(trace_model, variant: str, gains: Path | None, thresholds: Path | None,
-                j_ds: float | None, j_is: float | None, gap_s: float) -> BankConfig:
+                j_ds: float | None, j_is: float | None, gap_s: float,
+                isolator_start: str | None = None) -> BankConfig:
     """Build the bank configuration from CLI options.
 
     Raises:
@@ -26,7 +27,8 @@ def bank_config(trace_model, variant: str, gains: Path | None, thresholds: Path 
     """
     if variant not in VARIANTS:
         raise ConfigError(f"--variant {variant!r}: known variants: {', '.join(VARIANTS)}")
-    kwargs: dict = {"variant": variant, "model": trace_model, "gap_s": gap_s}
+    kwargs: dict = {"variant": variant, "model": trace_model, "gap_s": gap_s,
+                    "isolator_start": isolator_start}
     if gains is not None:
         from forensic.gains import load_gains
 
@@ -59,13 +61,18 @@ def replay_command(
     j_is: Annotated[float | None, typer.Option("--j-is", help="V2I isolation threshold on |psi|, m (default 0.75).")] = None,
     mode: Annotated[str | None, typer.Option("--mode", help="Mode (name or index) where the trace has no mode_ref.")] = None,
     gap_s: Annotated[float, typer.Option("--gap", help="Longest step between samples that is not a data gap, s.")] = 1.0,
+    isolator_start: Annotated[
+        str | None,
+        typer.Option("--isolator-start", help="Isolator state at the V2X flag: detector (as printed) or measured "
+                     "(default: detector for the paper variants, measured otherwise)."),
+    ] = None,
 ) -> None:
     """Run the V2X detectors and V2I isolators over a trace; write findings and residuals."""
     from forensic.findings import write_findings
 
     trace = read_trace(trace_path)
     model = model_of(trace)
-    config = bank_config(model, variant, gains, thresholds, j_ds, j_is, gap_s)
+    config = bank_config(model, variant, gains, thresholds, j_ds, j_is, gap_s, isolator_start)
     default_mode = model.mode_by_name(mode).index if mode is not None else None
     result = replay(trace, config, default_mode)
     doc = write_findings(result, trace, trace_path, out)

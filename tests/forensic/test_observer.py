@@ -298,3 +298,19 @@ def test_flags_only_mode_equals_series_mode(name: str) -> None:
     np.testing.assert_allclose(full.peak_r_c, flags.peak_r_c, atol=1e-12)
     np.testing.assert_allclose(full.peak_psi, flags.peak_psi, atol=1e-12)
     np.testing.assert_allclose(np.nanmax(full.r_c, axis=1), full.peak_r_c)
+
+
+def test_isolator_start_from_measurements_widens_the_v2v_margin() -> None:
+    """Starting the isolator from the measurements at the flag (default of the measured
+    variants) leaves the V2V-only isolator residual far under J_IS; starting it from the
+    detector's state (as printed) brings it close to J_IS."""
+    sc = BUILTIN_SCENARIOS["paper-v2v-replay"]
+    _, inputs = trace_to_inputs(simulate(sc, builtin_profile(sc.profile, sc.duration_s)), 1.0)
+    measured = ob.run_bank(inputs, ob.BankConfig())
+    printed = ob.run_bank(inputs, ob.BankConfig(isolator_start="detector"))
+    assert ob.BankConfig().isolator_start_resolved == "measured"
+    assert ob.BankConfig(variant="paper").isolator_start_resolved == "detector"
+    assert measured.peak_psi[0, 2] < 0.3 * ob.BankConfig().J_IS < printed.peak_psi[0, 2]
+    assert (measured.isolated_k < 0).all() and (printed.isolated_k < 0).all()
+    with pytest.raises(ConfigError, match="isolator_start"):
+        ob.BankConfig(isolator_start="nope").validate()
