@@ -82,11 +82,15 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.J_IS, **_rounded(ex)})
         events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
         own = valid_all[:, i]
+        left = False
         if own.any() and not own[-1]:
             last = int(np.nonzero(own)[0][-1])
             if end_s - t_s[last] > cfg.gap_s:
+                left = True
                 events.append({"type": "left_platoon", "start_s": _round(t_s[last]), "end_s": None,
                                "column": "t_ns"})
+        events.extend(_not_evaluated_events(t_s, out.valid[0, :, j], own, valid_all[:, i - 1],
+                                            np.isfinite(result.inputs.gap_m[0, :, i]), left, i))
         events.sort(key=lambda e: (e["start_s"] if e["start_s"] is not None else -1.0, e["type"]))
         r_c = out.r_c[0, :, j]
         psi = out.psi_m[0, :, j]
@@ -95,6 +99,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "v2x_detected_s": det_s, "v2i_isolated_s": iso_s,
             "peak_r_c": _round(np.nanmax(r_c)) if np.isfinite(r_c).any() else None,
             "peak_psi": _round(np.nanmax(np.abs(psi))) if np.isfinite(psi).any() else None,
+            "evaluated_fraction": _round(float(out.valid[0, :, j].mean()), 4),
             "events": events,
         })
         if det_s is not None:
@@ -155,6 +160,36 @@ def _gap_events(t_s: np.ndarray, valid: np.ndarray, restarts: np.ndarray) -> lis
     return events
 
 
+def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, pred: np.ndarray,
+                          has_gap: np.ndarray, left: bool, index: int) -> list[dict[str, Any]]:
+    """Stretches where a follower's residuals could not be evaluated and no data-gap event
+    says so already: at the start of the trace, or to its end (unless the vehicle left).
+
+    Each says why: no samples of the vehicle, none of its predecessor, or no headway.
+    """
+    events = []
+    bad = ~valid
+    if not bad.any():
+        return events
+    edges = np.diff(np.concatenate([[0], bad.astype(np.int8), [0]]))
+    for s, e in zip(np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0], strict=True):
+        at_start, at_end = s == 0, e == t_s.size
+        if not (at_start or at_end) or (at_end and left and not at_start):
+            continue  # a data_gap (middle) or left_platoon (end) event covers it
+        k = int(s)
+        if not own[k:e].any():
+            reason, column = "no samples of this vehicle", "t_ns"
+        elif not pred[k:e].any():
+            reason, column = f"no samples of its predecessor (vehicle {index - 1})", "t_ns"
+        elif not has_gap[k:e].any():
+            reason, column = "no headway measurement", "gap_m"
+        else:
+            reason, column = "own, predecessor or headway data missing", "t_ns"
+        events.append({"type": "not_evaluated", "start_s": _round(t_s[k]),
+                       "end_s": None if at_end else _round(t_s[e]), "reason": reason, "column": column})
+    return events
+
+
 def residual_frame(result: ReplayResult) -> pl.DataFrame:
     """The residual series (docs/findings-format.md), one row per (follower, sample)."""
     out = result.outputs
@@ -179,8 +214,14 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
 
 
 def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
-                   out_path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Write ``FINDINGS.json`` and the residual series beside it; return the findings."""
+                   out_path: str | os.PathLike[str],
+                   extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None) -> dict[str, Any]:
+    """Write ``FINDINGS.json`` and the residual series beside it; return the findings.
+
+    Args:
+        extra_inputs: ``(role, path)`` of other files the replay read (gains, thresholds);
+            each is hashed into ``inputs``. None paths are skipped.
+    """
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     res_path = residuals_path_for(out)
@@ -190,5 +231,10 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         res_path, compression="zstd", metadata={RESIDUALS_KEY: json.dumps(meta, sort_keys=True)}
     )
     doc = build_findings(result, trace, trace_path, res_path)
+    for role, path in extra_inputs or []:
+        if path is not None:
+            p = Path(path)
+            doc["inputs"].append({"path": str(p), "sha256": sha256_file(p), "size_bytes": p.stat().st_size,
+                                  "role": role})
     out.write_text(dumps_deterministic(doc), encoding="utf-8")
     return doc

@@ -88,28 +88,39 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
         tv = rows["t_ns"].to_numpy()
         pos = np.searchsorted(tv, t_ns)
         exact = (pos < tv.size) & (tv[np.minimum(pos, tv.size - 1)] == t_ns)
-        lo = np.clip(pos - 1, 0, tv.size - 1)
-        hi = np.clip(pos, 0, tv.size - 1)
-        inside = (pos > 0) & (pos < tv.size) & ((tv[hi] - tv[lo]) <= gap_ns)
-        ok = exact | inside
-        valid[0, :, i] = ok
+        valid[0, :, i] = _supported(tv, t_ns, gap_ns)
         for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
             col = rows[name].to_numpy().astype(float)
-            if np.all(np.isnan(col)):
-                continue
             good = ~np.isnan(col)
-            vals = np.interp(t_ns.astype(float), tv[good].astype(float), col[good]) if good.sum() > 1 else np.full(K, col[good][0] if good.any() else np.nan)
-            target[0, :, i] = np.where(ok, vals, np.nan)
+            if not good.any():
+                continue
+            # Each column is interpolated only between its own present values, so a
+            # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
+            tg = tv[good]
+            vals = np.interp(t_ns.astype(float), tg.astype(float), col[good])
+            target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
         rx = rows["v2v_u_rx_mps2"].to_numpy().astype(float)
         u_rx[0, exact, i] = rx[pos[exact]]
         if truth_u is not None:
             tu = rows["truth_u_mps2"].to_numpy().astype(float)
             truth_u[0, exact, i] = tu[pos[exact]]
     mode = _mode_on_grid(frame, t_ns, default_mode, trace)
-    # A follower without a gap value has no data (the headway is its main measurement).
-    valid[:, :, 1:] &= ~np.isnan(gap[:, :, 1:])
+    # `valid` is about a vehicle's kinematics (it feeds its follower); a follower whose own
+    # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
     inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
     return t_ns, inputs
+
+
+def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.ndarray:
+    """Grid times at a sample, or between two samples at most ``gap_ns`` apart: (K,) bool."""
+    if t_samples.size == 0:
+        return np.zeros(t_grid.size, dtype=bool)
+    pos = np.searchsorted(t_samples, t_grid)
+    exact = (pos < t_samples.size) & (t_samples[np.minimum(pos, t_samples.size - 1)] == t_grid)
+    lo = np.clip(pos - 1, 0, t_samples.size - 1)
+    hi = np.clip(pos, 0, t_samples.size - 1)
+    inside = (pos > 0) & (pos < t_samples.size) & ((t_samples[hi] - t_samples[lo]) <= gap_ns)
+    return exact | inside
 
 
 def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | None, trace: Trace) -> np.ndarray:

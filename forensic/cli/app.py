@@ -5,6 +5,7 @@ from __future__ import annotations
 import functools
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
@@ -59,10 +60,33 @@ def handle_errors(func: F) -> F:
             console_err.print(f"error: {err}", markup=False, highlight=False)
             raise typer.Exit(EXIT_INPUT) from None
         except OSError as err:
-            console_err.print(f"error: {err.filename or ''}: {err.strerror or err}", markup=False)
+            where = f"{err.filename}: " if err.filename else ""
+            console_err.print(f"error: {where}{err.strerror or err}", markup=False, highlight=False)
             raise typer.Exit(EXIT_INPUT) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def refuse_overwriting_inputs(inputs: list[Path | None], outputs: list[tuple[str, Path | None]]) -> None:
+    """Evidence is never written to: refuse an output that is an input, or a folder.
+
+    Args:
+        inputs: the files the command reads (None entries are ignored).
+        outputs: ``(option name, path)`` of each file the command would write.
+
+    Raises:
+        ConfigError: an output path is one of the inputs or an existing folder.
+    """
+    from forensic.errors import ConfigError
+
+    resolved = {p.resolve() for p in inputs if p is not None and p.exists()}
+    for option, out in outputs:
+        if out is None:
+            continue
+        if out.exists() and out.is_dir():
+            raise ConfigError(f"{option} {out}: is a directory; give a file name")
+        if out.exists() and out.resolve() in resolved:
+            raise ConfigError(f"{option} {out}: is an input; inputs are never written to")
 
 
 def write_stdout(text: str) -> None:

@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
 from forensic.errors import ConfigError
 from forensic.observer import DEFAULT_VARIANT, VARIANTS, BankConfig
 from forensic.provenance import dumps_deterministic
@@ -68,14 +68,17 @@ def replay_command(
     ] = None,
 ) -> None:
     """Run the V2X detectors and V2I isolators over a trace; write findings and residuals."""
-    from forensic.findings import write_findings
+    from forensic.findings import residuals_path_for, write_findings
 
+    refuse_overwriting_inputs([trace_path, gains, thresholds],
+                              [("--out", out), ("--out (residual series)", residuals_path_for(out))])
     trace = read_trace(trace_path)
     model = model_of(trace)
     config = bank_config(model, variant, gains, thresholds, j_ds, j_is, gap_s, isolator_start)
     default_mode = model.mode_by_name(mode).index if mode is not None else None
     result = replay(trace, config, default_mode)
-    doc = write_findings(result, trace, trace_path, out)
+    doc = write_findings(result, trace, trace_path, out,
+                         extra_inputs=[("gains", gains), ("thresholds", thresholds)])
     if as_json:
         write_stdout(dumps_deterministic(doc))
     else:

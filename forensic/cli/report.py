@@ -8,7 +8,7 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
 
 
 @app.command("report")
@@ -25,6 +25,7 @@ def report_command(
     The residual series is read from beside the findings and the trace from the path the
     findings record (its sha256 is checked; a changed or missing file is a warning).
     """
+    from forensic.findings import residuals_path_for
     from forensic.provenance import dumps_deterministic
     from reports.html import render_report, write_text
     from reports.incidents import build_incidents, write_incidents
@@ -32,7 +33,12 @@ def report_command(
     from reports.sources import load_bundle
     from reports.terminal import print_report, print_warnings
 
+    json_file = None if json_out is None or str(json_out) == "-" else json_out
+    refuse_overwriting_inputs([findings, trace, residuals_path_for(findings)],
+                              [("--html", html), ("--json", json_file), ("--mcap", mcap)])
     bundle = load_bundle(findings, trace)
+    read = [src.path for src in bundle.sources if src.path is not None]
+    refuse_overwriting_inputs([Path(p) for p in read], [("--html", html), ("--json", json_file), ("--mcap", mcap)])
     doc = build_incidents(bundle)
     print_warnings(doc, console_err)
     to_stdout = json_out is not None and str(json_out) == "-"

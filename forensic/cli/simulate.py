@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
 from forensic.errors import ConfigError
 from forensic.profiles import builtin_profile, profile_from_trace
 from forensic.provenance import dumps_deterministic, input_record
@@ -74,8 +74,7 @@ def simulate_command(
     sc = sc.with_options(duration_s=duration, seed=seed, rate_hz=rate)
     if leader is None:
         leader = builtin_profile(sc.profile, sc.duration_s)
-    if out.exists() and out.is_dir():
-        raise ConfigError(f"--out {out}: is a directory")
+    refuse_overwriting_inputs([profile], [("--out", out)])
     if record is not None:  # refuse before writing anything
         record_format_for(record)
         if record.exists():
