@@ -96,8 +96,8 @@ class BankConfig:
             raise ConfigError(f"C must be q x 4 with 1 <= q <= 3, got shape {C.shape}")
         if np.any(C[:, 3] != 0):
             raise ConfigError("C: the last column (the control u) must be zero: u is not measured")
-        if not self.J_DS > 0 or not self.J_IS > 0:
-            raise ConfigError(f"thresholds must be > 0, got J_DS={self.J_DS}, J_IS={self.J_IS}")
+        if not (np.isfinite(self.J_DS) and np.isfinite(self.J_IS) and self.J_DS > 0 and self.J_IS > 0):
+            raise ConfigError(f"thresholds must be finite and > 0, got J_DS={self.J_DS}, J_IS={self.J_IS}")
         if not self.gap_s > 0:
             raise ConfigError(f"gap_s must be > 0, got {self.gap_s}")
         if self.isolator_start not in (None, "detector", "measured"):

@@ -151,7 +151,17 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None) ->
         ConfigError, ModelError: invalid configuration.
     """
     config.validate()
+    where = trace.path or "trace"
+    if trace.n_vehicles < 2:
+        raise ConfigError(
+            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
+            "a leader-only trace is a drive profile for `forensic simulate --profile`"
+        )
     t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode)
+    unknown = sorted(set(np.unique(inputs.mode).tolist()) - set(config.model.modes))
+    if unknown:
+        raise ConfigError(f"{where}: column 'mode_ref' holds modes {unknown} that are not in the mode "
+                          f"table {sorted(config.model.modes)} of the platoon model")
     outputs = run_bank(inputs, config)
     return ReplayResult(t_ns, inputs, outputs, config, trace.vehicle_ids)
 

@@ -16,6 +16,11 @@ from forensic.attacks import Attack, parse_attack
 from forensic.errors import ConfigError
 from forensic.model import PlatoonModel
 
+#: Bounds of a simulation (a day at most, 1 kHz at most, 2 million samples per vehicle).
+MAX_DURATION_S = 86400.0
+MAX_RATE_HZ = 1000.0
+MAX_STEPS = 2e6
+
 
 @dataclass(frozen=True)
 class Uncertainty:
@@ -89,10 +94,15 @@ class Scenario:
         Raises:
             ConfigError: a non-positive duration or rate.
         """
-        if duration_s is not None and not duration_s > 0:
-            raise ConfigError(f"--duration must be > 0, got {duration_s}")
-        if rate_hz is not None and not rate_hz > 0:
-            raise ConfigError(f"--rate must be > 0, got {rate_hz}")
+        if duration_s is not None and not 0 < duration_s <= MAX_DURATION_S:
+            raise ConfigError(f"--duration must be > 0 and at most {MAX_DURATION_S:g} s, got {duration_s}")
+        if rate_hz is not None and not 0 < rate_hz <= MAX_RATE_HZ:
+            raise ConfigError(f"--rate must be > 0 and at most {MAX_RATE_HZ:g} Hz, got {rate_hz}")
+        if seed is not None and seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {seed}")
+        steps = (self.duration_s if duration_s is None else duration_s) * (self.rate_hz if rate_hz is None else rate_hz)
+        if steps > MAX_STEPS:
+            raise ConfigError(f"--duration x --rate gives {steps:.3g} samples per vehicle; at most {MAX_STEPS:g}")
         return replace(
             self,
             duration_s=self.duration_s if duration_s is None else float(duration_s),

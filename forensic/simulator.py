@@ -12,6 +12,7 @@ V2V value vehicle ``i`` uses in place of (or on top of) ``u_{i-1}``.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,9 +20,10 @@ import polars as pl
 
 from forensic import __version__
 from forensic.attacks import TIME_TOL_S, Attack
+from forensic.errors import ConfigError
 from forensic.model import PlatoonModel, discretize, matrices_for
 from forensic.profiles import LeaderProfile
-from forensic.scenarios import Scenario
+from forensic.scenarios import MAX_STEPS, Scenario
 from forensic.trace import Trace, new_metadata
 
 
@@ -97,6 +99,10 @@ def simulate(
         scenario = scenario.with_options(seed=seed)
     model = scenario.model
     n = scenario.n_vehicles - 1
+    if not (math.isfinite(scenario.duration_s) and math.isfinite(scenario.rate_hz)) or \
+            scenario.duration_s * scenario.rate_hz > MAX_STEPS:
+        raise ConfigError(f"scenario {scenario.name!r}: {scenario.duration_s:g} s at {scenario.rate_hz:g} Hz "
+                          f"exceeds {MAX_STEPS:g} samples per vehicle")
     dt = 1.0 / scenario.rate_hz
     steps = int(round(scenario.duration_s * scenario.rate_hz)) + 1
     t = np.arange(steps) * dt
@@ -295,10 +301,18 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
         "rows": {"read": frame.height, "kept": frame.height, "rejected": {}},
         "integrity": ["simulated: no external evidence"],
     }
+    end_s = float(t[-1])
+    warnings = [
+        {"source": f"scenario {scenario.name}", "location": f"attacks[{k}]", "count": 1,
+         "message": f"the {a.channel}/{a.kind} attack starts at {a.start_s:g} s, after the end of the "
+                    f"drive ({end_s:g} s): it never acts"}
+        for k, a in enumerate(scenario.attacks) if a.start_s > end_s
+    ]
     meta = new_metadata(
         ids,
         model.to_json(),
         provenance + [sim_record],
+        warnings=warnings,
         attacks=[a.to_json() for a in scenario.attacks],
         extra={"simulation": {"scenario": scenario.name, "rate_hz": scenario.rate_hz,
                               "paper_claim": scenario.paper_claim}},

@@ -82,9 +82,7 @@ class Trace:
 
     @property
     def vehicle_ids(self) -> list[str]:
-        ids = self.meta.get("platoon", {}).get("vehicle_ids")
-        if ids:
-            return [str(v) for v in ids]
+        """Ids by platoon index, from the rows (the metadata's list is only a description)."""
         first = self.frame.group_by("vehicle").agg(pl.col("vehicle_id").first()).sort("vehicle")
         return first["vehicle_id"].to_list()
 
@@ -193,6 +191,12 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise TraceFormatError(f"{p}: metadata is not valid JSON ({err})") from None
     if meta.get("format") != FORMAT_NAME:
         raise TraceFormatError(f"{p}: metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
+    if not isinstance(meta, dict):
+        raise TraceFormatError(f"{p}: metadata is a JSON {type(meta).__name__}, expected an object")
+    for key, kind, label in (("platoon", dict, "an object"), ("provenance", list, "a list"),
+                             ("warnings", list, "a list"), ("attacks", list, "a list or null")):
+        if key in meta and meta[key] is not None and not isinstance(meta[key], kind):
+            raise TraceFormatError(f"{p}: metadata field {key!r} is a JSON {type(meta[key]).__name__}, expected {label}")
     version = meta.get("version")
     if not isinstance(version, int) or not OLDEST_READABLE_VERSION <= version <= FORMAT_VERSION:
         raise TraceFormatError(
@@ -214,12 +218,27 @@ def read_trace(path: str | os.PathLike[str]) -> Trace:
         frame = pl.read_parquet(p)
     except Exception as err:
         raise TraceFormatError(f"{p}: cannot read Parquet rows ({type(err).__name__}: {err})") from None
-    validate_frame(frame, str(p))
-    return Trace(frame.sort(["vehicle", "t_ns"]), meta, p)
+    # Any row order is accepted (files from DuckDB or pyarrow need not be sorted); messages
+    # give the file's own row numbers.
+    if "vehicle" not in frame.columns or "t_ns" not in frame.columns:
+        validate_frame(frame, str(p))  # raises: a contract column is missing
+    frame = frame.with_row_index("__file_row").sort(["vehicle", "t_ns"], maintain_order=True)
+    validate_frame(frame, str(p), row_col="__file_row")
+    return Trace(frame.drop("__file_row"), meta, p)
 
 
-def validate_frame(frame: pl.DataFrame, where: str) -> None:
+def _indexed(frame: pl.DataFrame, row_col: str | None) -> pl.DataFrame:
+    """The frame with an ``index`` column: the file's row numbers (``row_col``) or positions."""
+    if row_col is None:
+        return frame.with_row_index()
+    return frame.with_columns(pl.col(row_col).alias("index"))
+
+
+def validate_frame(frame: pl.DataFrame, where: str, row_col: str | None = None) -> None:
     """Check columns, dtypes, nulls, NaN, vehicle numbering, time order and ranges.
+
+    ``row_col`` names a column holding the file's row numbers, for messages about a frame
+    that was reordered after reading.
 
     Raises:
         TraceFormatError: the first problem found, naming ``where``, column and row.
@@ -241,13 +260,13 @@ def validate_frame(frame: pl.DataFrame, where: str) -> None:
     for name in NON_NULL_COLUMNS:
         nulls = frame[name].null_count()
         if nulls:
-            row = int(frame.with_row_index().filter(pl.col(name).is_null())["index"][0])
+            row = int(_indexed(frame, row_col).filter(pl.col(name).is_null())["index"][0])
             raise TraceFormatError(f"{where}: column {name!r} has {nulls} nulls (first at row {row})")
     for name in ("pos_m", "speed_mps", "accel_mps2", "gap_m", "v2v_u_rx_mps2"):
-        bad = frame.with_row_index().filter(pl.col(name).is_nan())
+        bad = _indexed(frame, row_col).filter(pl.col(name).is_nan() | pl.col(name).is_infinite())
         if bad.height:
             raise TraceFormatError(
-                f"{where}: column {name!r} has {bad.height} NaN values (first at row {bad['index'][0]})"
+                f"{where}: column {name!r} has {bad.height} NaN or infinite values (first at row {bad['index'][0]})"
             )
     vehicles = frame["vehicle"].unique().sort().to_list()
     if vehicles != list(range(len(vehicles))):
@@ -255,7 +274,7 @@ def validate_frame(frame: pl.DataFrame, where: str) -> None:
             f"{where}: column 'vehicle': indices must be 0..n without holes (0 = leader), "
             f"got {vehicles}"
         )
-    other_id = frame.with_row_index().filter(
+    other_id = _indexed(frame, row_col).filter(
         pl.col("vehicle_id") != pl.col("vehicle_id").first().over("vehicle")
     )
     if other_id.height:
@@ -264,7 +283,7 @@ def validate_frame(frame: pl.DataFrame, where: str) -> None:
             f"{where}: column 'vehicle_id': vehicle {r['vehicle']} has more than one vehicle_id "
             f"({r['vehicle_id']!r} at row {r['index']})"
         )
-    order = frame.with_row_index().with_columns(
+    order = _indexed(frame, row_col).with_columns(
         (pl.col("t_ns").diff().over("vehicle")).alias("dt")
     ).filter(pl.col("dt") <= 0)
     if order.height:
@@ -274,7 +293,7 @@ def validate_frame(frame: pl.DataFrame, where: str) -> None:
             f"(t_ns={r['t_ns']}); sort and de-duplicate first"
         )
     for name, low, high, unit in PLAUSIBLE_RANGES:
-        bad = frame.with_row_index().filter((pl.col(name) < low) | (pl.col(name) > high))
+        bad = _indexed(frame, row_col).filter((pl.col(name) < low) | (pl.col(name) > high))
         if bad.height:
             r = bad.row(0, named=True)
             raise TraceFormatError(

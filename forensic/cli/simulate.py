@@ -80,6 +80,8 @@ def simulate_command(
         if record.exists():
             raise ConfigError(f"--record {record}: exists already; a recording is never overwritten")
     trace = simulate(sc, leader, provenance=provenance)
+    for w in trace.meta["warnings"]:
+        console_err.print(f"warning: {w['location']}: {w['message']}", markup=False, highlight=False)
     write_trace(trace, out)
     if record is not None:
         record_trace(trace, record)

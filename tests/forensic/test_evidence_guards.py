@@ -92,3 +92,45 @@ def test_unwatched_stretches_are_reported() -> None:
     assert event["type"] == "not_evaluated" and event["start_s"] == 30.0 and event["end_s"] is None
     assert "predecessor (vehicle 5)" in event["reason"]
     assert v[4]["evaluated_fraction"] == 1.0 and v[4]["events"] == []
+
+
+def test_a_shuffled_trace_is_read_in_order(trace_file: Path, tmp_path: Path) -> None:
+    """Files written by other tools need not be sorted (e.g. DuckDB interleaves vehicles)."""
+    import pyarrow.parquet as pq
+
+    from forensic.trace import read_trace
+
+    table = pq.read_table(trace_file)
+    meta = {b"forensic.trace": pq.read_metadata(trace_file).metadata[b"forensic.trace"]}
+    shuffled = table.take(list(reversed(range(table.num_rows)))).replace_schema_metadata(meta)
+    pq.write_table(shuffled, tmp_path / "shuffled.parquet")
+    back = read_trace(tmp_path / "shuffled.parquet")
+    assert back.frame.equals(read_trace(trace_file).frame)
+
+
+def test_leader_only_trace_is_a_clear_error(tmp_path: Path) -> None:
+    sc = BUILTIN_SCENARIOS["nominal-highway"].with_options(duration_s=5.0)
+    trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s))
+    path = write_trace(Trace(trace.frame.filter(pl.col("vehicle") == 0), trace.meta), tmp_path / "leader.parquet")
+    result = runner.invoke(app, ["replay", str(path), "--out", str(tmp_path / "f.json")])
+    assert result.exit_code == 3 and "only the leader" in result.output and "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("meta_patch", [{"platoon": []}, {"provenance": "x"}, {"warnings": 3}])
+def test_malformed_metadata_is_a_clear_error(trace_file: Path, tmp_path: Path, meta_patch: dict) -> None:
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(trace_file)
+    meta = json.loads(pq.read_metadata(trace_file).metadata[b"forensic.trace"])
+    meta.update(meta_patch)
+    bad = table.replace_schema_metadata({b"forensic.trace": json.dumps(meta).encode()})
+    pq.write_table(bad, tmp_path / "bad.parquet")
+    result = runner.invoke(app, ["inspect", str(tmp_path / "bad.parquet")])
+    assert result.exit_code == 3 and "metadata field" in result.output and "Traceback" not in result.output
+
+
+@pytest.mark.parametrize("args", [["--seed", "-1"], ["--duration", "inf"], ["--rate", "1e9"]])
+def test_simulation_bounds(tmp_path: Path, args: list[str]) -> None:
+    result = runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path / "s.parquet"), *args])
+    assert result.exit_code == 3 and "Traceback" not in result.output
+    assert not (tmp_path / "s.parquet").exists()
