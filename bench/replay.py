@@ -26,6 +26,7 @@ import time
 import numpy as np
 
 from forensic import observer as ob
+from forensic.memory import reuse_freed_memory
 from forensic.profiles import builtin_profile
 from forensic.replay import replay, trace_to_inputs
 from forensic.scenarios import BUILTIN_SCENARIOS
@@ -115,6 +116,7 @@ def _tile(inputs: ob.BankInputs, reps: int) -> ob.BankInputs:
 def _parallel_worker(args: tuple) -> tuple[float, float, int]:
     """One worker of the 2-process batch: build its runs (not timed), wait, bank them."""
     barrier, runs, chunk = args
+    reuse_freed_memory()
     base = _inputs_for("paper-v2x-mixed", 60.0, 100.0, range(12))
     part = _take(_tile(base, -(-chunk // 12)), chunk)
     config = ob.BankConfig()
@@ -139,6 +141,7 @@ def main() -> None:
     parser.add_argument("--chunk", type=int, default=240, help="runs per bank call")
     parser.add_argument("--naive-runs", type=int, default=2, help="runs of the batch timed with the naive code")
     args = parser.parse_args()
+    reuse_freed_memory()  # as the CLI does (forensic/memory.py)
     config = ob.BankConfig()
     print(f"machine: {os.cpu_count()} cores; variant {config.variant}")
 

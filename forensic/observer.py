@@ -276,11 +276,24 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
     dt = np.diff(t_s).reshape(shape)
     first, last = along(slice(0, 1)), along(slice(-1, None))
     inner, head, tail = along(slice(1, -1)), along(slice(None, -1)), along(slice(1, None))
-    slope = (a[tail] - a[head]) / dt  # slope of step k -> k+1
+    steps = np.diff(t_s)
+    uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    # On a uniform grid (to rounding) the step is a scalar: no broadcast operand, which is
+    # slow with a short inner axis.
+    slope = np.subtract(a[tail], a[head])  # slope of step k -> k+1 (in place from here on)
+    if uniform:
+        slope *= 1.0 / steps[0]
+    else:
+        slope /= dt
     w_b, w_f = dt[tail], dt[head]  # the backward slope is weighted by the forward step
     if all_ok:  # the common case: no missing sample, fewer passes over the data
         out = np.copy(a)
-        out[inner] += sigma_s * (slope[head] * (w_b / (w_b + w_f)) + slope[tail] * (w_f / (w_b + w_f)))
+        if uniform:  # plain central differences
+            central = np.add(slope[head], slope[tail])
+            central *= 0.5 * sigma_s
+            out[inner] += central
+        else:
+            out[inner] += sigma_s * (slope[head] * (w_b / (w_b + w_f)) + slope[tail] * (w_f / (w_b + w_f)))
         out[first] += sigma_s * slope[first]
         out[last] += sigma_s * slope[last]
         return out
@@ -507,15 +520,12 @@ def _forced_pair(shared: list[np.ndarray], u_det_in: np.ndarray, u_iso_in: np.nd
                         np.concatenate([G0i[:, :m], G1i[:, :m]], axis=1)], axis=0)  # (8, 2m)
     both = (G @ F.reshape(2 * m, -1)).reshape(8, B, L, n)
     # Zero-order-hold columns: u_p (index m) and the standstill constant (index m + 1).
-    ud = _time_major(u_det_in)[None, :, k0:k1]
-    ui = _time_major(u_iso_in)[None, :, k0:k1]
-    u_det = both[:4]
-    u_det += G0d[:, m, None, None, None] * ud
-    u_det += G0d[:, m + 1, None, None, None]
-    u_iso = both[4:]
-    u_iso += G0i[:, m, None, None, None] * ui
-    u_iso += G0i[:, m + 1, None, None, None]
-    return u_det, u_iso
+    ud = np.ascontiguousarray(_time_major(u_det_in)[:, k0:k1]).reshape(1, -1)
+    ui = np.ascontiguousarray(_time_major(u_iso_in)[:, k0:k1]).reshape(1, -1)
+    flat = both.reshape(8, -1)  # long inner loops: one row per state
+    flat[:4] += G0d[:, m, None] * ud + G0d[:, m + 1, None]
+    flat[4:] += G0i[:, m, None] * ui + G0i[:, m + 1, None]
+    return both[:4], both[4:]
 
 
 def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared,

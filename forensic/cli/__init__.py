@@ -26,6 +26,9 @@ from forensic.cli.app import app, console_err  # noqa: F401  (re-exported)
 def main() -> None:
     """Console-script entry point."""
     from forensic.errors import ForensicError
+    from forensic.memory import reuse_freed_memory
+
+    reuse_freed_memory()
 
     try:
         app(standalone_mode=True)

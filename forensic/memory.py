@@ -1,0 +1,32 @@
+"""Process-level memory tuning for batch work.
+
+The bank's batched passes allocate and free arrays of hundreds of megabytes. With glibc's
+defaults each such block is mapped fresh from the kernel and returned to it when freed, so
+every chunk of runs pays the page faults again (measured: a 240-run control recovery took
+0.4-1.0 s cold and 0.05 s with reused memory). :func:`reuse_freed_memory` asks glibc to keep
+large freed blocks in the heap for reuse. It is called by the command line and the
+benchmarks, never by library code, and does nothing where glibc's ``mallopt`` is absent.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+
+_M_TRIM_THRESHOLD = -1
+_M_MMAP_THRESHOLD = -3
+
+
+def reuse_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
+    """Keep freed blocks up to ``threshold_bytes`` in the heap; True if glibc accepted it."""
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, int(threshold_bytes)) == 1
+    ok = mallopt(_M_TRIM_THRESHOLD, 2 * int(threshold_bytes)) == 1 and ok
+    return bool(ok)
