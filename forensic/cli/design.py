@@ -19,11 +19,11 @@ from forensic.provenance import dumps_deterministic
 def design_command(
     config: Annotated[
         Path | None,
-        typer.Option("--config", help="Design TOML file ([model], [observer] C, [design]); default: the paper's."),
+        typer.Option("--config", help="Design TOML file (tables model, observer with C, design); default: the paper's."),
     ] = None,
     mu: Annotated[
         float | None,
-        typer.Option("--mu", help="Weight in [0, 1]: 1 = all on robustness, 0 = all on sensitivity (default 0.5)."),
+        typer.Option("--mu", help="Weight between 0 and 1: 1 = all on robustness, 0 = all on sensitivity (default 0.5)."),
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Gains file to write (forensic.gains/1 JSON).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the gains and the verdict as JSON on stdout.")] = False,
