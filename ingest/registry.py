@@ -22,6 +22,8 @@ INGESTER_MODULES: tuple[str, ...] = (
     "ingest.epa",
     "ingest.mcap_log",
     "ingest.rosbag_log",
+    "ingest.ngsim_mat",
+    "ingest.openacc",
 )
 
 #: Bytes read from the start of a file for sniffing.
