@@ -139,10 +139,27 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         },
         "vehicles": vehicles,
         "truth": truth_onsets(trace),
+        "warnings": _model_warnings(trace),
     }
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
     return doc
+
+
+def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
+    """What limits the reading of the verdicts, from what the trace did not record."""
+    frame = trace.frame
+    out = []
+    followers = frame.filter(pl.col("vehicle") > 0)
+    if followers.height and followers["v2v_u_rx_mps2"].null_count() == followers.height:
+        out.append({"source": str(trace.path or "trace"), "location": "column v2v_u_rx_mps2",
+                    "message": "no V2V message recorded: the platoon may not run CACC (human drivers or "
+                               "ACC); a flag then measures a departure from the paper's CACC model, not "
+                               "necessarily an attack"})
+    if frame["mode_ref"].null_count() == frame.height:
+        out.append({"source": str(trace.path or "trace"), "location": "column mode_ref",
+                    "message": "no infrastructure mode recorded: the bank ran with the mode given by --mode"})
+    return out
 
 
 def _rounded(ex: dict[str, Any]) -> dict[str, Any]:

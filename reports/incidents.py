@@ -231,7 +231,11 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
         "vehicles": vehicles,
         "truth": fnd.get("truth"),
         "notes": notes,
-        "warnings": list(bundle.warnings),
+        "warnings": list(bundle.warnings) + [
+            {"source": str(w.get("source", "findings")), "location": str(w.get("location", "")),
+             "message": str(w.get("message", ""))}
+            for w in (fnd.get("warnings") or []) if isinstance(w, dict)
+        ],
     }
 
 
