@@ -58,6 +58,10 @@ class BankConfig:
         J_IS: V2I isolation threshold on ``|psi|`` (m).
         model: the platoon model (mode table, Sigma, standstill distance).
         gap_s: a step between samples longer than this is a data gap (re-initialise).
+        v2v_loss: what the isolator assumes a vehicle does while no V2V message arrives:
+            ``hold`` the last one (the paper's DoS), ``drop`` the feed-forward term
+            (``theta = 0``), or ``either`` (two isolators; a V2I flag needs both to miss);
+            None: ``hold`` for the literal variants, ``either`` for the others.
         isolator_start: the isolator's state at the V2X flag: ``detector`` (the detector's
             state, as printed: ``hat xi_i(t0) = hat zeta_i(t0)``) or ``measured`` (the
             measurements at t0, ``[h, v, a, u recovered]``); None: ``detector`` for the
@@ -73,6 +77,15 @@ class BankConfig:
     model: PlatoonModel = field(default_factory=PlatoonModel)
     gap_s: float = 1.0
     isolator_start: str | None = None
+    v2v_loss: str | None = None
+
+    @property
+    def v2v_loss_resolved(self) -> str:
+        """``v2v_loss``, defaulting to ``hold`` for the literal variants (the paper's DoS) and
+        ``either`` for the others."""
+        if self.v2v_loss is not None:
+            return self.v2v_loss
+        return "hold" if self.variant in ("paper", "paper-truth") else "either"
 
     @property
     def isolator_start_resolved(self) -> str:
@@ -100,6 +113,8 @@ class BankConfig:
             raise ConfigError(f"thresholds must be finite and > 0, got J_DS={self.J_DS}, J_IS={self.J_IS}")
         if not self.gap_s > 0:
             raise ConfigError(f"gap_s must be > 0, got {self.gap_s}")
+        if self.v2v_loss not in (None, "hold", "drop", "either"):
+            raise ConfigError(f"v2v_loss must be 'hold', 'drop' or 'either', got {self.v2v_loss!r}")
         if self.isolator_start not in (None, "detector", "measured"):
             raise ConfigError(f"isolator_start must be 'detector' or 'measured', got {self.isolator_start!r}")
         for label, gains in (("detector", self.detector_gains), ("isolator", self.isolator_gains)):
@@ -131,6 +146,7 @@ class BankConfig:
             "model": self.model.to_json(),
             "gap_s": self.gap_s,
             "isolator_start": self.isolator_start_resolved,
+            "v2v_loss": self.v2v_loss_resolved,
             "input_hold": {"v_p, a_p, y": "first-order", "u_p": "zero-order"},
         }
 
@@ -345,6 +361,7 @@ class _Prepared:
     a_prev: np.ndarray
     u_rec: np.ndarray  # predecessor's recovered control (leader: a_0)
     u_iso: np.ndarray  # V2V control received (held), else recovered
+    u_iso_alt: np.ndarray | None = None  # second hypothesis ("either"): messages lost -> no term
 
     def init(self, k: int) -> np.ndarray:
         """(B, n, 4) observer state from the measurements at sample k: [h, v, a, u]."""
@@ -396,13 +413,21 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
     u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
     rx = inputs.u_rx_mps2[:, :, 1:]
     missing = np.isnan(rx)
-    if missing.any():  # hold the last message; before the first one, the recovered control
-        u_iso = _time_major(hold_last(rx, axis=1))
-        np.copyto(u_iso, u_rec, where=np.isnan(u_iso))
+    policy = config.v2v_loss_resolved
+    u_alt = None
+    if missing.any():
+        held = _time_major(hold_last(rx, axis=1))
+        before_first = np.isnan(held)
+        # Before the first message ever, the vehicle's own feed-forward is unknown: recovered.
+        np.copyto(held, u_rec, where=before_first)
+        dropped = _select(~_time_major(missing), _time_major(rx), 0.0)
+        np.copyto(dropped, u_rec, where=before_first)
+        u_iso = dropped if policy == "drop" else held
+        u_alt = dropped if policy == "either" else None
     else:
         u_iso = _time_major(rx)
     return _Prepared(h_own, v0[:, :, 1:], a0[:, :, 1:], u_all[:, :, 1:], y, present, restart,
-                     v0[:, :, :-1], a0[:, :, :-1], u_rec, u_iso)
+                     v0[:, :, :-1], a0[:, :, :-1], u_rec, u_iso, u_alt)
 
 
 def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> BankOutputs:
@@ -462,6 +487,13 @@ def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np
     gaps = prep.restart & seen_before  # a first appearance initialises, it is not a gap
     return BankOutputs(_time_major(r_m), _time_major(r_c), _time_major(psi), _time_major(ok),
                        detected_k, isolated_k, _time_major(gaps), peak_r_c, peak_psi)
+
+
+def _closer(h: np.ndarray, h_a: np.ndarray, h_b: np.ndarray) -> np.ndarray:
+    """Per sample, the isolator headway estimate closer to the measured headway."""
+    out = np.copy(h_a)
+    np.copyto(out, h_b, where=np.abs(h - h_b) < np.abs(h - h_a))
+    return out
 
 
 def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind: str):
@@ -548,9 +580,12 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
     shared = [prep.v_prev, prep.a_prev, *prep.y]  # first-order-hold inputs of both observers
     x_det = np.ascontiguousarray(prep.init(0).reshape(N, 4).T)  # (4, N)
     x_iso = x_det.copy()
+    alt = prep.u_iso_alt is not None  # a second isolator: messages lost -> no feed-forward
+    x_alt = x_det.copy() if alt else None
     if series:
         h_det = _time_major(np.empty((B, K, n)))
         h_iso = _time_major(np.empty((B, K, n)))
+        h_alt = _time_major(np.empty((B, K, n))) if alt else None
     detected = np.full(N, -1, dtype=np.int64)
     isolated = np.full(N, -1, dtype=np.int64)
     peak_rc = np.zeros(N)
@@ -574,6 +609,10 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 P_d, P_i = Pd[mi, di0], Pi[mi, di0]
                 u_det, u_iso = _forced_pair(shared, prep.u_rec, prep.u_iso, k0, k1,
                                             G0d[mi, di0], G1d[mi, di0], G0i[mi, di0], G1i[mi, di0])
+                if alt:  # differs from the first isolator only in the zero-order-hold u column
+                    m = len(shared)
+                    diff = (_time_major(prep.u_iso_alt)[:, k0:k1] - _time_major(prep.u_iso)[:, k0:k1])
+                    u_alt = u_iso + G0i[mi, di0][:, m, None, None, None] * diff[None]
             else:
                 mp, di = mode_pos[k0:k1], dt_index[k0:k1, None]
                 ones = np.ones_like(prep.u_rec[k0:k1])
@@ -584,6 +623,10 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 # (L, B, n, 4) -> (4, B, L, n), as the uniform branch.
                 u_det = np.transpose(_forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di]), (3, 1, 0, 2))
                 u_iso = np.transpose(_forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di]), (3, 1, 0, 2))
+                if alt:
+                    now_a = now_d[:-2] + [prep.u_iso_alt[k0:k1], ones]
+                    nxt_a = nxt_d[:-2] + [prep.u_iso_alt[k0:k1], ones]
+                    u_alt = np.transpose(_forced(now_a, nxt_a, G0i[mp, di], G1i[mp, di]), (3, 1, 0, 2))
         # Measurements of the block, contiguous per sample: (L, N).
         kb = min(k0 + block, K)
         h_blk = np.ascontiguousarray(_time_major(prep.h)[:, k0:kb].swapaxes(0, 1)).reshape(kb - k0, N)
@@ -594,6 +637,8 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 init = prep.init(k).reshape(N, 4).T
                 x_det[:, rs] = init[:, rs]
                 x_iso[:, rs] = init[:, rs]
+                if alt:
+                    x_alt[:, rs] = init[:, rs]
             hd = x_det[0]
             h_k = h_blk[k - k0]
             ok_k = ok_blk[k - k0]
@@ -607,14 +652,20 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
                 any_active = True
                 start = x_det if from_detector else prep.init(k).reshape(N, 4).T
                 x_iso[:, newly] = start[:, newly]
+                if alt:
+                    x_alt[:, newly] = start[:, newly]
             if series:
                 h_det[k] = hd.reshape(B, n)
                 h_iso[k] = x_iso[0].reshape(B, n)
+                if alt:
+                    h_alt[k] = x_alt[0].reshape(B, n)
             else:
                 rc *= ok_k
                 np.maximum(peak_rc, rc, out=peak_rc)
                 if any_active:
                     psi = np.abs(h_k - x_iso[0])
+                    if alt:  # V2I needs both loss hypotheses to miss
+                        np.minimum(psi, np.abs(h_k - x_alt[0]), out=psi)
                     psi *= ok_k & active
                     np.maximum(peak_psi, psi, out=peak_psi)
                     first = psi > J_IS
@@ -627,13 +678,21 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
             if uniform:
                 x_det = P_d @ x_det
                 x_iso = P_i @ x_iso
+                if alt:
+                    x_alt = P_i @ x_alt
             else:
                 runs_P = np.repeat(mode_pos[k], n)  # (N,) mode position of each observer
                 x_det = np.einsum("nij,jn->in", Pd[runs_P, dt_index[k]], x_det)
                 x_iso = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_iso)
+                if alt:
+                    x_alt = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_alt)
             x_det.reshape(4, B, n)[...] += u_det[:, :, j]
             x_iso.reshape(4, B, n)[...] += u_iso[:, :, j]
+            if alt:
+                x_alt.reshape(4, B, n)[...] += u_alt[:, :, j]
     if series:
+        if alt:
+            h_iso = _closer(prep.h, h_iso, h_alt)
         return h_det, h_iso, detected.reshape(B, n), None
     seen_before = np.zeros_like(prep.present)
     seen_before[1:] = np.logical_or.accumulate(prep.present[:-1], axis=0)
@@ -653,6 +712,9 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
     truth_u = _time_major(inputs.truth_u_mps2) if config.variant == "paper-truth" else None
     x_det = prep.init(0)
     x_iso = x_det.copy()
+    alt = prep.u_iso_alt is not None
+    x_alt = x_det.copy()
+    h_alt = _time_major(np.empty((B, K, n))) if alt else None
     active = np.zeros((B, n), dtype=bool)
     detected_k = np.full((B, n), -1, dtype=np.int64)
     h_det = _time_major(np.empty((B, K, n)))
@@ -666,6 +728,7 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
             init = prep.init(k)
             x_det[rs] = init[rs]
             x_iso[rs] = init[rs]
+            x_alt[rs] = init[rs]
         h_det[k] = x_det[..., 0]
         r_k = prep.h[k] - x_det[..., 0]
         if coupled:
@@ -681,8 +744,12 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
         if newly.any():
             detected_k[newly] = k
             active |= newly
-            x_iso[newly] = (x_det if config.isolator_start_resolved == "detector" else prep.init(k))[newly]
+            start = (x_det if config.isolator_start_resolved == "detector" else prep.init(k))[newly]
+            x_iso[newly] = start
+            x_alt[newly] = start
         h_iso[k] = x_iso[..., 0]
+        if alt:
+            h_alt[k] = x_alt[..., 0]
         if k == K - 1:
             break
         lead_v, lead_a = prep.v_prev[k, :, :1], prep.a_prev[k, :, :1]
@@ -710,15 +777,25 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
         w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], y_k1, up_d[..., None], ones], axis=-1)
         w_iso = np.concatenate([vp_i[..., None], ap_i[..., None], y_k, up_i[..., None], ones], axis=-1)
         w_iso1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y_k1, up_i[..., None], ones], axis=-1)
+        if alt:
+            up_a = prep.u_iso_alt[k]
+            w_alt = np.concatenate([vp_i[..., None], ap_i[..., None], y_k, up_a[..., None], ones], axis=-1)
+            w_alt1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y_k1, up_a[..., None], ones], axis=-1)
         for mode, rows in groups(k):
             Pd, G0d, G1d = disc.get(mode, "detector", dt[k])
             Pi, G0i, G1i = disc.get(mode, "isolator", dt[k])
             if rows is None:
                 x_det = x_det @ Pd.T + w_det @ G0d.T + w_det1 @ G1d.T
                 x_iso = x_iso @ Pi.T + w_iso @ G0i.T + w_iso1 @ G1i.T
+                if alt:
+                    x_alt = x_alt @ Pi.T + w_alt @ G0i.T + w_alt1 @ G1i.T
             else:
                 x_det[rows] = x_det[rows] @ Pd.T + w_det[rows] @ G0d.T + w_det1[rows] @ G1d.T
                 x_iso[rows] = x_iso[rows] @ Pi.T + w_iso[rows] @ G0i.T + w_iso1[rows] @ G1i.T
+                if alt:
+                    x_alt[rows] = x_alt[rows] @ Pi.T + w_alt[rows] @ G0i.T + w_alt1[rows] @ G1i.T
+    if alt:
+        h_iso = _closer(prep.h, h_iso, h_alt)
     return h_det, h_iso, detected_k, (e_prev if coupled else None)
 
 

@@ -19,7 +19,7 @@ from forensic.trace import read_trace
 
 def bank_config(trace_model, variant: str, gains: Path | None, thresholds: Path | None,
                 j_ds: float | None, j_is: float | None, gap_s: float,
-                isolator_start: str | None = None) -> BankConfig:
+                isolator_start: str | None = None, v2v_loss: str | None = None) -> BankConfig:
     """Build the bank configuration from CLI options.
 
     Raises:
@@ -28,7 +28,7 @@ def bank_config(trace_model, variant: str, gains: Path | None, thresholds: Path 
     if variant not in VARIANTS:
         raise ConfigError(f"--variant {variant!r}: known variants: {', '.join(VARIANTS)}")
     kwargs: dict = {"variant": variant, "model": trace_model, "gap_s": gap_s,
-                    "isolator_start": isolator_start}
+                    "isolator_start": isolator_start, "v2v_loss": v2v_loss}
     if gains is not None:
         from forensic.gains import load_gains
 
@@ -66,6 +66,11 @@ def replay_command(
         typer.Option("--isolator-start", help="Isolator state at the V2X flag: detector (as printed) or measured "
                      "(default: detector for the paper variants, measured otherwise)."),
     ] = None,
+    v2v_loss: Annotated[
+        str | None,
+        typer.Option("--v2v-loss", help="What a vehicle does while V2V messages are lost: hold (the last one), "
+                     "drop (the feed-forward) or either (default: hold for the paper variants, either otherwise)."),
+    ] = None,
 ) -> None:
     """Run the V2X detectors and V2I isolators over a trace; write findings and residuals."""
     from forensic.findings import residuals_path_for, write_findings
@@ -74,7 +79,7 @@ def replay_command(
                               [("--out", out), ("--out (residual series)", residuals_path_for(out))])
     trace = read_trace(trace_path)
     model = model_of(trace)
-    config = bank_config(model, variant, gains, thresholds, j_ds, j_is, gap_s, isolator_start)
+    config = bank_config(model, variant, gains, thresholds, j_ds, j_is, gap_s, isolator_start, v2v_loss)
     default_mode = model.mode_by_name(mode).index if mode is not None else None
     result = replay(trace, config, default_mode)
     doc = write_findings(result, trace, trace_path, out,

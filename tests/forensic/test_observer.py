@@ -314,3 +314,27 @@ def test_isolator_start_from_measurements_widens_the_v2v_margin() -> None:
     assert (measured.isolated_k < 0).all() and (printed.isolated_k < 0).all()
     with pytest.raises(ConfigError, match="isolator_start"):
         ob.BankConfig(isolator_start="nope").validate()
+
+
+def test_link_cut_dos_is_not_isolated_as_v2i_with_either_loss_policy() -> None:
+    """Under v2v/dos-cut the vehicle drops the feed-forward; an isolator that only holds the
+    last message mismatches and isolates it as V2I. With v2v_loss='either' (default of the
+    measured variants) a V2I flag needs both hypotheses to miss."""
+    sc = replace(BUILTIN_SCENARIOS["nominal-highway"], duration_s=60.0,
+                 attacks=(Attack("v2v", "dos-cut", (4,), 20.0),))
+    _, inputs = trace_to_inputs(simulate(sc, builtin_profile(sc.profile, sc.duration_s)), 1.0)
+    hold = ob.run_bank(inputs, ob.BankConfig(v2v_loss="hold"))
+    either = ob.run_bank(inputs, ob.BankConfig())
+    assert ob.BankConfig().v2v_loss_resolved == "either"
+    assert ob.BankConfig(variant="paper").v2v_loss_resolved == "hold"
+    assert hold.detected_k[0, 3] >= 0 and hold.isolated_k[0, 3] >= 0
+    assert either.detected_k[0, 3] >= 0 and either.isolated_k[0, 3] < 0
+    flags = ob.run_bank(inputs, ob.BankConfig(), series=False)
+    np.testing.assert_allclose(flags.peak_psi, either.peak_psi, atol=1e-12)
+    cfg = ob.BankConfig()
+    disc = ob._Discretizer(cfg)
+    prep = ob._prepare(inputs, cfg, disc.C)
+    np.testing.assert_allclose(ob._run_linear(inputs, cfg, disc, prep)[1],
+                               ob._run_coupled(inputs, cfg, disc, prep)[1], atol=1e-9)
+    with pytest.raises(ConfigError, match="v2v_loss"):
+        ob.BankConfig(v2v_loss="nope").validate()
