@@ -49,6 +49,7 @@ from forensic.batch import BatchSimulation, map_chunks
 from forensic.errors import ConfigError
 from forensic.observer import BankConfig, BankOutputs
 from forensic.profiles import BUILTIN_PROFILES, LeaderProfile
+from forensic.provenance import sha256_file
 from forensic.scenarios import Scenario, Uncertainty
 
 THRESHOLDS_FORMAT = "forensic.thresholds/1"
@@ -105,10 +106,13 @@ class CalibrationSetup:
         if not self.profiles:
             raise ConfigError("--profiles: at least one profile")
         for p in self.profiles:
-            if p not in BUILTIN_PROFILES:
-                raise ConfigError(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}")
-        if not 0 < self.duration_s <= SOURCE_DRIVE_S / 2:
-            raise ConfigError(f"--duration must be in (0, {SOURCE_DRIVE_S / 2:g}] s, got {self.duration_s}")
+            name, mode = profile_spec(p)
+            if name not in BUILTIN_PROFILES and not Path(name).is_file():
+                raise ConfigError(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
+                                  "or a trace file TRACE.parquet[:MODE] (its vehicle 0 is the leader)")
+            drive = _source_drive(name).duration_s
+            if not 0 < self.duration_s <= drive / 2:
+                raise ConfigError(f"--duration must be in (0, {drive / 2:g}] s (half the drive {p!r}), got {self.duration_s}")
         if not 0 < self.rate_hz <= 1000:
             raise ConfigError(f"--rate must be in (0, 1000] Hz, got {self.rate_hz}")
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
@@ -139,9 +143,35 @@ class CalibrationSetup:
 # ----------------------------------------------------------------------------- runs
 
 
+def profile_spec(entry: str) -> tuple[str, int]:
+    """``highway``, ``urban`` or ``TRACE.parquet[:MODE]`` -> (drive name, mode index).
+
+    A built-in drive runs in its natural mode (highway 1, urban 2); a trace's leader runs in
+    the mode named after the colon (default highway).
+
+    """
+    if entry in BUILTIN_PROFILES:
+        return entry, 1 if entry == "highway" else 2
+    modes = {"highway": 1, "1": 1, "urban": 2, "2": 2}
+    name, sep, mode = entry.rpartition(":")
+    if not sep or mode not in modes:
+        return entry, 1
+    return name, modes[mode]
+
+
 @functools.lru_cache(maxsize=8)
 def _source_drive(name: str) -> LeaderProfile:
-    return BUILTIN_PROFILES[name](duration_s=SOURCE_DRIVE_S)
+    """A built-in drive of :data:`SOURCE_DRIVE_S`, or the leader of a trace file.
+
+    Raises:
+        ConfigError, TraceFormatError: the trace cannot be read or is too short.
+    """
+    if name in BUILTIN_PROFILES:
+        return BUILTIN_PROFILES[name](duration_s=SOURCE_DRIVE_S)
+    from forensic.profiles import profile_from_trace
+    from forensic.trace import read_trace
+
+    return profile_from_trace(read_trace(name))
 
 
 def profile_window(name: str, offset_s: float, duration_s: float) -> LeaderProfile:
@@ -152,7 +182,7 @@ def profile_window(name: str, offset_s: float, duration_s: float) -> LeaderProfi
         offset_s: start of the window in the source drive, s (a multiple of its 0.1 s step).
         duration_s: window length, s.
     """
-    src = _source_drive(name)
+    src = _source_drive(profile_spec(name)[0])
     sel = (src.t_s >= offset_s - 1e-9) & (src.t_s <= offset_s + duration_s + 0.2)
     return LeaderProfile(f"{name}@{offset_s:.1f}s", src.t_s[sel] - src.t_s[sel][0], src.speed_mps[sel])
 
@@ -160,14 +190,14 @@ def profile_window(name: str, offset_s: float, duration_s: float) -> LeaderProfi
 def base_scenario(name: str, profile: str, duration_s: float, rate_hz: float, noise_std: float,
                   n_vehicles: int, seed: int) -> Scenario:
     """A nominal scenario on the campaign grid, in the profile's natural mode."""
-    mode = 1 if profile == "highway" else 2
-    return Scenario(name, "", n_vehicles=n_vehicles, profile=profile, mode=mode,
+    mode = profile_spec(profile)[1]
+    return Scenario(name, "", n_vehicles=n_vehicles, profile="highway" if mode == 1 else "urban", mode=mode,
                     duration_s=duration_s, rate_hz=rate_hz, uncertainty=Uncertainty(std=noise_std), seed=seed)
 
 
 def random_window(rng: np.random.Generator, name: str, duration_s: float) -> LeaderProfile:
     """A window of a built-in drive at a random offset (0.1 s steps)."""
-    max_off = SOURCE_DRIVE_S - duration_s - 1.0
+    max_off = _source_drive(profile_spec(name)[0]).duration_s - duration_s - 1.0
     offset = round(float(rng.uniform(0.0, max_off)), 1)
     return profile_window(name, offset, duration_s)
 
@@ -440,9 +470,21 @@ def thresholds_document(setup: CalibrationSetup, config: BankConfig, cusum: Cusu
     }
     act = maxima["activation_k"]
     started = act[act >= 0]
+    inputs = []
+    for entry in setup.profiles:
+        name = profile_spec(entry)[0]
+        if name not in BUILTIN_PROFILES:
+            path = Path(name)
+            inputs.append({"path": str(path), "sha256": sha256_file(path), "size_bytes": path.stat().st_size,
+                           "role": "leader profile"})
+    if gains_source is not None and Path(gains_source).is_file():
+        path = Path(gains_source)
+        inputs.append({"path": str(path), "sha256": sha256_file(path), "size_bytes": path.stat().st_size,
+                       "role": "gains"})
     return {
         "format": THRESHOLDS_FORMAT,
         "tool_version": __version__,
+        "inputs": inputs,
         "J_DS": result["J_DS"]["value"],
         "J_IS": result["J_IS"]["value"],
         "pfa_target": setup.pfa,

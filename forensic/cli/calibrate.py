@@ -34,7 +34,7 @@ def parse_list(text: str, option: str) -> tuple[str, ...]:
 @handle_errors
 def calibrate_command(
     runs: Annotated[int, typer.Option("--runs", help="Nominal Monte Carlo runs.")] = 400,
-    profiles: Annotated[str, typer.Option("--profiles", help="Leader profiles, used in turn.")] = "highway,urban",
+    profiles: Annotated[str, typer.Option("--profiles", help="Leader drives, used in turn: highway, urban, or TRACE.parquet[:MODE] (a trace's vehicle 0, e.g. an ingested UDDS, in mode highway or urban).")] = "highway,urban",
     duration: Annotated[float, typer.Option("--duration", help="Run length, s.")] = 60.0,
     rate: Annotated[float, typer.Option("--rate", help="Sample rate, Hz.")] = 100.0,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the campaign generator.")] = 0,
