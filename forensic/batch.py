@@ -36,7 +36,7 @@ from forensic.model import PlatoonModel, discretize
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
-from forensic.simulator import _active_mask, _system
+from forensic.simulator import _active_mask, _system, mode_plan
 
 #: Codes of the V2V attack kinds in the per-step plan (0: channel intact).
 _V2V_CODE = {"dos": 1, "dos-cut": 2, "fdi": 3, "fdi-offset": 4, "replay": 5}
@@ -98,31 +98,9 @@ def _check_common(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfil
 
 
 def _mode_plan(sc: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Infrastructure mode (K,), received/run mode (K, n) and V2I truth (K, n) of one run.
-
-    The same rules as :func:`forensic.simulator.simulate`.
-    """
-    steps = t.size
-    dt = 1.0 / sc.rate_hz
-    mode_ref = np.full(steps, sc.mode, dtype=np.int8)
-    for at_s, m in sc.mode_schedule:
-        mode_ref[t >= at_s - 1e-9] = m
-    mode_rx = np.tile(mode_ref[:, None], (1, n)).astype(np.int8)
-    truth_v2i = np.zeros((steps, n), dtype=bool)
-    for atk in (a for a in sc.attacks if a.channel == "v2i"):
-        act = _active_mask(atk, t)
-        k0 = int(np.argmax(act)) if act.any() else steps
-        for i in atk.vehicles:
-            col = i - 1
-            truth_v2i[act, col] = True
-            if atk.kind == "fdi":
-                mode_rx[act, col] = atk.mode
-            elif atk.kind == "dos":
-                mode_rx[act, col] = mode_rx[max(k0 - 1, 0), col]
-            elif atk.kind == "replay":
-                w = max(int(round(atk.window_s / dt)), 1)
-                idx = np.nonzero(act)[0]
-                mode_rx[idx, col] = mode_rx[k0 - w + np.mod(idx - k0, w), col]
+    """Infrastructure mode (K,), received/run mode (K, n) and V2I truth (K, n) of one run
+    (:func:`forensic.simulator.mode_plan`, the single-run simulator's own rules)."""
+    mode_ref, mode_rx, _, truth_v2i = mode_plan(sc, t, n)
     return mode_ref, mode_rx, truth_v2i
 
 

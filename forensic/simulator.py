@@ -114,33 +114,8 @@ def simulate(
     a0[:-1] = np.diff(v0) / dt
     a0[-1] = 0.0
 
-    mode_ref = np.full(steps, scenario.mode, dtype=np.int8)
-    for at_s, m in scenario.mode_schedule:
-        mode_ref[t >= at_s - 1e-9] = m
-
     v2v = [a for a in scenario.attacks if a.channel == "v2v"]
-    v2i = [a for a in scenario.attacks if a.channel == "v2i"]
-
-    # Per-step, per-follower received mode (V2I) and attack truth.
-    mode_rx = np.tile(mode_ref[:, None], (1, n)).astype(np.int8)
-    mode_msg = np.ones((steps, n), dtype=bool)
-    truth_v2i = np.zeros((steps, n), dtype=bool)
-    for atk in v2i:
-        act = _active_mask(atk, t)
-        k0 = int(np.argmax(act)) if act.any() else steps
-        for i in atk.vehicles:
-            col = i - 1
-            truth_v2i[act, col] = True
-            if atk.kind == "fdi":
-                mode_rx[act, col] = atk.mode
-            elif atk.kind == "dos":
-                mode_rx[act, col] = mode_rx[max(k0 - 1, 0), col]
-                mode_msg[act, col] = False
-            elif atk.kind == "replay":
-                w = max(int(round(atk.window_s / dt)), 1)
-                idx = np.nonzero(act)[0]
-                src = k0 - w + np.mod(idx - k0, w)
-                mode_rx[idx, col] = mode_rx[src, col]
+    mode_ref, mode_rx, mode_msg, truth_v2i = mode_plan(scenario, t, n)
 
     truth_v2v = np.zeros((steps, n), dtype=bool)
     for atk in v2v:
@@ -221,6 +196,45 @@ def simulate(
 
     return _to_trace(scenario, profile, t, states, u_true, u_used, u_rx, seq_rx, mode_ref,
                      mode_rx, mode_msg, truth_v2v, truth_v2i, a0, rng, provenance or [])
+
+
+def mode_plan(scenario: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The V2I side of a run: who receives and runs which mode, and when.
+
+    Args:
+        scenario: the run's mode schedule and V2I attacks.
+        t: (K,) sample times in s.
+        n: number of followers.
+
+    Returns:
+        ``(mode_ref (K,), mode_rx (K, n), mode_msg (K, n), truth_v2i (K, n))``: the
+        infrastructure's mode, the mode each follower receives and runs, whether a mode
+        command reaches it, and where a V2I attack acts.
+    """
+    steps = t.size
+    dt = 1.0 / scenario.rate_hz
+    mode_ref = np.full(steps, scenario.mode, dtype=np.int8)
+    for at_s, m in scenario.mode_schedule:
+        mode_ref[t >= at_s - 1e-9] = m
+    mode_rx = np.tile(mode_ref[:, None], (1, n)).astype(np.int8)
+    mode_msg = np.ones((steps, n), dtype=bool)
+    truth_v2i = np.zeros((steps, n), dtype=bool)
+    for atk in (a for a in scenario.attacks if a.channel == "v2i"):
+        act = _active_mask(atk, t)
+        k0 = int(np.argmax(act)) if act.any() else steps
+        for i in atk.vehicles:
+            col = i - 1
+            truth_v2i[act, col] = True
+            if atk.kind == "fdi":
+                mode_rx[act, col] = atk.mode
+            elif atk.kind == "dos":
+                mode_rx[act, col] = mode_rx[max(k0 - 1, 0), col]
+                mode_msg[act, col] = False
+            elif atk.kind == "replay":
+                w = max(int(round(atk.window_s / dt)), 1)
+                idx = np.nonzero(act)[0]
+                mode_rx[idx, col] = mode_rx[k0 - w + np.mod(idx - k0, w), col]
+    return mode_ref, mode_rx, mode_msg, truth_v2i
 
 
 def _active_mask(atk: Attack, t: np.ndarray) -> np.ndarray:
