@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
@@ -30,6 +31,10 @@ def parse_list(text: str, option: str) -> tuple[str, ...]:
     return items
 
 
+#: Worker processes by default: the machine's cores, at most 2 (results do not depend on it).
+DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
+
+
 @app.command("calibrate")
 @handle_errors
 def calibrate_command(
@@ -46,7 +51,7 @@ def calibrate_command(
     gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Thresholds file to write (THRESHOLDS.json).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the thresholds document on stdout.")] = False,
-    workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 1,
+    workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
 ) -> None:
     """Derive J_DS and J_IS for a target false-alarm probability from nominal runs."""

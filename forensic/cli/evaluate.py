@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import time
 from pathlib import Path
 from typing import Annotated
@@ -40,6 +41,10 @@ def thresholds_by_variant(paths: list[Path]) -> dict[str | None, Path]:
     return out
 
 
+#: Worker processes by default: the machine's cores, at most 2 (results do not depend on it).
+DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
+
+
 @app.command("evaluate")
 @handle_errors
 def evaluate_command(
@@ -54,7 +59,7 @@ def evaluate_command(
     out: Annotated[Path | None, typer.Option("--out", help="Result file to write (RESULT.json).")] = None,
     html: Annotated[Path | None, typer.Option("--html", help="Self-contained HTML page to write.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the result JSON on stdout.")] = False,
-    workers: Annotated[int, typer.Option("--workers", help="Worker processes.")] = 1,
+    workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
 ) -> None:
     """Run a seeded attack campaign; compare the bank's variants and a CUSUM baseline."""
