@@ -338,3 +338,24 @@ def test_link_cut_dos_is_not_isolated_as_v2i_with_either_loss_policy() -> None:
                                ob._run_coupled(inputs, cfg, disc, prep)[1], atol=1e-9)
     with pytest.raises(ConfigError, match="v2v_loss"):
         ob.BankConfig(v2v_loss="nope").validate()
+
+
+def test_fast_path_equals_reference_on_non_uniform_steps_with_a_mode_switch() -> None:
+    """The per-sample-configuration branch of the fast path (jittered steps, a mode switch,
+    a DoS that brings in the second loss hypothesis) against the step-by-step reference."""
+    rng = np.random.default_rng(3)
+    sc = replace(BUILTIN_SCENARIOS["paper-v2x-mixed"], duration_s=40.0, rate_hz=20.0, mode_schedule=((30.0, 1),))
+    trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s))
+    times = trace.frame.filter(pl.col("vehicle") == 0)["t_ns"].to_numpy()
+    keep = times[(rng.random(times.size) > 0.25) | (np.arange(times.size) == 0)]
+    _, inputs = trace_to_inputs(Trace(trace.frame.filter(pl.col("t_ns").is_in(keep.tolist())), trace.meta), 1.0)
+    assert np.unique(np.diff(inputs.t_s).round(6)).size > 2 and len(np.unique(inputs.mode)) == 2
+    cfg = ob.BankConfig()
+    disc = ob._Discretizer(cfg)
+    prep = ob._prepare(inputs, cfg, disc.C)
+    assert prep.u_iso_alt is not None
+    fast = ob._run_linear(inputs, cfg, disc, prep)
+    ref = ob._run_coupled(inputs, cfg, disc, prep)
+    np.testing.assert_allclose(fast[0], ref[0], atol=1e-9)
+    np.testing.assert_allclose(fast[1], ref[1], atol=1e-9)
+    assert (fast[2] == ref[2]).all()
