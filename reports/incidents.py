@@ -266,6 +266,12 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         headline = f"No attack detected on the {monitored} monitored vehicles."
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
+    no_v2x = any(str(w.get("location", "")) == "column v2v_u_rx_mps2"
+                 for w in (fnd.get("warnings") or []) if isinstance(w, dict))
+    if attacked and no_v2x:
+        headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
+                    "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
+                    "attack by itself.")
     return {
         "attacked": bool(attacked),
         "headline": headline,
