@@ -28,6 +28,7 @@ from forensic.provenance import input_record
 from forensic.trace import Trace, new_metadata
 from ingest import units
 from ingest.accounting import RowAccount
+from ingest.files import is_number, read_small_file
 from ingest.registry import SNIFF_BYTES, Ingester, IngestOptions, register
 
 PRODUCER = "ingest.epa"
@@ -63,14 +64,6 @@ def _lines(data: bytes) -> list[Line]:
     if out and out[-1].text == "" and data.endswith(b"\n"):
         out.pop()
     return out
-
-
-def _is_number(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
 
 
 def _tokens(text: str) -> list[str]:
@@ -109,7 +102,7 @@ def sniff_schedule(head: bytes, complete: bool) -> bool:
     if len(preamble) > MAX_PREAMBLE_LINES:
         return False
     data = [_tokens(ln.text) for ln in body if not _skippable(ln.text)][:20]
-    good = [t for t in data if len(t) == 2 and all(_is_number(x) for x in t)]
+    good = [t for t in data if len(t) == 2 and all(is_number(x) for x in t)]
     return len(good) >= 2 and 4 * len(good) >= 3 * len(data)
 
 
@@ -180,7 +173,7 @@ def _parse_body(body: list[Line], to_mps: float, account: RowAccount) -> tuple[l
             reject("bad_cell", line, f"bad cell: {len(tokens)} fields in {line.text.strip()[:40]!r}, "
                                      "expected 2 (time s, speed)", "fields")
             continue
-        if not all(_is_number(x) for x in tokens):
+        if not all(is_number(x) for x in tokens):
             reject("bad_cell", line, f"bad cell: {line.text.strip()[:40]!r} is not two numbers (time s, speed)")
             continue
         t, v = float(tokens[0]), float(tokens[1])
@@ -270,23 +263,12 @@ class EpaIngester(Ingester):
 
 
 def _read(path: Path) -> bytes:
-    """The file's bytes (read-only), refusing sizes no schedule has.
+    """The whole file (small by nature), read-only.
 
     Raises:
-        IngestError: missing, unreadable or too large.
+        IngestError: missing, a folder, unreadable or too large.
     """
-    try:
-        size = path.stat().st_size
-        if size > MAX_BYTES:
-            raise IngestError(f"{path}: {size} bytes; a drive schedule is under {MAX_BYTES} bytes")
-        with open(path, "rb") as handle:
-            return handle.read()
-    except FileNotFoundError:
-        raise IngestError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise IngestError(f"{path}: is a folder, expected a drive schedule file") from None
-    except OSError as err:
-        raise IngestError(f"{path}: cannot read ({err.strerror or err})") from None
+    return read_small_file(path, MAX_BYTES, "a drive schedule")
 
 
 register(EpaIngester())

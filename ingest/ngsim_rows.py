@@ -17,6 +17,7 @@ import polars as pl
 from forensic.errors import IngestError
 from ingest import units
 from ingest.accounting import RowAccount
+from ingest.files import is_number
 from ingest.ngsim_chains import TRAJECTORY_GAP_MS
 
 #: The 25 columns of the current NGSIM CSV, in order and spelling.
@@ -108,14 +109,6 @@ def _header_layout(line: str) -> Layout | None:
     return Layout(f"csv-{len(columns)}", "csv", tuple(columns), "Location" in columns)
 
 
-def _is_number(token: str) -> bool:
-    try:
-        float(token)
-    except ValueError:
-        return False
-    return True
-
-
 def layout_from_head(head: bytes, complete: bool) -> Layout | None:
     """The layout the first bytes of a file show, or ``None`` when they are not NGSIM.
 
@@ -131,7 +124,7 @@ def layout_from_head(head: bytes, complete: bool) -> Layout | None:
     if lines and "," in lines[0]:
         return _header_layout(lines[0])
     data = [ln.split() for ln in lines if ln.strip()][:5]
-    if data and all(len(t) == len(TEXT_COLUMNS) and all(_is_number(x) for x in t) for t in data):
+    if data and all(len(t) == len(TEXT_COLUMNS) and all(is_number(x) for x in t) for t in data):
         return Layout(f"text-{len(TEXT_COLUMNS)}", "text", TEXT_COLUMNS, False)
     return None
 

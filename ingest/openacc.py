@@ -41,6 +41,7 @@ from forensic.trace import Trace, conform, new_metadata
 from ingest import units
 from ingest.accounting import RowAccount
 from ingest.epa import derive
+from ingest.files import read_small_file
 from ingest.registry import Ingester, IngestOptions, register
 
 PRODUCER = "ingest.openacc"
@@ -78,23 +79,12 @@ def sniff_openacc(head: bytes) -> bool:
 
 
 def _read(path: Path) -> bytes:
-    """The file's bytes.
+    """The whole file (small by nature), read-only.
 
     Raises:
         IngestError: missing, a folder, unreadable or too large.
     """
-    try:
-        size = path.stat().st_size
-        if size > MAX_BYTES:
-            raise IngestError(f"{path}: {size} bytes; an OpenACC segment is under {MAX_BYTES} bytes")
-        with open(path, "rb") as handle:
-            return handle.read()
-    except FileNotFoundError:
-        raise IngestError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise IngestError(f"{path}: is a folder, expected an OpenACC CSV file") from None
-    except OSError as err:
-        raise IngestError(f"{path}: cannot read ({err.strerror or err})") from None
+    return read_small_file(path, MAX_BYTES, "an OpenACC CSV")
 
 
 class _Columns:
