@@ -43,10 +43,23 @@ class EvidenceOptions:
         repeat_min_distinct: fewest distinct values in a repeated run (a constant is no
             evidence of a replay).
         repeat_resolution: values closer than this count as one value, m/s^2 (rounding
-            noise around 0 repeats in any simulation at standstill).
+            noise around 0 repeats in any simulation at standstill). The resolution used
+            is the larger of this and the message's own quantum (the smallest change
+            between consecutive received values).
+        repeat_min_bits: a repeated run must carry at least this much information,
+            ``sum log2(1 + |change| / resolution)`` over its consecutive values, bits: a
+            quantised, slowly changing honest signal repeats short windows by chance
+            (about ``2**-bits`` per comparison), a replay of a recorded stretch does not.
         stop_min_s: shortest silence that counts as messages stopped, s.
         stop_interval_factor: the silence must also exceed this many median intervals
             between the vehicle's messages.
+        stop_false_rate: a silence is evidence only if a loss process like the one the
+            log shows elsewhere (bursty, Gilbert-Elliott: the chance that a lost sample is
+            followed by another lost one, estimated from the vehicle's other silences)
+            would produce a silence that long fewer than this many times in the log.
+        mismatch_min_s: shortest run of a received mode differing from ``mode_ref`` that
+            is evidence, s (a mode command reaches a vehicle with some latency: a shorter
+            run is counted as tolerated, not reported).
         stale_min_s: shortest run of one unchanged message, s.
         seq_jump_tolerance: a sequence step larger than the sender's usual rate predicts
             by more than this many numbers is a jump.
@@ -57,8 +70,11 @@ class EvidenceOptions:
     repeat_min_s: float = 1.0
     repeat_min_distinct: int = 3
     repeat_resolution: float = 1e-6
+    repeat_min_bits: float = 24.0
     stop_min_s: float = 1.0
     stop_interval_factor: float = 3.0
+    stop_false_rate: float = 0.01
+    mismatch_min_s: float = 0.5
     stale_min_s: float = 2.0
     seq_jump_tolerance: int = 5
     max_events_per_kind: int = 50
@@ -66,8 +82,9 @@ class EvidenceOptions:
     def to_json(self) -> dict[str, Any]:
         return {
             "repeat_min_s": self.repeat_min_s, "repeat_min_distinct": self.repeat_min_distinct,
-            "repeat_resolution": self.repeat_resolution,
+            "repeat_resolution": self.repeat_resolution, "repeat_min_bits": self.repeat_min_bits,
             "stop_min_s": self.stop_min_s, "stop_interval_factor": self.stop_interval_factor,
+            "stop_false_rate": self.stop_false_rate, "mismatch_min_s": self.mismatch_min_s,
             "stale_min_s": self.stale_min_s, "seq_jump_tolerance": self.seq_jump_tolerance,
             "max_events_per_kind": self.max_events_per_kind,
         }
@@ -91,6 +108,8 @@ class _Context:
         self.t0 = trace.t0_ns
         self.mode_names = mode_names
         self.options = options
+        #: rule -> runs below its tolerance (latency, the log's own loss, chance repeats).
+        self.tolerated: dict[str, int] = {}
         self.topics: dict[str, str] = {}
         for rec in trace.meta.get("provenance") or []:
             tm = rec.get("topic_map") if isinstance(rec, dict) else None
@@ -112,6 +131,10 @@ class _Context:
 
     def end(self, veh: _Vehicle, e: int) -> int | None:
         return int(veh.t_ns[e]) if e < veh.t_ns.size else None
+
+    def tolerate(self, rule: str) -> None:
+        """Count one run that stayed below ``rule``'s tolerance."""
+        self.tolerated[rule] = self.tolerated.get(rule, 0) + 1
 
 
 def runs(mask: np.ndarray) -> list[tuple[int, int]]:
@@ -194,6 +217,13 @@ def log_evidence(trace: Trace, file: str | None, mode_names: dict[int, str],
             if has_sender:
                 events += sender_mismatch(ctx, veh)
         out[veh.index] = _truncate(ctx, veh, events)
+    reasons = {"mode_rx_mismatch": f"shorter than {ctx.options.mismatch_min_s:g} s (latency)",
+               "v2v_stopped": "as long as the log's own message loss explains",
+               "v2i_stopped": "as long as the log's own message loss explains",
+               "v2v_repeat": f"carrying less than {ctx.options.repeat_min_bits:g} bits at the messages' "
+                             "resolution (a chance repeat of a quantised signal)"}
+    for rule, count in sorted(ctx.tolerated.items()):
+        notes.append(f"{count} {rule} run(s) within tolerance, not reported: {reasons[rule]}")
     if skipped_repeats:
         notes.append(f"{skipped_repeats} runs of repeated V2V values carried new sequence numbers "
                      "(fresh messages with a repeating payload) and are not reported as repeats")
@@ -246,9 +276,15 @@ def mode_mismatch(ctx: _Context, veh: _Vehicle) -> list[dict[str, Any]]:
     mism = ok & (np.nan_to_num(held) != np.nan_to_num(ref))
     key = np.nan_to_num(held) * 1000 + np.nan_to_num(ref)
     out = []
+    t = veh.t_ns
+    step_ns = float(np.median(np.diff(t))) if t.size > 1 else 0.0
     for s, e in keyed_runs(mism, key):
         msgs = int((~np.isnan(rx[s:e])).sum())
         end_ns = ctx.end(veh, e)
+        duration_ns = (end_ns if end_ns is not None else t[-1] + step_ns) - t[s]
+        if duration_ns < ctx.options.mismatch_min_s * 1e9:
+            ctx.tolerate("mode_rx_mismatch")
+            continue
         last = int(np.nonzero(~np.isnan(rx[: s + 1]))[0][-1])
         until = f"to {fmt_s((end_ns - ctx.t0) / 1e9)}" if end_ns is not None else "to the end of the log"
         held_note = "" if last == s else f" (held from the message at {fmt_s((veh.t_ns[last] - ctx.t0) / 1e9)})"
@@ -258,7 +294,8 @@ def mode_mismatch(ctx: _Context, veh: _Vehicle) -> list[dict[str, Any]]:
             f"{ctx.mode(ref[s])}, from {fmt_s((veh.t_ns[s] - ctx.t0) / 1e9)} {until} ({msgs} messages)",
             ctx.src(["v2i_mode_rx", "mode_ref"], int(veh.row[s]), veh.index),
             {"received_mode": int(held[s]), "mode_ref": int(ref[s]), "samples": e - s, "messages": msgs,
-             "held_from_s": round_s((veh.t_ns[last] - ctx.t0) / 1e9), "ongoing": end_ns is None},
+             "held_from_s": round_s((veh.t_ns[last] - ctx.t0) / 1e9), "ongoing": end_ns is None,
+             "duration_s": round_s(duration_ns / 1e9)},
             end_ns))
     return out
 
@@ -275,21 +312,33 @@ def stopped(ctx: _Context, veh: _Vehicle, column: str, kind: str) -> list[dict[s
     median_ns = float(np.median(intervals)) if intervals.size else 0.0
     min_ns = max(ctx.options.stop_min_s * 1e9, ctx.options.stop_interval_factor * median_ns)
     what = "V2V" if kind == "v2v_stopped" else "V2I"
+    silences = [(s, e, (t[e] if e < t.size else t[-1]) - t[s - 1]) for s, e in runs(~present) if s > first]
+    # Messages missed in each silence, in the sender's usual interval.
+    missed = [max(0, int(round(sil / median_ns)) - 1) if median_ns > 0 else 0 for _, _, sil in silences]
+    loss_runs = [m for m in missed if m > 0]
     out = []
-    for s, e in runs(~present):
-        if s <= first:
-            continue
-        resumed = e < t.size
-        silence = (t[e] if resumed else t[-1]) - t[s - 1]
+    for (s, e, silence), m in zip(silences, missed, strict=True):
         if silence < min_ns:
             continue
+        # The log's own loss process, without this silence: the chance that a lost message
+        # is followed by another lost one (Gilbert-Elliott bad state), with a uniform prior.
+        others = list(loss_runs)
+        others.remove(m)
+        continuation = (sum(others) - len(others) + 1) / (sum(others) + 2)
+        expected = (len(others) + 1) * continuation ** max(m - 1, 0)
+        if expected >= ctx.options.stop_false_rate:
+            ctx.tolerate(kind)
+            continue
+        resumed = e < t.size
         t_s = (t[s] - ctx.t0) / 1e9
         until = f"until {fmt_s((t[e] - ctx.t0) / 1e9)}" if resumed else "to the end of the log"
         ev: dict[str, Any] = {
             "last_message_s": round_s((t[s - 1] - ctx.t0) / 1e9),
             "last_value": round_s(float(x[s - 1])),
             "missing_samples": e - s, "silence_s": round_s(silence / 1e9), "ongoing": not resumed,
-            "median_interval_s": round_s(median_ns / 1e9),
+            "median_interval_s": round_s(median_ns / 1e9), "missed_messages": m,
+            "loss_runs_elsewhere": len(others), "burst_continuation": round_s(continuation),
+            "expected_silences_this_long": float(f"{expected:.3g}"),
         }
         if kind == "v2v_stopped" and "v2v_seq" in veh.cols and not np.isnan(veh.cols["v2v_seq"][s - 1]):
             ev["last_seq"] = int(veh.cols["v2v_seq"][s - 1])
@@ -362,9 +411,13 @@ def repeats(ctx: _Context, veh: _Vehicle) -> tuple[list[dict[str, Any]], int]:
     vals = np.ascontiguousarray(x[p])
     if vals.size <= w:
         return [], 0
+    steps = np.abs(np.diff(vals))
+    positive = steps[steps > 0]
+    resolution = max(ctx.options.repeat_resolution, float(positive.min()) if positive.size else 0.0)
     win = np.lib.stride_tricks.sliding_window_view(vals, w)
     srt = np.sort(win, axis=1)
-    distinct = 1 + (np.diff(srt, axis=1) > ctx.options.repeat_resolution).sum(axis=1)
+    distinct = 1 + (np.diff(srt, axis=1) > 0.5 * resolution).sum(axis=1)
+    bits_per_step = np.log2(1.0 + steps / resolution)
     keys = np.ascontiguousarray(win).view(np.dtype((np.void, 8 * w))).ravel()
     _, first_idx, inverse = np.unique(keys, return_index=True, return_inverse=True)
     first_of = first_idx[inverse.ravel()]
@@ -375,6 +428,10 @@ def repeats(ctx: _Context, veh: _Vehicle) -> tuple[list[dict[str, Any]], int]:
     for a, b in runs(rep):
         start, last = p[a], p[b - 1 + w - 1]
         src0 = p[first_of[a]]
+        bits = float(bits_per_step[a: b - 1 + w - 1].sum())
+        if bits < ctx.options.repeat_min_bits:
+            ctx.tolerate("v2v_repeat")
+            continue
         if seq is not None:
             before, inside = seq[: start], seq[start: last + 1]
             known = before[~np.isnan(before)]
@@ -394,7 +451,8 @@ def repeats(ctx: _Context, veh: _Vehicle) -> tuple[list[dict[str, Any]], int]:
             {"repeated_messages": b - a + w - 1, "window_messages": w, "lag_s": round_s(lag_ns / 1e9),
              "earlier_start_s": round_s((t[src0] - ctx.t0) / 1e9),
              "earlier_end_s": round_s((earlier_end - ctx.t0) / 1e9),
-             "earlier_row": int(veh.row[src0])}, t[last]))
+             "earlier_row": int(veh.row[src0]), "resolution": float(f"{resolution:.6g}"),
+             "information_bits": round(bits, 1)}, t[last]))
     return out, skipped
 
 

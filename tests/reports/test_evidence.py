@@ -179,3 +179,46 @@ def test_notes_when_columns_are_absent() -> None:
     assert any("no V2I messages" in n for n in notes)
     _, notes = evidence(tiny(signal()))
     assert any("no v2v_seq column" in n for n in notes)
+
+
+def test_silences_judged_against_the_logs_own_bursty_loss() -> None:
+    """Bursts of 2-6 lost messages are this log's normal; 1.2 s of silence is explained by
+    them, 4 s is not."""
+    u = signal(3)
+    for s in (5, 17, 33, 41, 52, 77, 88):
+        u[s:s + 2 + s % 5] = np.nan
+    u[60:72] = np.nan  # 1.2 s: longer than stop_min_s, but such a burst is likely here
+    events, notes = evidence(tiny(u))
+    assert kinds(events, "v2v_stopped") == []
+    assert any("v2v_stopped run(s) within tolerance" in n for n in notes)
+    u[20:60] = np.nan  # 4 s
+    (stop,) = kinds(evidence(tiny(u))[0], "v2v_stopped")
+    assert stop["t_s"] == 1.7  # the burst at 1.7 s runs into it
+    assert stop["evidence"]["expected_silences_this_long"] < 0.01
+    assert 0 < stop["evidence"]["burst_continuation"] < 1
+
+
+def test_mode_received_late_by_latency_is_not_evidence() -> None:
+    ref = np.ones(K)
+    ref[50:] = 2
+    rx = np.ones(K)
+    rx[51:] = 2  # one sample late: 100 ms of latency
+    events, notes = evidence(tiny(signal(), mode_rx=rx, mode_ref=ref))
+    assert kinds(events, "mode_rx_mismatch") == []
+    assert any("mode_rx_mismatch run(s) within tolerance" in n for n in notes)
+    rx[51:60] = 1  # the old mode kept for 1 s after the switch
+    (mis,) = kinds(evidence(tiny(signal(), mode_rx=rx, mode_ref=ref))[0], "mode_rx_mismatch")
+    assert (mis["t_s"], mis["evidence"]["duration_s"]) == (5.0, 1.0)
+
+
+def test_quantised_honest_messages_do_not_repeat_by_chance() -> None:
+    """A slow signal quantised to 0.01 m/s^2 (BSM resolution) repeats short windows of
+    values; that is no replay. A replayed stretch of a quantised, changing signal is."""
+    slow = np.round(0.05 * np.sin(np.arange(K) * 2 * np.pi / 25), 2)
+    events, notes = evidence(tiny(slow, seq=np.arange(K)), repeat_min_s=0.5)
+    assert kinds(events, "v2v_repeat") == []
+    busy = np.round(signal(5), 2)
+    busy[60:90] = busy[10:40]
+    (rep,) = kinds(evidence(tiny(busy), repeat_min_s=0.5)[0], "v2v_repeat")
+    assert rep["t_s"] == 6.0 and rep["evidence"]["resolution"] == 0.01
+    assert rep["evidence"]["information_bits"] >= 24
