@@ -73,7 +73,7 @@ def naive_bank(inputs: ob.BankInputs, config: ob.BankConfig) -> tuple[np.ndarray
                     x_iso = x_det.copy()
                 r = h[k] - x_det[0]
                 r_c[b, k, i - 1] = r * r
-                if not active and r * r > config.J_DS:
+                if not active and r * r > config.j_ds:
                     active = True
                     x_iso = x_det.copy()
                 if active:

@@ -431,7 +431,7 @@ def evaluate(setup: EvaluationSetup, base: BankConfig, variants: tuple[str, ...]
         configs[cusum.source_variant] = replace(base, variant=cusum.source_variant)
     for cfg in configs.values():
         cfg.validate()
-    reducer = functools.partial(_reduce_chunk, cusum=cusum, ops={v: configs[v].J_DS for v in variants})
+    reducer = functools.partial(_reduce_chunk, cusum=cusum, ops={v: configs[v].j_ds for v in variants})
     parts = map_chunks([r.scenario for r in runs], [r.profile for r in runs], configs, reducer,
                        setup.chunk_runs, setup.workers)
     onset = np.concatenate([p["onset_k"] for p in parts])
@@ -451,9 +451,9 @@ def evaluate(setup: EvaluationSetup, base: BankConfig, variants: tuple[str, ...]
             m["parameters"] = cusum.to_json()
         else:
             m = detector_metrics(s, onset, v2v, v2i, labels, RC_GRID, dt, setup.duration_s,
-                                 configs[name].J_DS, isolation=True)
+                                 configs[name].j_ds, isolation=True)
             m["kind"] = "observer"
-            m["thresholds"] = {"J_DS": configs[name].J_DS, "J_IS": configs[name].J_IS}
+            m["thresholds"] = {"J_DS": configs[name].j_ds, "J_IS": configs[name].j_is}
         detectors[name] = m
     counts: dict[str, int] = {}
     for lab in labels:

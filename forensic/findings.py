@@ -76,10 +76,10 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         iso_s = _round(t_s[k_iso]) if k_iso >= 0 else None
         verdict = "v2i" if iso_s is not None else ("v2v" if det_s is not None else "nominal")
         events: list[dict[str, Any]] = []
-        for ex in excursions(t_s, out.r_c[0, :, j], cfg.J_DS):
-            events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.J_DS, **_rounded(ex)})
-        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.J_IS):
-            events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.J_IS, **_rounded(ex)})
+        for ex in excursions(t_s, out.r_c[0, :, j], cfg.j_ds):
+            events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.j_ds, **_rounded(ex)})
+        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.j_is):
+            events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.j_is, **_rounded(ex)})
         events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
         own = valid_all[:, i]
         left = False
@@ -221,8 +221,8 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
         "r_m": out.r_m[0].T.ravel(),
         "r_c": out.r_c[0].T.ravel(),
         "psi_m": psi.T.ravel(),
-        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.J_DS).T.ravel(),
-        "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.J_IS).T.ravel(),
+        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.j_ds).T.ravel(),
+        "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is).T.ravel(),
         "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
         "valid": out.valid[0].T.ravel(),
     })
@@ -242,7 +242,7 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     res_path = residuals_path_for(out)
-    meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.J_DS, "J_IS": result.config.J_IS},
+    meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.j_ds, "J_IS": result.config.j_is},
             "variant": result.config.variant, "tool_version": __version__}
     residual_frame(result).write_parquet(
         res_path, compression="zstd", metadata={RESIDUALS_KEY: json.dumps(meta, sort_keys=True)}

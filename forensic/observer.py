@@ -23,6 +23,7 @@ import numpy as np
 from scipy.linalg import expm
 
 from forensic import paper
+from forensic.control_residual import NoiseOptions
 from forensic.errors import ConfigError, ModelError
 from forensic.model import PlatoonModel, matrices_for
 
@@ -38,6 +39,13 @@ VARIANTS: dict[str, str] = {
     "really applied, recovered from its measured acceleration through the engine lag "
     "(u = a + Sigma da/dt); isolator by the same kinematics and the received u; r_c = r^2",
 }
+VARIANTS["control-residual"] = (
+    "noise-aware: the CACC law's equation error (the control applied beyond what the law "
+    "predicts from the predecessor's measured kinematics), state-variable filtered, against a "
+    "threshold derived from the log's own estimated noise and a false-alarm rate; isolator: the "
+    "same with the received u (forensic/control_residual.py)")
+#: Variants whose thresholds are derived per log from its estimated noise.
+NOISE_AWARE_VARIANTS = ("control-residual",)
 DEFAULT_VARIANT = "recovered-control"
 
 # Input columns of an observer: v_p, a_p (first-order hold), u_p (zero-order hold), y
@@ -54,8 +62,11 @@ class BankConfig:
         C: (q, 4) output matrix; the last column (u) must be zero (u is not measured).
         detector_gains: mode index -> L (4, q).
         isolator_gains: mode index -> M (4, q).
-        J_DS: V2X detection threshold on ``r_c`` (m^2).
-        J_IS: V2I isolation threshold on ``|psi|`` (m).
+        J_DS: V2X detection threshold on ``r_c`` (m^2 for the observer variants; for
+            ``control-residual`` a multiple of each vehicle's derived threshold); None: the
+            variant's default (:attr:`j_ds`).
+        J_IS: V2I isolation threshold on ``|psi|`` (m; for ``control-residual`` a multiple
+            of each vehicle's derived threshold); None: the variant's default (:attr:`j_is`).
         model: the platoon model (mode table, Sigma, standstill distance).
         gap_s: a step between samples longer than this is a data gap (re-initialise).
         v2v_loss: what the isolator assumes a vehicle does while no V2V message arrives:
@@ -72,12 +83,28 @@ class BankConfig:
     C: np.ndarray = field(default_factory=lambda: paper.DEFAULT_C.copy())
     detector_gains: dict[int, np.ndarray] = field(default_factory=lambda: dict(paper.PAPER_GAINS))
     isolator_gains: dict[int, np.ndarray] = field(default_factory=lambda: dict(paper.PAPER_GAINS))
-    J_DS: float = paper.J_DS
-    J_IS: float = paper.J_IS
+    J_DS: float | None = None
+    J_IS: float | None = None
     model: PlatoonModel = field(default_factory=PlatoonModel)
     gap_s: float = 1.0
     isolator_start: str | None = None
     v2v_loss: str | None = None
+    noise: NoiseOptions = field(default_factory=NoiseOptions)
+
+    @property
+    def j_ds(self) -> float:
+        """The detection threshold: ``J_DS``, else the paper's 0.25 m^2 (observer variants)
+        or 1 (``control-residual``: exactly the derived threshold)."""
+        if self.J_DS is not None:
+            return float(self.J_DS)
+        return 1.0 if self.variant in NOISE_AWARE_VARIANTS else paper.J_DS
+
+    @property
+    def j_is(self) -> float:
+        """The isolation threshold: ``J_IS``, else the paper's 0.75 m or 1 (``control-residual``)."""
+        if self.J_IS is not None:
+            return float(self.J_IS)
+        return 1.0 if self.variant in NOISE_AWARE_VARIANTS else paper.J_IS
 
     @property
     def v2v_loss_resolved(self) -> str:
@@ -109,14 +136,19 @@ class BankConfig:
             raise ConfigError(f"C must be q x 4 with 1 <= q <= 3, got shape {C.shape}")
         if np.any(C[:, 3] != 0):
             raise ConfigError("C: the last column (the control u) must be zero: u is not measured")
-        if not (np.isfinite(self.J_DS) and np.isfinite(self.J_IS) and self.J_DS > 0 and self.J_IS > 0):
-            raise ConfigError(f"thresholds must be finite and > 0, got J_DS={self.J_DS}, J_IS={self.J_IS}")
+        if not (np.isfinite(self.j_ds) and np.isfinite(self.j_is) and self.j_ds > 0 and self.j_is > 0):
+            raise ConfigError(f"thresholds must be finite and > 0, got J_DS={self.j_ds}, J_IS={self.j_is}")
         if not self.gap_s > 0:
             raise ConfigError(f"gap_s must be > 0, got {self.gap_s}")
         if self.v2v_loss not in (None, "hold", "drop", "either"):
             raise ConfigError(f"v2v_loss must be 'hold', 'drop' or 'either', got {self.v2v_loss!r}")
         if self.isolator_start not in (None, "detector", "measured"):
             raise ConfigError(f"isolator_start must be 'detector' or 'measured', got {self.isolator_start!r}")
+        problems = self.noise.validate()
+        if problems:
+            raise ConfigError("noise-aware detector: " + "; ".join(problems))
+        if self.variant in NOISE_AWARE_VARIANTS:
+            return  # no observer gains: the equation error needs no stability check
         for label, gains in (("detector", self.detector_gains), ("isolator", self.isolator_gains)):
             for mode in self.model.modes:
                 if mode not in gains:
@@ -142,12 +174,16 @@ class BankConfig:
                          "M": np.asarray(self.isolator_gains[m]).tolist()}
                 for m in sorted(self.model.modes)
             },
-            "thresholds": {"J_DS": self.J_DS, "J_IS": self.J_IS},
+            "thresholds": {"J_DS": self.j_ds, "J_IS": self.j_is},
             "model": self.model.to_json(),
             "gap_s": self.gap_s,
             "isolator_start": self.isolator_start_resolved,
             "v2v_loss": self.v2v_loss_resolved,
             "input_hold": {"v_p, a_p, y": "first-order", "u_p": "zero-order"},
+            **({"noise": self.noise.to_json(),
+                "residual_units": {"r_c": "|rho| / threshold", "psi": "rho_iso / threshold",
+                                   "u_dev_mps2": "m/s^2"}}
+               if self.variant in NOISE_AWARE_VARIANTS else {}),
         }
 
 
@@ -198,6 +234,9 @@ class BankOutputs:
             a vehicle's first sample initialises without being a gap.
         peak_r_c: (B, n) largest ``r_c`` over the run (0 if never evaluated), m^2.
         peak_psi: (B, n) largest ``|psi|`` while the isolator was active (0 if never), m.
+        deviation_mps2: (B, K, n) control discrepancy ``rho`` of the noise-aware variant,
+            m/s^2 (None for the others or without series).
+        noise: per run, the noise-aware variant's estimated noise and thresholds.
     """
 
     r_m: np.ndarray | None
@@ -209,6 +248,8 @@ class BankOutputs:
     gap_starts: np.ndarray
     peak_r_c: np.ndarray
     peak_psi: np.ndarray
+    deviation_mps2: np.ndarray | None = None
+    noise: list[dict[str, Any]] | None = None
 
 
 class _Discretizer:
@@ -452,6 +493,8 @@ def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> Ban
     if np.any(~np.isin(modes, list(config.model.modes))):
         bad = sorted(set(np.unique(modes).tolist()) - set(config.model.modes))
         raise ConfigError(f"mode_ref holds modes {bad} that are not in the mode table {sorted(config.model.modes)}")
+    if config.variant in NOISE_AWARE_VARIANTS:
+        return _run_control_residual(inputs, config, series)
     disc = _Discretizer(config)
     prep = _prepare(inputs, config, disc.C)
     if config.variant == "recovered-control" and not series:
@@ -462,6 +505,31 @@ def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> Ban
     if not series:
         out.r_m = out.r_c = out.psi_m = None
     return out
+
+
+def _run_control_residual(inputs: BankInputs, config: BankConfig, series: bool) -> BankOutputs:
+    """The noise-aware variant: equation errors over their derived thresholds."""
+    from forensic.control_residual import control_residuals
+
+    res = control_residuals(inputs, config)
+    K = res.present.shape[0]
+    r_c = np.abs(res.deviation_mps2) / res.j_det_mps2
+    over = np.nan_to_num(r_c, nan=0.0) > config.j_ds
+    detected_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
+    start = np.where(detected_k < 0, K, detected_k)[None]  # (1, B, n)
+    active = res.evaluated & (np.arange(K)[:, None, None] >= start)
+    psi = np.where(active, res.iso_deviation_mps2 / res.j_iso_mps2, np.nan)
+    abs_psi = np.abs(np.nan_to_num(psi))
+    iso_over = abs_psi > config.j_is
+    isolated_k = np.where(iso_over.any(axis=0), iso_over.argmax(axis=0), -1)
+    seen_before = np.zeros_like(res.present)
+    seen_before[1:] = np.logical_or.accumulate(res.present[:-1], axis=0)
+    gaps = res.restart & seen_before
+    return BankOutputs(
+        r_m=None, r_c=_time_major(r_c) if series else None, psi_m=_time_major(psi) if series else None,
+        valid=_time_major(res.evaluated), detected_k=detected_k, isolated_k=isolated_k,
+        gap_starts=_time_major(gaps), peak_r_c=np.nan_to_num(r_c).max(axis=0), peak_psi=abs_psi.max(axis=0),
+        deviation_mps2=_time_major(res.deviation_mps2) if series else None, noise=res.noise)
 
 
 def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np.ndarray,
@@ -478,7 +546,7 @@ def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np
     active = _time_major(_time_major(ok) & (np.arange(K)[None, :, None] >= start))
     psi = _select(active, prep.h - h_iso, np.nan)
     abs_psi = np.abs(np.nan_to_num(psi))
-    over = abs_psi > config.J_IS
+    over = abs_psi > config.j_is
     isolated_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
     peak_r_c = np.nan_to_num(r_c).max(axis=0)
     peak_psi = abs_psi.max(axis=0)
@@ -593,8 +661,8 @@ def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep
     active = np.zeros(N, dtype=bool)
     any_active = False
     from_detector = config.isolator_start_resolved == "detector"
-    J = config.J_DS
-    J_IS = config.J_IS
+    J = config.j_ds
+    J_IS = config.j_is
     any_restart = prep.restart.any(axis=(1, 2))
     D = Pd.shape[1]
     cfg_id = mode_pos[:-1] * D + dt_index[:, None]  # (K-1, B) configuration of each step
@@ -740,7 +808,7 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
             rc_k = np.maximum(0.0, r_k**2 - e_prev[k])
         else:
             rc_k = r_k**2
-        newly = prep.present[k] & (rc_k > config.J_DS) & ~active
+        newly = prep.present[k] & (rc_k > config.j_ds) & ~active
         if newly.any():
             detected_k[newly] = k
             active |= newly

@@ -114,7 +114,7 @@ def test_no_flag_on_nominal_runs_over_20_seeds_full_udds_duration(name: str) -> 
     assert (out.detected_k < 0).all()
     assert (out.isolated_k < 0).all()
     # And a margin: the largest nominal r_c stays well under J_DS.
-    assert np.nanmax(out.r_c) < 0.6 * ob.BankConfig().J_DS
+    assert np.nanmax(out.r_c) < 0.6 * ob.BankConfig().j_ds
 
 
 def test_batch_equals_one_run_at_a_time() -> None:
@@ -310,7 +310,7 @@ def test_isolator_start_from_measurements_widens_the_v2v_margin() -> None:
     printed = ob.run_bank(inputs, ob.BankConfig(isolator_start="detector"))
     assert ob.BankConfig().isolator_start_resolved == "measured"
     assert ob.BankConfig(variant="paper").isolator_start_resolved == "detector"
-    assert measured.peak_psi[0, 2] < 0.3 * ob.BankConfig().J_IS < printed.peak_psi[0, 2]
+    assert measured.peak_psi[0, 2] < 0.3 * ob.BankConfig().j_is < printed.peak_psi[0, 2]
     assert (measured.isolated_k < 0).all() and (printed.isolated_k < 0).all()
     with pytest.raises(ConfigError, match="isolator_start"):
         ob.BankConfig(isolator_start="nope").validate()

@@ -1,0 +1,711 @@
+"""The noise-aware detector: the CACC law's equation error, filtered, against the log's own noise.
+
+Follower ``i`` runs (paper eq. single_aug, Ploeg's CACC law) in mode ``alpha``::
+
+    T u_i' + u_i = k_p e_i + k_d e_i' + k_dd e_i'' + u_{i-1},   u_i = a_i + Sigma a_i'
+    e_i = h_i - s - T v_i,   e_i' = v_{i-1} - v_i - T a_i,   e_i'' = a_{i-1} - a_i - T a_i'
+
+Every term is a measured signal of vehicles ``i`` and ``i-1`` or one of its derivatives, so
+the law's **equation error** ``rho_i`` (m/s^2), the control vehicle ``i`` applied beyond
+what its law predicts from honest inputs, is zero for a vehicle that runs its law and equals
+the anomaly otherwise (``u_rx - u_{i-1}`` for a V2V attack, the difference of two laws for a
+wrong mode). Derivatives are never taken numerically: each signal passes a third-order
+state-variable filter ``F(s) = 1 / (tau s + 1)^3`` whose states are the filtered signal and
+its first two derivatives, and ``rho`` is their combination with the mode's coefficients.
+
+- Detector: ``u_{i-1} = a_{i-1} + Sigma a_{i-1}'`` (the control the predecessor applied,
+  from its measured acceleration; the leader's ``u_0 = a_0``, as in the paper). An attack
+  on another vehicle cannot reach it.
+- Isolator: ``u_{i-1}`` = the V2V control actually received (held between messages, or
+  dropped, per the loss hypothesis). It explains V2V attacks, not a wrong mode.
+- Noise: each vehicle's measurement noise (gap, speed, acceleration) is estimated from its
+  own log (third differences, median absolute deviation), accelerometer and relative speed
+  biases from kinematic consistency (``v' = a``, ``h' = v_{i-1} - v_i``, which no attack on
+  the controller breaks). The residual's standard deviation follows exactly from the
+  filter's discrete Lyapunov equation, and the threshold from a false-alarm **rate** (per
+  vehicle-hour) through the rate of up-crossings of the sampled Gaussian process. A floor
+  (``min_deviation_mps2``) stands for what noise does not explain (model error, unmodelled
+  disturbances): below it no departure is called an attack.
+
+The statistics written as ``r_c`` and ``psi`` are the residuals divided by the vehicle's
+threshold (so ``J_DS = J_IS = 1`` by default; a user's ``J_DS`` scales the derived
+threshold).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import signal as sps
+from scipy.integrate import quad
+from scipy.linalg import expm, solve_discrete_lyapunov
+from scipy.optimize import brentq
+from scipy.stats import norm
+
+from forensic.model import PlatoonModel
+
+#: Robust scale of a Gaussian from the median absolute deviation.
+_MAD_TO_SIGMA = 1.4826
+#: Third differences of white noise: variance 1 + 9 + 9 + 1 = 20 times the noise variance.
+_D3_GAIN = np.sqrt(20.0)
+
+
+@dataclass(frozen=True)
+class NoiseOptions:
+    """Settings of the noise-aware detector (``control-residual`` variant).
+
+    Attributes:
+        filter_tau_s: time constant(s) of the state-variable filter, s (the residual's
+            averaging time: longer is less noisy and slower). Several make a bank of
+            filters: a short one for abrupt, large anomalies, a long one for small,
+            persistent ones; each has its own threshold at an equal share of the rate.
+        false_alarm_rate_per_h: target false alarms per vehicle-hour under the log's
+            estimated noise; the threshold follows from it.
+        min_deviation_mps2: smallest control discrepancy called an attack, m/s^2 (model
+            error and disturbances that noise does not explain; on clean simulated drives
+            the largest nominal equation error is 0.13 m/s^2, from the simulator holding the
+            leader's acceleration constant over a step, docs/observer-bank.md).
+        threshold_margin: factor on the noise-derived threshold ``gamma sigma``: the noise
+            levels are themselves estimated from one finite log (their sampling error
+            reaches 20-30 % for the slow filter on a one-minute drive).
+        settle_s: a filter's residual is not evaluated for this long after a start, a data
+            gap or a change of ``mode_ref`` (its transient), s; None: ``6 tau`` per filter
+            (a third-order filter's initial error is down to 6 % by then).
+        bias_correction: remove accelerometer and relative speed biases estimated from
+            kinematic consistency.
+    """
+
+    filter_tau_s: float | tuple[float, ...] = (0.5, 2.0)
+    false_alarm_rate_per_h: float = 0.1
+    min_deviation_mps2: float = 0.15
+    threshold_margin: float = 1.25
+    settle_s: float | None = None
+    bias_correction: bool = True
+
+    @property
+    def taus(self) -> tuple[float, ...]:
+        """The filter time constants, s."""
+        tau = self.filter_tau_s
+        return tuple(float(x) for x in tau) if isinstance(tau, (tuple, list)) else (float(tau),)
+
+    def settle_for(self, tau_s: float) -> float:
+        """Settling time of the filter with time constant ``tau_s``, s."""
+        return 6.0 * tau_s if self.settle_s is None else float(self.settle_s)
+
+    def validate(self) -> list[str]:
+        """Problems with the settings, as messages (empty when valid)."""
+        bad = []
+        try:
+            taus = self.taus
+        except (TypeError, ValueError):
+            taus = ()
+        if not taus or not all(np.isfinite(x) and x > 0 for x in taus):
+            bad.append(f"filter_tau_s must be one or more times > 0, got {self.filter_tau_s}")
+        if not (np.isfinite(self.false_alarm_rate_per_h) and self.false_alarm_rate_per_h > 0):
+            bad.append(f"false_alarm_rate_per_h must be > 0, got {self.false_alarm_rate_per_h}")
+        if not (np.isfinite(self.threshold_margin) and self.threshold_margin > 0):
+            bad.append(f"threshold_margin must be > 0, got {self.threshold_margin}")
+        if not (np.isfinite(self.min_deviation_mps2) and self.min_deviation_mps2 >= 0):
+            bad.append(f"min_deviation_mps2 must be >= 0, got {self.min_deviation_mps2}")
+        if self.settle_s is not None and not (np.isfinite(self.settle_s) and self.settle_s >= 0):
+            bad.append(f"settle_s must be >= 0, got {self.settle_s}")
+        return bad
+
+    def to_json(self) -> dict[str, Any]:
+        return {"filter_tau_s": list(self.taus), "false_alarm_rate_per_h": self.false_alarm_rate_per_h,
+                "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
+                "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction,
+                "speed_acceleration_blend": "noise-optimal"}
+
+
+# --------------------------------------------------------------------------------------
+# Noise and bias estimation
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class NoiseEstimate:
+    """Each vehicle's measurement noise and biases, estimated from its own samples.
+
+    Attributes:
+        gap_m, speed_mps, accel_mps2: (B, n+1) noise standard deviations (column 0, the
+            leader, has no gap: 0).
+        accel_bias_mps2: (B, n+1) accelerometer bias (mean measured acceleration minus the
+            mean rate of change of the measured speed).
+        rel_speed_bias_mps: (B, n) bias of ``v_{i-1} - v_i`` (mean measured speed difference
+            minus the mean rate of change of the measured gap), for followers 1..n.
+    """
+
+    gap_m: np.ndarray
+    speed_mps: np.ndarray
+    accel_mps2: np.ndarray
+    accel_bias_mps2: np.ndarray
+    rel_speed_bias_mps: np.ndarray
+
+
+def robust_sigma(x: np.ndarray, axis: int = 1) -> np.ndarray:
+    """White-noise standard deviation of ``x`` (NaN where absent) from its third differences.
+
+    Args:
+        x: samples with time along ``axis``.
+
+    Returns:
+        ``1.4826 MAD(Delta^3 x) / sqrt(20)`` with the time axis removed (0 with fewer than
+        8 finite differences). A smooth signal adds little: its third difference is of the
+        order of ``dt^3`` times its third derivative.
+    """
+    d3 = np.diff(x, n=3, axis=axis)
+    med = np.nanmedian(d3, axis=axis, keepdims=True) if np.isfinite(d3).any() else np.zeros(1)
+    with np.errstate(all="ignore"):
+        mad = np.nanmedian(np.abs(d3 - med), axis=axis)
+    count = np.isfinite(d3).sum(axis=axis)
+    return np.where(count >= 8, np.nan_to_num(mad) * _MAD_TO_SIGMA / _D3_GAIN, 0.0)
+
+
+def _integral_slope(rate: np.ndarray, level: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+    """Mean of ``rate`` minus the mean slope of ``level`` over each column's finite span.
+
+    Arrays (B, K, m), time along axis 1; uses the trapezoidal integral over samples where
+    both are finite and consecutive. Returns (B, m) (0 where under 2 s of data).
+    """
+    ok = np.isfinite(rate) & np.isfinite(level)
+    pair = ok[:, 1:] & ok[:, :-1]
+    dt = np.diff(t_s)[None, :, None]
+    r = np.nan_to_num(rate)
+    lv = np.nan_to_num(level)
+    span = np.where(pair, dt, 0.0).sum(axis=1)
+    integral = np.where(pair, 0.5 * (r[:, 1:] + r[:, :-1]) * dt, 0.0).sum(axis=1)
+    change = np.where(pair, lv[:, 1:] - lv[:, :-1], 0.0).sum(axis=1)
+    with np.errstate(all="ignore"):
+        bias = (integral - change) / span
+    return np.where(span >= 2.0, bias, 0.0)
+
+
+def estimate_noise(t_s: np.ndarray, gap_m: np.ndarray, speed_mps: np.ndarray,
+                   accel_mps2: np.ndarray) -> NoiseEstimate:
+    """Estimate every vehicle's noise levels and biases from its own samples.
+
+    Args:
+        t_s: (K,) sample times, s.
+        gap_m, speed_mps, accel_mps2: (B, K, n+1) measurements (NaN where absent).
+
+    Returns:
+        The estimate; biases from kinematic consistency, which an attack on a controller
+        does not break (it changes what the vehicle does, not how its sensors relate).
+    """
+    gap = np.asarray(gap_m, dtype=float).copy()
+    gap[:, :, 0] = np.nan
+    accel_bias = _integral_slope(accel_mps2, speed_mps, t_s)
+    rel = speed_mps[:, :, :-1] - speed_mps[:, :, 1:]
+    rel_bias = _integral_slope(rel, gap[:, :, 1:], t_s)
+    return NoiseEstimate(robust_sigma(gap), robust_sigma(speed_mps), robust_sigma(accel_mps2),
+                         accel_bias, rel_bias)
+
+
+# --------------------------------------------------------------------------------------
+# The state-variable filter
+# --------------------------------------------------------------------------------------
+
+class StateVariableFilter:
+    """``F(s) = 1 / (tau s + 1)^3`` with states ``[x_f, x_f', x_f'']``, discretised exactly.
+
+    A measured signal is held first-order (linear between samples), a received message
+    zero-order; each step length is discretised once (matrix exponential) and cached.
+    """
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = float(tau_s)
+        t = self.tau_s
+        self.A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1 / t**3, -3 / t**2, -3 / t]])
+        self.B = np.array([0.0, 0.0, 1 / t**3])
+        self._cache: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def step(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(Phi (3,3), g_now (3,), g_next (3,))`` with ``x+ = Phi x + g_now w_k + g_next w_{k+1}``."""
+        key = (int(round(dt_s * 1e9)), first_order)
+        hit = self._cache.get(key)
+        if hit is None:
+            big = np.zeros((5, 5))
+            big[:3, :3] = self.A * dt_s
+            big[:3, 3] = self.B * dt_s
+            big[3, 4] = 1.0
+            E = expm(big)
+            Phi, g_const, g_ramp = E[:3, :3], E[:3, 3], E[:3, 4]
+            hit = (Phi, g_const - g_ramp, g_ramp) if first_order else (Phi, g_const, np.zeros(3))
+            self._cache[key] = hit
+        return hit
+
+    def run(self, w: np.ndarray, t_s: np.ndarray, restart: np.ndarray, first_order: bool) -> np.ndarray:
+        """Filter columns of ``w`` along time (the reference path: one step at a time).
+
+        Args:
+            w: (K, N) input signals (finite where ``restart`` or running).
+            t_s: (K,) sample times, s.
+            restart: (K, N) start from steady state at this sample (``[w_k, 0, 0]``).
+            first_order: first-order hold of the input (measurements), else zero-order.
+
+        Returns:
+            (K, 3, N) filter states: filtered signal, its first and second derivative.
+        """
+        K, N = w.shape
+        out = np.empty((K, 3, N))
+        x = np.zeros((3, N))
+        dt = np.diff(t_s)
+        for k in range(K):
+            rs = restart[k]
+            if rs.any():
+                x[:, rs] = 0.0
+                x[0, rs] = w[k, rs]
+            out[k] = x
+            if k == K - 1:
+                break
+            Phi, g0, g1 = self.step(float(dt[k]), first_order)
+            x = Phi @ x + np.outer(g0, w[k]) + np.outer(g1, w[k + 1])
+        return out
+
+    def run_uniform(self, w: np.ndarray, dt_s: float, first_order: bool) -> np.ndarray:
+        """The same on a uniform grid from steady state at the first sample, with
+        :func:`scipy.signal.lfilter` (compiled, no per-sample Python).
+
+        Args:
+            w: (K, N) input signals, all finite.
+
+        Returns:
+            (K, 3, N), equal to :meth:`run` with a restart at sample 0 only (to rounding).
+        """
+        Phi, g0, g1 = self.step(dt_s, first_order)
+        # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
+        Bd = (Phi @ g1 + g0)[:, None]
+        out = np.empty((w.shape[0], 3, w.shape[1]))
+        for j in range(3):
+            b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
+            b = np.atleast_1d(np.squeeze(b))
+            zi = _zi_for_constant(b, a, w[0])  # steady state at the first value: [w_0, 0, 0]
+            out[:, j, :], _ = sps.lfilter(b, a, w, axis=0, zi=zi)
+        return out
+
+    def stationary(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Covariance of the states for unit-variance white samples, and the lag-one
+        covariance ``Cov(x_{k+1}, x_k)``: (3, 3) each."""
+        Phi, g0, g1 = self.step(dt_s, first_order)
+        Bd = Phi @ g1 + g0
+        P_xi = solve_discrete_lyapunov(Phi, np.outer(Bd, Bd))
+        P = P_xi + np.outer(g1, g1)
+        lag1 = Phi @ P_xi + np.outer(Bd, g1)
+        return P, lag1
+
+
+def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:
+    """Initial conditions of :func:`scipy.signal.lfilter` (transposed direct form II) for
+    the steady state of a constant input ``w0`` (N,): (len(a) - 1, N)."""
+    n = len(a) - 1
+    b = np.concatenate([b, np.zeros(n + 1 - len(b))]) if len(b) < n + 1 else b
+    # Steady state y = G w0, G = sum(b) / sum(a); z_i = sum_{j>i} (b_j w0 - a_j y).
+    gain = np.sum(b) / np.sum(a)
+    z = np.empty((n, w0.size))
+    for i in range(n):
+        z[i] = np.sum(b[i + 1:]) * w0 - np.sum(a[i + 1:]) * gain * w0
+    return z
+
+
+# --------------------------------------------------------------------------------------
+# Thresholds from a false-alarm rate
+# --------------------------------------------------------------------------------------
+
+def upcrossing_threshold(rate_per_h: float, dt_s: float, lag1_corr: float) -> float:
+    """The level ``gamma`` (in standard deviations) that a stationary Gaussian sequence
+    sampled every ``dt_s`` leaves ``|z| <= gamma`` at ``rate_per_h`` times an hour.
+
+    Per sample, ``P(|z_k| > gamma, |z_{k-1}| <= gamma) = 2 (Q(gamma) - P(z_k > gamma,
+    z_{k-1} > gamma))`` for lag-one correlation ``lag1_corr`` (the two tails are disjoint
+    for the levels of interest). Solved on [1, 12] (Brent).
+    """
+    return _upcrossing_threshold(float(rate_per_h), float(dt_s), float(np.floor(lag1_corr * 1000.0) / 1000.0))
+
+
+@functools.lru_cache(maxsize=4096)
+def _upcrossing_threshold(rate_per_h: float, dt_s: float, c: float) -> float:
+    """:func:`upcrossing_threshold` with the correlation rounded down to 1e-3 (conservative:
+    less correlation, more crossings)."""
+    per_sample = rate_per_h * dt_s / 3600.0
+    c = min(max(c, -0.999), 0.999999)
+    s = np.sqrt(1.0 - c * c)
+
+    def entries(g: float) -> float:
+        # P(z_{k-1} <= g < z_k) = int_{-inf}^{g} phi(x) Q((g - c x) / s) dx, integrated
+        # directly (the difference of two tail probabilities cancels badly when c -> 1).
+        val, _ = quad(lambda x: norm.pdf(x) * norm.sf((g - c * x) / s), g - 40.0, g, limit=200, points=[g - s])
+        return 2.0 * val
+
+    if entries(1.0) <= per_sample:
+        return 1.0
+    return float(brentq(lambda g: np.log(entries(g)) - np.log(per_sample), 1.0, 12.0, xtol=1e-6))
+
+
+@dataclass(frozen=True)
+class LawCoefficients:
+    """Coefficients of the equation error on the filtered states, one mode.
+
+    Each is the weight of ``[x_f, x_f', x_f'']`` of one signal (3,), plus the constant.
+    """
+
+    own_accel: np.ndarray
+    gap: np.ndarray
+    own_speed: np.ndarray
+    pred_speed: np.ndarray
+    pred_accel_detector: np.ndarray  # with the predecessor's control a + Sigma a'
+    pred_accel_isolator: np.ndarray  # the received control replaces a + Sigma a'
+    constant: float
+
+
+def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = False) -> LawCoefficients:
+    """``rho = T u' + u - k_p e - k_d e' - k_dd e'' - u_{i-1}`` on the filtered states.
+
+    Args:
+        model: the platoon model (gains and headway of ``mode``, ``Sigma``, standstill).
+        mode: the mode index.
+        leader_predecessor: the predecessor is the leader, whose control is ``u_0 = a_0``
+            (the paper's convention), not ``a_0 + Sigma a_0'``.
+    """
+    m = model.mode(mode)
+    kp, kd, kdd = m.gains
+    T, sig = m.time_headway_s, model.engine_time_constant_s
+    own = np.array([1.0 + kd * T + kdd, T + sig + kdd * T, T * sig])
+    pred_ff = np.array([1.0, 0.0 if leader_predecessor else sig, 0.0])
+    return LawCoefficients(
+        own_accel=own, gap=np.array([-kp, 0.0, 0.0]), own_speed=np.array([kp * T + kd, 0.0, 0.0]),
+        pred_speed=np.array([-kd, 0.0, 0.0]),
+        pred_accel_detector=np.array([-kdd, 0.0, 0.0]) - pred_ff,
+        pred_accel_isolator=np.array([-kdd, 0.0, 0.0]), constant=kp * model.standstill_m)
+
+
+# --------------------------------------------------------------------------------------
+# The bank
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class ControlResidualResult:
+    """Everything :func:`run_control_residual` computes, time first.
+
+    Attributes:
+        deviation_mps2: (K, B, n) detector equation error ``rho`` (NaN where not evaluated).
+        iso_deviation_mps2: (K, B, n) isolator equation error (both loss hypotheses: the
+            one closer to 0), NaN where not evaluated.
+        evaluated: (K, B, n) residuals evaluated (data present, filter settled).
+        present: (K, B, n) own and predecessor data present.
+        restart: (K, B, n) the filter (re)starts here.
+        j_det_mps2, j_iso_mps2: (K, B, n) each sample's threshold in m/s^2 (its mode's).
+        noise: per run, the estimated noise and the derived thresholds (JSON-ready).
+    """
+
+    deviation_mps2: np.ndarray
+    iso_deviation_mps2: np.ndarray
+    evaluated: np.ndarray
+    present: np.ndarray
+    restart: np.ndarray
+    j_det_mps2: np.ndarray
+    j_iso_mps2: np.ndarray
+    noise: list[dict[str, Any]]
+
+
+def _tm(x: np.ndarray) -> np.ndarray:
+    """(B, K, ...) -> (K, B, ...) view."""
+    return np.swapaxes(x, 0, 1)
+
+
+def blend_weights(coef: np.ndarray, P: np.ndarray, sigma_accel: np.ndarray, sigma_speed: np.ndarray,
+                  kinematic_q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Weights on a vehicle's filtered acceleration and speed states that estimate
+    ``coef . [a, a', a'']`` with the least noise.
+
+    ``a`` and ``a'`` are measured twice, as the filtered acceleration and as the derivatives
+    of the filtered speed (``a = v'``); the mix ``lambda_j a^(j) + (1 - lambda_j) v^(j+1)``
+    (``j`` = 0, 1; ``a''`` from the acceleration only) minimises the variance from the
+    accelerometer's noise, the speed's noise and the kinematic inconsistency ``v' - a``
+    (a disturbance of the speed dynamics, of white-noise variance ``kinematic_q`` per sample).
+
+    Args:
+        coef: (3,) coefficients on ``[a, a', a'']``.
+        P: (3, 3) filter-state covariance for unit white input.
+        sigma_accel, sigma_speed, kinematic_q: (M,) noise levels (m/s^2, m/s, (m/s^2)^2)
+            of M vehicles.
+
+    Returns:
+        ``(w_accel, w_speed, w_kinematic)``: (3, M) weights on the acceleration states, on
+        the speed states ``[v, v', v'']``, and the weights through which the kinematic
+        disturbance enters (for the variance).
+    """
+    c0, c1, c2 = (float(x) for x in coef)
+    a0, b0, q0 = np.array([0.0, 0.0, c2]), np.array([0.0, c0, c1]), np.array([c0, c1, 0.0])
+    Da = np.array([[c0, 0.0], [0.0, c1], [0.0, 0.0]])
+    Dv = np.array([[0.0, 0.0], [-c0, 0.0], [0.0, -c1]])
+    Dq = np.array([[-c0, 0.0], [0.0, -c1], [0.0, 0.0]])
+    sa2 = np.maximum(np.asarray(sigma_accel, dtype=float), 1e-6) ** 2
+    sv2 = np.maximum(np.asarray(sigma_speed, dtype=float), 1e-6) ** 2
+    q = np.maximum(np.asarray(kinematic_q, dtype=float), 0.0)
+    M = sa2.size
+    wa, wv, wq = np.empty((3, M)), np.empty((3, M)), np.empty((3, M))
+    for m in range(M):
+        Hm = sa2[m] * Da.T @ P @ Da + sv2[m] * Dv.T @ P @ Dv + q[m] * Dq.T @ P @ Dq
+        g = sa2[m] * Da.T @ P @ a0 + sv2[m] * Dv.T @ P @ b0 + q[m] * Dq.T @ P @ q0
+        lam = np.clip(np.linalg.lstsq(Hm, -g, rcond=None)[0], 0.0, 1.0)
+        wa[:, m], wv[:, m], wq[:, m] = a0 + Da @ lam, b0 + Dv @ lam, q0 + Dq @ lam
+    return wa, wv, wq
+
+
+def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok: np.ndarray, P: np.ndarray,
+                          sigma_speed: np.ndarray, sigma_accel: np.ndarray) -> np.ndarray:
+    """White-noise variance per sample of a disturbance of the speed dynamics (``v' = a + w``),
+    from the filtered ``v' - a`` beyond what the measurement noise explains.
+
+    Args:
+        speed_states, accel_states: (K, 3, B, m) filtered speed and acceleration.
+        ok: (K, B, m) samples to use.
+        P: (3, 3) filter-state covariance for unit white input.
+        sigma_speed, sigma_accel: (B, m) measurement noise.
+
+    Returns:
+        (B, m) variance (0 when the measurement noise explains it all).
+    """
+    k = np.where(ok, speed_states[:, 1] - accel_states[:, 0], np.nan)
+    with np.errstate(all="ignore"):
+        med = np.nanmedian(k, axis=0)
+        sd = _MAD_TO_SIGMA * np.nanmedian(np.abs(k - med), axis=0)
+    predicted = sigma_speed**2 * P[1, 1] + sigma_accel**2 * P[0, 0]
+    return np.nan_to_num(np.maximum(sd**2 - predicted, 0.0) / P[0, 0])
+
+
+@dataclass
+class _Signals:
+    """Filtered signals of every follower, (K, 3, B, n) each: ``[x_f, x_f', x_f'']``."""
+
+    gap: np.ndarray
+    speed: np.ndarray
+    pred_speed: np.ndarray
+    accel: np.ndarray
+    pred_accel: np.ndarray
+    received: list[np.ndarray]  # one per loss hypothesis of the isolator
+
+
+def _filtered(svf: StateVariableFilter, foh: list[np.ndarray], zoh: list[np.ndarray], t: np.ndarray,
+              restart: np.ndarray, simple: bool) -> _Signals:
+    """Filter (B, K, n) signals (first-order hold ``foh``, zero-order hold ``zoh``)."""
+    B, K, n = foh[0].shape
+    N = B * n
+    W = np.concatenate([np.nan_to_num(_tm(x)).reshape(K, N) for x in foh], axis=1)
+    Z = np.concatenate([np.nan_to_num(_tm(x)).reshape(K, N) for x in zoh], axis=1)
+    rs = _tm(restart).reshape(K, N)
+    if simple:
+        dt = float(t[1] - t[0])
+        XF = svf.run_uniform(W, dt, first_order=True)
+        XZ = svf.run_uniform(Z, dt, first_order=False)
+    else:
+        XF = svf.run(W, t, np.tile(rs, (1, len(foh))), first_order=True)
+        XZ = svf.run(Z, t, np.tile(rs, (1, len(zoh))), first_order=False)
+    XF = XF.reshape(K, 3, len(foh), B, n)
+    XZ = XZ.reshape(K, 3, len(zoh), B, n)
+    return _Signals(*(XF[:, :, c] for c in range(len(foh))), [XZ[:, :, c] for c in range(len(zoh))])
+
+
+def _comb(X: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Combine filter states (K, 3, B, n) with weights (3, n) or (3, B, n) -> (K, B, n)."""
+    if w.ndim == 2:
+        return np.einsum("kjbn,jn->kbn", X, w)
+    return np.einsum("kjbn,jbn->kbn", X, w)
+
+
+def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
+    """Equation errors of every follower of every run, with their thresholds.
+
+    One residual per filter time constant (``NoiseOptions.filter_tau_s``), each against its
+    own threshold at an equal share of the false-alarm rate; the statistic is the largest
+    ratio of a residual to its threshold.
+
+    Args:
+        inputs: :class:`forensic.observer.BankInputs` ((B, K, n+1) arrays on one grid).
+        config: :class:`forensic.observer.BankConfig` (model, gap, loss policy, noise options).
+
+    Returns:
+        The residuals and thresholds (see :class:`ControlResidualResult`); the
+        ``deviation`` series and thresholds are those of the filter with the largest ratio.
+    """
+    from forensic.observer import hold_last, recovered_control
+
+    opts: NoiseOptions = config.noise
+    model: PlatoonModel = config.model
+    B, K, n = inputs.shape
+    t = np.asarray(inputs.t_s, dtype=float)
+    valid = inputs.valid & np.isfinite(inputs.speed_mps) & np.isfinite(inputs.accel_mps2)
+    gap = np.where(valid, inputs.gap_m, np.nan)
+    speed = np.where(valid, inputs.speed_mps, np.nan)
+    accel = np.where(valid, inputs.accel_mps2, np.nan)
+    est = estimate_noise(t, gap, speed, accel)
+    if opts.bias_correction:
+        accel = accel - est.accel_bias_mps2[:, None, :]
+        rel_bias = est.rel_speed_bias_mps
+    else:
+        rel_bias = np.zeros((B, n))
+    present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(gap[:, :, 1:])
+    long_step = np.concatenate([[False], np.diff(t) > config.gap_s]) if K else np.zeros(0, bool)
+    restart = present.copy()
+    restart[:, 1:] &= ~present[:, :-1] | long_step[None, 1:, None]
+
+    # The control received (isolators), held or dropped while messages are missing; before
+    # the first message, the control recovered from the predecessor's acceleration.
+    sig = model.engine_time_constant_s
+    u_rec = recovered_control(np.nan_to_num(accel), t, sig, valid, axis=1)[:, :, :-1]
+    u_rec[:, :, 0] = np.nan_to_num(accel[:, :, 0])  # the leader's u_0 = a_0 (paper)
+    rx = inputs.u_rx_mps2[:, :, 1:]
+    missing = np.isnan(rx)
+    held = hold_last(rx, axis=1)
+    before_first = np.isnan(held)
+    held = np.where(before_first, u_rec, held)
+    dropped = np.where(before_first, u_rec, np.where(missing, 0.0, rx))
+    received = {"hold": [held], "drop": [dropped], "either": [held, dropped]}[config.v2v_loss_resolved]
+    if not missing.any():
+        received = [held]
+    foh = [gap[:, :, 1:], speed[:, :, 1:], speed[:, :, :-1] - rel_bias[:, None, :], accel[:, :, 1:],
+           accel[:, :, :-1]]
+    steps = np.diff(t)
+    uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    simple = uniform and bool(present.all())
+    dt_med = float(np.median(steps)) if K > 1 else 0.1
+    modes = np.asarray(inputs.mode)  # (B, K)
+    change = np.zeros((B, K), dtype=bool)
+    change[:, 1:] = modes[:, 1:] != modes[:, :-1]
+    event = _tm(restart) | _tm(change)[:, :, None]
+    last_event = np.where(event, t[:, None, None], -np.inf)
+    np.maximum.accumulate(last_event, axis=0, out=last_event)
+    since_event = t[:, None, None] - last_event
+    s_gap, s_v, s_a = est.gap_m[:, 1:], est.speed_mps, est.accel_mps2
+    rate = opts.false_alarm_rate_per_h / len(opts.taus)
+
+    best_ratio = np.full((K, B, n), -np.inf)
+    rho = np.full((K, B, n), np.nan)
+    rho_iso_best = np.full((K, B, n), np.nan)
+    j_det = np.full((K, B, n), np.nan)
+    j_iso = np.full((K, B, n), np.nan)
+    evaluated = np.zeros((K, B, n), dtype=bool)
+    per_tau: list[dict[str, Any]] = []
+    kin_report: list[np.ndarray] = []
+    for tau in opts.taus:
+        svf = StateVariableFilter(tau)
+        X = _filtered(svf, foh, received, t, restart, simple)
+        P, L1 = svf.stationary(dt_med, first_order=True)
+        settled = _tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
+        # The kinematic disturbance of every vehicle (leader included), from its own filtered
+        # speed and acceleration: the followers' columns and the leader's (predecessor of 1).
+        q_f = kinematic_disturbance(X.speed, X.accel, settled, P, s_v[:, 1:], s_a[:, 1:])
+        q_0 = kinematic_disturbance(X.pred_speed[:, :, :, :1], X.pred_accel[:, :, :, :1], settled[:, :, :1], P,
+                                    s_v[:, :1], s_a[:, :1])
+        q_kin = np.concatenate([q_0, q_f], axis=1)  # (B, n+1)
+        kin_report.append(q_kin)
+        r_t = np.full((K, B, n), np.nan)
+        ri_t = np.full((K, B, n), np.nan)
+        jd_t = np.full((K, B, n), np.nan)
+        ji_t = np.full((K, B, n), np.nan)
+        thresholds: dict[str, dict[str, np.ndarray]] = {}
+        for m in sorted(model.modes):
+            sel = _tm(modes == m)[:, :, None] & settled  # (K, B, n)
+            coef = [law_coefficients(model, m, leader_predecessor=(i == 0)) for i in range(n)]
+
+            def vec(name: str, coef: list[LawCoefficients] = coef) -> np.ndarray:
+                return np.stack([getattr(c, name) for c in coef], axis=-1)  # (3, n)
+
+            # Own acceleration terms, blended with the speed's derivatives per vehicle.
+            own = vec("own_accel")
+            wa, wv, wq = np.empty((3, B, n)), np.empty((3, B, n)), np.empty((3, B, n))
+            for i in range(n):
+                wa[:, :, i], wv[:, :, i], wq[:, :, i] = blend_weights(
+                    own[:, i], P, s_a[:, i + 1], s_v[:, i + 1], q_kin[:, i + 1])
+            wv += vec("own_speed")[:, None, :]
+            base = (_comb(X.accel, wa) + _comb(X.speed, wv) + _comb(X.gap, vec("gap"))
+                    + coef[0].constant)
+            out: dict[str, np.ndarray] = {}
+            for label, name in (("det", "pred_accel_detector"), ("iso", "pred_accel_isolator")):
+                pc = vec(name)
+                pa, pv, pq = np.empty((3, B, n)), np.empty((3, B, n)), np.empty((3, B, n))
+                for i in range(n):
+                    pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
+                        pc[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
+                pv += vec("pred_speed")[:, None, :]
+                r = base + _comb(X.pred_accel, pa) + _comb(X.pred_speed, pv)
+                if label == "iso":
+                    cands = [r - Xr[:, 0] for Xr in X.received]
+                    r = cands[0]
+                    for c in cands[1:]:
+                        r = np.where(np.abs(c) < np.abs(r), c, r)
+                    target = ri_t
+                else:
+                    target = r_t
+                target[sel] = r[sel]
+                # Variance of the residual under the estimated white noise, and its lag-one
+                # correlation, channel by channel (B, n).
+                chans = [(s_gap, np.broadcast_to(vec("gap")[:, None, :], (3, B, n))),
+                         (s_a[:, 1:], wa), (s_v[:, 1:], wv), (s_a[:, :-1], pa), (s_v[:, :-1], pv),
+                         (np.sqrt(q_kin[:, 1:]), wq), (np.sqrt(q_kin[:, :-1]), pq)]
+                v0 = sum(sd**2 * np.einsum("jbn,jk,kbn->bn", w, P, w) for sd, w in chans)
+                v1 = sum(sd**2 * np.einsum("jbn,jk,kbn->bn", w, L1, w) for sd, w in chans)
+                sd_r = np.sqrt(v0)
+                corr = np.where(v0 > 0, v1 / np.where(v0 > 0, v0, 1.0), 0.0)
+                gamma = np.vectorize(lambda c: upcrossing_threshold(rate, dt_med, c))(corr)
+                j = np.maximum(opts.threshold_margin * gamma * sd_r, opts.min_deviation_mps2)
+                out[f"sigma_{label}"], out[f"gamma_{label}"], out[f"j_{label}"] = sd_r, gamma, j
+                (jd_t if label == "det" else ji_t)[sel] = np.broadcast_to(j[None], (K, B, n))[sel]
+            thresholds[str(m)] = out
+        ratio = np.abs(r_t) / jd_t
+        take = np.nan_to_num(ratio, nan=-np.inf) > best_ratio
+        best_ratio = np.where(take, np.nan_to_num(ratio, nan=-np.inf), best_ratio)
+        # The isolator's statistic: the smallest ratio over filters that are settled (a V2I
+        # flag needs every filter to miss the received control).
+        iso_ratio = np.abs(ri_t) / ji_t
+        if not per_tau:
+            rho_iso_best = ri_t.copy()
+            iso_best = iso_ratio
+            j_iso = ji_t.copy()
+        else:
+            better = np.isfinite(iso_ratio) & ~(np.nan_to_num(iso_best, nan=np.inf) <= iso_ratio)
+            rho_iso_best = np.where(better, ri_t, rho_iso_best)
+            j_iso = np.where(better, ji_t, j_iso)
+            iso_best = np.where(better, iso_ratio, iso_best)
+        rho = np.where(take, r_t, rho)
+        j_det = np.where(take, jd_t, j_det)
+        evaluated |= settled
+        per_tau.append({"tau_s": tau, "thresholds": thresholds})
+
+    noise = _noise_report(est, rel_bias, np.max(kin_report, axis=0), per_tau, dt_med, B, n)
+    return ControlResidualResult(rho, rho_iso_best, evaluated, _tm(present), _tm(restart), j_det, j_iso, noise)
+
+
+def _noise_report(est: NoiseEstimate, rel_bias: np.ndarray, q_kin: np.ndarray, per_tau: list[dict[str, Any]],
+                  dt_s: float,
+                  B: int, n: int) -> list[dict[str, Any]]:
+    """Per run, the estimated noise of every vehicle and its derived thresholds (JSON-ready)."""
+    out = []
+    for b in range(B):
+        vehicles = []
+        for i in range(n):
+            filters = []
+            for pt in per_tau:
+                filters.append({"tau_s": pt["tau_s"], "modes": {
+                    m: {"sigma_rho_mps2": _r(o["sigma_det"][b, i]), "gamma": _r(o["gamma_det"][b, i]),
+                        "threshold_mps2": _r(o["j_det"][b, i]), "sigma_rho_iso_mps2": _r(o["sigma_iso"][b, i]),
+                        "threshold_iso_mps2": _r(o["j_iso"][b, i])}
+                    for m, o in pt["thresholds"].items()}})
+            vehicles.append({
+                "index": i + 1, "sigma_gap_m": _r(est.gap_m[b, i + 1]), "sigma_speed_mps": _r(est.speed_mps[b, i + 1]),
+                "sigma_accel_mps2": _r(est.accel_mps2[b, i + 1]), "accel_bias_mps2": _r(est.accel_bias_mps2[b, i + 1]),
+                "rel_speed_bias_mps": _r(rel_bias[b, i]),
+                "kinematic_disturbance_mps2": _r(np.sqrt(q_kin[b, i + 1])), "filters": filters})
+        out.append({"leader": {"sigma_speed_mps": _r(est.speed_mps[b, 0]), "sigma_accel_mps2": _r(est.accel_mps2[b, 0]),
+                               "accel_bias_mps2": _r(est.accel_bias_mps2[b, 0]),
+                               "kinematic_disturbance_mps2": _r(np.sqrt(q_kin[b, 0]))},
+                    "vehicles": vehicles, "sample_period_s": _r(dt_s)})
+    return out
+
+
+def _r(x: float) -> float:
+    """A JSON-stable float (6 significant digits)."""
+    return float(f"{float(x):.6g}")
