@@ -35,6 +35,7 @@ threshold).
 from __future__ import annotations
 
 import functools
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -157,8 +158,9 @@ def robust_sigma(x: np.ndarray, axis: int = 1) -> np.ndarray:
         order of ``dt^3`` times its third derivative.
     """
     d3 = np.diff(x, n=3, axis=axis)
-    med = np.nanmedian(d3, axis=axis, keepdims=True) if np.isfinite(d3).any() else np.zeros(1)
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():  # columns without data (the leader's gap): NaN, then 0
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(d3, axis=axis, keepdims=True)
         mad = np.nanmedian(np.abs(d3 - med), axis=axis)
     count = np.isfinite(d3).sum(axis=axis)
     return np.where(count >= 8, np.nan_to_num(mad) * _MAD_TO_SIGMA / _D3_GAIN, 0.0)
@@ -470,7 +472,8 @@ def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok
         (B, m) variance (0 when the measurement noise explains it all).
     """
     k = np.where(ok, speed_states[:, 1] - accel_states[:, 0], np.nan)
-    with np.errstate(all="ignore"):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         med = np.nanmedian(k, axis=0)
         sd = _MAD_TO_SIGMA * np.nanmedian(np.abs(k - med), axis=0)
     predicted = sigma_speed**2 * P[1, 1] + sigma_accel**2 * P[0, 0]

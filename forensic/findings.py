@@ -101,6 +101,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "peak_psi": _round(np.nanmax(np.abs(psi))) if np.isfinite(psi).any() else None,
             "evaluated_fraction": _round(float(out.valid[0, :, j].mean()), 4),
             "events": events,
+            **({"noise": out.noise[0]["vehicles"][j]} if out.noise else {}),
         })
         if det_s is not None:
             detected.append(i)
@@ -139,8 +140,12 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         },
         "vehicles": vehicles,
         "truth": truth_onsets(trace),
-        "warnings": _model_warnings(trace),
+        "warnings": _model_warnings(trace) + _noise_warnings(trace, out.noise),
     }
+    if out.noise:
+        doc["noise"] = {"leader": out.noise[0]["leader"], "sample_period_s": out.noise[0]["sample_period_s"],
+                        "limits_detection": [v["index"] for v in out.noise[0]["vehicles"]
+                                             if smallest_detectable_mps2(v) > NOISE_LIMIT_MPS2]}
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
     return doc
@@ -159,6 +164,33 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     if frame["mode_ref"].null_count() == frame.height:
         out.append({"source": str(trace.path or "trace"), "location": "column mode_ref",
                     "message": "no infrastructure mode recorded: the bank ran with the mode given by --mode"})
+    return out
+
+
+#: A vehicle whose log's noise hides control discrepancies of this size (m/s^2, the smallest
+#: FDI bias the noise-aware detector is specified to catch) gets a warning.
+NOISE_LIMIT_MPS2 = 0.2
+
+
+def smallest_detectable_mps2(vehicle_noise: dict[str, Any]) -> float:
+    """The smallest control discrepancy the noise-aware detector can flag on a vehicle, m/s^2:
+    the lowest threshold over its filters and modes."""
+    return min(m["threshold_mps2"] for f in vehicle_noise["filters"] for m in f["modes"].values())
+
+
+def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[dict[str, Any]]:
+    """A warning per vehicle whose log is too noisy for the detector's specified sensitivity."""
+    if not noise:
+        return []
+    out = []
+    for v in noise[0]["vehicles"]:
+        limit = smallest_detectable_mps2(v)
+        if limit > NOISE_LIMIT_MPS2:
+            out.append({"source": str(trace.path or "trace"), "location": f"vehicle {v['index']}",
+                        "message": f"the log's noise limits what can be detected on vehicle {v['index']}: "
+                                   f"control discrepancies under {limit:.2f} m/s^2 are not distinguishable "
+                                   f"from noise (estimated noise: gap {v['sigma_gap_m']:.3g} m, speed "
+                                   f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2)"})
     return out
 
 
@@ -200,6 +232,8 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
             reason, column = f"no samples of its predecessor (vehicle {index - 1})", "t_ns"
         elif not has_gap[k:e].any():
             reason, column = "no headway measurement", "gap_m"
+        elif own[k:e].all() and pred[k:e].all() and has_gap[k:e].all():
+            reason, column = "the residual filter is settling after the start (noise-aware detector)", "t_ns"
         else:
             reason, column = "own, predecessor or headway data missing", "t_ns"
         events.append({"type": "not_evaluated", "start_s": _round(t_s[k]),
@@ -218,7 +252,7 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
         "t_ns": np.tile(result.t_ns, n),
         "t_s": np.tile(t_s, n),
         "vehicle": np.repeat(np.arange(1, n + 1, dtype=np.int16), K),
-        "r_m": out.r_m[0].T.ravel(),
+        "r_m": out.r_m[0].T.ravel() if out.r_m is not None else np.full(K * n, np.nan),
         "r_c": out.r_c[0].T.ravel(),
         "psi_m": psi.T.ravel(),
         "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.j_ds).T.ravel(),
@@ -226,6 +260,8 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
         "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
         "valid": out.valid[0].T.ravel(),
     })
+    if out.deviation_mps2 is not None:
+        frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0].T.ravel()).fill_nan(None))
     return frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
                               pl.col("psi_m").fill_nan(None))
 

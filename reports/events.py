@@ -100,3 +100,12 @@ def fmt_s(x: float | None) -> str:
 def fmt_v(x: float | None) -> str:
     """A value for messages, 3 significant digits; ``-`` for None."""
     return "-" if x is None else f"{x:.3g}"
+
+
+def residual_units(findings: dict[str, Any]) -> tuple[str, str]:
+    """Units of ``r_c`` and ``|psi|`` as printed after a value: `` m^2`` and `` m`` for the
+    observer variants; none for the noise-aware variant, whose statistics are ratios to each
+    vehicle's derived threshold (its findings ``config.residual_units``)."""
+    if (findings.get("config") or {}).get("residual_units"):
+        return "", ""
+    return " m^2", " m"

@@ -18,7 +18,7 @@ import polars as pl
 
 from forensic import __version__
 from forensic.provenance import dumps_deterministic
-from reports.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
+from reports.events import fmt_s, fmt_v, make_event, residual_units, round_s, sort_key, source
 from reports.evidence import EvidenceOptions, forward_fill, log_evidence
 from reports.sources import Bundle
 
@@ -90,7 +90,8 @@ def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | Non
             if ev.get("threshold") is None:
                 thr = (bundle.findings.get("config") or {}).get("thresholds") or {}
                 ev = dict(ev, threshold=thr.get("J_DS" if typ == "v2x_excursion" else "J_IS"))
-            out.append(_excursion_event(t0, i, typ, first, ev, series, k, res_file))
+            out.append(_excursion_event(t0, i, typ, first, ev, series, k, res_file,
+                                        residual_units(bundle.findings)))
         elif typ in ("data_gap", "left_platoon"):
             col = ev.get("column") or "t_ns"
             if typ == "data_gap":
@@ -105,7 +106,8 @@ def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | Non
 
 
 def _excursion_event(t0: int, i: int, typ: str, first: bool, ev: dict[str, Any], series: _Series | None,
-                     k: int | None, res_file: str | None) -> dict[str, Any]:
+                     k: int | None, res_file: str | None,
+                     units: tuple[str, str] = (" m^2", " m")) -> dict[str, Any]:
     start, end = ev.get("start_s"), ev.get("end_s")
     thr = float(ev.get("threshold"))
     v2x = typ == "v2x_excursion"
@@ -136,7 +138,7 @@ def _excursion_event(t0: int, i: int, typ: str, first: bool, ev: dict[str, Any],
             evidence["since_isolator_active_s"] = round_s(float(series.t_s[k]) - float(series.t_s[k0]))
             extra = f", {evidence['since_isolator_active_s']:.2f} s after the isolator started at {fmt_s(active)}"
     evidence["value"] = value
-    name, sym, unit = ("r_c", "J_DS", " m^2") if v2x else ("|psi|", "J_IS", " m")
+    name, sym, unit = ("r_c", "J_DS", units[0]) if v2x else ("|psi|", "J_IS", units[1])
     head = ("V2X attack detected" if v2x else "V2I attack isolated") if first else \
         ("V2X residual over J_DS again" if v2x else "V2I residual over J_IS again")
     shown = f"{name} = {fmt_v(value)}{unit} > " if value is not None else f"{name} > "

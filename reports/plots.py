@@ -11,6 +11,7 @@ import numpy as np
 import polars as pl
 from markupsafe import Markup
 
+from reports.events import residual_units
 from reports.sources import Bundle
 from reports.svg import PALETTE, Chart, Marker, Series, legend, render
 
@@ -56,6 +57,9 @@ def figures(bundle: Bundle, incidents: dict[str, Any]) -> tuple[list[Figure], Ma
     x_range = (0.0, float(fnd["trace"].get("duration_s") or 1.0))
     thr = (fnd.get("config") or {}).get("thresholds") or {}
     j_ds, j_is = float(thr.get("J_DS", 0.25)), float(thr.get("J_IS", 0.75))
+    rc_unit, psi_unit = residual_units(fnd)
+    rc_axis = f"r_c,{rc_unit}" if rc_unit else "r_c / threshold"
+    psi_axis = f"|psi|,{psi_unit}" if psi_unit else "|psi| / threshold"
     out: list[Figure] = []
     if bundle.trace is not None:
         frame = bundle.trace.frame.sort(["vehicle", "t_ns"])
@@ -72,13 +76,13 @@ def figures(bundle: Bundle, incidents: dict[str, Any]) -> tuple[list[Figure], Ma
         iso = [Marker(v["isolated_s"], f"{v['index']}: {v['isolated_s']:.2f} s", color(v["index"]))
                for v in incidents["vehicles"] if v["isolated_s"] is not None]
         out.append(Figure("r_c", "V2X DS residual", render(Chart(
-            "V2X DS residual r_c per vehicle (log scale)", "r_c, m^2",
+            "V2X DS residual r_c per vehicle (log scale)", rc_axis,
             _series(res, pl.col("r_c"), t0, attacked, ids), hlines=[(j_ds, f"J_DS = {j_ds:g}")],
             markers=det, log_y=True, y_floor=j_ds / 10 ** LOG_DECADES_BELOW, x_range=x_range)),
             f"r_c of every follower; dashed: the threshold J_DS = {j_ds:g}; dotted: V2X flag times. "
             f"Values below {j_ds / 10 ** LOG_DECADES_BELOW:g} are drawn at the bottom."))
         out.append(Figure("psi", "V2I IS residual", render(Chart(
-            "V2I IS residual |psi| per vehicle (log scale)", "|psi|, m",
+            "V2I IS residual |psi| per vehicle (log scale)", psi_axis,
             _series(res, pl.col("psi_m").abs(), t0, attacked, ids), hlines=[(j_is, f"J_IS = {j_is:g}")],
             markers=iso, log_y=True, y_floor=j_is / 10 ** LOG_DECADES_BELOW, x_range=x_range)),
             f"|psi| of every follower while its isolator runs (from its V2X flag on); dashed: J_IS = {j_is:g}; "
