@@ -32,6 +32,13 @@ from typing import TypeVar
 import numpy as np
 
 from forensic.errors import ConfigError
+from forensic.impairments import (
+    ImpairmentDraws,
+    control_error_matrix,
+    control_errors,
+    draw_impairments,
+    jitter_shift,
+)
 from forensic.model import PlatoonModel, discretize
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.profiles import LeaderProfile
@@ -49,6 +56,7 @@ _MAX_GROUPS = 4
 #: of later chunks reuse them (each is (2+4n)^2 + (2+4n)(2+3n) floats, 30 KB for n = 11).
 _DISCRETE_CACHE: dict[tuple[str, float, bytes], tuple[np.ndarray, np.ndarray]] = {}
 _DISCRETE_CACHE_SIZE = 4096
+_ERROR_CACHE: dict[tuple, np.ndarray] = {}
 
 R = TypeVar("R")
 
@@ -88,7 +96,7 @@ def _check_common(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfil
         raise ConfigError(f"simulate_batch: {len(scenarios)} scenarios but {len(profiles)} profiles")
     ref = scenarios[0]
     for j, sc in enumerate(scenarios):
-        for name in ("n_vehicles", "duration_s", "rate_hz", "uncertainty", "model"):
+        for name in ("n_vehicles", "duration_s", "rate_hz", "uncertainty", "model", "impairments"):
             if getattr(sc, name) != getattr(ref, name):
                 raise ConfigError(
                     f"simulate_batch: run {j} differs from run 0 in {name!r} "
@@ -97,10 +105,10 @@ def _check_common(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfil
     return ref
 
 
-def _mode_plan(sc: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _mode_plan(sc: Scenario, t: np.ndarray, n: int, v2i_lag: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Infrastructure mode (K,), received/run mode (K, n) and V2I truth (K, n) of one run
     (:func:`forensic.simulator.mode_plan`, the single-run simulator's own rules)."""
-    mode_ref, mode_rx, _, truth_v2i = mode_plan(sc, t, n)
+    mode_ref, mode_rx, _, truth_v2i = mode_plan(sc, t, n, v2i_lag)
     return mode_ref, mode_rx, truth_v2i
 
 
@@ -138,6 +146,35 @@ def _v2v_plan(sc: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarr
             else:
                 src[act, col] = -1
     return code, src, const, truth
+
+
+def _impaired_v2v_plan(sc: Scenario, t: np.ndarray, code: np.ndarray, src: np.ndarray, const: np.ndarray,
+                       draws: ImpairmentDraws, policy: str) -> tuple[np.ndarray, np.ndarray]:
+    """The V2V plan of one run under impairments (the simulator's ``_impaired_v2v``).
+
+    Every follower's feed-forward is exogenous: ``u_used = u_hist[src] (0 if src < 0) + const``.
+
+    Args:
+        code, src, const: (K, n) the clean plan of :func:`_v2v_plan`.
+        draws: the run's impairments.
+        policy: ``hold`` or ``drop``.
+
+    Returns:
+        ``(src, msg_src)``: (K, n) sample of the control used and of the control in the
+        message received (-1: none, or an FDI value only).
+    """
+    base = draws.v2v_held if policy == "hold" else draws.v2v_sent
+    s = np.where((code == 0) | (code == 4), base, np.where(code == 5, src, -1))
+    msg = np.where((code == 0) | (code == 4), draws.v2v_sent, np.where(code == 5, src, -1))
+    for atk in (a for a in sc.attacks if a.channel == "v2v" and a.kind == "dos"):
+        act = _active_mask(atk, t)
+        if not act.any():
+            continue
+        k0 = int(np.argmax(act))
+        for i in atk.vehicles:
+            cells = act & (code[:, i - 1] == 1)
+            s[cells, i - 1] = draws.v2v_held[k0 - 1, i - 1] if k0 > 0 else -1
+    return s, msg
 
 
 def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfile]) -> BatchSimulation:
@@ -179,11 +216,29 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
     truth_v2v = np.empty((B, steps, n), dtype=bool)
     noise = np.zeros((B, n_holds, 2, n))
     meas = np.zeros((B, steps, n + 1))
+    imp = ref.impairments
+    impaired = not imp.is_clean
+    if impaired:
+        imp.check_rate(ref.rate_hz)
+        m_err = np.empty((B, steps, 2 + 3 * n))  # control errors, then the recorded ones
+        dist = np.empty((B, steps, n))
+        msg_src = np.empty((B, steps, n), dtype=np.int64)
+        jit = np.empty((B, steps, n + 1))
     for b, (sc, prof) in enumerate(zip(scenarios, profiles, strict=True)):
         v0[b] = prof.speed_at(t)
         a0[b, :-1] = np.diff(v0[b]) / dt
-        mode_ref[b], mode_rx[b], truth_v2i[b] = _mode_plan(sc, t, n)
-        code[b], src[b], const[b], truth_v2v[b] = _v2v_plan(sc, t, n)
+        if impaired:
+            d = draw_impairments(imp, sc.seed, steps, n, dt)
+            mode_ref[b], mode_rx[b], truth_v2i[b] = _mode_plan(sc, t, n, d.v2i_lag)
+            code[b], src[b], const[b], truth_v2v[b] = _v2v_plan(sc, t, n)
+            src[b], msg_src[b] = _impaired_v2v_plan(sc, t, code[b], src[b], const[b], d, imp.v2v_loss_policy)
+            m_err[b] = control_errors(d.meas_err)
+            dist[b] = d.disturbance / model.engine_time_constant_s
+            jit[b] = d.jitter_state_ns / 1e9
+            del d
+        else:
+            mode_ref[b], mode_rx[b], truth_v2i[b] = _mode_plan(sc, t, n)
+            code[b], src[b], const[b], truth_v2v[b] = _v2v_plan(sc, t, n)
         # The simulator's stream: two draws of n per hold, then the measurement noise.
         rng = np.random.default_rng(sc.seed)
         if unc.std > 0:
@@ -191,7 +246,11 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
         if unc.measurement_std_mps > 0:
             meas[b] = rng.normal(0.0, unc.measurement_std_mps, (steps, n + 1))
     link = (code == 0) | (code == 4)  # fdi-offset keeps the true term and adds to it
+    if impaired:
+        link = np.zeros_like(link)  # the feed-forward is the message received, held (exogenous)
     cfg_id, systems = _configurations(model, mode_rx, link, dt)
+    if impaired:
+        E_all = np.stack([_error_system(model, key, dt) for key in _config_modes(mode_rx, cfg_id, len(systems))])
 
     x = np.zeros((B, 2 + 4 * n))
     x[:, 1] = v0[:, 0]
@@ -219,7 +278,10 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
         if k == steps - 1:
             break
         s_k = src[:, k]
-        ext = np.where(s_k >= 0, u_hist[np.maximum(s_k, 0), rows, cols], const[:, k])
+        if impaired:
+            ext = np.where(s_k >= 0, u_hist[np.maximum(s_k, 0), rows, cols], 0.0) + const[:, k]
+        else:
+            ext = np.where(s_k >= 0, u_hist[np.maximum(s_k, 0), rows, cols], const[:, k])
         if unc.std > 0 and k % hold_steps == 0:
             cap = unc.cap_fraction * np.abs(x[:, 3::4])
             h = k // hold_steps
@@ -230,6 +292,9 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
         w[:, 2 + n:2 + 2 * n] = noise_v
         w[:, 2 + 2 * n:] = noise_a
         ids = cfg_id[:, k]
+        if impaired:
+            w[:, 2 + 2 * n:] += dist[:, k]  # the disturbance through the engine lag
+            x_err = _error_step(E_all, ids, m_err[:, k])
         uniq = np.unique(ids)
         if uniq.size <= _MAX_GROUPS:
             # Few configurations: one matrix product per group.
@@ -252,6 +317,8 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
                 B_run[changed] = B_all[ids[changed]]
                 stack_ids = ids.copy()
             x = (A_run @ x[:, :, None])[:, :, 0] + (B_run @ w[:, :, None])[:, :, 0]
+        if impaired:
+            x = x + x_err
 
     gap = np.full((B, steps, n + 1), np.nan)
     gap[:, :, 1:] = X[:, :, 2::4].transpose(1, 0, 2)
@@ -269,6 +336,25 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
     used = np.where(link, true_prev, 0.0) + ext_all
     u_rx = np.full((B, steps, n + 1), np.nan)
     u_rx[:, :, 1:] = np.where((code == 1) | (code == 2), np.nan, used)
+    if impaired:
+        # The message received: the sender's (held or fresh) control, plus an FDI offset or
+        # value; none when lost, not yet arrived, or under DoS.
+        got = np.take_along_axis(true_prev, np.maximum(msg_src, 0), axis=1)
+        u_rx[:, :, 1:] = np.where(msg_src >= 0, got, np.nan) + const
+        u_rx[:, :, 1:] = np.where(code == 3, const, u_rx[:, :, 1:])
+        u_rx[:, :, 1:] = np.where((code == 1) | (code == 2), np.nan, u_rx[:, :, 1:])
+        # Recorded values: true + error (the controllers used the same), read on the grid.
+        fol = m_err[:, :, 2:].reshape(B, steps, n, 3)
+        gap[:, :, 1:] += fol[..., 0]
+        speed[:, :, 0] += m_err[:, :, 0]
+        speed[:, :, 1:] += fol[..., 1]
+        accel[:, :, 0] += m_err[:, :, 1]
+        accel[:, :, 1:] += fol[..., 2]
+        del fol, m_err
+        if imp.jitter_s > 0:
+            gap[:, :, 1:] = jitter_shift(gap[:, :, 1:], jit[:, :, 1:], dt)
+            speed = jitter_shift(speed, jit, dt)
+            accel = jitter_shift(accel, jit, dt)
     speed = speed + meas
     t_ns = np.round(t * 1e9).astype(np.int64)
     inputs = BankInputs(
@@ -322,6 +408,44 @@ def _configurations(model: PlatoonModel, mode_rx: np.ndarray, link: np.ndarray, 
         seg_id[j] = g
     cfg_id = np.repeat(seg_id, np.diff(np.append(starts, B * K))).reshape(B, K)
     return cfg_id, systems
+
+
+def _config_modes(mode_rx: np.ndarray, cfg_id: np.ndarray, count: int) -> list[tuple[int, ...]]:
+    """The follower modes of each numbered configuration (its first occurrence)."""
+    flat = cfg_id.ravel()
+    _, first = np.unique(flat, return_index=True)
+    rows = mode_rx.reshape(-1, mode_rx.shape[2])
+    out: list[tuple[int, ...]] = [()] * count
+    for g, f in zip(np.unique(flat), first, strict=True):
+        out[int(g)] = tuple(int(m) for m in rows[f])
+    return out
+
+
+def _error_system(model: PlatoonModel, modes: tuple[int, ...], dt_s: float) -> np.ndarray:
+    """Discretised input matrix of the measurement errors (2+4n, 2+3n) for these modes,
+    with all V2V links exogenous (impaired runs)."""
+    key = (json.dumps(model.to_json(), sort_keys=True), float(dt_s), "E", modes)
+    cached = _ERROR_CACHE.get(key)
+    if cached is None:
+        A, _ = _system(model, modes, (0,) * len(modes))
+        cached = discretize(A, control_error_matrix(model, modes), dt_s)[1]
+        if len(_ERROR_CACHE) < _DISCRETE_CACHE_SIZE:
+            _ERROR_CACHE[key] = cached
+    return cached
+
+
+def _error_step(E_all: np.ndarray, ids: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """State increment ``Ed m`` of every run for one step: (B, 2+4n)."""
+    uniq = np.unique(ids)
+    if uniq.size == 1:
+        return m @ E_all[int(uniq[0])].T
+    if uniq.size <= _MAX_GROUPS:
+        out = np.empty((m.shape[0], E_all.shape[1]))
+        for g in uniq:
+            sel = ids == g
+            out[sel] = m[sel] @ E_all[int(g)].T
+        return out
+    return np.einsum("bij,bj->bi", E_all[ids], m)
 
 
 def _run_chunk(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfile],

@@ -47,6 +47,7 @@ from forensic.attacks import Attack
 from forensic.baselines import CusumConfig, cusum_statistic
 from forensic.batch import BatchSimulation, map_chunks
 from forensic.errors import ConfigError
+from forensic.impairments import CLEAN, Impairments
 from forensic.observer import BankConfig, BankOutputs
 from forensic.profiles import BUILTIN_PROFILES, LeaderProfile
 from forensic.provenance import sha256_file
@@ -80,6 +81,8 @@ class CalibrationSetup:
         is_null: the runs ``J_IS`` is calibrated on (module docstring, item 5): ``v2v``
             (nominal runs and as many V2V-only attacked runs, isolators started at the
             detection by the calibrated ``J_DS``) or ``nominal`` (nominal runs only).
+        impairments: what every run's recording adds (:mod:`forensic.impairments`); clean
+            by default.
     """
 
     runs: int = 400
@@ -96,6 +99,7 @@ class CalibrationSetup:
     chunk_runs: int = 120
     workers: int = 1
     is_null: str = "v2v"
+    impairments: Impairments = CLEAN
 
     def validate(self) -> None:
         """Raises:
@@ -131,13 +135,25 @@ class CalibrationSetup:
             raise ConfigError(f"--is-null must be one of {', '.join(IS_NULLS)}, got {self.is_null!r}")
         if self.is_null == "v2v" and (self.n_vehicles < 5 or self.duration_s < 10):
             raise ConfigError("--is-null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)")
+        self.impairments.validate("--impairments")
+        self.impairments.check_rate(self.rate_hz, "--impairments")
 
     def to_json(self) -> dict[str, Any]:
-        """The setup, less ``workers`` (which does not change results)."""
-        d = asdict(self)
-        d["profiles"] = list(self.profiles)
-        d.pop("workers")
-        return d
+        """The setup, less ``workers`` (which does not change results); ``impairments`` only
+        when some are active."""
+        return setup_json(self)
+
+
+def setup_json(setup: Any) -> dict[str, Any]:
+    """A calibration or evaluation setup as JSON: less ``workers``, ``impairments`` only when
+    some are active (clean setups keep the document they always had)."""
+    d = asdict(setup)
+    d["profiles"] = list(setup.profiles)
+    d.pop("workers")
+    d.pop("impairments")
+    if not setup.impairments.is_clean:
+        d["impairments"] = setup.impairments.to_json()
+    return d
 
 
 # ----------------------------------------------------------------------------- runs
@@ -188,11 +204,12 @@ def profile_window(name: str, offset_s: float, duration_s: float) -> LeaderProfi
 
 
 def base_scenario(name: str, profile: str, duration_s: float, rate_hz: float, noise_std: float,
-                  n_vehicles: int, seed: int) -> Scenario:
+                  n_vehicles: int, seed: int, impairments: Impairments = CLEAN) -> Scenario:
     """A nominal scenario on the campaign grid, in the profile's natural mode."""
     mode = profile_spec(profile)[1]
     return Scenario(name, "", n_vehicles=n_vehicles, profile="highway" if mode == 1 else "urban", mode=mode,
-                    duration_s=duration_s, rate_hz=rate_hz, uncertainty=Uncertainty(std=noise_std), seed=seed)
+                    duration_s=duration_s, rate_hz=rate_hz, uncertainty=Uncertainty(std=noise_std), seed=seed,
+                    impairments=impairments)
 
 
 def random_window(rng: np.random.Generator, name: str, duration_s: float) -> LeaderProfile:
@@ -217,7 +234,7 @@ def nominal_runs(setup: CalibrationSetup, rng: np.random.Generator) -> tuple[lis
     for r in range(setup.runs):
         prof = setup.profiles[r % len(setup.profiles)]
         sc = base_scenario(f"nominal-{r}", prof, setup.duration_s, setup.rate_hz, setup.noise_std,
-                           setup.n_vehicles, int(rng.integers(0, 2**31 - 1)))
+                           setup.n_vehicles, int(rng.integers(0, 2**31 - 1)), setup.impairments)
         profiles.append(random_window(rng, prof, setup.duration_s))
         if rng.uniform() < setup.switch_fraction:
             at = round(float(rng.uniform(0.2, 0.8)) * setup.duration_s, 2)

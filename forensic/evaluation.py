@@ -23,7 +23,7 @@ Definitions (the unit of each is stated in the result):
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -40,9 +40,11 @@ from forensic.calibration import (
     random_v2v_attack,
     random_vehicles,
     random_window,
+    setup_json,
     threshold_for,
 )
 from forensic.errors import ConfigError
+from forensic.impairments import CLEAN, Impairments
 from forensic.observer import BankConfig, BankOutputs
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
@@ -74,6 +76,7 @@ class EvaluationSetup:
         profiles: leader profiles drawn from.
         chunk_runs: runs per chunk of the batched bank.
         workers: worker processes.
+        impairments: what every run's recording adds (:mod:`forensic.impairments`).
     """
 
     runs: int = 720
@@ -86,6 +89,7 @@ class EvaluationSetup:
     profiles: tuple[str, ...] = ("highway", "urban")
     chunk_runs: int = 120
     workers: int = 1
+    impairments: Impairments = CLEAN
 
     def validate(self) -> None:
         """Raises:
@@ -104,14 +108,13 @@ class EvaluationSetup:
     def _calibration_like(self) -> CalibrationSetup:
         return CalibrationSetup(runs=self.runs, profiles=self.profiles, duration_s=self.duration_s,
                                 rate_hz=self.rate_hz, seed=self.seed, noise_std=self.noise_std,
-                                n_vehicles=self.n_vehicles, chunk_runs=self.chunk_runs, workers=self.workers)
+                                n_vehicles=self.n_vehicles, chunk_runs=self.chunk_runs, workers=self.workers,
+                                impairments=self.impairments)
 
     def to_json(self) -> dict[str, Any]:
-        """The setup, less ``workers`` (which does not change results)."""
-        d = asdict(self)
-        d["profiles"] = list(self.profiles)
-        d.pop("workers")
-        return d
+        """The setup, less ``workers`` (which does not change results); ``impairments`` only
+        when some are active."""
+        return setup_json(self)
 
 
 @dataclass(frozen=True)
@@ -183,7 +186,7 @@ def attack_campaign(setup: EvaluationSetup, rng: np.random.Generator) -> list[Ca
             continue
         prof = str(rng.choice(list(setup.profiles)))
         sc = base_scenario(f"run-{r}", prof, D, setup.rate_hz, setup.noise_std, setup.n_vehicles,
-                           int(rng.integers(0, 2**31 - 1)))
+                           int(rng.integers(0, 2**31 - 1)), setup.impairments)
         pr = random_window(rng, prof, D)
         cat = str(rng.choice(cats, p=weights))
         start = round(float(rng.uniform(0.15, 0.6)) * D, 2)
@@ -482,3 +485,34 @@ def evaluate(setup: EvaluationSetup, base: BankConfig, variants: tuple[str, ...]
         "detectors": detectors,
     }
 
+
+
+def evaluate_grades(setup: EvaluationSetup, base: BankConfig, grades: list[Impairments],
+                    variants: tuple[str, ...] = DEFAULT_VARIANTS, cusum: CusumConfig | None = None,
+                    thresholds_source: str | None = None,
+                    thresholds: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:
+    """The same campaign (same seeded runs) under each impairment grade.
+
+    Args:
+        setup: campaign size and grid; its ``impairments`` is replaced by each grade.
+        base, variants, cusum, thresholds_source, thresholds: as :func:`evaluate`.
+        grades: (G >= 1,) impairments, in the order to report.
+
+    Returns:
+        The evaluation document of the first grade (every field of :func:`evaluate`) plus
+        ``impairment_grades``: per grade, in order, ``{"label", "impairments", "runs",
+        "detectors"}`` with the same metrics.
+
+    Raises:
+        ConfigError, ModelError: as :func:`evaluate`, or no grade.
+    """
+    if not grades:
+        raise ConfigError("--impairments: at least one grade")
+    docs = [evaluate(replace(setup, impairments=g), base, variants, cusum, thresholds_source, thresholds)
+            for g in grades]
+    out = dict(docs[0])
+    out["impairment_grades"] = [
+        {"label": g.label, "impairments": g.to_json(), "runs": d["runs"], "detectors": d["detectors"]}
+        for g, d in zip(grades, docs, strict=True)
+    ]
+    return out

@@ -14,6 +14,7 @@ from typing import Any
 
 from forensic.attacks import Attack, parse_attack
 from forensic.errors import ConfigError
+from forensic.impairments import Impairments, from_table
 from forensic.model import PlatoonModel
 
 #: Bounds of a simulation (a day at most, 1 kHz at most, 2 million samples per vehicle).
@@ -71,6 +72,8 @@ class Scenario:
         model: the platoon model (mode table, Sigma, standstill distance).
         seed: default random seed.
         paper_claim: the paper's result for this scenario (for docs and reports).
+        impairments: what a real recording adds (sensor noise, bias, disturbance, V2X
+            loss and latency, stamp jitter); clean by default.
     """
 
     name: str
@@ -86,9 +89,10 @@ class Scenario:
     model: PlatoonModel = field(default_factory=PlatoonModel)
     seed: int = 0
     paper_claim: str = ""
+    impairments: Impairments = field(default_factory=Impairments)
 
     def with_options(self, duration_s: float | None = None, seed: int | None = None,
-                     rate_hz: float | None = None) -> Scenario:
+                     rate_hz: float | None = None, impairments: Impairments | None = None) -> Scenario:
         """A copy with some options overridden.
 
         Raises:
@@ -103,14 +107,25 @@ class Scenario:
         steps = (self.duration_s if duration_s is None else duration_s) * (self.rate_hz if rate_hz is None else rate_hz)
         if steps > MAX_STEPS:
             raise ConfigError(f"--duration x --rate gives {steps:.3g} samples per vehicle; at most {MAX_STEPS:g}")
+        if impairments is not None:
+            impairments.validate()
         return replace(
             self,
             duration_s=self.duration_s if duration_s is None else float(duration_s),
             seed=self.seed if seed is None else int(seed),
             rate_hz=self.rate_hz if rate_hz is None else float(rate_hz),
+            impairments=self.impairments if impairments is None else impairments,
         )
 
     def to_json(self) -> dict[str, Any]:
+        """The scenario; ``impairments`` only when some are active (clean scenarios keep
+        the document they always had)."""
+        out = self._base_json()
+        if not self.impairments.is_clean:
+            out["impairments"] = self.impairments.to_json()
+        return out
+
+    def _base_json(self) -> dict[str, Any]:
         return {
             "name": self.name,
             "description": self.description,
@@ -215,7 +230,7 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         ConfigError: naming the field.
     """
     known = {"name", "description", "vehicles", "profile", "mode", "mode_schedule",
-             "duration_s", "rate_hz", "attacks", "uncertainty", "model", "seed"}
+             "duration_s", "rate_hz", "attacks", "uncertainty", "model", "seed", "impairments"}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(f"{unknown[0]}: unknown field (known: {sorted(known)})")
@@ -268,10 +283,13 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         parse_attack(a, f"attacks[{k}]", n, mode_lookup) for k, a in enumerate(raw_attacks)
     )
     uncertainty = _parse_uncertainty(data.get("uncertainty", {}))
+    impairments = from_table(data.get("impairments", {}), "impairments")
+    impairments.check_rate(rate, "impairments")
     return Scenario(
         name=name, description=str(data.get("description", "")), n_vehicles=n,
         profile=profile, mode=mode, mode_schedule=tuple(sorted(schedule)), duration_s=duration,
         rate_hz=rate, attacks=attacks, uncertainty=uncertainty, model=model, seed=seed,
+        impairments=impairments,
     )
 
 

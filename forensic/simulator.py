@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import polars as pl
@@ -21,6 +22,7 @@ import polars as pl
 from forensic import __version__
 from forensic.attacks import TIME_TOL_S, Attack
 from forensic.errors import ConfigError
+from forensic.impairments import ImpairmentDraws, control_error_matrix, control_errors, draw_impairments
 from forensic.model import PlatoonModel, discretize, matrices_for
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import MAX_STEPS, Scenario
@@ -31,6 +33,7 @@ from forensic.trace import Trace, new_metadata
 class _StepConfig:
     Ad: np.ndarray
     Bd: np.ndarray
+    Ed: np.ndarray | None = None  # measurement errors (impaired runs only)
 
 
 def vehicle_ids(n_vehicles: int) -> list[str]:
@@ -93,7 +96,12 @@ def simulate(
 
     Returns:
         A trace with the contract columns and the truth columns ``truth_v2v``,
-        ``truth_v2i``, ``truth_u_mps2``, ``truth_mode``, ``truth_v2v_u_used_mps2``.
+        ``truth_v2i``, ``truth_u_mps2``, ``truth_mode``, ``truth_v2v_u_used_mps2``; with
+        impairments (:mod:`forensic.impairments`) also ``v2v_rx_t_ns`` and ``v2i_rx_t_ns``,
+        the arrival stamps of the messages received.
+
+    Raises:
+        ConfigError: too many samples, or stamp jitter of half a step or more.
     """
     if seed is not None:
         scenario = scenario.with_options(seed=seed)
@@ -108,6 +116,12 @@ def simulate(
     t = np.arange(steps) * dt
     rng = np.random.default_rng(scenario.seed)
     unc = scenario.uncertainty
+    imp = scenario.impairments
+    draws: ImpairmentDraws | None = None
+    if not imp.is_clean:
+        imp.check_rate(scenario.rate_hz)
+        draws = draw_impairments(imp, scenario.seed, steps, n, dt)
+        m_err = control_errors(draws.meas_err)  # (K, 2+3n)
 
     v0 = profile.speed_at(t)
     a0 = np.empty(steps)
@@ -115,7 +129,7 @@ def simulate(
     a0[-1] = 0.0
 
     v2v = [a for a in scenario.attacks if a.channel == "v2v"]
-    mode_ref, mode_rx, mode_msg, truth_v2i = mode_plan(scenario, t, n)
+    mode_ref, mode_rx, mode_msg, truth_v2i = mode_plan(scenario, t, n, draws.v2i_lag if draws else 0)
 
     truth_v2v = np.zeros((steps, n), dtype=bool)
     for atk in v2v:
@@ -150,6 +164,7 @@ def simulate(
         for i in atk.vehicles:
             by_vehicle.setdefault(i, []).append((atk, act, k0))
 
+    rx_from = np.zeros((steps, n), dtype=bool)  # the message of sample k is the sender's (not injected)
     for k in range(steps):
         states[k] = x
         u_true[k, 0] = a0[k]
@@ -157,6 +172,17 @@ def simulate(
         links = []
         ext = np.zeros(n)
         for i in range(1, n + 1):
+            if draws is not None:
+                link, e, msg, seq = _impaired_v2v(draws, imp.v2v_loss_policy, u_true, k, i, dt,
+                                                  by_vehicle.get(i, ()))
+                rx_from[k, i - 1] = not any(act[k] and atk.kind in ("fdi", "replay")
+                                            for atk, act, _ in by_vehicle.get(i, ()))
+                links.append(link)
+                ext[i - 1] = e
+                u_used[k, i - 1] = e
+                u_rx[k, i - 1] = msg
+                seq_rx[k, i - 1] = seq
+                continue
             true_prev = u_true[k, i - 1]
             link, e, msg, seq = 1, 0.0, true_prev, k
             for atk, act, k0 in by_vehicle.get(i, ()):
@@ -190,21 +216,68 @@ def simulate(
         if cfg is None:
             A, B = _system(model, key[0], key[1])
             Ad, Bd = discretize(A, B, dt)
-            cfg = cache[key] = _StepConfig(Ad, Bd)
-        w = np.concatenate(([a0[k], 1.0], ext, noise_v, noise_a))
-        x = cfg.Ad @ x + cfg.Bd @ w
+            Ed = discretize(A, control_error_matrix(model, key[0]), dt)[1] if draws is not None else None
+            cfg = cache[key] = _StepConfig(Ad, Bd, Ed)
+        if draws is None:
+            w = np.concatenate(([a0[k], 1.0], ext, noise_v, noise_a))
+            x = cfg.Ad @ x + cfg.Bd @ w
+        else:
+            # The disturbance d enters the engine lag: da/dt = (u + d - a) / Sigma.
+            dist_a = draws.disturbance[k] / model.engine_time_constant_s
+            w = np.concatenate(([a0[k], 1.0], ext, noise_v, noise_a + dist_a))
+            x = cfg.Ad @ x + cfg.Bd @ w + cfg.Ed @ m_err[k]
 
-    return _to_trace(scenario, profile, t, states, u_true, u_used, u_rx, seq_rx, mode_ref,
-                     mode_rx, mode_msg, truth_v2v, truth_v2i, a0, rng, provenance or [])
+    trace = _to_trace(scenario, profile, t, states, u_true, u_used, u_rx, seq_rx, mode_ref,
+                      mode_rx, mode_msg, truth_v2v, truth_v2i, a0, rng, provenance or [], draws)
+    if draws is not None:
+        t_nom = profile.t0_ns + np.round(t * 1e9).astype(np.int64)
+        trace = _stamp_receptions(trace, scenario, draws, rx_from, truth_v2i, mode_msg, t_nom)
+    return trace
 
 
-def mode_plan(scenario: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _impaired_v2v(draws: ImpairmentDraws, policy: str, u_true: np.ndarray, k: int, i: int, dt: float,
+                  attacks: Any) -> tuple[int, float, float, int]:
+    """V2V of follower ``i`` at sample ``k`` with impairments: ``(link, value used, value in
+    the message received (NaN: none), seq)``. The value used is always exogenous (held over
+    the step): the last message received (``hold``) or the fresh one, else 0 (``drop``);
+    attacks act on what arrives (a DoS holds the last value received before it)."""
+    col = i - 1
+    sent = int(draws.v2v_sent[k, col])
+    held = int(draws.v2v_held[k, col])
+    fresh = u_true[sent, col] if sent >= 0 else np.nan
+    src = held if policy == "hold" else sent
+    e = u_true[src, col] if src >= 0 else 0.0
+    msg, seq = fresh, sent
+    for atk, act, k0 in attacks:
+        if not act[k]:
+            continue
+        if atk.kind == "dos":
+            h0 = int(draws.v2v_held[k0 - 1, col]) if k0 > 0 else -1
+            e, msg, seq = (u_true[h0, col] if h0 >= 0 else 0.0), np.nan, -1
+        elif atk.kind == "dos-cut":
+            e, msg, seq = 0.0, np.nan, -1
+        elif atk.kind == "fdi":
+            e, msg, seq = float(atk.value), float(atk.value), k
+        elif atk.kind == "fdi-offset":
+            base = u_true[src, col] if src >= 0 else 0.0
+            e, msg = base + float(atk.value), fresh + float(atk.value)
+        elif atk.kind == "replay":
+            w = max(int(round(atk.window_s / dt)), 1)
+            r = k0 - w + (k - k0) % w
+            e, msg, seq = u_true[r, col], u_true[r, col], r
+    return 0, float(e), float(msg), int(seq)
+
+
+def mode_plan(scenario: Scenario, t: np.ndarray, n: int, v2i_lag: int = 0
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The V2I side of a run: who receives and runs which mode, and when.
 
     Args:
         scenario: the run's mode schedule and V2I attacks.
         t: (K,) sample times in s.
         n: number of followers.
+        v2i_lag: samples a mode command takes to arrive (V2I latency): a vehicle runs the
+            command of ``k - v2i_lag`` (the initial mode before the first arrives).
 
     Returns:
         ``(mode_ref (K,), mode_rx (K, n), mode_msg (K, n), truth_v2i (K, n))``: the
@@ -216,8 +289,10 @@ def mode_plan(scenario: Scenario, t: np.ndarray, n: int) -> tuple[np.ndarray, np
     mode_ref = np.full(steps, scenario.mode, dtype=np.int8)
     for at_s, m in scenario.mode_schedule:
         mode_ref[t >= at_s - 1e-9] = m
-    mode_rx = np.tile(mode_ref[:, None], (1, n)).astype(np.int8)
+    delayed = mode_ref[np.maximum(np.arange(steps) - v2i_lag, 0)] if v2i_lag else mode_ref
+    mode_rx = np.tile(delayed[:, None], (1, n)).astype(np.int8)
     mode_msg = np.ones((steps, n), dtype=bool)
+    mode_msg[:v2i_lag] = False
     truth_v2i = np.zeros((steps, n), dtype=bool)
     for atk in (a for a in scenario.attacks if a.channel == "v2i"):
         act = _active_mask(atk, t)
@@ -247,7 +322,7 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
               u_true: np.ndarray, u_used: np.ndarray, u_rx: np.ndarray, seq_rx: np.ndarray,
               mode_ref: np.ndarray, mode_rx: np.ndarray, mode_msg: np.ndarray,
               truth_v2v: np.ndarray, truth_v2i: np.ndarray, a0: np.ndarray,
-              rng: np.random.Generator, provenance: list[dict]) -> Trace:
+              rng: np.random.Generator, provenance: list[dict], draws: ImpairmentDraws | None = None) -> Trace:
     model = scenario.model
     n = scenario.n_vehicles - 1
     steps = t.size
@@ -258,6 +333,16 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
     pos[:, 1:] = states[:, [0]] - np.cumsum(gaps + model.vehicle_length_m, axis=1)
     speed = np.column_stack([states[:, 1], states[:, 3::4]])
     accel = np.column_stack([a0, states[:, 4::4]])
+    row_t_ns = np.tile(t_ns[:, None], (1, n + 1))
+    if draws is not None:
+        # What the sensors measured (and the controllers used); truth columns stay true.
+        err = draws.meas_err
+        gaps = gaps + err[:, 1:, 0]
+        speed = speed + err[:, :, 1]
+        accel = accel + err[:, :, 2]
+        pos = pos + err[:, :, 3]
+        # Jittered stamps, none before the drive's start.
+        row_t_ns = np.maximum(row_t_ns + draws.jitter_state_ns, t_ns[0])
     if scenario.uncertainty.measurement_std_mps > 0:
         speed = speed + rng.normal(0.0, scenario.uncertainty.measurement_std_mps, speed.shape)
     ids = vehicle_ids(n + 1)
@@ -272,7 +357,7 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
     truth_mode = np.column_stack([np.full((steps, 1), -1), mode_rx])
     frame = pl.DataFrame(
         {
-            "t_ns": np.tile(t_ns, n + 1),
+            "t_ns": row_t_ns.T.ravel(),
             "vehicle": np.repeat(np.arange(n + 1, dtype=np.int16), steps),
             "vehicle_id": np.repeat(np.array(ids), steps),
             "pos_m": pos.T.ravel(),
@@ -328,7 +413,52 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
         provenance + [sim_record],
         warnings=warnings,
         attacks=[a.to_json() for a in scenario.attacks],
-        extra={"simulation": {"scenario": scenario.name, "rate_hz": scenario.rate_hz,
-                              "paper_claim": scenario.paper_claim}},
+        extra={"simulation": _simulation_meta(scenario)},
     )
+    if not scenario.impairments.is_clean:
+        meta["platoon"]["v2v_loss_policy"] = scenario.impairments.v2v_loss_policy
     return Trace(frame, meta)
+
+
+def _simulation_meta(scenario: Scenario) -> dict[str, Any]:
+    """The metadata's ``simulation`` record (impairments only when some are active)."""
+    out: dict[str, Any] = {"scenario": scenario.name, "rate_hz": scenario.rate_hz,
+                           "paper_claim": scenario.paper_claim}
+    if not scenario.impairments.is_clean:
+        out["impairments"] = scenario.impairments.to_json()
+    return out
+
+
+def _stamp_receptions(trace: Trace, scenario: Scenario, draws: ImpairmentDraws, rx_from: np.ndarray,
+                      truth_v2i: np.ndarray, mode_msg: np.ndarray, t_nom: np.ndarray) -> Trace:
+    """Add the arrival stamps ``v2v_rx_t_ns``, ``v2i_rx_t_ns`` (int64, null without a message).
+
+    A sender's message of sample ``j`` arrives at ``t_j + latency``; an injected one (FDI,
+    replay, a forged mode command) at the sample that uses it. Each stamp carries its
+    jitter and is kept in ``(t_{k-1}, t_k]`` of the receiver's own (jittered) state stamps:
+    the controller of sample k had the message before that sample.
+    """
+    imp = scenario.impairments
+    frame = trace.frame  # sorted by (vehicle, t_ns): rows vehicle * K + k
+    n1 = scenario.n_vehicles
+    K = frame.height // n1
+    t_state = frame["t_ns"].to_numpy().reshape(n1, K).T[:, 1:]  # (K, n) followers' state stamps
+    prev = np.vstack([np.full((1, n1 - 1), t_nom[0] - 1), t_state[:-1]])
+
+    def stamps(sent: np.ndarray, latency_s: float, own: np.ndarray, jitter: np.ndarray, present: np.ndarray) -> np.ndarray:
+        base = np.where(own, t_nom[np.maximum(sent, 0)] + int(round(latency_s * 1e9)), t_nom[:, None])
+        st = np.clip(base + jitter, prev + 1, t_state)
+        return np.where(present, st, -1)
+
+    u = frame["v2v_u_rx_mps2"].to_numpy().reshape(n1, K).T[:, 1:]
+    v2v = stamps(draws.v2v_sent, imp.v2v_latency_s, rx_from & (draws.v2v_sent >= 0), draws.jitter_v2v_ns,
+                 ~np.isnan(u))
+    lag = draws.v2i_lag
+    sent_i = np.broadcast_to((np.arange(K) - lag)[:, None], mode_msg.shape)
+    v2i = stamps(sent_i, imp.v2i_latency_s, ~truth_v2i & (sent_i >= 0), draws.jitter_v2i_ns, mode_msg)
+    none = np.full((K, 1), -1, dtype=np.int64)
+    cols = {"v2v_rx_t_ns": np.hstack([none, v2v]), "v2i_rx_t_ns": np.hstack([none, v2i])}
+    frame = frame.with_columns(
+        *[pl.Series(name, arr.T.ravel()).cast(pl.Int64) for name, arr in cols.items()]
+    ).with_columns(*[pl.when(pl.col(c) < 0).then(None).otherwise(pl.col(c)).alias(c) for c in cols])
+    return Trace(frame, trace.meta)

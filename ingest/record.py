@@ -96,10 +96,17 @@ def _meta_message(trace: Trace, t_ns: int) -> dict[str, Any]:
 
 
 def recorded_messages(trace: Trace) -> Iterator[tuple[str, dict[str, Any]]]:
-    """The messages a recorder logs, in time order, as ``(kind, fields)``.
+    """The messages a recorder logs, in arrival order (by stamp), as ``(kind, fields)``.
 
     ``fields["stamp"]`` is in integer ns; ``gap_m`` is NaN for the leader. Per sample time:
-    the infrastructure's mode, then per vehicle its state, V2I and V2V receptions.
+    the infrastructure's mode, then per vehicle its state, V2I and V2V receptions. A
+    reception is stamped with its arrival time when the trace has it (``v2v_rx_t_ns``,
+    ``v2i_rx_t_ns``: simulated traces with latency or jitter), else with its sample's time;
+    messages are then written in the order they arrived (a stable sort by stamp, which keeps
+    the per-sample order above for simultaneous messages). With jittered state stamps
+    (``simulation.impairments.jitter_s`` in the metadata) the infrastructure's mode is
+    written once per cycle (at the leader's sample) and whenever a vehicle's sample has a
+    mode the last broadcast did not, so that every sample reads its own ``mode_ref``.
 
     Raises:
         ConfigError: the trace has negative times (not representable in ROS time).
@@ -109,27 +116,40 @@ def recorded_messages(trace: Trace) -> Iterator[tuple[str, dict[str, Any]]]:
         raise ConfigError("cannot record a trace with negative t_ns")
     cols = ["t_ns", "vehicle", "vehicle_id", "pos_m", "speed_mps", "accel_mps2", "gap_m",
             "v2v_u_rx_mps2", "v2i_mode_rx", "mode_ref"]
-    optional = [c for c in ("v2v_seq", "v2v_sender") if c in frame.columns]
+    optional = [c for c in ("v2v_seq", "v2v_sender", "v2v_rx_t_ns", "v2i_rx_t_ns") if c in frame.columns]
+    jittered = bool((((trace.meta.get("simulation") or {}).get("impairments")) or {}).get("jitter_s"))
     yield "meta", _meta_message(trace, int(frame["t_ns"].min()))
+    out: list[tuple[int, str, dict[str, Any]]] = []
     last_t: int | None = None
+    last_mode: int | None = None
     for row in frame.select(cols + optional).iter_rows(named=True):
         t = int(row["t_ns"])
         i = int(row["vehicle"])
-        if t != last_t:
-            last_t = t
-            if row["mode_ref"] is not None:
-                yield "mode", {"stamp": t, "receiver": -1, "mode": int(row["mode_ref"])}
+        if row["mode_ref"] is not None:
+            mode = int(row["mode_ref"])
+            if (not jittered and t != last_t) or (jittered and (i == 0 or mode != last_mode)):
+                out.append((t, "mode", {"stamp": t, "receiver": -1, "mode": mode}))
+                last_mode = mode
+        last_t = t
         gap = row["gap_m"]
-        yield "state", {"stamp": t, "vehicle_id": row["vehicle_id"], "index": i, "pos_m": row["pos_m"],
-                        "speed_mps": row["speed_mps"], "accel_mps2": row["accel_mps2"],
-                        "gap_m": float("nan") if gap is None or i == 0 else gap}
+        out.append((t, "state", {"stamp": t, "vehicle_id": row["vehicle_id"], "index": i, "pos_m": row["pos_m"],
+                                 "speed_mps": row["speed_mps"], "accel_mps2": row["accel_mps2"],
+                                 "gap_m": float("nan") if gap is None or i == 0 else gap}))
         if row["v2i_mode_rx"] is not None:
-            yield "v2i_rx", {"stamp": t, "receiver": i, "mode": int(row["v2i_mode_rx"])}
+            ts = row.get("v2i_rx_t_ns")
+            ts = t if ts is None else int(ts)
+            out.append((ts, "v2i_rx", {"stamp": ts, "receiver": i, "mode": int(row["v2i_mode_rx"])}))
         if row["v2v_u_rx_mps2"] is not None:
             sender = row.get("v2v_sender")
             seq = row.get("v2v_seq")
-            yield "v2v_rx", {"stamp": t, "sender": i - 1 if sender is None else int(sender), "receiver": i,
-                             "seq": -1 if seq is None else int(seq), "u_mps2": row["v2v_u_rx_mps2"]}
+            ts = row.get("v2v_rx_t_ns")
+            ts = t if ts is None else int(ts)
+            out.append((ts, "v2v_rx", {"stamp": ts, "sender": i - 1 if sender is None else int(sender),
+                                       "receiver": i, "seq": -1 if seq is None else int(seq),
+                                       "u_mps2": row["v2v_u_rx_mps2"]}))
+    out.sort(key=lambda m: m[0])  # stable: arrival order, ties in the per-sample order
+    for _, kind, fields in out:
+        yield kind, fields
 
 
 def _json_bytes(fields: dict[str, Any]) -> bytes:

@@ -14,6 +14,7 @@ from forensic.calibration import UNITS, CalibrationSetup, calibrate
 from forensic.cli.app import app, console_err, handle_errors, write_stdout
 from forensic.cli.replay import bank_config
 from forensic.errors import ConfigError
+from forensic.impairments import CLEAN, IMPAIR_HELP, one_impairment
 from forensic.model import PlatoonModel
 from forensic.observer import DEFAULT_VARIANT, VARIANTS
 from forensic.provenance import dumps_deterministic
@@ -53,11 +54,14 @@ def calibrate_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the thresholds document on stdout.")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
+    impairments: Annotated[str | None, typer.Option("--impairments", help="Impairment grade of the simulated recordings: clean (default), low, mid, high (docs/trace-format.md).")] = None,
+    impair: Annotated[str | None, typer.Option("--impair", help=IMPAIR_HELP)] = None,
 ) -> None:
     """Derive J_DS and J_IS for a target false-alarm probability from nominal runs."""
     setup = CalibrationSetup(runs=runs, profiles=parse_list(profiles, "--profiles"), duration_s=duration,
                              rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
-                             chunk_runs=chunk, workers=workers, is_null=is_null)
+                             chunk_runs=chunk, workers=workers, is_null=is_null,
+                             impairments=one_impairment(CLEAN, impairments, impair))
     setup.validate()
     config = bank_config(PlatoonModel(), variant, gains, None, None, None, 1.0)
     if out is not None and out.is_dir():

@@ -17,7 +17,8 @@ from forensic.cli.app import app, console_err, handle_errors, write_stdout
 from forensic.cli.calibrate import parse_list
 from forensic.cli.replay import bank_config
 from forensic.errors import ConfigError
-from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, evaluate
+from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, evaluate, evaluate_grades
+from forensic.impairments import IMPAIR_HELP, resolve
 from forensic.model import PlatoonModel
 from forensic.observer import VARIANTS
 from forensic.provenance import dumps_deterministic
@@ -61,6 +62,8 @@ def evaluate_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the result JSON on stdout.")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
+    impairments: Annotated[str | None, typer.Option("--impairments", help="Impairment grades, comma-separated (clean, low, mid, high): the same campaign under each, metrics per grade (docs/trace-format.md).")] = None,
+    impair: Annotated[str | None, typer.Option("--impair", help=IMPAIR_HELP)] = None,
 ) -> None:
     """Run a seeded attack campaign; compare the bank's variants and a CUSUM baseline."""
     from forensic.evaluation_html import render_html
@@ -72,6 +75,9 @@ def evaluate_command(
     setup = EvaluationSetup(runs=runs, duration_s=duration, rate_hz=rate, seed=seed, noise_std=noise_std,
                             chunk_runs=chunk, workers=workers)
     setup.validate()
+    grades = resolve(impairments, impair) if impairments is not None or impair is not None else None
+    for g in grades or []:
+        g.check_rate(rate, "--impairments")
     by_variant = thresholds_by_variant(list(thresholds or []))
     base = bank_config(PlatoonModel(), names[0], gains, None, None, None, 1.0)
     overrides = {}
@@ -86,8 +92,11 @@ def evaluate_command(
             cusum = c
     source = ", ".join(f"{v or 'all variants'}: {p}" for v, p in sorted(by_variant.items(), key=lambda kv: str(kv[0]))) or None
     t0 = time.perf_counter()
-    doc = evaluate(setup, base, names, cusum, thresholds_source=source, thresholds=overrides)
-    console_err.print(f"evaluated {setup.runs} runs in {time.perf_counter() - t0:.1f} s "
+    if grades is None:
+        doc = evaluate(setup, base, names, cusum, thresholds_source=source, thresholds=overrides)
+    else:
+        doc = evaluate_grades(setup, base, grades, names, cusum, thresholds_source=source, thresholds=overrides)
+    console_err.print(f"evaluated {setup.runs * len(grades or [1])} runs in {time.perf_counter() - t0:.1f} s "
                       f"({len(names)} variant(s) + cusum, {workers} worker(s))")
     text = dumps_deterministic(doc)
     for path, content in ((out, text), (html, render_html(doc) if html else None)):
@@ -101,6 +110,24 @@ def evaluate_command(
         write_stdout(text)
     else:
         print_table(doc, Console())
+        if "impairment_grades" in doc:
+            print_grades(doc, Console())
+
+
+def print_grades(doc: dict, console: Console) -> None:
+    """One row per (impairment grade, detector)."""
+    table = Table(title="by impairment grade (same runs)")
+    for col in ("grade", "detector", "P_D", "P_FA runs", "P_FA vehicles", "false flags", "isolation acc.",
+                "delay mean s"):
+        table.add_column(col)
+    f = lambda x, d=3: "-" if x is None else f"{x:.{d}f}"  # noqa: E731
+    for g in doc["impairment_grades"]:
+        for name, d in g["detectors"].items():
+            iso = d.get("isolation_accuracy_vehicles", {}).get("p")
+            table.add_row(g["label"], name, f(d["detection_probability"]["p"]), f(d["false_alarm_probability_runs"]["p"]),
+                          f(d["false_alarm_probability_vehicles"]["p"]), f(d["false_flags_unattacked_vehicles"]["p"]),
+                          f(iso), f(d["delay"]["mean_s"], 2))
+    console.print(table)
 
 
 def print_table(doc: dict, console: Console) -> None:

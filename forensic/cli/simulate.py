@@ -11,6 +11,7 @@ from rich.table import Table
 
 from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
 from forensic.errors import ConfigError
+from forensic.impairments import IMPAIR_HELP, one_impairment
 from forensic.profiles import builtin_profile, profile_from_trace
 from forensic.provenance import dumps_deterministic, input_record
 from forensic.scenarios import BUILTIN_SCENARIOS, get_scenario
@@ -59,9 +60,13 @@ def simulate_command(
                      "JSON), LOG.bag (ROS 1) or a LOG.ros2 / LOG_ros2 folder (ROS 2, sqlite3); "
                      "see docs/v2x-log-convention.md."),
     ] = None,
+    impairments: Annotated[str | None, typer.Option("--impairments", help="Impairment grade of the recording: clean, low, mid, high (replaces the scenario's [impairments]; docs/trace-format.md).")] = None,
+    impair: Annotated[str | None, typer.Option("--impair", help=IMPAIR_HELP)] = None,
 ) -> None:
     """Simulate a scenario and write a trace with ground truth."""
     sc = get_scenario(scenario)
+    if impairments is not None or impair is not None:
+        sc = sc.with_options(impairments=one_impairment(sc.impairments, impairments, impair))
     provenance = []
     if profile is not None:
         leader_trace = read_trace(profile)
@@ -95,6 +100,8 @@ def simulate_command(
         "seed": sc.seed,
         "attacks": [a.to_json() for a in sc.attacks],
     }
+    if not sc.impairments.is_clean:
+        summary["impairments"] = sc.impairments.to_json()
     if as_json:
         write_stdout(dumps_deterministic(summary))
     console_err.print(
