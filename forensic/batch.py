@@ -219,7 +219,6 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
     imp = ref.impairments
     impaired = not imp.is_clean
     if impaired:
-        imp.check_rate(ref.rate_hz)
         m_err = np.empty((B, steps, 2 + 3 * n))  # control errors, then the recorded ones
         dist = np.empty((B, steps, n))
         msg_src = np.empty((B, steps, n), dtype=np.int64)

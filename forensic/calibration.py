@@ -136,7 +136,6 @@ class CalibrationSetup:
         if self.is_null == "v2v" and (self.n_vehicles < 5 or self.duration_s < 10):
             raise ConfigError("--is-null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)")
         self.impairments.validate("--impairments")
-        self.impairments.check_rate(self.rate_hz, "--impairments")
 
     def to_json(self) -> dict[str, Any]:
         """The setup, less ``workers`` (which does not change results); ``impairments`` only

@@ -38,7 +38,7 @@ text { font-size: 11px; fill: #222; }
 <h1>Attack campaign: {{ doc.runs.total }} runs ({{ doc.runs.attacked }} attacked, {{ doc.runs.nominal }} nominal)</h1>
 <p class="small">forensic {{ doc.tool_version }}; {{ doc.setup.n_vehicles }}-vehicle platoons,
 {{ doc.setup.duration_s }} s at {{ doc.setup.rate_hz }} Hz, seed {{ doc.setup.seed }};
-thresholds: {{ doc.thresholds_source }}.
+thresholds: {{ doc.thresholds_source }}.{% if impairments %} Recording impairments: {{ impairments }}.{% endif %}
 The paper reports {{ (doc.paper.detection_probability * 100) | round(0) | int }} % detection probability
 at J_DS = {{ doc.paper.J_DS }} over {{ doc.paper.runs }} runs and detection within
 {{ doc.paper.mean_delay_s_at_most }} s on average.</p>
@@ -81,6 +81,18 @@ at J_DS = {{ doc.paper.J_DS }} over {{ doc.paper.runs }} runs and detection with
 <tr><td>{{ c.label }}</td><td>{{ c.runs }}</td>{% for cell in c.cells %}<td>{{ cell.pd }}</td><td>{{ cell.delay }}</td><td>{{ cell.iso }}</td>{% endfor %}</tr>
 {% endfor %}
 </table>
+{% if grades %}
+<h2>By impairment grade</h2>
+<p class="small">The same seeded runs under each grade of recording impairments (docs/trace-format.md, "Impairments").</p>
+<table>
+<tr><th>grade</th><th>detector</th><th>P detection</th><th>P false alarm (runs)</th><th>P false alarm (vehicles)</th>
+<th>false flags, unattacked</th><th>isolation accuracy</th><th>delay mean s</th><th>AUC</th></tr>
+{% for g in grades %}
+<tr><td>{{ g.label }}</td><td>{{ g.name }}</td><td>{{ g.pd }}</td><td>{{ g.pfa_runs }}</td><td>{{ g.pfa_veh }}</td>
+<td>{{ g.ff }}</td><td>{{ g.iso }}</td><td>{{ g.mean }}</td><td>{{ g.auc }}</td></tr>
+{% endfor %}
+</table>
+{% endif %}
 <p class="small">Definitions: {% for k, v in doc.definitions | dictsort %}<b>{{ k }}</b>: {{ v }}. {% endfor %}</p>
 </body>
 </html>
@@ -239,5 +251,18 @@ def render_html(doc: dict[str, Any]) -> str:
                           "iso": _fmt(c.get("isolation_accuracy_vehicles"))})
         classes.append({"label": lab, "runs": doc["runs"]["by_class"].get(lab, 0), "cells": cells})
     plots = [_roc_plot(doc, names), _sweep_plot(doc, names), _iso_plot(doc, names), _delay_plot(doc, names)]
+    grades = []
+    for g in doc.get("impairment_grades", []):
+        for name in names:
+            d = g["detectors"][name]
+            grades.append({
+                "label": g["label"], "name": name, "pd": _rate(d["detection_probability"]),
+                "pfa_runs": _rate(d["false_alarm_probability_runs"]),
+                "pfa_veh": _rate(d["false_alarm_probability_vehicles"]),
+                "ff": _rate(d["false_flags_unattacked_vehicles"]), "iso": _rate(d.get("isolation_accuracy_vehicles")),
+                "mean": _fmt(d["delay"]["mean_s"], 2), "auc": _fmt(d["auc"]),
+            })
     env = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined)
-    return env.from_string(_TEMPLATE).render(doc=doc, rows=rows, plots=plots, names=names, classes=classes)
+    return env.from_string(_TEMPLATE).render(doc=doc, rows=rows, plots=plots, names=names, classes=classes,
+                                             grades=grades,
+                                             impairments=(doc["setup"].get("impairments") or {}).get("label"))

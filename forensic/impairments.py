@@ -69,8 +69,8 @@ class Impairments:
         v2v_burst_s: mean length of a loss burst, s (Gilbert-Elliott; at least one message).
         v2v_latency_s, v2i_latency_s: transport latency of a V2V message and of a mode
             command, s.
-        jitter_s: half-width of the uniform error on every recorded stamp, s (less than
-            half a sample step).
+        jitter_s: half-width of the uniform error on every recorded stamp, s (a vehicle's
+            stamps never go backwards: see :func:`jittered_stamps`).
         v2v_loss_policy: what a controller does without a fresh V2V message: ``hold`` the
             last one or ``drop`` the feed-forward term.
     """
@@ -137,16 +137,6 @@ class Impairments:
         d = asdict(self)
         d["label"] = self.label
         return d
-
-    def check_rate(self, rate_hz: float, where: str = "impairments") -> None:
-        """Stamps must stay in order per vehicle: jitter below half a sample step.
-
-        Raises:
-            ConfigError: ``jitter_s >= 0.5 / rate_hz``.
-        """
-        if self.jitter_s > 0 and self.jitter_s >= 0.5 / rate_hz:
-            raise ConfigError(f"{_at(where, 'jitter_s')}: {self.jitter_s:g} s must be below half a sample step "
-                              f"({0.5 / rate_hz:g} s at {rate_hz:g} Hz), or stamps of one vehicle reorder")
 
 
 def _at(where: str, key: str) -> str:
@@ -434,6 +424,23 @@ def draw_impairments(imp: Impairments, seed: int, steps: int, n: int, dt_s: floa
 
 
 _UNIT = {"gap": "m", "speed": "mps", "accel": "mps2", "pos": "m"}
+
+
+def jittered_stamps(t_ns: np.ndarray, jitter_ns: np.ndarray) -> np.ndarray:
+    """Recorded stamps of K samples: ``t_k + jitter``, never before ``t_0`` and strictly
+    increasing per column (a recorder's clock does not go backwards: a stamp that would
+    fall at or before the previous one is 1 ns after it).
+
+    Args:
+        t_ns: (K,) nominal sample times, ns.
+        jitter_ns: (K, m) stamp errors, ns.
+
+    Returns:
+        (K, m) int64 stamps within ``[t_k - jitter, t_k + jitter]``.
+    """
+    k = np.arange(t_ns.size, dtype=np.int64)[:, None]
+    raw = np.maximum(t_ns[:, None] + jitter_ns, t_ns[0])
+    return k + np.maximum.accumulate(raw - k, axis=0)
 
 
 def control_error_matrix(model: Any, modes: tuple[int, ...]) -> np.ndarray:

@@ -284,7 +284,6 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     )
     uncertainty = _parse_uncertainty(data.get("uncertainty", {}))
     impairments = from_table(data.get("impairments", {}), "impairments")
-    impairments.check_rate(rate, "impairments")
     return Scenario(
         name=name, description=str(data.get("description", "")), n_vehicles=n,
         profile=profile, mode=mode, mode_schedule=tuple(sorted(schedule)), duration_s=duration,

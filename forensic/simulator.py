@@ -22,7 +22,13 @@ import polars as pl
 from forensic import __version__
 from forensic.attacks import TIME_TOL_S, Attack
 from forensic.errors import ConfigError
-from forensic.impairments import ImpairmentDraws, control_error_matrix, control_errors, draw_impairments
+from forensic.impairments import (
+    ImpairmentDraws,
+    control_error_matrix,
+    control_errors,
+    draw_impairments,
+    jittered_stamps,
+)
 from forensic.model import PlatoonModel, discretize, matrices_for
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import MAX_STEPS, Scenario
@@ -101,7 +107,7 @@ def simulate(
         the arrival stamps of the messages received.
 
     Raises:
-        ConfigError: too many samples, or stamp jitter of half a step or more.
+        ConfigError: too many samples.
     """
     if seed is not None:
         scenario = scenario.with_options(seed=seed)
@@ -119,7 +125,6 @@ def simulate(
     imp = scenario.impairments
     draws: ImpairmentDraws | None = None
     if not imp.is_clean:
-        imp.check_rate(scenario.rate_hz)
         draws = draw_impairments(imp, scenario.seed, steps, n, dt)
         m_err = control_errors(draws.meas_err)  # (K, 2+3n)
 
@@ -341,8 +346,7 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
         speed = speed + err[:, :, 1]
         accel = accel + err[:, :, 2]
         pos = pos + err[:, :, 3]
-        # Jittered stamps, none before the drive's start.
-        row_t_ns = np.maximum(row_t_ns + draws.jitter_state_ns, t_ns[0])
+        row_t_ns = jittered_stamps(t_ns, draws.jitter_state_ns)
     if scenario.uncertainty.measurement_std_mps > 0:
         speed = speed + rng.normal(0.0, scenario.uncertainty.measurement_std_mps, speed.shape)
     ids = vehicle_ids(n + 1)

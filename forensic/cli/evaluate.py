@@ -76,8 +76,6 @@ def evaluate_command(
                             chunk_runs=chunk, workers=workers)
     setup.validate()
     grades = resolve(impairments, impair) if impairments is not None or impair is not None else None
-    for g in grades or []:
-        g.check_rate(rate, "--impairments")
     by_variant = thresholds_by_variant(list(thresholds or []))
     base = bank_config(PlatoonModel(), names[0], gains, None, None, None, 1.0)
     overrides = {}
