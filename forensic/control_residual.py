@@ -77,6 +77,10 @@ class NoiseOptions:
             (a third-order filter's initial error is down to 6 % by then).
         bias_correction: remove accelerometer and relative speed biases estimated from
             kinematic consistency.
+        noise_in_loop: the recorded values are what the controllers acted on (a vehicle's
+            own sensors, the usual log), so measurement noise entered the dynamics and
+            cancels in the equation error except through the estimates of the true
+            accelerations; False: the noise is the recorder's alone (a separate logger).
     """
 
     filter_tau_s: float | tuple[float, ...] = (0.5, 2.0)
@@ -85,6 +89,7 @@ class NoiseOptions:
     threshold_margin: float = 1.25
     settle_s: float | None = None
     bias_correction: bool = True
+    noise_in_loop: bool = True
 
     @property
     def taus(self) -> tuple[float, ...]:
@@ -118,7 +123,7 @@ class NoiseOptions:
     def to_json(self) -> dict[str, Any]:
         return {"filter_tau_s": list(self.taus), "false_alarm_rate_per_h": self.false_alarm_rate_per_h,
                 "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
-                "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction,
+                "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
                 "speed_acceleration_blend": "noise-optimal"}
 
 
@@ -350,20 +355,34 @@ def _upcrossing_threshold(rate_per_h: float, dt_s: float, c: float) -> float:
 class LawCoefficients:
     """Coefficients of the equation error on the filtered states, one mode.
 
-    Each is the weight of ``[x_f, x_f', x_f'']`` of one signal (3,), plus the constant.
+    Each is the weight of ``[x_f, x_f', x_f'']`` of one signal (3,), plus the constant. The
+    law is written in the controller's own form (paper eq. single_aug, row ``u``)::
+
+        T u' + c u = k_p (h - s - T v) + k_d (v_p - v - T a) + k_dd (a_p + (T/Sigma - 1) a) + u_p,
+        c = 1 + T k_dd / Sigma
+
+    where ``h, v, a, v_p, a_p`` are what the controller **measured** (``measured_*``) and
+    ``u = a + Sigma a'`` (``u_p`` likewise) is what the engine **did** (``engine_*``: the
+    true acceleration, best estimated from both the accelerometer and the speed).
     """
 
-    own_accel: np.ndarray
+    engine_own: np.ndarray  # on the own true acceleration: T u' + c u, u = a + Sigma a'
+    measured_own_accel: np.ndarray
     gap: np.ndarray
     own_speed: np.ndarray
     pred_speed: np.ndarray
-    pred_accel_detector: np.ndarray  # with the predecessor's control a + Sigma a'
-    pred_accel_isolator: np.ndarray  # the received control replaces a + Sigma a'
+    engine_pred: np.ndarray  # on the predecessor's true acceleration: - (a_p + Sigma a_p')
+    measured_pred_accel: np.ndarray
     constant: float
+
+    @property
+    def own_accel(self) -> np.ndarray:
+        """Both own-acceleration terms on one signal (the recording is the truth)."""
+        return self.engine_own + self.measured_own_accel
 
 
 def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = False) -> LawCoefficients:
-    """``rho = T u' + u - k_p e - k_d e' - k_dd e'' - u_{i-1}`` on the filtered states.
+    """``rho = T u' + c u - [the controller's right-hand side]`` on the filtered states.
 
     Args:
         model: the platoon model (gains and headway of ``mode``, ``Sigma``, standstill).
@@ -374,13 +393,14 @@ def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = 
     m = model.mode(mode)
     kp, kd, kdd = m.gains
     T, sig = m.time_headway_s, model.engine_time_constant_s
-    own = np.array([1.0 + kd * T + kdd, T + sig + kdd * T, T * sig])
-    pred_ff = np.array([1.0, 0.0 if leader_predecessor else sig, 0.0])
+    c = 1.0 + T * kdd / sig
     return LawCoefficients(
-        own_accel=own, gap=np.array([-kp, 0.0, 0.0]), own_speed=np.array([kp * T + kd, 0.0, 0.0]),
+        engine_own=np.array([c, T + c * sig, T * sig]),
+        measured_own_accel=np.array([kd * T - kdd * (T / sig - 1.0), 0.0, 0.0]),
+        gap=np.array([-kp, 0.0, 0.0]), own_speed=np.array([kp * T + kd, 0.0, 0.0]),
         pred_speed=np.array([-kd, 0.0, 0.0]),
-        pred_accel_detector=np.array([-kdd, 0.0, 0.0]) - pred_ff,
-        pred_accel_isolator=np.array([-kdd, 0.0, 0.0]), constant=kp * model.standstill_m)
+        engine_pred=-np.array([1.0, 0.0 if leader_predecessor else sig, 0.0]),
+        measured_pred_accel=np.array([-kdd, 0.0, 0.0]), constant=kp * model.standstill_m)
 
 
 # --------------------------------------------------------------------------------------
@@ -489,6 +509,8 @@ class _Signals:
     pred_speed: np.ndarray
     accel: np.ndarray
     pred_accel: np.ndarray
+    true_accel: np.ndarray  # bias removed: the estimate of what the engine did
+    true_pred_accel: np.ndarray
     received: list[np.ndarray]  # one per loss hypothesis of the isolator
 
 
@@ -509,7 +531,7 @@ def _filtered(svf: StateVariableFilter, foh: list[np.ndarray], zoh: list[np.ndar
         XZ = svf.run(Z, t, np.tile(rs, (1, len(zoh))), first_order=False)
     XF = XF.reshape(K, 3, len(foh), B, n)
     XZ = XZ.reshape(K, 3, len(zoh), B, n)
-    return _Signals(*(XF[:, :, c] for c in range(len(foh))), [XZ[:, :, c] for c in range(len(zoh))])
+    return _Signals(*(XF[:, :, c] for c in range(len(foh))), received=[XZ[:, :, c] for c in range(len(zoh))])
 
 
 def _comb(X: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -545,11 +567,12 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     speed = np.where(valid, inputs.speed_mps, np.nan)
     accel = np.where(valid, inputs.accel_mps2, np.nan)
     est = estimate_noise(t, gap, speed, accel)
-    if opts.bias_correction:
-        accel = accel - est.accel_bias_mps2[:, None, :]
-        rel_bias = est.rel_speed_bias_mps
-    else:
-        rel_bias = np.zeros((B, n))
+    # Biases are removed from the estimates of the true accelerations only: the controller
+    # acted on the biased readings, so the measured terms keep them (noise_in_loop).
+    accel_true = accel - est.accel_bias_mps2[:, None, :] if opts.bias_correction else accel
+    rel_bias = est.rel_speed_bias_mps if opts.bias_correction else np.zeros((B, n))
+    if not opts.noise_in_loop:
+        accel = accel_true
     present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(gap[:, :, 1:])
     long_step = np.concatenate([[False], np.diff(t) > config.gap_s]) if K else np.zeros(0, bool)
     restart = present.copy()
@@ -569,8 +592,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     received = {"hold": [held], "drop": [dropped], "either": [held, dropped]}[config.v2v_loss_resolved]
     if not missing.any():
         received = [held]
-    foh = [gap[:, :, 1:], speed[:, :, 1:], speed[:, :, :-1] - rel_bias[:, None, :], accel[:, :, 1:],
-           accel[:, :, :-1]]
+    pred_speed = speed[:, :, :-1] if opts.noise_in_loop else speed[:, :, :-1] - rel_bias[:, None, :]
+    foh = [gap[:, :, 1:], speed[:, :, 1:], pred_speed, accel[:, :, 1:], accel[:, :, :-1],
+           accel_true[:, :, 1:], accel_true[:, :, :-1]]
     steps = np.diff(t)
     uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
     simple = uniform and bool(present.all())
@@ -617,38 +641,50 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
             def vec(name: str, coef: list[LawCoefficients] = coef) -> np.ndarray:
                 return np.stack([getattr(c, name) for c in coef], axis=-1)  # (3, n)
 
-            # Own acceleration terms, blended with the speed's derivatives per vehicle.
-            own = vec("own_accel")
+            # What the engine did (true accelerations): the accelerometer blended with the
+            # speed's derivatives; what the controller measured: the recorded values.
             wa, wv, wq = np.empty((3, B, n)), np.empty((3, B, n)), np.empty((3, B, n))
+            pa, pv, pq = np.empty((3, B, n)), np.empty((3, B, n)), np.empty((3, B, n))
+            eo, ep = vec("engine_own"), vec("engine_pred")
             for i in range(n):
                 wa[:, :, i], wv[:, :, i], wq[:, :, i] = blend_weights(
-                    own[:, i], P, s_a[:, i + 1], s_v[:, i + 1], q_kin[:, i + 1])
-            wv += vec("own_speed")[:, None, :]
-            base = (_comb(X.accel, wa) + _comb(X.speed, wv) + _comb(X.gap, vec("gap"))
-                    + coef[0].constant)
+                    eo[:, i], P, s_a[:, i + 1], s_v[:, i + 1], q_kin[:, i + 1])
+                pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
+                    ep[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
+            meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
+                    + _comb(X.gap, vec("gap")) + _comb(X.pred_speed, vec("pred_speed"))
+                    + _comb(X.pred_accel, vec("measured_pred_accel")) + coef[0].constant)
+            own_engine = _comb(X.true_accel, wa) + _comb(X.speed, wv)
+            pred_engine = _comb(X.true_pred_accel, pa) + _comb(X.pred_speed, pv)
             out: dict[str, np.ndarray] = {}
-            for label, name in (("det", "pred_accel_detector"), ("iso", "pred_accel_isolator")):
-                pc = vec(name)
-                pa, pv, pq = np.empty((3, B, n)), np.empty((3, B, n)), np.empty((3, B, n))
-                for i in range(n):
-                    pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
-                        pc[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
-                pv += vec("pred_speed")[:, None, :]
-                r = base + _comb(X.pred_accel, pa) + _comb(X.pred_speed, pv)
-                if label == "iso":
-                    cands = [r - Xr[:, 0] for Xr in X.received]
+            for label in ("det", "iso"):
+                if label == "det":
+                    r = own_engine + meas + pred_engine
+                    target = r_t
+                else:
+                    cands = [own_engine + meas - Xr[:, 0] for Xr in X.received]
                     r = cands[0]
                     for c in cands[1:]:
                         r = np.where(np.abs(c) < np.abs(r), c, r)
                     target = ri_t
-                else:
-                    target = r_t
                 target[sel] = r[sel]
                 # Variance of the residual under the estimated white noise, and its lag-one
-                # correlation, channel by channel (B, n).
-                chans = [(s_gap, np.broadcast_to(vec("gap")[:, None, :], (3, B, n))),
-                         (s_a[:, 1:], wa), (s_v[:, 1:], wv), (s_a[:, :-1], pa), (s_v[:, :-1], pv),
-                         (np.sqrt(q_kin[:, 1:]), wq), (np.sqrt(q_kin[:, :-1]), pq)]
+                # correlation, channel by channel (B, n). In the loop (the controller acted on
+                # the recorded values) the measured terms cancel against what the controller
+                # did; only the estimates of the true accelerations carry noise.
+                chans = [(s_a[:, 1:], wa), (s_v[:, 1:], wv), (np.sqrt(q_kin[:, 1:]), wq)]
+                if label == "det":
+                    chans += [(s_a[:, :-1], pa), (s_v[:, :-1], pv), (np.sqrt(q_kin[:, :-1]), pq)]
+                if not opts.noise_in_loop:
+                    def meas_w(name: str) -> np.ndarray:
+                        return np.broadcast_to(vec(name)[:, None, :], (3, B, n))
+
+                    chans = [(s_a[:, 1:], wa + meas_w("measured_own_accel")), (s_v[:, 1:], wv + meas_w("own_speed")),
+                             (np.sqrt(q_kin[:, 1:]), wq), (s_gap, meas_w("gap")),
+                             (s_v[:, :-1], (pv if label == "det" else 0.0) + meas_w("pred_speed")),
+                             (s_a[:, :-1], (pa if label == "det" else 0.0) + meas_w("measured_pred_accel"))]
+                    if label == "det":
+                        chans.append((np.sqrt(q_kin[:, :-1]), pq))
                 v0 = sum(sd**2 * np.einsum("jbn,jk,kbn->bn", w, P, w) for sd, w in chans)
                 v1 = sum(sd**2 * np.einsum("jbn,jk,kbn->bn", w, L1, w) for sd, w in chans)
                 sd_r = np.sqrt(v0)
