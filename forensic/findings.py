@@ -129,7 +129,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "source_provenance": trace.meta.get("provenance", []),
             "attacks_recorded": trace.meta.get("attacks"),
         },
-        "config": cfg.to_json(),
+        "config": {**cfg.to_json(), **({"thresholds_source": result.thresholds_source}
+                                         if result.thresholds_source else {})},
         "residuals": None,
         "summary": {
             "attacked": bool(detected),

@@ -1,6 +1,7 @@
 """The replayer: a trace -> bank inputs on a common grid -> the observer bank -> findings.
 
-The grid is the union of all sample times of the trace. A vehicle's kinematics are taken
+The grid is the union of all sample times of the trace (or, for vehicles on jittered clocks
+of one nominal period, the regular grid of that period: :func:`data_grid`). A vehicle's kinematics are taken
 at its own samples and interpolated linearly between them when they are at most
 ``config.gap_s`` apart; farther apart, or outside its first/last sample, the vehicle has no
 data (a data gap, or it left the platoon). V2V messages are never interpolated: a message
@@ -9,7 +10,7 @@ counts at its own sample; between messages the controller holds the last one.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -18,6 +19,7 @@ import polars as pl
 from forensic.errors import ConfigError, TraceFormatError
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
+from forensic.self_calibration import SelfCalibrationOptions, estimate_impairments, needs_calibration, self_calibrate
 from forensic.trace import Trace
 
 
@@ -31,6 +33,9 @@ class ReplayResult:
         outputs: the bank outputs (B = 1).
         config: the bank configuration used.
         vehicle_ids: ids by platoon index.
+        thresholds_source: where the thresholds came from: ``{"policy", "applied"}`` with
+            ``applied`` ``fixed`` or ``calibrated`` (then ``calibration``, the per-log
+            self-calibration of :mod:`forensic.self_calibration`).
     """
 
     t_ns: np.ndarray
@@ -38,6 +43,7 @@ class ReplayResult:
     outputs: BankOutputs
     config: BankConfig
     vehicle_ids: list[str]
+    thresholds_source: dict[str, Any] | None = None
 
 
 def model_of(trace: Trace) -> PlatoonModel:
@@ -55,7 +61,8 @@ def model_of(trace: Trace) -> PlatoonModel:
         raise TraceFormatError(f"{trace.path or 'trace'}: platoon.model in metadata: {err}") from None
 
 
-def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None) -> tuple[np.ndarray, BankInputs]:
+def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
+                    grid: np.ndarray | None = None) -> tuple[np.ndarray, BankInputs]:
     """Put the trace on a common grid.
 
     Args:
@@ -63,6 +70,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
         gap_s: the longest step between samples that is interpolated over, s.
         default_mode: mode index to use where ``mode_ref`` is null (None: such a trace is
             an error).
+        grid: (K,) the grid in ns (default: :func:`data_grid`).
 
     Returns:
         ``(t_ns, inputs)`` with inputs of batch size 1.
@@ -72,7 +80,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
     """
     frame = trace.frame
     n1 = trace.n_vehicles
-    t_ns = np.unique(frame["t_ns"].to_numpy())
+    t_ns = data_grid(trace)[0] if grid is None else grid
     K = t_ns.size
     t_s = (t_ns - t_ns[0]) / 1e9
     shape = (1, K, n1)
@@ -86,8 +94,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
     for veh, rows in frame.partition_by("vehicle", as_dict=True, maintain_order=True).items():
         i = int(veh[0]) if isinstance(veh, tuple) else int(veh)
         tv = rows["t_ns"].to_numpy()
-        pos = np.searchsorted(tv, t_ns)
-        exact = (pos < tv.size) & (tv[np.minimum(pos, tv.size - 1)] == t_ns)
+        pos, exact = _sample_at(tv, t_ns)
         valid[0, :, i] = _supported(tv, t_ns, gap_ns)
         for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
             col = rows[name].to_numpy().astype(float)
@@ -109,6 +116,70 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
     inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
     return t_ns, inputs
+
+
+#: Stamps jittered by up to this fraction of the nominal period are put on a regular grid.
+JITTER_TOLERANCE = 0.25
+
+
+def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
+    """The replay grid: ``(t_ns (K,), choice)``.
+
+    The union of all sample times, unless every vehicle samples at one nominal period ``P``
+    with stamps jittered by at most ``JITTER_TOLERANCE * P`` while the union is denser than
+    that period (each vehicle on its own jittered clock): then the regular grid
+    ``t_first + k P``, which follows the data instead of multiplying its points; each
+    message is taken at the grid point nearest its stamp (within ``P / 2``).
+    """
+    frame = trace.frame
+    union = np.unique(frame["t_ns"].to_numpy())
+    periods, worst = [], 0.0
+    for rows in frame.partition_by("vehicle", maintain_order=True):
+        tv = np.sort(rows["t_ns"].to_numpy())
+        if tv.size < 3:
+            continue
+        d = np.diff(tv).astype(float)
+        P = float(np.median(d))
+        if P <= 0:
+            continue
+        periods.append(P)
+        k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(d / P), 1.0))])  # missing samples skip
+        fit = np.polyfit(k, tv - tv[0], 1)
+        worst = max(worst, float(np.max(np.abs((tv - tv[0]) - np.polyval(fit, k)))) / P)
+    choice: dict[str, Any] = {"kind": "union", "points": int(union.size)}
+    if not periods:
+        return union, choice
+    P = float(np.median(periods))
+    span = float(union[-1] - union[0])
+    regular = int(round(span / P)) + 1
+    same_rate = max(periods) <= 1.05 * min(periods)
+    if union.size > 1.2 * regular and same_rate and worst <= JITTER_TOLERANCE:
+        grid = union[0] + np.round(np.arange(regular) * P).astype(np.int64)
+        choice = {"kind": "regular", "period_s": round(P / 1e9, 9), "points": regular, "union_points": int(union.size),
+                  "largest_stamp_deviation_periods": round(worst, 4), "tolerance_periods": JITTER_TOLERANCE}
+        return grid, choice
+    choice["largest_stamp_deviation_periods"] = round(worst, 4)
+    return union, choice
+
+
+def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each grid time, the index of the sample taken there and whether there is one.
+
+    A sample belongs to the grid point nearest its stamp (half the grid step on either
+    side); on the union grid that is the sample with exactly that stamp."""
+    if t_samples.size == 0 or t_grid.size == 0:
+        return np.zeros(t_grid.size, dtype=np.int64), np.zeros(t_grid.size, dtype=bool)
+    pos = np.minimum(np.searchsorted(t_samples, t_grid), t_samples.size - 1)
+    exact = t_samples[pos] == t_grid
+    if t_grid.size > 1 and not np.isin(t_samples, t_grid).all():
+        # Regular grid: each sample to its nearest grid point.
+        near = np.clip(np.round((t_samples - t_grid[0]) / np.median(np.diff(t_grid))).astype(np.int64),
+                       0, t_grid.size - 1)
+        pos = np.zeros(t_grid.size, dtype=np.int64)
+        exact = np.zeros(t_grid.size, dtype=bool)
+        pos[near] = np.arange(t_samples.size)  # the later sample wins a shared point
+        exact[near] = True
+    return pos, exact
 
 
 def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.ndarray:
@@ -144,26 +215,52 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     return np.where(idx >= 0, mv[np.maximum(idx, 0)], first)
 
 
-def replay(trace: Trace, config: BankConfig, default_mode: int | None = None) -> ReplayResult:
+def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
+           calibration: SelfCalibrationOptions | None = None) -> ReplayResult:
     """Run the observer bank over a trace.
+
+    Args:
+        trace: the trace.
+        config: the bank configuration; thresholds left None may be derived for the log.
+        default_mode: the mode where ``mode_ref`` is null.
+        calibration: the threshold policy and its settings (None: ``fixed``, the variant's
+            thresholds). Thresholds the configuration sets are always kept.
 
     Raises:
         ConfigError, ModelError: invalid configuration.
     """
     config.validate()
+    source: dict[str, Any] = {"policy": calibration.policy if calibration else "fixed", "applied": "fixed"}
+    if calibration is not None and calibration.policy != "fixed" and trace.n_vehicles >= 2:
+        calibration.validate()
+        user_set = config.J_DS is not None and config.J_IS is not None
+        if user_set:
+            source["note"] = "thresholds given by the user are kept"
+        else:
+            _, report = estimate_impairments(trace, calibration)
+            source["impairments"] = report
+            if calibration.policy == "calibrated" or needs_calibration(report, calibration):
+                cal = self_calibrate(trace, config, calibration, default_mode)
+                config = replace(config, J_DS=config.J_DS if config.J_DS is not None else cal["J_DS"],
+                                 J_IS=config.J_IS if config.J_IS is not None else cal["J_IS"])
+                source.update(applied="calibrated", calibration=cal)
+            else:
+                source["note"] = "the log is as clean as a simulation: the variant's fixed thresholds"
     where = trace.path or "trace"
     if trace.n_vehicles < 2:
         raise ConfigError(
             f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
             "a leader-only trace is a drive profile for `forensic simulate --profile`"
         )
-    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode)
+    grid, grid_choice = data_grid(trace)
+    source["grid"] = grid_choice
+    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid)
     unknown = sorted(set(np.unique(inputs.mode).tolist()) - set(config.model.modes))
     if unknown:
         raise ConfigError(f"{where}: column 'mode_ref' holds modes {unknown} that are not in the mode "
                           f"table {sorted(config.model.modes)} of the platoon model")
     outputs = run_bank(inputs, config)
-    return ReplayResult(t_ns, inputs, outputs, config, trace.vehicle_ids)
+    return ReplayResult(t_ns, inputs, outputs, config, trace.vehicle_ids, source)
 
 
 def excursions(t_s: np.ndarray, values: np.ndarray, threshold: float) -> list[dict[str, Any]]:
