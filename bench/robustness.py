@@ -268,8 +268,9 @@ def main() -> None:
     print(f"`python bench/robustness.py --runs {args.runs} --seed {args.seed} --duration {args.duration:g} "
           f"--rate {args.rate:g} --workers {args.workers}`; {platform.node()} ({os.cpu_count()} CPUs, "
           f"{platform.processor() or platform.machine()}), {datetime.now(UTC):%Y-%m-%d %H:%M} UTC, "
-          f"{wall:.0f} s wall; variants with their default configuration (paper thresholds J_DS = 0.25 m^2, "
-          f"J_IS = 0.75 m); {args.runs} nominal drives and {args.runs} per family, 12 vehicles.")
+          f"{wall:.0f} s wall; each variant with its default configuration (observer variants at the paper's "
+          f"J_DS = 0.25 m^2, J_IS = 0.75 m; noise-aware ones at their thresholds derived per log); "
+          f"{args.runs} nominal drives and {args.runs} per family, 12 vehicles.")
     print()
     print_tables(results, variants)
     if args.json:
