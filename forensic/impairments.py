@@ -144,7 +144,7 @@ def _at(where: str, key: str) -> str:
     return f"{where} {key}" if where.startswith("--") else f"{where}.{key}"
 
 
-_TEXT = {"grade": None, "v2v_loss_model": LOSS_MODELS, "v2v_loss_policy": LOSS_POLICIES}
+_TEXT: dict[str, tuple[str, ...]] = {"grade": (), "v2v_loss_model": LOSS_MODELS, "v2v_loss_policy": LOSS_POLICIES}
 _ACTIVE = ("noise_gap_m", "noise_speed_mps", "noise_accel_mps2", "noise_pos_m", "bias_gap_m",
            "bias_speed_mps", "bias_accel_mps2", "bias_pos_m", "disturbance_mps2", "v2v_loss",
            "v2v_latency_s", "v2i_latency_s", "jitter_s")
