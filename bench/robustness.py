@@ -43,6 +43,7 @@ from forensic.impairments import CLEAN, GRADES, Impairments, with_fields
 from forensic.observer import VARIANTS, BankConfig, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
+from forensic.self_calibration import gumbel_quantile
 
 #: Single impairments of issue 9's table (each alone on a clean drive) and its "mid" combination.
 SINGLES: dict[str, dict[str, Any]] = {
@@ -117,8 +118,12 @@ def campaign(runs: int, seed: int, duration_s: float, rate_hz: float, imp: Impai
     return scenarios, profiles, labels
 
 
-def _chunk(scenarios: list[Scenario], profiles: list[LeaderProfile], variants: tuple[str, ...]) -> dict[str, Any]:
-    """Simulate one chunk and keep, per variant, the first detection and isolation samples."""
+def _chunk(scenarios: list[Scenario], profiles: list[LeaderProfile], variants: tuple[str, ...],
+           configs: dict[str, BankConfig] | None = None) -> dict[str, Any]:
+    """Simulate one chunk and keep, per variant, the first detection and isolation samples.
+
+    ``configs`` maps a label of ``variants`` to its configuration (default: the variant's
+    defaults, the label being the variant's name)."""
     sim = simulate_batch(scenarios, profiles)
     truth = sim.truth_v2v | sim.truth_v2i
     any_t = truth.any(axis=2)
@@ -127,19 +132,43 @@ def _chunk(scenarios: list[Scenario], profiles: list[LeaderProfile], variants: t
         "v2v": sim.truth_v2v.any(axis=1), "v2i": sim.truth_v2i.any(axis=1), "flags": {},
     }
     for v in variants:
-        o = run_bank(sim.inputs, replace(BankConfig(), variant=v), series=False)
+        cfg = (configs or {}).get(v) or replace(BankConfig(), variant=v)
+        o = run_bank(sim.inputs, cfg, series=False)
         out["flags"][v] = (o.detected_k, o.isolated_k)
     return out
 
 
+def calibrated_config(variant: str, imp: Impairments, runs: int, seed: int, duration_s: float, rate_hz: float,
+                      pfa: float) -> tuple[BankConfig, dict[str, float]]:
+    """The variant with thresholds calibrated for a condition, as ``forensic replay`` does per
+    log (:mod:`forensic.self_calibration`): nominal drives (another seed than the campaign's)
+    with the condition's impairments, isolators started at once, Gumbel quantile of the
+    per-vehicle maxima at ``1 - pfa``, at least the largest maximum."""
+    scenarios, profiles, _ = campaign(runs, seed + 7919, duration_s, rate_hz, imp)
+    scenarios, profiles = scenarios[:runs], profiles[:runs]  # the nominal family only
+    base = replace(BankConfig(), variant=variant)
+    opened = replace(base, J_DS=float(np.nextafter(0.0, 1.0)), J_IS=float(np.finfo(float).max))
+    rc, psi = [], []
+    for a in range(0, runs, 20):
+        sim = simulate_batch(scenarios[a:a + 20], profiles[a:a + 20])
+        o = run_bank(sim.inputs, opened, series=False)
+        rc.append(o.peak_r_c.ravel())
+        psi.append(o.peak_psi.ravel())
+    r, p = np.concatenate(rc), np.concatenate(psi)
+    j = {"J_DS": max(gumbel_quantile(r, 1 - pfa), float(r.max())),
+         "J_IS": max(gumbel_quantile(p, 1 - pfa), float(p.max()))}
+    return replace(base, **j), j
+
+
 def run_condition(scenarios: list[Scenario], profiles: list[LeaderProfile], variants: tuple[str, ...],
-                  chunk: int, pool: ProcessPoolExecutor | None) -> dict[str, Any]:
+                  chunk: int, pool: ProcessPoolExecutor | None,
+                  configs: dict[str, BankConfig] | None = None) -> dict[str, Any]:
     """Every chunk of one condition, concatenated in run order."""
     jobs = [(scenarios[a:a + chunk], profiles[a:a + chunk]) for a in range(0, len(scenarios), chunk)]
     if pool is None:
-        parts = [_chunk(s, p, variants) for s, p in jobs]
+        parts = [_chunk(s, p, variants, configs) for s, p in jobs]
     else:
-        parts = [f.result() for f in [pool.submit(_chunk, s, p, variants) for s, p in jobs]]
+        parts = [f.result() for f in [pool.submit(_chunk, s, p, variants, configs) for s, p in jobs]]
     return {
         "onset_k": np.concatenate([p["onset_k"] for p in parts]),
         "v2v": np.concatenate([p["v2v"] for p in parts]),
@@ -243,11 +272,18 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--chunk", type=int, default=40, help="runs per chunk (memory: about 10 MB per run at 100 Hz)")
     parser.add_argument("--json", default=None, help="also write the results here")
+    parser.add_argument("--thresholds", default="fixed",
+                        help="fixed (each variant's defaults), calibrated (per condition, as replay's self-calibration "
+                             "does per log; labels VARIANT+cal), or both")
+    parser.add_argument("--cal-runs", type=int, default=40, help="nominal drives per calibration")
+    parser.add_argument("--pfa", type=float, default=0.005, help="target false alarms per vehicle of the calibration")
     args = parser.parse_args()
-    variants = tuple(args.variants.split(",")) if args.variants else tuple(VARIANTS)
-    for v in variants:
+    base_variants = tuple(args.variants.split(",")) if args.variants else tuple(VARIANTS)
+    for v in base_variants:
         if v not in VARIANTS:
             raise SystemExit(f"unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+    kinds = {"fixed": ("fixed",), "calibrated": ("calibrated",), "both": ("fixed", "calibrated")}[args.thresholds]
+    variants = tuple(v if k == "fixed" else f"{v}+cal" for v in base_variants for k in kinds)
     conds = [c.strip() for c in args.grades.split(",") if c.strip()]
     imps = {c: condition(c) for c in conds}
     t_start = time.perf_counter()
@@ -257,7 +293,13 @@ def main() -> None:
         for c, imp in imps.items():
             t0 = time.perf_counter()
             scenarios, profiles, labels = campaign(args.runs, args.seed, args.duration, args.rate, imp)
-            res = run_condition(scenarios, profiles, variants, args.chunk, pool)
+            configs: dict[str, BankConfig] = {}
+            for label in variants:
+                if label.endswith("+cal"):
+                    configs[label], j = calibrated_config(label[:-4], imp, args.cal_runs, args.seed, args.duration,
+                                                          args.rate, args.pfa)
+                    print(f"# {c}: {label} thresholds J_DS = {j['J_DS']:.4g}, J_IS = {j['J_IS']:.4g}", flush=True)
+            res = run_condition(scenarios, profiles, variants, args.chunk, pool, configs)
             results[c] = {v: metrics(res, labels, v, 1.0 / args.rate) for v in variants}
             print(f"# {c} ({imp.label}): {len(scenarios)} runs in {time.perf_counter() - t0:.1f} s", flush=True)
     finally:

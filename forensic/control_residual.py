@@ -44,12 +44,13 @@ from scipy import signal as sps
 from scipy.integrate import quad
 from scipy.linalg import expm, solve_discrete_lyapunov
 from scipy.optimize import brentq
-from scipy.stats import norm
+from scipy.special import ndtr
 
 from forensic.model import PlatoonModel
 
 #: Robust scale of a Gaussian from the median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
+_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 #: Third differences of white noise: variance 1 + 9 + 9 + 1 = 20 times the noise variance.
 _D3_GAIN = np.sqrt(20.0)
 
@@ -343,7 +344,8 @@ def _upcrossing_threshold(rate_per_h: float, dt_s: float, c: float) -> float:
     def entries(g: float) -> float:
         # P(z_{k-1} <= g < z_k) = int_{-inf}^{g} phi(x) Q((g - c x) / s) dx, integrated
         # directly (the difference of two tail probabilities cancels badly when c -> 1).
-        val, _ = quad(lambda x: norm.pdf(x) * norm.sf((g - c * x) / s), g - 40.0, g, limit=200, points=[g - s])
+        val, _ = quad(lambda x: np.exp(-0.5 * x * x) * _INV_SQRT_2PI * ndtr((c * x - g) / s), g - 40.0, g,
+                      limit=200, points=[g - s])
         return 2.0 * val
 
     if entries(1.0) <= per_sample:
@@ -596,7 +598,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     foh = [gap[:, :, 1:], speed[:, :, 1:], pred_speed, accel[:, :, 1:], accel[:, :, :-1],
            accel_true[:, :, 1:], accel_true[:, :, :-1]]
     steps = np.diff(t)
-    uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0])  # to the ns
     simple = uniform and bool(present.all())
     dt_med = float(np.median(steps)) if K > 1 else 0.1
     modes = np.asarray(inputs.mode)  # (B, K)
