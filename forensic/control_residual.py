@@ -621,7 +621,16 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     kin_report: list[np.ndarray] = []
     for tau in opts.taus:
         svf = StateVariableFilter(tau)
-        X = _filtered(svf, foh, received, t, restart, simple)
+        # The leader's acceleration is its control u_0 (paper), an input that follower 1's
+        # controller holds between samples like a message: zero-order hold, in column 0.
+        leader = np.zeros((B, K, n))
+        leader[:, :, 0] = np.nan_to_num(accel[:, :, 0])
+        leader_true = np.zeros((B, K, n))
+        leader_true[:, :, 0] = np.nan_to_num(accel_true[:, :, 0])
+        X = _filtered(svf, foh, [*received, leader, leader_true], t, restart, simple)
+        for name, Z in (("pred_accel", X.received[-2]), ("true_pred_accel", X.received[-1])):
+            getattr(X, name)[:, :, :, 0] = Z[:, :, :, 0]
+        X.received = X.received[:-2]
         P, L1 = svf.stationary(dt_med, first_order=True)
         settled = _tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
         # The kinematic disturbance of every vehicle (leader included), from its own filtered
@@ -651,6 +660,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
             for i in range(n):
                 wa[:, :, i], wv[:, :, i], wq[:, :, i] = blend_weights(
                     eo[:, i], P, s_a[:, i + 1], s_v[:, i + 1], q_kin[:, i + 1])
+                if i == 0:  # the leader's control is its recorded acceleration (u_0 = a_0, paper)
+                    pa[:, :, 0], pv[:, :, 0], pq[:, :, 0] = ep[:, :1], 0.0, 0.0
+                    continue
                 pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
                     ep[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
             meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
@@ -677,6 +689,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                 chans = [(s_a[:, 1:], wa), (s_v[:, 1:], wv), (np.sqrt(q_kin[:, 1:]), wq)]
                 if label == "det":
                     chans += [(s_a[:, :-1], pa), (s_v[:, :-1], pv), (np.sqrt(q_kin[:, :-1]), pq)]
+                    # The leader's recorded acceleration stands for the control follower 1
+                    # received: its noise was not in the loop.
                 if not opts.noise_in_loop:
                     def meas_w(name: str) -> np.ndarray:
                         return np.broadcast_to(vec(name)[:, None, :], (3, B, n))

@@ -1,0 +1,189 @@
+"""The noise-aware detector (variant control-residual): filters, noise, thresholds, verdicts."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from forensic.control_residual import (
+    NoiseOptions,
+    StateVariableFilter,
+    blend_weights,
+    control_residuals,
+    estimate_noise,
+    law_coefficients,
+    robust_sigma,
+    upcrossing_threshold,
+)
+from forensic.model import PlatoonModel
+from forensic.observer import BankConfig, BankInputs, run_bank
+from forensic.profiles import builtin_profile
+from forensic.replay import trace_to_inputs
+from forensic.scenarios import Uncertainty, get_scenario
+from forensic.simulator import simulate
+
+
+def _sim(name: str, seed: int = 1, **changes: object):
+    sc = replace(get_scenario(name), **changes)
+    return simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=seed)
+
+
+def test_filter_reference_and_compiled_paths_agree() -> None:
+    f = StateVariableFilter(0.5)
+    rng = np.random.default_rng(0)
+    K, N = 400, 5
+    t = np.arange(K) * 0.1
+    w = np.cumsum(rng.normal(size=(K, N)), axis=0) + 3.0
+    restart = np.zeros((K, N), dtype=bool)
+    restart[0] = True
+    for first_order in (True, False):
+        ref = f.run(w, t, restart, first_order)
+        fast = f.run_uniform(w, 0.1, first_order)
+        assert np.max(np.abs(ref - fast)) <= 1e-9 * np.max(np.abs(ref))
+
+
+def test_filter_states_are_the_signal_and_its_derivatives() -> None:
+    """A ramp of slope 1 after the transient: filtered value lags by 3 tau, slope 1, curvature 0."""
+    f = StateVariableFilter(0.5)
+    t = np.arange(600) * 0.1
+    out = f.run(t[:, None], t, np.eye(600, 1, dtype=bool), True)
+    assert out[-1, 0, 0] == pytest.approx(t[-1] - 1.5, abs=1e-9)
+    assert out[-1, 1, 0] == pytest.approx(1.0, abs=1e-9)
+    assert abs(out[-1, 2, 0]) < 1e-9
+    const = f.run_uniform(np.full((50, 2), 4.0), 0.1, True)
+    assert np.allclose(const[:, 0], 4.0) and np.allclose(const[:, 1:], 0.0)
+
+
+def test_stationary_covariance_matches_white_noise_through_the_filter() -> None:
+    f = StateVariableFilter(0.5)
+    P, lag1 = f.stationary(0.1, True)
+    rng = np.random.default_rng(1)
+    K, N = 4000, 200
+    w = rng.normal(size=(K, N))
+    x = f.run_uniform(w, 0.1, True)[200:]
+    emp = np.einsum("kin,kjn->ij", x, x) / (x.shape[0] * N)
+    assert np.allclose(emp, P, rtol=0.05, atol=1e-3 * np.max(np.abs(P)))
+    emp1 = np.einsum("kin,kjn->ij", x[1:], x[:-1]) / ((x.shape[0] - 1) * N)
+    assert np.allclose(emp1, lag1, rtol=0.05, atol=1e-3 * np.max(np.abs(P)))
+
+
+def test_upcrossing_threshold() -> None:
+    # Uncorrelated samples: two tails per sample, exactly.
+    assert upcrossing_threshold(0.1, 0.1, 0.0) == pytest.approx(norm.isf(0.1 * 0.1 / 3600 / 2), rel=1e-4)
+    # Correlated samples cross less often: a lower level gives the same rate.
+    assert upcrossing_threshold(0.1, 0.1, 0.99) < upcrossing_threshold(0.1, 0.1, 0.5)
+    # More samples per hour need a higher level.
+    assert upcrossing_threshold(0.1, 0.01, 0.0) > upcrossing_threshold(0.1, 0.1, 0.0)
+
+
+def test_robust_sigma_and_biases_from_kinematics() -> None:
+    rng = np.random.default_rng(2)
+    K = 3000
+    t = np.arange(K) * 0.1
+    speed = 20 + 2 * np.sin(t / 10)
+    accel = 0.2 * np.cos(t / 10)
+    x = speed + rng.normal(0, 0.1, K)
+    assert robust_sigma(x[None, :])[0] == pytest.approx(0.1, rel=0.06)
+    B1 = np.ones((1, K, 2))
+    est = estimate_noise(t, np.full((1, K, 2), 15.0), speed[None, :, None] * B1,
+                         (accel[None, :, None] + np.array([0.0, 0.03])) * B1)
+    assert est.accel_bias_mps2[0] == pytest.approx([0.0, 0.03], abs=2e-3)
+
+
+def test_blend_prefers_the_less_noisy_measurement() -> None:
+    P, _ = StateVariableFilter(2.0).stationary(0.1, True)
+    coef = np.array([11.0, 1.6, 0.05])
+    wa, wv, _ = blend_weights(coef, P, np.array([1.0]), np.array([1e-4]), np.array([0.0]))
+    assert abs(wa[0, 0]) < 0.01 * 11.0  # the acceleration comes (almost all) from the speed's derivative
+    wa, wv, _ = blend_weights(coef, P, np.array([1e-4]), np.array([1.0]), np.array([0.0]))
+    assert wa[0, 0] == pytest.approx(11.0, rel=1e-3)
+
+
+def test_equation_error_is_the_law_with_the_model_matrices() -> None:
+    """The coefficients are row u of eq. single_aug: the controller's form, and c = 1 + T kdd / Sigma."""
+    model = PlatoonModel()
+    for mode in (1, 2):
+        m = model.mode(mode)
+        kp, kd, kdd = m.gains
+        T, sig = m.time_headway_s, model.engine_time_constant_s
+        c = law_coefficients(model, mode)
+        assert c.engine_own[0] == pytest.approx(1 + T * kdd / sig)
+        assert c.own_accel[0] == pytest.approx(1 + kd * T + kdd)
+        assert c.own_accel[1] == pytest.approx(T + sig + kdd * T)
+        assert c.gap[0] == -kp and c.constant == pytest.approx(kp * model.standstill_m)
+
+
+def test_equation_error_equals_an_fdi_offset() -> None:
+    """An FDI offset of 0.5 m/s^2 on vehicle 3's V2V link: its equation error is the offset;
+    every other follower's stays small."""
+    from forensic.attacks import Attack
+
+    tr = _sim("nominal-highway", duration_s=60.0, uncertainty=Uncertainty(std=0.0),
+              attacks=(Attack("v2v", "fdi-offset", (3,), 30.0, value=0.5),))
+    _, inp = trace_to_inputs(tr, 1.0)
+    res = control_residuals(inp, BankConfig(variant="control-residual", noise=NoiseOptions(filter_tau_s=0.5)))
+    rho = res.deviation_mps2[:, 0, :]
+    t = inp.t_s
+    late = t > 35.0
+    assert np.nanmedian(rho[late, 2]) == pytest.approx(0.5, abs=0.03)
+    others = np.delete(rho[(t > 5.0)], 2, axis=1)
+    assert np.nanmax(np.abs(others)) < 0.15
+
+
+@pytest.mark.parametrize("name, detected, isolated", [
+    ("paper-v2v-replay", [3], []),
+    ("paper-v2i-fdi", [8], [8]),
+    ("paper-v2x-mixed", [5, 6, 7], [6]),
+])
+def test_paper_case_studies_exact_verdicts_within_claimed_times(name: str, detected: list[int],
+                                                               isolated: list[int]) -> None:
+    tr = _sim(name)
+    _, inp = trace_to_inputs(tr, 1.0)
+    out = run_bank(inp, BankConfig(variant="control-residual"))
+    det = [i + 1 for i, k in enumerate(out.detected_k[0]) if k >= 0]
+    iso = [i + 1 for i, k in enumerate(out.isolated_k[0]) if k >= 0]
+    assert (det, iso) == (detected, isolated)
+    start = {"paper-v2v-replay": 25.0, "paper-v2i-fdi": 20.0, "paper-v2x-mixed": 25.0}[name]
+    first = min(inp.t_s[out.detected_k[0][i - 1]] for i in detected)
+    assert start <= first <= start + {"paper-v2v-replay": 5.0, "paper-v2i-fdi": 2.0, "paper-v2x-mixed": 4.0}[name]
+    for i in isolated:
+        assert inp.t_s[out.isolated_k[0][i - 1]] - inp.t_s[out.detected_k[0][i - 1]] <= 2.0
+    assert out.noise is not None and len(out.noise[0]["vehicles"]) == 11
+
+
+def test_thresholds_follow_the_logs_noise() -> None:
+    """Noise added to a recording raises each vehicle's derived threshold; the statistic
+    is a ratio to it (J_DS = 1 by default)."""
+    tr = _sim("nominal-urban", duration_s=60.0)
+    _, inp = trace_to_inputs(tr, 1.0)
+    cfg = BankConfig(variant="control-residual", noise=NoiseOptions(noise_in_loop=False))
+    assert cfg.j_ds == 1.0 and cfg.j_is == 1.0
+    clean = run_bank(inp, cfg)
+    rng = np.random.default_rng(3)
+    noisy = BankInputs(inp.t_s, inp.gap_m + rng.normal(0, 0.15, inp.gap_m.shape),
+                       inp.speed_mps + rng.normal(0, 0.1, inp.speed_mps.shape),
+                       inp.accel_mps2 + rng.normal(0, 0.1, inp.accel_mps2.shape), inp.u_rx_mps2, inp.mode,
+                       inp.valid)
+    out = run_bank(noisy, cfg)
+
+    def threshold(o: object) -> float:
+        return o.noise[0]["vehicles"][4]["filters"][0]["modes"]["2"]["threshold_mps2"]  # type: ignore[attr-defined]
+
+    assert threshold(clean) == pytest.approx(0.15)  # the floor
+    assert threshold(out) > 2 * threshold(clean)
+    assert (out.detected_k < 0).all()
+    v = out.noise[0]["vehicles"][4]
+    assert v["sigma_gap_m"] == pytest.approx(0.15, rel=0.15)
+    assert v["sigma_accel_mps2"] == pytest.approx(0.1, rel=0.2)
+
+
+def test_invalid_noise_options_are_refused() -> None:
+    from forensic.errors import ConfigError
+
+    for bad in (NoiseOptions(filter_tau_s=0.0), NoiseOptions(false_alarm_rate_per_h=-1.0),
+                NoiseOptions(min_deviation_mps2=float("nan")), NoiseOptions(threshold_margin=0.0)):
+        with pytest.raises(ConfigError, match="noise-aware detector"):
+            BankConfig(variant="control-residual", noise=bad).validate()
