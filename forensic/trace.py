@@ -20,7 +20,7 @@ from forensic import __version__
 from forensic.errors import TraceFormatError
 
 FORMAT_NAME = "forensic.trace"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 OLDEST_READABLE_VERSION = 1
 METADATA_KEY = "forensic.trace"
 
@@ -47,7 +47,23 @@ OPTIONAL_COLUMNS: dict[str, pl.DataType] = {
     "truth_u_mps2": pl.Float64(),
     "truth_mode": pl.Int8(),
     "truth_v2v_u_used_mps2": pl.Float64(),
+    # Version 2: V2V payloads other than the control, and what the sender's log shows as sent.
+    "v2v_accel_rx_mps2": pl.Float64(),
+    "v2v_cmd_speed_rx_mps": pl.Float64(),
+    "v2v_speed_rx_mps": pl.Float64(),
+    "v2v_kind": pl.String(),
+    "v2v_msg_key": pl.String(),
+    "v2v_rx_ref": pl.String(),
+    "v2v_sent_found": pl.Boolean(),
+    "v2v_sent_t_ns": pl.Int64(),
+    "v2v_sent_value": pl.Float64(),
+    "v2v_sent_speed_mps": pl.Float64(),
+    "v2v_sent_ref": pl.String(),
 }
+
+#: V2V payload kinds (metadata ``v2v_payload.kind``) and the column holding each.
+PAYLOAD_COLUMNS: dict[str, str] = {"control": "v2v_u_rx_mps2", "acceleration": "v2v_accel_rx_mps2",
+                                   "speed_command": "v2v_cmd_speed_rx_mps"}
 
 #: Columns that must never be null.
 NON_NULL_COLUMNS = ("t_ns", "vehicle", "vehicle_id", "pos_m", "speed_mps", "accel_mps2")
@@ -58,6 +74,8 @@ PLAUSIBLE_RANGES = (
     ("accel_mps2", -50.0, 50.0, "m/s^2"),
     ("gap_m", -500.0, 20000.0, "m"),
     ("v2v_u_rx_mps2", -50.0, 50.0, "m/s^2"),
+    ("v2v_accel_rx_mps2", -50.0, 50.0, "m/s^2"),
+    ("v2v_cmd_speed_rx_mps", -5.0, 170.0, "m/s"),
 )
 
 
@@ -262,7 +280,10 @@ def validate_frame(frame: pl.DataFrame, where: str, row_col: str | None = None) 
         if nulls:
             row = int(_indexed(frame, row_col).filter(pl.col(name).is_null())["index"][0])
             raise TraceFormatError(f"{where}: column {name!r} has {nulls} nulls (first at row {row})")
-    for name in ("pos_m", "speed_mps", "accel_mps2", "gap_m", "v2v_u_rx_mps2"):
+    for name in ("pos_m", "speed_mps", "accel_mps2", "gap_m", "v2v_u_rx_mps2", "v2v_accel_rx_mps2",
+                 "v2v_cmd_speed_rx_mps", "v2v_speed_rx_mps"):
+        if name not in frame.columns:
+            continue
         bad = _indexed(frame, row_col).filter(pl.col(name).is_nan() | pl.col(name).is_infinite())
         if bad.height:
             raise TraceFormatError(
@@ -293,6 +314,8 @@ def validate_frame(frame: pl.DataFrame, where: str, row_col: str | None = None) 
             f"(t_ns={r['t_ns']}); sort and de-duplicate first"
         )
     for name, low, high, unit in PLAUSIBLE_RANGES:
+        if name not in frame.columns:
+            continue
         bad = _indexed(frame, row_col).filter((pl.col(name) < low) | (pl.col(name) > high))
         if bad.height:
             r = bad.row(0, named=True)

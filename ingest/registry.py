@@ -24,6 +24,9 @@ INGESTER_MODULES: tuple[str, ...] = (
     "ingest.rosbag_log",
     "ingest.ngsim_mat",
     "ingest.openacc",
+    "ingest.carma",
+    "ingest.etsi_cam",
+    "ingest.j2735_json",
 )
 
 #: Bytes read from the start of a file for sniffing.
@@ -73,6 +76,9 @@ class Ingester:
 
     name: str = ""
     description: str = ""
+    #: Formats this one is a specialisation of (a CARMA bag is also a ROS bag): when both
+    #: sniff a file, the specialised one is chosen.
+    refines: tuple[str, ...] = ()
 
     def sniff(self, path: Path, head: bytes) -> bool:
         """Cheap, content-based check whether ``path`` is in this format.
@@ -144,6 +150,8 @@ def detect_format(path: Path) -> str:
         raise IngestError(f"{path}: no such file or folder")
     head = read_head(path)
     hits = [name for name, ing in registry.items() if ing.sniff(path, head)]
+    refined = {base for name in hits for base in registry[name].refines}
+    hits = [name for name in hits if name not in refined]
     if len(hits) == 1:
         return hits[0]
     tried = ", ".join(sorted(registry))

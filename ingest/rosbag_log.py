@@ -163,6 +163,18 @@ class _BagReader:
             col.damage(file, "bag index", f"the bag's index lists {expected} messages on mapped topics, {n} were read")
 
 
+def read_bag(path: Path, ros1: bool, col: Collector, msg_dir: Path | None = None) -> None:
+    """Read one bag into ``col`` (one file record): the reading layer other ingesters reuse.
+
+    ``col`` decides which topics are decoded (:meth:`Collector.kind_of`) and what is kept
+    (:meth:`Collector.add`); a subclass may collect other message types than the convention's.
+
+    Raises:
+        IngestError: the bag cannot be opened or is damaged, or a type is known nowhere.
+    """
+    _BagReader(Path(path), ros1, col, msg_dir).read()
+
+
 def _close(reader: AnyReader) -> None:
     try:
         reader.close()
@@ -248,4 +260,4 @@ class Ros1BagIngester(Ingester):
 register(Ros2BagIngester())
 register(Ros1BagIngester())
 
-__all__ = ["MCAP_MAGIC", "ROS1_MAGIC", "Ros1BagIngester", "Ros2BagIngester", "folder_record"]
+__all__ = ["MCAP_MAGIC", "ROS1_MAGIC", "Ros1BagIngester", "Ros2BagIngester", "folder_record", "read_bag"]

@@ -351,15 +351,22 @@ class WarningLog:
     _index: dict[tuple[str, str, str], int] = field(default_factory=dict)
 
     def add(self, source: str, location: str, message: str, key: str | None = None,
-            count: int = 1) -> None:
-        """Add a warning; with ``key``, one record per ``(source, key)`` carries the count."""
+            count: int = 1, code: str | None = None) -> None:
+        """Add a warning; with ``key``, one record per ``(source, key)`` carries the count.
+
+        ``code`` is a short machine-readable kind (``unavailable``, ``clock_offset``...);
+        records without one keep the original four fields.
+        """
         if key is not None:
             k = (source, key, "")
             if k in self._index:
                 self.items[self._index[k]]["count"] += count
                 return
             self._index[k] = len(self.items)
-        self.items.append({"source": source, "location": location, "message": message, "count": count})
+        item: dict[str, Any] = {"source": source, "location": location, "message": message, "count": count}
+        if code is not None:
+            item["code"] = code
+        self.items.append(item)
 
 
 class Collector:

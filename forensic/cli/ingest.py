@@ -96,6 +96,12 @@ def ingest_command(
         "--topic-map", help="Recorded logs: TOML mapping your topics and fields to the convention.")] = None,
     msg_dir: Annotated[Path | None, typer.Option(
         "--msg-dir", help="ROS logs: a folder of .msg definitions.")] = None,
+    mode_map: Annotated[Path | None, typer.Option(
+        "--mode-map", help="Per-vehicle V2X logs: TOML mapping geofence/speed-limit messages to modes.")] = None,
+    vehicle_length: Annotated[float | None, typer.Option(
+        "--vehicle-length", help="Per-vehicle V2X logs: vehicle length in m for gaps from positions (default 5).")] = None,
+    payload: Annotated[str | None, typer.Option(
+        "--payload", help="Per-vehicle V2X logs: the V2V payload followers use: acceleration or speed_command.")] = None,
     strict: Annotated[bool, typer.Option(
         "--strict", help="Damaged input is an error instead of salvage with warnings.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
@@ -107,8 +113,17 @@ def ingest_command(
     if out is None:
         raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
     _check_out(out, sources)
+    extra: dict[str, Any] = {}
+    if mode_map is not None:
+        extra["mode_map"] = str(mode_map)
+    if vehicle_length is not None:
+        if not 0 <= vehicle_length <= 30:
+            raise typer.BadParameter(f"expected 0..30 m, got {vehicle_length}", param_hint="--vehicle-length")
+        extra["vehicle_length_m"] = vehicle_length
+    if payload is not None:
+        extra["payload"] = payload
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
-                            msg_dir=msg_dir, strict=strict)
+                            msg_dir=msg_dir, strict=strict, extra=extra)
     trace = ingest_sources(sources, fmt, options)
     write_trace(trace, out)
     summary = _summary(trace, out, fmt if fmt != "auto" else detect_format(sources[0]))

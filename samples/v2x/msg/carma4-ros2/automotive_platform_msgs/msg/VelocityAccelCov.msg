@@ -1,0 +1,5 @@
+# Written for forensic from the field tables of the CARMA sources listed in docs/ingest.md
+# (names, types and units; field order and omitted sub-messages are ours).
+std_msgs/Header header
+float64 velocity
+float64 accleration

@@ -1,0 +1,7 @@
+# Written for forensic from the field tables of the CARMA sources listed in docs/ingest.md
+# (names, types and units; field order and omitted sub-messages are ours).
+std_msgs/Header header
+carma_v2x_msgs/BSMCoreData core_data
+uint8 presence_vector
+uint8 HAS_PART_II=1
+uint8 HAS_REGIONAL=2

@@ -1,0 +1,9 @@
+# Written for forensic from the field tables of the CARMA sources listed in docs/ingest.md
+# (names, types and units; field order and omitted sub-messages are ours).
+uint8[] reqid
+uint8 reqseq
+uint16 msgtot
+uint16 msgnum
+uint8[] id
+bool params_exists
+carma_v2x_msgs/TrafficControlParams params

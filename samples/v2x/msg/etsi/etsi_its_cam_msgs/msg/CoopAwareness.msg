@@ -1,0 +1,4 @@
+# Written for forensic from the field tables of ika-rwth-aachen/etsi_its_messages (etsi_its_cam_msgs)
+# listed in docs/ingest.md: names, types and units; field order and omitted containers are ours.
+etsi_its_cam_msgs/GenerationDeltaTime generation_delta_time
+etsi_its_cam_msgs/CamParameters cam_parameters

@@ -1,0 +1,3 @@
+# Written for forensic from the field tables of ika-rwth-aachen/etsi_its_messages (etsi_its_cam_msgs)
+# listed in docs/ingest.md: names, types and units; field order and omitted containers are ours.
+int32 value
