@@ -14,7 +14,7 @@ import polars as pl
 from forensic import __version__
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
-from forensic.trace import Trace, summarize
+from forensic.trace import SPEED_COMMAND_TIME_S, Trace, payload_of, summarize
 
 FINDINGS_FORMAT = "forensic.findings/1"
 RESIDUALS_FORMAT = "forensic.residuals/1"
@@ -151,8 +151,18 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     frame = trace.frame
     out = []
     followers = frame.filter(pl.col("vehicle") > 0)
-    if followers.height and followers["v2v_u_rx_mps2"].null_count() == followers.height:
-        out.append({"source": str(trace.path or "trace"), "location": "column v2v_u_rx_mps2",
+    payload = payload_of(trace.meta)
+    column = payload["column"] if payload["column"] in frame.columns else "v2v_u_rx_mps2"
+    if payload["kind"] != "control":
+        how = (f"(CMDSPEED - SPEED) / {SPEED_COMMAND_TIME_S:g} s from {column} and v2v_speed_rx_mps"
+               if payload["kind"] == "speed_command" else column)
+        out.append({"source": str(trace.path or "trace"), "location": f"metadata v2v_payload ({payload['kind']})",
+                    "code": "v2v_payload",
+                    "message": f"the V2V messages carry {payload['kind']}, not the predecessor's control "
+                               f"u_(i-1): the observer bank and the isolator used {how} as the feed-forward "
+                               "input; verdicts hold as far as the followers' controllers use that value"})
+    if followers.height and followers[column].null_count() == followers.height:
+        out.append({"source": str(trace.path or "trace"), "location": f"column {column}",
                     "message": "no V2V message recorded: the platoon may not run CACC (human drivers or "
                                "ACC); a flag then measures a departure from the paper's CACC model, not "
                                "necessarily an attack"})

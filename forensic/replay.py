@@ -18,7 +18,7 @@ import polars as pl
 from forensic.errors import ConfigError, TraceFormatError
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
-from forensic.trace import Trace
+from forensic.trace import PAYLOAD_COLUMNS, SPEED_COMMAND_TIME_S, Trace, payload_of
 
 
 @dataclass
@@ -71,6 +71,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
         ConfigError: no ``mode_ref`` anywhere and no default mode.
     """
     frame = trace.frame
+    kind = payload_of(trace.meta)["kind"]
     n1 = trace.n_vehicles
     t_ns = np.unique(frame["t_ns"].to_numpy())
     K = t_ns.size
@@ -99,7 +100,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
             tg = tv[good]
             vals = np.interp(t_ns.astype(float), tg.astype(float), col[good])
             target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
-        rx = rows["v2v_u_rx_mps2"].to_numpy().astype(float)
+        rx = feedforward_mps2(rows, kind)
         u_rx[0, exact, i] = rx[pos[exact]]
         if truth_u is not None:
             tu = rows["truth_u_mps2"].to_numpy().astype(float)
@@ -109,6 +110,28 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
     inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
     return t_ns, inputs
+
+
+def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
+    """The feed-forward input ``u_{i-1}`` of each row from the V2V payload the trace holds, m/s^2.
+
+    ``control``: the received control as is; ``acceleration``: the predecessor's measured
+    acceleration in its place; ``speed_command``: ``(CMDSPEED - SPEED) / SPEED_COMMAND_TIME_S``
+    from the same message. NaN where no message (or an unavailable value) was received.
+
+    Returns:
+        (rows,) float array.
+    """
+    def col(name: str) -> np.ndarray:
+        if name not in rows.columns:
+            return np.full(rows.height, np.nan)
+        return rows[name].cast(pl.Float64).to_numpy().astype(float)
+
+    if kind == "acceleration":
+        return col(PAYLOAD_COLUMNS["acceleration"])
+    if kind == "speed_command":
+        return (col(PAYLOAD_COLUMNS["speed_command"]) - col("v2v_speed_rx_mps")) / SPEED_COMMAND_TIME_S
+    return col(PAYLOAD_COLUMNS["control"])
 
 
 def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.ndarray:

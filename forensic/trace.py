@@ -65,6 +65,23 @@ OPTIONAL_COLUMNS: dict[str, pl.DataType] = {
 PAYLOAD_COLUMNS: dict[str, str] = {"control": "v2v_u_rx_mps2", "acceleration": "v2v_accel_rx_mps2",
                                    "speed_command": "v2v_cmd_speed_rx_mps"}
 
+#: Time constant turning a received speed command into a feed-forward acceleration,
+#: ``(v2v_cmd_speed_rx_mps - v2v_speed_rx_mps) / SPEED_COMMAND_TIME_S``, s.
+SPEED_COMMAND_TIME_S = 1.0
+
+
+def payload_of(meta: dict[str, Any]) -> dict[str, Any]:
+    """The trace's V2V payload description; ``control`` for version-1 traces and simulations.
+
+    Returns:
+        ``{"kind", "column", ...}`` with ``kind`` in :data:`PAYLOAD_COLUMNS`.
+    """
+    payload = meta.get("v2v_payload")
+    if isinstance(payload, dict) and payload.get("kind") in PAYLOAD_COLUMNS:
+        return payload
+    return {"kind": "control", "column": PAYLOAD_COLUMNS["control"]}
+
+
 #: Columns that must never be null.
 NON_NULL_COLUMNS = ("t_ns", "vehicle", "vehicle_id", "pos_m", "speed_mps", "accel_mps2")
 

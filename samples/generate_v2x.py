@@ -30,7 +30,7 @@ SAMPLES = Path(__file__).resolve().parent
 sys.path.insert(0, str(SAMPLES))
 sys.path.insert(0, str(SAMPLES.parent))
 
-from v2x_drive import Attack, Drive, cmd_speed, road_point, simulate_drive, speed_str  # noqa: E402
+from v2x_drive import Attack, Drive, at, cmd_speed, road_point, simulate_drive, speed_str  # noqa: E402
 from v2x_encode import (  # noqa: E402
     build,
     cam_dict,
@@ -88,10 +88,13 @@ def sec_mark(ns_local: int) -> int:
     return (ns_local // 1_000_000) % 60000
 
 
-def state(d: Drive, k: int, j: int) -> dict[str, Any]:
-    lat, lon = road_point(float(d.x_m[k, j]))
-    return {"v": float(d.v_mps[k, j]), "a": float(d.a_mps2[k, j]), "u": float(d.u_mps2[k, j]), "lat": lat,
-            "lon": lon, "x": float(d.x_m[k, j])}
+def state(d: Drive, k: int, j: int, lead_ns: int = 0) -> dict[str, Any]:
+    """Vehicle j's state at ``t_k - lead_ns`` (a message's content; lead 0: the sample itself)."""
+    lead, dt = lead_ns / 1e9, STEP_NS / 1e9
+    x = at(d.x_m, k, j, lead, dt)
+    lat, lon = road_point(x)
+    return {"v": at(d.v_mps, k, j, lead, dt), "a": at(d.a_mps2, k, j, lead, dt), "u": at(d.u_mps2, k, j, lead, dt),
+            "lat": lat, "lon": lon, "x": x}
 
 
 def messages(d: Drive) -> list[dict[str, Any]]:
@@ -101,7 +104,7 @@ def messages(d: Drive) -> list[dict[str, Any]]:
     for k in range(K):
         for j in range(n1):
             t_gen = T0_NS + k * STEP_NS - LEAD_NS[j]
-            msg = {"k": k, "j": j, "t_gen": t_gen, **state(d, k, j)}
+            msg = {"k": k, "j": j, "t_gen": t_gen, **state(d, k, j, LEAD_NS[j])}
             msg["speed_na"] = j == 0 and k in SPEED_UNAVAILABLE
             msg["accel_na"] = j == 0 and k in ACCEL_UNAVAILABLE
             out.append({"dir": "sent", "at": j, "t": t_gen, "msg": msg})
@@ -117,7 +120,7 @@ def messages(d: Drive) -> list[dict[str, Any]]:
                     rx["offset_accel" if d.payload == "acceleration" else "offset_cmd"] = atk.value
                 if attacked and atk.kind == "replay":
                     src = int(d.rx_src[k, i - 1])
-                    rx = {"k": src, "j": j, "t_gen": T0_NS + src * STEP_NS - LEAD_NS[j], **state(d, src, j),
+                    rx = {"k": src, "j": j, "t_gen": T0_NS + src * STEP_NS - LEAD_NS[j], **state(d, src, j, LEAD_NS[j]),
                           "speed_na": False, "accel_na": False}
                 t_rx = t_gen + int(d.latency_ns[k, j, i])
                 out.append({"dir": "received", "at": i, "t": t_rx, "msg": rx})
@@ -260,7 +263,8 @@ def drive(name: str) -> Drive:
     """The simulated drive of a sample (seeded by its position in :data:`DRIVES`)."""
     payload, lsb, attack = DRIVES[name]
     hold = {1: set(ACCEL_UNAVAILABLE)} if payload == "acceleration" and name != "etsi-cam-replay" else {}
-    return simulate_drive(payload, 3, 20.0, attack, seed=1200 + list(DRIVES).index(name), lsb=lsb, hold=hold)
+    return simulate_drive(payload, 3, 20.0, attack, seed=1200 + list(DRIVES).index(name), lsb=lsb, hold=hold,
+                          lead_s=tuple(x / 1e9 for x in LEAD_NS))
 
 
 def main(out: Path | None = None) -> int:

@@ -94,6 +94,14 @@ def speed_str(v: float) -> float:
     return float(f"{v:.6g}")
 
 
+def at(arr: np.ndarray, k: int, j: int, lead_s: float, dt: float) -> float:
+    """``arr[:, j]`` at ``t_k - lead_s``, linear between steps k-1 and k (step 0 held before)."""
+    if k == 0 or lead_s <= 0:
+        return float(arr[k, j])
+    w = lead_s / dt
+    return float((1.0 - w) * arr[k, j] + w * arr[k - 1, j])
+
+
 def decode(payload: str, lsb: float, a: float, u: float, v: float) -> float:
     """The payload value a receiver's controller gets for sender state (a, u, v)."""
     if payload == "acceleration":
@@ -102,10 +110,13 @@ def decode(payload: str, lsb: float, a: float, u: float, v: float) -> float:
 
 
 def simulate_drive(payload: str, n_vehicles: int, duration_s: float, attack: Attack | None, seed: int,
-                   lsb: float = 0.01, rate_hz: float = 10.0, hold: dict[int, set[int]] | None = None) -> Drive:
+                   lsb: float = 0.01, rate_hz: float = 10.0, hold: dict[int, set[int]] | None = None,
+                   lead_s: tuple[float, ...] = ()) -> Drive:
     """Simulate the drive (module docstring); deterministic for a seed.
 
     ``hold``: follower -> steps whose payload was unavailable; its controller holds the last value.
+    ``lead_s``: per vehicle, how long before the sample its messages are generated; a message
+    carries the sender's state at that time (linear between steps).
     """
     hold = hold or {}
     model = PlatoonModel(vehicle_length_m=5.0)
@@ -137,13 +148,19 @@ def simulate_drive(payload: str, n_vehicles: int, duration_s: float, attack: Att
         ext = np.zeros(n)
         for i in range(1, n + 1):
             src = k
-            val = decode(payload, lsb, Acc[k, i - 1], U[k, i - 1], V[k, i - 1])
+            lead = lead_s[i - 1] if lead_s else 0.0
+
+            def sent(step: int, j: int = i - 1, lead: float = lead) -> float:
+                return decode(payload, lsb, at(Acc, step, j, lead, dt), at(U, step, j, lead, dt),
+                              at(V, step, j, lead, dt))
+
+            val = sent(k)
             if attack is not None and attack.vehicle == i and t[k] >= attack.start_s - 1e-9:
                 if attack.kind == "fdi-offset":
                     val += attack.value
                 elif attack.kind == "replay":
                     src = k - int(round(attack.window_s * rate_hz))
-                    val = decode(payload, lsb, Acc[src, i - 1], U[src, i - 1], V[src, i - 1])
+                    val = sent(src)
                 elif attack.kind == "inject":
                     src = -1
                     val = attack.value
