@@ -345,6 +345,7 @@ class CarmaIngester(Ingester):
     name = "carma"
     description = "USDOT CARMA Platform bags (ROS 1 .bag or ROS 2 folder), one per vehicle"
     refines = ("ros1bag", "ros2bag")
+    per_vehicle = True
 
     def sniff(self, path: Path, head: bytes) -> bool:
         if path.is_dir() and not (path / "metadata.yaml").is_file():

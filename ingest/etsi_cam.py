@@ -162,6 +162,7 @@ class EtsiCamIngester(Ingester):
     name = "etsi-cam"
     description = "ETSI ITS CAMs of etsi_its_messages (ROS 1/2 bag or V2AIX JSON), one log per vehicle"
     refines = ("ros1bag", "ros2bag")
+    per_vehicle = True
 
     def sniff(self, path: Path, head: bytes) -> bool:
         if path.is_dir() and not (path / "metadata.yaml").is_file():

@@ -195,6 +195,7 @@ class J2735JsonIngester(Ingester):
 
     name = "j2735-json"
     description = "SAE J2735 BSMs as USDOT ODE JSON lines, one file per vehicle"
+    per_vehicle = True
 
     def sniff(self, path: Path, head: bytes) -> bool:
         if path.is_dir():

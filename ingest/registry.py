@@ -79,6 +79,8 @@ class Ingester:
     #: Formats this one is a specialisation of (a CARMA bag is also a ROS bag): when both
     #: sniff a file, the specialised one is chosen.
     refines: tuple[str, ...] = ()
+    #: Reads one log per vehicle and merges a folder of them into one platoon trace.
+    per_vehicle: bool = False
 
     def sniff(self, path: Path, head: bytes) -> bool:
         """Cheap, content-based check whether ``path`` is in this format.
@@ -158,6 +160,14 @@ def detect_format(path: Path) -> str:
     if not hits:
         raise IngestError(f"{path}: unknown input format (tried: {tried}); pass --format")
     raise IngestError(f"{path}: ambiguous input format, matches {', '.join(hits)}; pass --format")
+
+
+def per_vehicle_format(folder: Path) -> str | None:
+    """The per-vehicle format whose logs a folder (not itself a ROS 2 bag) holds, or None."""
+    if not folder.is_dir() or (folder / "metadata.yaml").is_file():
+        return None
+    hits = [name for name, ing in load_all().items() if ing.per_vehicle and ing.sniff(folder, b"")]
+    return hits[0] if len(hits) == 1 else None
 
 
 def ingest_sources(paths: Sequence[Path], fmt: str = "auto",

@@ -8,6 +8,7 @@ Inputs are found in files and folders recursively, in sorted order:
 
 - ``*.parquet`` with ``forensic.trace`` metadata: a trace, replayed as is;
 - a folder holding ``metadata.yaml``: a ROS 2 bag, one log;
+- a folder of per-vehicle V2X logs (CARMA bags, CAM logs, ODE BSM files): one recording;
 - any other file: a log for the ingester registry (``--format auto`` sniffing); a file no
   ingester recognises is listed with its error.
 
@@ -140,6 +141,16 @@ def _reference_format(path: Path) -> str | None:
     return hits[0] if len(hits) == 1 and hits[0] in REFERENCE_FORMATS else None
 
 
+def _per_vehicle_recording(folder: Path) -> bool:
+    """A folder of per-vehicle V2X logs of one drive (CARMA, CAM, ODE BSM): audited as one log."""
+    from ingest.registry import per_vehicle_format
+
+    try:
+        return per_vehicle_format(folder) is not None
+    except ForensicError:
+        return False
+
+
 def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], list[dict[str, str]]]:
     """Find the inputs under ``paths``.
 
@@ -167,7 +178,7 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
             rel = entry.relative_to(root).as_posix()
             display = entry.as_posix()
             if entry.is_dir():
-                if (entry / "metadata.yaml").is_file():
+                if (entry / "metadata.yaml").is_file() or _per_vehicle_recording(entry):
                     add(entry, display, rel, "log")
                 else:
                     walk(entry, root)

@@ -28,6 +28,10 @@ KINDS: dict[str, tuple[str, str, str]] = {
     "v2v_stopped": ("corroboration", "warning", "V2V messages stopped"),
     "v2v_stale": ("corroboration", "warning", "V2V messages stopped updating"),
     "v2v_sender_mismatch": ("corroboration", "warning", "V2V message from another sender"),
+    "v2v_content_differs": ("corroboration", "error", "V2V message received with other content than sent"),
+    "v2v_not_sent": ("corroboration", "error", "V2V message received that no log shows as sent"),
+    "v2v_replayed": ("corroboration", "error", "V2V message received long after it was sent"),
+    "v2v_claim_contradicts": ("corroboration", "warning", "V2V claim contradicts the sender's recorded state"),
     "truncated": ("data", "info", "more events of this kind omitted"),
 }
 

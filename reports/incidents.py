@@ -20,6 +20,7 @@ from forensic import __version__
 from forensic.provenance import dumps_deterministic
 from reports.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
 from reports.evidence import EvidenceOptions, forward_fill, log_evidence
+from reports.sent_received import sent_received
 from reports.sources import Bundle
 
 INCIDENTS_FORMAT = "forensic.incidents/1"
@@ -193,6 +194,8 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
     if bundle.trace is not None:
         log_events, notes = log_evidence(bundle.trace, str(bundle.trace.path) if bundle.trace.path else None,
                                          names, options)
+        for i, evs in sent_received(bundle.trace).items():
+            log_events.setdefault(i, []).extend(evs)
     else:
         notes.append("no trace: corroborating evidence from the log columns not available")
     vehicles = []
