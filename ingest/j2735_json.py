@@ -149,6 +149,8 @@ def read_ode_lines(path: Path, col: RawCollector) -> None:
                 rec = json.loads(raw)
                 parse_record(col, n, rec, where)
             except (json.JSONDecodeError, UnicodeDecodeError) as err:
+                if col.strict:
+                    raise IngestError(f"{path}: {where}: not JSON ({err}) (--strict)") from None
                 col.log.file.rejected["undecodable"] += 1
                 col.warnings.add(str(path), where, f"not JSON ({err}); line rejected", key="undecodable",
                                  code="undecodable")

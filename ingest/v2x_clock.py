@@ -122,19 +122,3 @@ def solve(logs: list[VehicleLog], reference: int) -> ClockSolution:
     bounds = [best[i][2] if i in best else None for i in range(len(logs))]
     paths = [best[i][3] if i in best else None for i in range(len(logs))]
     return ClockSolution(offsets, bounds, paths, pairs, reference)
-
-
-def rebase(sol: ClockSolution, reference: int) -> ClockSolution:
-    """The same solution relative to another reference log (offsets shifted; bounds added)."""
-    base = sol.offsets_ns[reference]
-    base_bound = sol.bounds_ns[reference] if reference != sol.reference else 0
-    offsets = [o - base for o in sol.offsets_ns]
-    bounds: list[int | None] = []
-    for i, b in enumerate(sol.bounds_ns):
-        if i == reference:
-            bounds.append(0)
-        elif b is None or base_bound is None:
-            bounds.append(None)
-        else:
-            bounds.append(b + base_bound)
-    return ClockSolution(offsets, bounds, sol.paths, sol.pairs, reference)

@@ -32,7 +32,7 @@ from forensic.trace import PAYLOAD_COLUMNS, Trace, conform, new_metadata, valida
 from ingest import units
 from ingest.mode_map import FOLDER_FILE, ModeMap, load_mode_map
 from ingest.registry import IngestOptions
-from ingest.v2x_clock import ClockSolution, rebase, solve
+from ingest.v2x_clock import ClockSolution, solve
 from ingest.v2x_common import WarningLog
 from ingest.v2x_vehicle import PAYLOAD_KINDS, VehicleLog
 
@@ -69,16 +69,18 @@ def _identities(logs: list[VehicleLog]) -> list[str]:
     return ids
 
 
-def _owners(logs: list[VehicleLog], ids: list[str], warnings: WarningLog) -> dict[str, int]:
-    """Sender id (static id or TemporaryID) -> the log that sent it."""
+def _owners(logs: list[VehicleLog], ids: list[str]) -> dict[str, int]:
+    """Sender id (static id or TemporaryID) -> the log that sent it.
+
+    Raises:
+        IngestError: two logs send under one id.
+    """
     owner: dict[str, int] = {}
     for i, log in enumerate(logs):
         for key in [ids[i], *log.static_ids, *log.own_bsm_ids]:
             if key in owner and owner[key] != i:
-                warnings.add(str(log.path), "own outgoing messages",
-                             f"sender id {key!r} is also sent by {logs[owner[key]].path}; attributed to the first",
-                             code="sender_id_conflict")
-                continue
+                raise IngestError(f"{log.path}: sends as {key!r} like {logs[owner[key]].path}: the same vehicle "
+                                  "twice, or two vehicles with one id; give one log per vehicle")
             owner.setdefault(key, i)
     return owner
 
@@ -171,11 +173,10 @@ def build_platoon_trace(fmt: str, logs: list[VehicleLog], warnings: WarningLog, 
     vlen = float(options.extra.get("vehicle_length_m", DEFAULT_VEHICLE_LENGTH_M))
     mode_map = _mode_map(options, given)
     ids = _identities(logs)
-    owner = _owners(logs, ids, warnings)
-    sol = solve(logs, 0)
+    owner = _owners(logs, ids)
     pos, pos_method = _positions(logs, warnings)
-    order = _order(pos, sol, logs)
-    sol = rebase(sol, order[0])
+    order = _order(pos, solve(logs, 0), logs)
+    sol = solve(logs, order[0])  # chained from the leader: independent of the order the logs were given in
     for i, log in enumerate(logs):
         if sol.paths[i] is None and len(logs) > 1:
             warnings.add(str(log.path), "clock alignment", "no message of this log was matched with another log's: "

@@ -136,13 +136,20 @@ def _bsm_values(m: dict[str, Any]) -> tuple[float | None, float | None]:
     return speed, accel
 
 
-def write_carma(d: Drive, folder: Path, ros1: bool) -> None:
-    """Per-vehicle CARMA bags: 3.x ROS 1 (raw + SI BSMs, geofence) or 4.x ROS 2 (SI BSMs, IHP STATUS/INFO)."""
-    gen = "carma3-ros1" if ros1 else "carma4-ros2"
+def write_carma(d: Drive, folder: Path, ros1: bool, generation: str | None = None, status: bool | None = None) -> None:
+    """Per-vehicle CARMA bags: 3.x ROS 1 (raw + SI BSMs, geofence) or 4.x ROS 2 (SI BSMs, IHP STATUS/INFO).
+
+    ``generation`` ``carma4-ros1`` writes CARMA 4.x types bridged into ROS 1 bags (``cav_msgs`` with
+    ``accel_set`` and ``m_header``, raw ``j2735_v2x_msgs``) with STATUS (tests); ``status`` forces
+    STATUS/INFO messages on or off (3.x STATUS carries ``DTD``).
+    """
+    gen = generation or ("carma3-ros1" if ros1 else "carma4-ros2")
     ts = typestore(gen, ros1)
-    si_pkg, raw_pkg = ("cav_msgs", "j2735_msgs") if ros1 else ("carma_v2x_msgs", "j2735_v2x_msgs")
-    accel_field, hdr_field = ("accelSet", "header") if ros1 else ("accel_set", "m_header")
+    si_pkg = "cav_msgs" if ros1 else "carma_v2x_msgs"
+    raw_pkg = "j2735_msgs" if gen == "carma3-ros1" else "j2735_v2x_msgs"
+    accel_field, hdr_field = ("accelSet", "header") if gen == "carma3-ros1" else ("accel_set", "m_header")
     plan_pkg = "cav_msgs" if ros1 else "carma_planning_msgs"
+    with_status = (not ros1) if status is None else status
     events = messages(d)
     n1 = d.n_vehicles
     for j in range(n1):
@@ -178,10 +185,11 @@ def write_carma(d: Drive, folder: Path, ros1: bool) -> None:
             if ros1 and ev["dir"] == "received":
                 rows.append(("/message/incoming_j2735_bsm", f"{raw_pkg}/msg/BSM", t,
                              {"header": {"stamp": stamp(0, ros1)}, "core_data": raw_bsm_core(*args)}))
-            if ros1:
+            if not with_status:
                 continue
             cmd = cmd_speed(m["v"], m["u"]) + m.get("offset_cmd", 0.0)
-            params = status_params(float(f"{cmd:.6g}"), speed_str(m["v"]), m["lat"], m["lon"], None)
+            dtd = m["x"] + ROUTE_START_M if gen == "carma3-ros1" else None
+            params = status_params(float(f"{cmd:.6g}"), speed_str(m["v"]), m["lat"], m["lon"], dtd)
             mtopic = "/message/outgoing_mobility_operation" if ev["dir"] == "sent" else "/message/incoming_mobility_operation"
             header = {"sender_id": IDS[sender], "recipient_id": "", "sender_bsm_id": bsm_id(sender, m["k"]).hex(),
                       "plan_id": "0f8e2bb6-1c7a-4b52-9a3c-6d2d8e2b1a00", "timestamp": local(m["t_gen"], sender) // 1_000_000}

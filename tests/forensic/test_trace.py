@@ -152,7 +152,7 @@ def test_valid_trace_passes(trace: Trace) -> None:
     [
         ({"format": "other.trace"}, ["metadata format is 'other.trace'", "'forensic.trace'"]),
         ({"format": None}, ["metadata format is None"]),
-        ({"version": 2}, ["version 2 is not readable", "1..1"]),
+        ({"version": 3}, ["version 3 is not readable", "1..2"]),
         ({"version": 0}, ["version 0 is not readable"]),
         ({"version": "1"}, ["version '1' is not readable"]),
         ({"version": None}, ["version None is not readable"]),
