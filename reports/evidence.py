@@ -323,7 +323,8 @@ def stopped(ctx: _Context, veh: _Vehicle, column: str, kind: str) -> list[dict[s
         # The log's own loss process, without this silence: the chance that a lost message
         # is followed by another lost one (Gilbert-Elliott bad state), with a uniform prior.
         others = list(loss_runs)
-        others.remove(m)
+        if m in others:  # a silence after a single message has no usual interval: m = 0
+            others.remove(m)
         continuation = (sum(others) - len(others) + 1) / (sum(others) + 2)
         expected = (len(others) + 1) * continuation ** max(m - 1, 0)
         if expected >= ctx.options.stop_false_rate:
