@@ -294,6 +294,7 @@ def main(argv: list[str] | None = None) -> int:
         for path in family(out):
             print(f"wrote {path} ({path.stat().st_size} bytes)")
     runpy.run_path(str(SAMPLES / "generate_logs.py"), run_name="samples_generate_logs")["main"](out)
+    runpy.run_path(str(SAMPLES / "generate_v2x.py"), run_name="samples_generate_v2x")["main"](out)
     return 0
 
 

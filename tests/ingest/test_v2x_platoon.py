@@ -218,3 +218,14 @@ def test_ode_broken_lines_counted_and_located(tmp_path: Path) -> None:
     assert located["malformed"].startswith("line 6 (byte offset ")
     with pytest.raises(IngestError, match="line 4"):
         ingest_sources([tmp_path], "auto", IngestOptions(strict=True))
+
+
+def test_samples_regenerate_byte_identical(tmp_path: Path) -> None:
+    gen.main(tmp_path)
+    for name in SAMPLE_FORMATS:
+        want = sorted(p.relative_to(V2X / name) for p in (V2X / name).rglob("*") if p.is_file())
+        got = sorted(p.relative_to(tmp_path / "v2x" / name) for p in (tmp_path / "v2x" / name).rglob("*") if p.is_file())
+        assert got == want
+        for rel in want:
+            assert (tmp_path / "v2x" / name / rel).read_bytes() == (V2X / name / rel).read_bytes(), rel
+        assert sum((V2X / name / rel).stat().st_size for rel in want) < 300_000
