@@ -218,9 +218,11 @@ def test_trace_shape_and_kinematics() -> None:
     trace = simulate(sc, profile, seed=3)
     frame = trace.frame
     validate_frame(frame, "simulated")
-    assert frame.columns == list(CONTRACT_COLUMNS) + list(OPTIONAL_COLUMNS)
-    for name, dtype in {**CONTRACT_COLUMNS, **OPTIONAL_COLUMNS}.items():
-        assert frame.schema[name] == dtype, name
+    # A simulation's payload is the control: none of the version-2 payload columns.
+    simulated = [c for c in OPTIONAL_COLUMNS if c in ("v2v_seq", "v2v_sender") or c.startswith("truth_")]
+    assert frame.columns == list(CONTRACT_COLUMNS) + simulated
+    for name in list(CONTRACT_COLUMNS) + simulated:
+        assert frame.schema[name] == {**CONTRACT_COLUMNS, **OPTIONAL_COLUMNS}[name], name
     assert frame.height == 5 * 31
     assert frame.equals(frame.sort(["vehicle", "t_ns"]))
     assert trace.vehicle_ids == vehicle_ids(5) == ["cav-00", "cav-01", "cav-02", "cav-03", "cav-04"]

@@ -229,3 +229,93 @@ def test_samples_regenerate_byte_identical(tmp_path: Path) -> None:
         for rel in want:
             assert (tmp_path / "v2x" / name / rel).read_bytes() == (V2X / name / rel).read_bytes(), rel
         assert sum((V2X / name / rel).stat().st_size for rel in want) < 300_000
+
+
+def _cam_drive() -> tuple[object, list[dict]]:
+    d = gen.simulate_drive("acceleration", 3, 2.0, None, seed=8, lsb=0.1, lead_s=(0.07, 0.04, 0.01))
+    return d, gen.messages(d)
+
+
+def test_etsi_cam_v2aix_json_form(tmp_path: Path) -> None:
+    from tests.ingest._v2x_real import enc
+
+    d, events = _cam_drive()
+    for j in range(3):
+        doc: dict[str, list[dict]] = {"/v2x/cam_tx": [], "/v2x/cam": [], "/gps/cohda_mk5/fix": [{"x": 1}]}
+        for ev in events:
+            if ev["at"] != j:
+                continue
+            m = ev["msg"]
+            cam = enc.cam_dict(gen.STATIONS[m["j"]], enc.generation_delta_time(gen.local(m["t_gen"], m["j"])),
+                               m["lat"], m["lon"], m["v"], m["a"])
+            topic = "/v2x/cam_tx" if ev["dir"] == "sent" else "/v2x/cam"
+            doc[topic].append({"recording_timestamp_nsec": gen.local(ev["t"], j), "message": cam})
+        doc["/v2x/cam"].append({"recording_timestamp_nsec": "bad"})
+        (tmp_path / f"joined-{j}.json").write_text(json.dumps(doc))
+    t = ingest_sources([tmp_path], "auto", IngestOptions())
+    assert t.vehicle_ids == [str(s) for s in gen.STATIONS]
+    for rec in t.meta["provenance"]:
+        assert rec["rows"]["rejected"] == {"malformed": 1}
+        assert rec["messages_other_topics"] == {"/gps/cohda_mk5/fix": 1}
+    rows = t.frame.filter(pl.col("vehicle") == 1)
+    got = rows["v2v_accel_rx_mps2"].cast(pl.Float64).to_numpy()
+    used = d.rx_value[_steps(rows, gen.LEAD_NS[1]), 0]  # type: ignore[attr-defined]
+    assert np.nanmax(np.abs(got - used)) < 1e-9 and np.isnan(got).sum() <= 1
+
+
+def test_etsi_cam_ros1_bag_and_msg_dir(tmp_path: Path) -> None:
+    """A ROS 1 CAM bag stores its definitions; a ROS 2 bag without them needs --msg-dir."""
+    import sqlite3
+    from contextlib import closing
+
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from tests.ingest._v2x_real import enc
+
+    _, events = _cam_drive()
+    ros1 = tmp_path / "ros1"
+    ros1.mkdir()
+    ts1 = enc.typestore("etsi", ros1=True)
+    for j in range(3):
+        rows = [("/etsi_its_conversion/cam/in" if ev["dir"] == "sent" else "/etsi_its_conversion/cam/out",
+                 "etsi_its_cam_msgs/msg/CAM", gen.local(ev["t"], j),
+                 enc.cam_dict(gen.STATIONS[ev["msg"]["j"]], ev["msg"]["k"], ev["msg"]["lat"], ev["msg"]["lon"],
+                              ev["msg"]["v"], ev["msg"]["a"])) for ev in events if ev["at"] == j]
+        gen._write_bag(ros1 / f"cam-{j}.bag", ts1, rows, ros1=True, mcap=False)
+    assert detect_format(ros1 / "cam-0.bag") == "etsi-cam"
+    assert ingest_sources([ros1], "auto", IngestOptions()).n_vehicles == 3
+    ts2 = enc.typestore("etsi", ros1=False)
+    bare = tmp_path / "bare"
+    rows2 = [("/etsi_its_conversion/cam/in", "etsi_its_cam_msgs/msg/CAM", gen.local(ev["t"], 0),
+              enc.cam_dict(4101, ev["msg"]["k"], ev["msg"]["lat"], ev["msg"]["lon"], ev["msg"]["v"], ev["msg"]["a"]))
+             for ev in events if ev["at"] == 0 and ev["dir"] == "sent"]
+    with Writer(bare, version=9, storage_plugin=StoragePlugin.SQLITE3) as writer:
+        conn = writer.add_connection(rows2[0][0], rows2[0][1], typestore=ts2)
+        for topic, typename, t_ns, data in rows2:
+            writer.write(conn, t_ns, ts2.serialize_cdr(enc.build(ts2, typename, data), typename))
+    with closing(sqlite3.connect(next(bare.glob("*.db3")))) as db:  # a bag that stores no definitions
+        db.execute("DELETE FROM message_definitions")
+        db.commit()
+    with pytest.raises(IngestError, match="--msg-dir"):
+        ingest_sources([bare], "etsi-cam", IngestOptions())
+    t = ingest_sources([bare], "etsi-cam", IngestOptions(msg_dir=enc.MSG_ROOT / "etsi"))
+    assert t.n_vehicles == 1 and t.frame.height == 21
+
+
+def test_cli_ingest_folder_and_bad_mode_map(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from forensic.cli import app
+
+    runner = CliRunner()
+    out = tmp_path / "t.parquet"
+    res = runner.invoke(app, ["ingest", str(V2X / "carma-ros2-cmdspeed-fdi"), "--out", str(out), "--json",
+                              "--vehicle-length", "5"])
+    assert res.exit_code == 0, res.output
+    summary = json.loads(res.stdout)
+    assert summary["format"] == "carma" and summary["vehicle_ids"] == list(gen.IDS)
+    bad = tmp_path / "m.toml"
+    bad.write_text("reference_mode = 'motorway'\n")
+    res = runner.invoke(app, ["ingest", str(V2X / "carma-ros2-cmdspeed-fdi"), "--out", str(tmp_path / "u.parquet"),
+                              "--mode-map", str(bad)])
+    assert res.exit_code == 3 and "reference_mode" in res.output and "Traceback" not in res.output
