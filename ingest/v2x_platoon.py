@@ -205,14 +205,17 @@ def build_platoon_trace(fmt: str, logs: list[VehicleLog], warnings: WarningLog, 
             "send times in both directions; bound = half the smallest round trip (one direction only: no bound)",
             "pairs": [{**p.to_json(), "from": ids[p.a], "to": ids[p.b]} for p in sol.pairs],
             "offsets": [{"vehicle": ids[li], "offset_ns": sol.offsets_ns[li], "bound_ns": sol.bounds_ns[li],
-                         "via": None if sol.paths[li] is None else [ids[k] for k in sol.paths[li]]}
-                        for li in order]},
+                         "via": _via(sol.paths[li], ids)} for li in order]},
         "positions": {**pos_method, "gap": f"predecessor position - own position - vehicle_length_m "
                       f"({vlen} m, stated with --vehicle-length)", "vehicle_length_m": vlen},
         "mode_map": None if mode_map is None else mode_map.to_json(),
     }
     meta = new_metadata([ids[li] for li in order], None, provenance, warnings=warnings.items, attacks=None, extra=extra)
     return Trace(frame, meta)
+
+
+def _via(path: list[int] | None, ids: list[str]) -> list[str] | None:
+    return None if path is None else [ids[k] for k in path]
 
 
 _PAYLOAD_NOTES = {

@@ -122,7 +122,7 @@ def _v2v(cols: dict[str, Any], logs: list[VehicleLog], li: int, pj: int, t_local
         rows, superseded, after = _assign(t_local, recs)
         stats[f"{k}_superseded"] = superseded
         stats[f"{k}_after_last_sample"] = after
-        col = [None] * n
+        col: list[float | None] = [None] * n
         for i, rec in rows.items():
             col[i] = _payload_value(rec, k)
         cols[PAYLOAD_COLUMNS[k]] = col

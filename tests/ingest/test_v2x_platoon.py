@@ -291,7 +291,7 @@ def test_etsi_cam_ros1_bag_and_msg_dir(tmp_path: Path) -> None:
              for ev in events if ev["at"] == 0 and ev["dir"] == "sent"]
     with Writer(bare, version=9, storage_plugin=StoragePlugin.SQLITE3) as writer:
         conn = writer.add_connection(rows2[0][0], rows2[0][1], typestore=ts2)
-        for topic, typename, t_ns, data in rows2:
+        for _topic, typename, t_ns, data in rows2:
             writer.write(conn, t_ns, ts2.serialize_cdr(enc.build(ts2, typename, data), typename))
     with closing(sqlite3.connect(next(bare.glob("*.db3")))) as db:  # a bag that stores no definitions
         db.execute("DELETE FROM message_definitions")
