@@ -4,7 +4,8 @@ What is read (topics and fields as CARMA records them; docs/ingest.md, "CARMA"):
 
 - own state: ``/hardware_interface/vehicle/twist`` (``twist.linear.x``, m/s),
   ``/hardware_interface/velocity_accel_cov`` (``accleration`` as CARMA spells it, m/s^2),
-  ``/guidance/route_state`` (``down_track``, m);
+  ``/guidance/route_state`` (``down_track``, m; each change of ``speed_limit``, m/s, is a
+  regime record for ``--mode-map`` source ``speed_limit``);
 - BSMs sent (``/message/bsm_outbound`` SI, ``/message/outgoing_j2735_bsm`` raw) and
   received (``/message/incoming_bsm`` SI, ``/message/incoming_j2735_bsm`` raw). SI values
   count only with their presence bit set (the converter writes 0 and clears the bit for an
@@ -87,6 +88,12 @@ def _series(kind: str) -> Handler:
         else:
             value = as_float(need(msg, "down_track"), "down_track")
             series = log.pos
+            limit = get(msg, "speed_limit")
+            if limit is not MISSING:
+                limit_mps = as_float(limit, "speed_limit")
+                last = [lim for lim in log.limits if lim.source == "speed_limit"]
+                if limit_mps == limit_mps and (not last or last[-1].value != limit_mps):
+                    log.limits.append(LimitRecord(t_ns, "speed_limit", limit_mps, topic, n))
         if value != value:  # NaN
             col.reject(topic, n, t_ns, "nan", f"{kind} value is NaN; message rejected")
             return

@@ -8,7 +8,8 @@ Which mode such a message commands is the investigator's statement, written in a
 reference_mode = "highway"   # mode_ref: the mode the infrastructure commanded (vehicle logs hold none)
 
 [[rule]]                     # first matching rule wins
-source = "maxspeed"          # maxspeed, minspeed (m/s); minhdwy, minplatoonhdwy (m); maxplatoonsize
+source = "maxspeed"          # geofence maxspeed, minspeed (m/s); minhdwy, minplatoonhdwy (m); maxplatoonsize;
+                             # speed_limit (m/s): CARMA route_state's limit in force, at each change
 max = 20.0                   # value < max (optional)
 mode = "urban"               # a mode name or index of the platoon model's table
 
@@ -36,7 +37,7 @@ from forensic.model import PlatoonModel
 
 #: Values a rule can test, with units.
 SOURCES: dict[str, str] = {"maxspeed": "m/s", "minspeed": "m/s", "minhdwy": "m", "minplatoonhdwy": "m",
-                           "maxplatoonsize": "vehicles"}
+                           "maxplatoonsize": "vehicles", "speed_limit": "m/s"}
 #: A mode map found in a recording folder under this name is used when no --mode-map is given.
 FOLDER_FILE = "mode-map.toml"
 

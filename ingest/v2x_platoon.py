@@ -195,6 +195,8 @@ def build_platoon_trace(fmt: str, logs: list[VehicleLog], warnings: WarningLog, 
     except ForensicError as err:
         raise IngestError(f"assembled trace does not validate: {err}") from None
     provenance = [_record(fmt, logs[li], options, ids[li], r, sol, li, samples[r]) for r, li in enumerate(order)]
+    for rec in provenance:
+        rec["mode_map"] = None if mode_map is None else mode_map.to_json()
     available = [k for k in PAYLOAD_KINDS if PAYLOAD_COLUMNS[k] in frame.columns
                  and frame[PAYLOAD_COLUMNS[k]].is_not_null().any()]
     extra = {

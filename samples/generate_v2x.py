@@ -72,6 +72,16 @@ mode = "urban"
 source = "maxspeed"
 min = 20.0
 mode = "highway"
+
+[[rule]]
+source = "speed_limit"
+max = 20.0
+mode = "urban"
+
+[[rule]]
+source = "speed_limit"
+min = 20.0
+mode = "highway"
 """
 
 

@@ -126,7 +126,10 @@ def test_geofence_mapped_through_the_mode_map_in_the_folder() -> None:
     assert trace.meta["mode_map"]["found_in_recording_folder"] is True
     assert trace.frame["mode_ref"].unique().to_list() == [1]
     rx = trace.frame.filter(pl.col("v2i_mode_rx").is_not_null())
-    assert rx.height == 3 and rx["v2i_mode_rx"].unique().to_list() == [1]
+    # per vehicle: the route's speed limit at the start, and the geofence (MAXSPEED 31.29 m/s) at 5 s
+    assert rx.height == 6 and rx["v2i_mode_rx"].unique().to_list() == [1]
+    assert sorted(rx.group_by("vehicle").len()["len"].to_list()) == [2, 2, 2]
+    assert all(r["mode_map"]["sha256"] == trace.meta["mode_map"]["sha256"] for r in trace.meta["provenance"])
 
 
 def test_mode_map_option_and_errors(tmp_path: Path) -> None:
