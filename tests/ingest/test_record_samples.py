@@ -37,7 +37,10 @@ def test_samples_are_small() -> None:
     logs = sum(len(b) for b in _tree(LOGS).values())
     everything = sum(p.stat().st_size for p in SAMPLES.rglob("*") if p.is_file() and "__pycache__" not in p.parts)
     assert logs < 4_500_000, logs
-    assert everything < 5_000_000, everything
+    # + samples/v2x: four per-vehicle recordings (real V2X formats), each under 300 kB
+    v2x = sum(p.stat().st_size for p in (SAMPLES / "v2x").rglob("*") if p.is_file())
+    assert v2x < 600_000, v2x
+    assert everything < 5_000_000 + v2x, everything
 
 
 @pytest.mark.parametrize("suffix", FORMATS)
