@@ -98,9 +98,10 @@ def test_speed_command_payload_feeds_the_bank() -> None:
     trace = sample("carma-ros2-cmdspeed-fdi")
     t_ns, inputs = trace_to_inputs(trace, 0.5)
     d = gen.drive("carma-ros2-cmdspeed-fdi")
-    own = np.isin(t_ns, trace.frame.filter(pl.col("vehicle") == 1)["t_ns"].to_numpy())
-    assert own.sum() == 201
-    assert np.nanmax(np.abs(inputs.u_rx_mps2[0, own, 1] - d.rx_value[:, 0])) < 1e-4
+    # each row's message at the grid point nearest its stamp (a regular grid: the clocks are aligned to < 1 ms)
+    got = inputs.u_rx_mps2[0, :, 1]
+    assert t_ns.size == 201 and np.isfinite(got).sum() == 201
+    assert np.abs(got - d.rx_value[:, 0]).max() < 1e-4
 
 
 def test_version_1_trace_is_read_as_control_payload(tmp_path: Path) -> None:
