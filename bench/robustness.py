@@ -43,7 +43,7 @@ from forensic.impairments import CLEAN, GRADES, Impairments, with_fields
 from forensic.observer import VARIANTS, BankConfig, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
-from forensic.self_calibration import gumbel_quantile
+from forensic.self_calibration import thresholds_from_maxima
 
 #: Single impairments of issue 9's table (each alone on a clean drive) and its "mid" combination.
 SINGLES: dict[str, dict[str, Any]] = {
@@ -143,7 +143,7 @@ def calibrated_config(variant: str, imp: Impairments, runs: int, seed: int, dura
     """The variant with thresholds calibrated for a condition, as ``forensic replay`` does per
     log (:mod:`forensic.self_calibration`): nominal drives (another seed than the campaign's)
     with the condition's impairments, isolators started at once, Gumbel quantile of the
-    per-vehicle maxima at ``1 - pfa``, at least the largest maximum."""
+    per-vehicle maxima at ``1 - pfa``."""
     scenarios, profiles, _ = campaign(runs, seed + 7919, duration_s, rate_hz, imp)
     scenarios, profiles = scenarios[:runs], profiles[:runs]  # the nominal family only
     base = replace(BankConfig(), variant=variant)
@@ -155,8 +155,8 @@ def calibrated_config(variant: str, imp: Impairments, runs: int, seed: int, dura
         rc.append(o.peak_r_c.ravel())
         psi.append(o.peak_psi.ravel())
     r, p = np.concatenate(rc), np.concatenate(psi)
-    j = {"J_DS": max(gumbel_quantile(r, 1 - pfa), float(r.max())),
-         "J_IS": max(gumbel_quantile(p, 1 - pfa), float(p.max()))}
+    j_ds, j_is = thresholds_from_maxima(r, p, pfa)
+    j = {"J_DS": j_ds, "J_IS": j_is}
     return replace(base, **j), j
 
 

@@ -16,8 +16,8 @@ right for its clean simulation and flags almost every vehicle of a real log (iss
    ``mode_ref`` schedule, its duration and rate) behind the log's own leader drive with
    those impairments, runs the bank on them (isolators started at once, as in
    ``forensic calibrate``), and fits a Gumbel law to the per-vehicle maxima of ``r_c`` and
-   ``|psi|``: the thresholds are its quantiles at ``1 - pfa_per_vehicle`` (never below the
-   largest maximum seen in the runs times ``margin``).
+   ``|psi|``: the thresholds are its quantiles at ``1 - pfa_per_vehicle`` (optionally never
+   below ``margin`` times the largest maximum seen in the runs).
 
 :func:`needs_calibration` is the ``auto`` policy: a log whose estimated noise is above the
 clean limits gets calibrated thresholds; a clean simulation keeps the variant's fixed ones.
@@ -49,7 +49,9 @@ class SelfCalibrationOptions:
         policy: one of :data:`POLICIES`.
         runs: nominal drives simulated.
         pfa_per_vehicle: target false-alarm probability per follower over the log.
-        margin: the thresholds are at least the largest maximum of the runs times this.
+        margin: the thresholds are at least the largest maximum of the runs times this
+            (0, the default: the Gumbel quantile alone; 1 holds the false alarms further
+            down at a large cost in detection, docs/observer-bank.md).
         disturbance_mps2: assumed std of a slowly varying acceleration disturbance (road
             grade, wind), m/s^2: indistinguishable from a slow attack in one log.
         disturbance_tau_s: its correlation time, s.
@@ -62,7 +64,7 @@ class SelfCalibrationOptions:
     policy: str = "auto"
     runs: int = 40
     pfa_per_vehicle: float = 0.005
-    margin: float = 1.0
+    margin: float = 0.0
     disturbance_mps2: float = 0.01
     disturbance_tau_s: float = 20.0
     v2v_latency_s: float = 0.05
@@ -186,6 +188,16 @@ def gumbel_quantile(maxima: np.ndarray, q: float) -> float:
     return mu - beta * np.log(-np.log(q))
 
 
+def thresholds_from_maxima(r_c: np.ndarray, psi: np.ndarray, pfa: float, margin: float = 0.0) -> tuple[float, float]:
+    """``(J_DS, J_IS)`` from per-vehicle maxima of nominal drives: the Gumbel quantile at
+    ``1 - pfa``, and at least ``margin`` times the largest maximum (0: no such floor)."""
+    q = 1.0 - pfa
+    tiny = float(np.nextafter(0.0, 1.0))
+    j_ds = max(gumbel_quantile(r_c, q), margin * float(np.max(r_c)), tiny)
+    j_is = max(gumbel_quantile(psi, q), margin * float(np.max(psi)), tiny)
+    return j_ds, j_is
+
+
 def _mode_plan(trace: Any) -> tuple[int, tuple[tuple[float, int], ...]]:
     """The first ``mode_ref`` and its later changes ``(time s, mode)`` (leader's rows)."""
     rows = trace.frame.filter(pl.col("mode_ref").is_not_null()).sort("t_ns")
@@ -253,14 +265,12 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
         peaks_psi.append(out.peak_psi)
     rc = np.concatenate(peaks_rc).ravel()
     psi = np.concatenate(peaks_psi).ravel()
-    q = 1.0 - opts.pfa_per_vehicle
-    j_ds = max(gumbel_quantile(rc, q), opts.margin * float(rc.max()), float(np.nextafter(0.0, 1.0)))
-    j_is = max(gumbel_quantile(psi, q), opts.margin * float(psi.max()), float(np.nextafter(0.0, 1.0)))
+    j_ds, j_is = thresholds_from_maxima(rc, psi, opts.pfa_per_vehicle, opts.margin)
     return {
         "J_DS": float(f"{j_ds:.6g}"), "J_IS": float(f"{j_is:.6g}"), "runs": opts.runs,
         "vehicle_maxima": int(rc.size), "pfa_per_vehicle": opts.pfa_per_vehicle,
         "method": "Gumbel fit of the per-vehicle maxima of nominal drives of this platoon behind this log's "
-                  "leader with this log's impairments (isolators started at once); at least the largest maximum",
+                  "leader with this log's impairments (isolators started at once)",
         "maxima": {"r_c": {"median": float(f"{np.median(rc):.6g}"), "max": float(f"{rc.max():.6g}")},
                    "psi": {"median": float(f"{np.median(psi):.6g}"), "max": float(f"{psi.max():.6g}")}},
         "impairments": report, "options": opts.to_json(),
