@@ -141,7 +141,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         },
         "vehicles": vehicles,
         "truth": truth_onsets(trace),
-        "warnings": _model_warnings(trace) + _noise_warnings(trace, out.noise),
+        "warnings": _model_warnings(trace) + _noise_warnings(trace, out.noise)
+        + _calibration_warnings(trace, result),
     }
     if out.noise:
         doc["noise"] = {"leader": out.noise[0]["leader"], "sample_period_s": out.noise[0]["sample_period_s"],
@@ -203,6 +204,24 @@ def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[di
                                    f"from noise (estimated noise: gap {v['sigma_gap_m']:.3g} m, speed "
                                    f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2)"})
     return out
+
+
+def _calibration_warnings(trace: Trace, result: ReplayResult) -> list[dict[str, Any]]:
+    """Where the thresholds were derived for the log's noise: what that costs in sensitivity."""
+    src = result.thresholds_source or {}
+    if src.get("applied") != "calibrated":
+        return []
+    cal = src["calibration"]
+    est = cal["impairments"]["estimated"]
+    observer = not (result.config.to_json().get("residual_units"))
+    size = (f"headway deviations under about {cal['J_DS'] ** 0.5:.2f} m (J_DS = {cal['J_DS']:.3g} m^2)" if observer
+            else f"control discrepancies under {cal['J_DS']:.3g} times each vehicle's noise threshold")
+    return [{"source": str(trace.path or "trace"), "location": "thresholds",
+             "message": f"the log's noise limits what can be detected: thresholds derived for this log "
+                        f"(estimated noise gap {est['noise_gap_m']:.3g} m, speed {est['noise_speed_mps']:.3g} m/s, "
+                        f"acceleration {est['noise_accel_mps2']:.3g} m/s^2) hold false alarms at "
+                        f"{cal['false_alarms_per_vehicle_hour']:g} per vehicle-hour; {size} are not "
+                        f"told apart from noise"}]
 
 
 def _rounded(ex: dict[str, Any]) -> dict[str, Any]:

@@ -16,7 +16,9 @@ right for its clean simulation and flags almost every vehicle of a real log (iss
    ``mode_ref`` schedule, its duration and rate) behind the log's own leader drive with
    those impairments, runs the bank on them (isolators started at once, as in
    ``forensic calibrate``), and fits a Gumbel law to the per-vehicle maxima of ``r_c`` and
-   ``|psi|``: the thresholds are its quantiles at ``1 - pfa_per_vehicle`` (optionally never
+   ``|psi|``: the thresholds are its quantiles at ``1 - p``, ``p`` the false-alarm
+   probability per follower that the target rate per vehicle-hour gives over the log's
+   duration (optionally never
    below ``margin`` times the largest maximum seen in the runs).
 
 :func:`needs_calibration` is the ``auto`` policy: a log whose estimated noise is above the
@@ -48,7 +50,9 @@ class SelfCalibrationOptions:
     Attributes:
         policy: one of :data:`POLICIES`.
         runs: nominal drives simulated.
-        pfa_per_vehicle: target false-alarm probability per follower over the log.
+        false_alarms_per_vehicle_hour: target false-alarm rate; a log of duration ``D``
+            gets the probability ``1 - exp(-rate D / 1 h)`` per follower (0.005 for a
+            one-minute log at the default), kept within [1e-4, 0.2].
         margin: the thresholds are at least the largest maximum of the runs times this
             (0, the default: the Gumbel quantile alone; 1 holds the false alarms further
             down at a large cost in detection, docs/observer-bank.md).
@@ -63,7 +67,7 @@ class SelfCalibrationOptions:
 
     policy: str = "auto"
     runs: int = 40
-    pfa_per_vehicle: float = 0.005
+    false_alarms_per_vehicle_hour: float = 0.3
     margin: float = 0.0
     disturbance_mps2: float = 0.01
     disturbance_tau_s: float = 20.0
@@ -81,13 +85,19 @@ class SelfCalibrationOptions:
             raise ConfigError(f"threshold policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
         if not 5 <= self.runs <= 10000:
             raise ConfigError(f"self-calibration runs must be in 5..10000, got {self.runs}")
-        if not 0 < self.pfa_per_vehicle < 0.5:
-            raise ConfigError(f"pfa_per_vehicle must be in (0, 0.5), got {self.pfa_per_vehicle}")
+        rate = self.false_alarms_per_vehicle_hour
+        if not (np.isfinite(rate) and rate > 0):
+            raise ConfigError(f"false alarms per vehicle-hour must be a number > 0, got {rate}")
         for name in ("margin", "disturbance_mps2", "disturbance_tau_s", "v2v_latency_s", "clean_gap_m",
                      "clean_speed_mps", "clean_accel_mps2"):
             x = getattr(self, name)
             if not (np.isfinite(x) and x >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {x}")
+
+    def pfa_for(self, duration_s: float) -> float:
+        """False-alarm probability per follower over a log of ``duration_s``."""
+        p = 1.0 - float(np.exp(-self.false_alarms_per_vehicle_hour * duration_s / 3600.0))
+        return float(np.clip(p, 1e-4, 0.2))
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -265,10 +275,12 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
         peaks_psi.append(out.peak_psi)
     rc = np.concatenate(peaks_rc).ravel()
     psi = np.concatenate(peaks_psi).ravel()
-    j_ds, j_is = thresholds_from_maxima(rc, psi, opts.pfa_per_vehicle, opts.margin)
+    pfa = opts.pfa_for(duration)
+    j_ds, j_is = thresholds_from_maxima(rc, psi, pfa, opts.margin)
     return {
         "J_DS": float(f"{j_ds:.6g}"), "J_IS": float(f"{j_is:.6g}"), "runs": opts.runs,
-        "vehicle_maxima": int(rc.size), "pfa_per_vehicle": opts.pfa_per_vehicle,
+        "vehicle_maxima": int(rc.size), "pfa_per_vehicle": float(f"{pfa:.6g}"),
+        "false_alarms_per_vehicle_hour": opts.false_alarms_per_vehicle_hour,
         "method": "Gumbel fit of the per-vehicle maxima of nominal drives of this platoon behind this log's "
                   "leader with this log's impairments (isolators started at once)",
         "maxima": {"r_c": {"median": float(f"{np.median(rc):.6g}"), "max": float(f"{rc.max():.6g}")},
