@@ -273,6 +273,20 @@ class StateVariableFilter:
             x = Phi @ x + np.outer(g0, w[k]) + np.outer(g1, w[k + 1])
         return out
 
+    def run_compiled(self, w: np.ndarray, t_s: np.ndarray, restart: np.ndarray, first_order: bool) -> np.ndarray:
+        """:meth:`run` compiled (:func:`forensic.bank_kernel.svf_run`): any steps, restarts
+        at data gaps; the same arguments and result (to rounding)."""
+        from forensic.bank_kernel import svf_run
+
+        K = w.shape[0]
+        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * 1e9).astype(np.int64)
+        uniq, idx = np.unique(dt_ns, return_inverse=True)
+        steps = [self.step(float(d) / 1e9, first_order) for d in uniq] or [self.step(0.1, first_order)]
+        tables = tuple(np.array([s[i] for s in steps]) for i in range(3))
+        dt_index = np.zeros(K, dtype=np.int64)
+        dt_index[:K - 1] = idx
+        return svf_run(w, dt_index, tables, restart)
+
     def run_uniform(self, w: np.ndarray, dt_s: float, first_order: bool) -> np.ndarray:
         """The same on a uniform grid from steady state at the first sample, with
         :func:`scipy.signal.lfilter` (compiled, no per-sample Python).
@@ -529,8 +543,8 @@ def _filtered(svf: StateVariableFilter, foh: list[np.ndarray], zoh: list[np.ndar
         XF = svf.run_uniform(W, dt, first_order=True)
         XZ = svf.run_uniform(Z, dt, first_order=False)
     else:
-        XF = svf.run(W, t, np.tile(rs, (1, len(foh))), first_order=True)
-        XZ = svf.run(Z, t, np.tile(rs, (1, len(zoh))), first_order=False)
+        XF = svf.run_compiled(W, t, np.tile(rs, (1, len(foh))), first_order=True)
+        XZ = svf.run_compiled(Z, t, np.tile(rs, (1, len(zoh))), first_order=False)
     XF = XF.reshape(K, 3, len(foh), B, n)
     XZ = XZ.reshape(K, 3, len(zoh), B, n)
     return _Signals(*(XF[:, :, c] for c in range(len(foh))), received=[XZ[:, :, c] for c in range(len(zoh))])

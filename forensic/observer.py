@@ -7,9 +7,10 @@ Each observer is a 4-state system ``hat zeta = [h, v, a, u]`` of follower ``i``:
                     - H_a s + L_a y,        y = C [h, v, a, u]_measured
 
 where ``(v_p, a_p, u_p)`` is what the variant feeds for the predecessor (see
-:data:`VARIANTS`). The bank advances every follower of every run of a batch at once: the
-inputs are arrays of shape (B runs, K samples, n+1 vehicles); the hot path is one
-(B*n, 4) x (4, 4) product per sample. Discretisation is exact for the hold assumed on each
+:data:`VARIANTS`). The bank advances every follower of every run of a batch: the inputs are arrays of shape
+(B runs, K samples, n+1 vehicles); the recursion along time is compiled
+(:mod:`forensic.bank_kernel`), with the step-by-step :func:`_run_coupled` as its reference.
+Discretisation is exact for the hold assumed on each
 input: first-order hold (linear between samples) for measured kinematics, zero-order hold
 for the V2V control (a controller holds the last message) and the estimates.
 """
@@ -497,14 +498,23 @@ def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> Ban
         return _run_control_residual(inputs, config, series)
     disc = _Discretizer(config)
     prep = _prepare(inputs, config, disc.C)
-    if config.variant == "recovered-control" and not series:
-        return _run_linear(inputs, config, disc, prep, series=False)
-    run = _run_linear if config.variant == "recovered-control" else _run_coupled
-    h_det, h_iso, detected_k, e_prev_sq = run(inputs, config, disc, prep)
-    out = _residuals(config, prep, h_det, h_iso, detected_k, e_prev_sq)
-    if not series:
-        out.r_m = out.r_c = out.psi_m = None
-    return out
+    return _run_compiled(inputs, config, disc, prep, series)
+
+
+def run_bank_reference(inputs: BankInputs, config: BankConfig) -> BankOutputs:
+    """:func:`run_bank` through the step-by-step reference path (:func:`_run_coupled`),
+    one Python step per sample: the oracle of the compiled path in the tests.
+
+    Raises:
+        ConfigError, ModelError: as :func:`run_bank`; a noise-aware variant.
+    """
+    config.validate()
+    if config.variant in NOISE_AWARE_VARIANTS:
+        raise ConfigError(f"variant {config.variant!r} has no observer reference path")
+    disc = _Discretizer(config)
+    prep = _prepare(inputs, config, disc.C)
+    h_det, h_iso, detected_k, e_prev_sq = _run_coupled(inputs, config, disc, prep)
+    return _residuals(config, prep, h_det, h_iso, detected_k, e_prev_sq)
 
 
 def _run_control_residual(inputs: BankInputs, config: BankConfig, series: bool) -> BankOutputs:
@@ -564,215 +574,75 @@ def _closer(h: np.ndarray, h_a: np.ndarray, h_b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _matrix_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, kind: str):
-    """Per (mode, step length) discretisations.
+def _step_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, modes: np.ndarray):
+    """Discretisations of the (mode, step length) configurations that occur.
+
+    Args:
+        t_s: (K,) sample times, s.
+        modes: (B, K) mode index of each run and sample.
 
     Returns:
-        ``(mode_list, dt_index (K-1,), Phi (M, D, 4, 4), G0 (M, D, 4, m), G1 (M, D, 4, m))``.
+        ``(cfg (B, K) int64, (Pd, G0d, G1d, Pi, G0i, G1i))``: ``cfg[b, k]`` is the table
+        row of step ``k -> k+1`` (the last column repeats its neighbour); tables (T, 4, 4)
+        and (T, 4, m).
     """
-    mode_list = sorted(config.model.modes)
+    B, K = modes.shape
+    mode_list = np.array(sorted(config.model.modes))
     dt_ns = np.round(np.diff(t_s) * 1e9).astype(np.int64)
     uniq, dt_index = np.unique(dt_ns, return_inverse=True)
-    mats = [[disc.get(m, kind, d / 1e9) for d in uniq] for m in mode_list]
-    Phi = np.array([[x[0] for x in row] for row in mats])
-    G0 = np.array([[x[1] for x in row] for row in mats])
-    G1 = np.array([[x[2] for x in row] for row in mats])
-    return mode_list, dt_index, Phi, G0, G1
+    D = max(uniq.size, 1)
+    combo = np.searchsorted(mode_list, modes[:, :-1]) * D + dt_index.reshape(1, -1)
+    used = np.zeros(mode_list.size * D, dtype=bool)
+    used[combo.ravel()] = True
+    row = np.cumsum(used) - 1
+    cfg = np.zeros((B, K), dtype=np.int64)
+    cfg[:, :-1] = row[combo]
+    if K > 1:
+        cfg[:, -1] = cfg[:, -2]
+    mats = {kind: [disc.get(int(mode_list[c // D]), kind, uniq[c % D] / 1e9) for c in np.flatnonzero(used)]
+            for kind in ("detector", "isolator")}
+    if not mats["detector"]:  # a single sample: no step, one unused configuration
+        mats = {kind: [disc.get(int(mode_list[0]), kind, 0.1)] for kind in ("detector", "isolator")}
+    tables = tuple(np.ascontiguousarray(np.array([x[i] for x in mats[kind]]))
+                   for kind in ("detector", "isolator") for i in range(3))
+    return cfg, tables
 
 
-def _forced(feats_now: list[np.ndarray], feats_next: list[np.ndarray], G0: np.ndarray,
-            G1: np.ndarray) -> np.ndarray:
-    """Input contribution ``G0 w_k + G1 w_{k+1}`` for a block: features (L, B, n) -> (L, B, n, 4).
-
-    ``G0``, ``G1`` are (4, m) (one configuration: a single matrix product) or (L, B, 4, m)
-    (per sample and run).
-    """
-    L, B, n = feats_now[0].shape
-    m = len(feats_now)
-    W = np.empty((L, B, n, 2 * m))
-    for c in range(m):
-        W[..., c] = feats_now[c]
-        W[..., m + c] = feats_next[c]
-    if G0.ndim == 2:
-        G = np.concatenate([G0, G1], axis=1)  # (4, 2m)
-        return (W.reshape(-1, 2 * m) @ G.T).reshape(L, B, n, 4)
-    G = np.concatenate([G0, G1], axis=-1)  # (L, B, 4, 2m)
-    return np.einsum("lbnm,lbjm->lbnj", W, G)
+def _kernel_arrays(prep: _Prepared, inputs: BankInputs, config: BankConfig) -> dict[str, np.ndarray]:
+    """The prepared signals as (B, K, n) views (run-major memory, as the inputs)."""
+    arrays = {name: _time_major(getattr(prep, name)) for name in
+              ("h", "v", "a", "u_own", "present", "restart", "v_prev", "a_prev", "u_rec", "u_iso")}
+    if prep.u_iso_alt is not None:
+        arrays["u_alt"] = _time_major(prep.u_iso_alt)
+    if config.variant == "paper-truth":
+        arrays["truth"] = np.asarray(inputs.truth_u_mps2, dtype=float)
+    return arrays
 
 
-def _forced_pair(shared: list[np.ndarray], u_det_in: np.ndarray, u_iso_in: np.ndarray, k0: int,
-                 k1: int, G0d: np.ndarray, G1d: np.ndarray, G0i: np.ndarray, G1i: np.ndarray):
-    """Detector and isolator input contributions of samples ``k0..k1-1`` for one configuration.
+def _run_compiled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared,
+                  series: bool = True) -> BankOutputs:
+    """The fast path of every observer variant: the compiled recursion of
+    :mod:`forensic.bank_kernel` (the equations of :func:`_run_coupled`, in one pass)."""
+    from forensic.bank_kernel import KernelState, run_kernel
 
-    The first-order-hold features (``shared``, each (K, B, n) time-first views over
-    run-major memory) feed both observers through one matrix product; the zero-order-hold
-    control column and the constant are added apart. Returns two (4, B, L, n) arrays.
-    """
-    L = k1 - k0
-    _, B, n = shared[0].shape
-    m = len(shared)
-    F = np.empty((2 * m, B, L, n))
-    for c, f in enumerate(shared):
-        f_rm = _time_major(f)  # (B, K, n), contiguous per run
-        F[c] = f_rm[:, k0:k1]
-        F[m + c] = f_rm[:, k0 + 1:k1 + 1]
-    G = np.concatenate([np.concatenate([G0d[:, :m], G1d[:, :m]], axis=1),
-                        np.concatenate([G0i[:, :m], G1i[:, :m]], axis=1)], axis=0)  # (8, 2m)
-    both = (G @ F.reshape(2 * m, -1)).reshape(8, B, L, n)
-    # Zero-order-hold columns: u_p (index m) and the standstill constant (index m + 1).
-    ud = np.ascontiguousarray(_time_major(u_det_in)[:, k0:k1]).reshape(1, -1)
-    ui = np.ascontiguousarray(_time_major(u_iso_in)[:, k0:k1]).reshape(1, -1)
-    flat = both.reshape(8, -1)  # long inner loops: one row per state
-    flat[:4] += G0d[:, m, None] * ud + G0d[:, m + 1, None]
-    flat[4:] += G0i[:, m, None] * ui + G0i[:, m + 1, None]
-    return both[:4], both[4:]
-
-
-def _run_linear(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared,
-                series: bool = True):
-    """The fast path: observers whose inputs are all measured (no coupling between them).
-
-    State-major layout: each observer bank is a (4, B*n) array. The input contributions of a
-    block of samples are one matrix product; the recursion is one (4, 4) x (4, B*n) product
-    per sample for each of the detector and the isolator bank.
-
-    Returns ``(h_det, h_iso, detected_k, None)`` with series, else the :class:`BankOutputs`
-    (flags and peaks, evaluated online).
-    """
     K, B, n = prep.h.shape
-    N = B * n
-    t = np.asarray(inputs.t_s, dtype=float)
-    mode_list, dt_index, Pd, G0d, G1d = _matrix_tables(disc, config, t, "detector")
-    _, _, Pi, G0i, G1i = _matrix_tables(disc, config, t, "isolator")
-    mode_pos = np.searchsorted(mode_list, np.asarray(inputs.mode)).T  # (K, B)
-    shared = [prep.v_prev, prep.a_prev, *prep.y]  # first-order-hold inputs of both observers
-    x_det = np.ascontiguousarray(prep.init(0).reshape(N, 4).T)  # (4, N)
-    x_iso = x_det.copy()
-    alt = prep.u_iso_alt is not None  # a second isolator: messages lost -> no feed-forward
-    x_alt = x_det.copy() if alt else None
-    if series:
-        h_det = _time_major(np.empty((B, K, n)))
-        h_iso = _time_major(np.empty((B, K, n)))
-        h_alt = _time_major(np.empty((B, K, n))) if alt else None
-    detected = np.full(N, -1, dtype=np.int64)
-    isolated = np.full(N, -1, dtype=np.int64)
-    peak_rc = np.zeros(N)
-    peak_psi = np.zeros(N)
-    active = np.zeros(N, dtype=bool)
-    any_active = False
-    from_detector = config.isolator_start_resolved == "detector"
-    J = config.j_ds
-    J_IS = config.j_is
-    any_restart = prep.restart.any(axis=(1, 2))
-    D = Pd.shape[1]
-    cfg_id = mode_pos[:-1] * D + dt_index[:, None]  # (K-1, B) configuration of each step
-    block = 128
-    for k0 in range(0, K, block):
-        k1 = min(k0 + block, K - 1)
-        ids = cfg_id[k0:k1]
-        uniform = k1 > k0 and bool(np.all(ids == ids[0, 0]))
-        if k1 > k0:
-            if uniform:  # one configuration for the whole block: plain matrix products
-                mi, di0 = divmod(int(ids[0, 0]), D)
-                P_d, P_i = Pd[mi, di0], Pi[mi, di0]
-                u_det, u_iso = _forced_pair(shared, prep.u_rec, prep.u_iso, k0, k1,
-                                            G0d[mi, di0], G1d[mi, di0], G0i[mi, di0], G1i[mi, di0])
-                if alt:  # differs from the first isolator only in the zero-order-hold u column
-                    m = len(shared)
-                    diff = (_time_major(prep.u_iso_alt)[:, k0:k1] - _time_major(prep.u_iso)[:, k0:k1])
-                    u_alt = u_iso + G0i[mi, di0][:, m, None, None, None] * diff[None]
-            else:
-                mp, di = mode_pos[k0:k1], dt_index[k0:k1, None]
-                ones = np.ones_like(prep.u_rec[k0:k1])
-                now_d = [f[k0:k1] for f in shared] + [prep.u_rec[k0:k1], ones]
-                nxt_d = [f[k0 + 1:k1 + 1] for f in shared] + [prep.u_rec[k0:k1], ones]
-                now_i = now_d[:-2] + [prep.u_iso[k0:k1], ones]
-                nxt_i = nxt_d[:-2] + [prep.u_iso[k0:k1], ones]
-                # (L, B, n, 4) -> (4, B, L, n), as the uniform branch.
-                u_det = np.transpose(_forced(now_d, nxt_d, G0d[mp, di], G1d[mp, di]), (3, 1, 0, 2))
-                u_iso = np.transpose(_forced(now_i, nxt_i, G0i[mp, di], G1i[mp, di]), (3, 1, 0, 2))
-                if alt:
-                    now_a = now_d[:-2] + [prep.u_iso_alt[k0:k1], ones]
-                    nxt_a = nxt_d[:-2] + [prep.u_iso_alt[k0:k1], ones]
-                    u_alt = np.transpose(_forced(now_a, nxt_a, G0i[mp, di], G1i[mp, di]), (3, 1, 0, 2))
-        # Measurements of the block, contiguous per sample: (L, N).
-        kb = min(k0 + block, K)
-        h_blk = np.ascontiguousarray(_time_major(prep.h)[:, k0:kb].swapaxes(0, 1)).reshape(kb - k0, N)
-        ok_blk = np.ascontiguousarray(_time_major(prep.present)[:, k0:kb].swapaxes(0, 1)).reshape(kb - k0, N)
-        for k in range(k0, kb):
-            if any_restart[k]:
-                rs = prep.restart[k].reshape(N)
-                init = prep.init(k).reshape(N, 4).T
-                x_det[:, rs] = init[:, rs]
-                x_iso[:, rs] = init[:, rs]
-                if alt:
-                    x_alt[:, rs] = init[:, rs]
-            hd = x_det[0]
-            h_k = h_blk[k - k0]
-            ok_k = ok_blk[k - k0]
-            r = h_k - hd
-            rc = r * r
-            newly = (rc > J) & ok_k
-            newly &= ~active
-            if newly.any():
-                detected[newly] = k
-                active |= newly
-                any_active = True
-                start = x_det if from_detector else prep.init(k).reshape(N, 4).T
-                x_iso[:, newly] = start[:, newly]
-                if alt:
-                    x_alt[:, newly] = start[:, newly]
-            if series:
-                h_det[k] = hd.reshape(B, n)
-                h_iso[k] = x_iso[0].reshape(B, n)
-                if alt:
-                    h_alt[k] = x_alt[0].reshape(B, n)
-            else:
-                rc *= ok_k
-                np.maximum(peak_rc, rc, out=peak_rc)
-                if any_active:
-                    psi = np.abs(h_k - x_iso[0])
-                    if alt:  # V2I needs both loss hypotheses to miss
-                        np.minimum(psi, np.abs(h_k - x_alt[0]), out=psi)
-                    psi *= ok_k & active
-                    np.maximum(peak_psi, psi, out=peak_psi)
-                    first = psi > J_IS
-                    first &= isolated < 0
-                    if first.any():
-                        isolated[first] = k
-            if k == K - 1:
-                break
-            j = k - k0
-            if uniform:
-                x_det = P_d @ x_det
-                x_iso = P_i @ x_iso
-                if alt:
-                    x_alt = P_i @ x_alt
-            else:
-                runs_P = np.repeat(mode_pos[k], n)  # (N,) mode position of each observer
-                x_det = np.einsum("nij,jn->in", Pd[runs_P, dt_index[k]], x_det)
-                x_iso = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_iso)
-                if alt:
-                    x_alt = np.einsum("nij,jn->in", Pi[runs_P, dt_index[k]], x_alt)
-            x_det.reshape(4, B, n)[...] += u_det[:, :, j]
-            x_iso.reshape(4, B, n)[...] += u_iso[:, :, j]
-            if alt:
-                x_alt.reshape(4, B, n)[...] += u_alt[:, :, j]
-    if series:
-        if alt:
-            h_iso = _closer(prep.h, h_iso, h_alt)
-        return h_det, h_iso, detected.reshape(B, n), None
+    cfg, tables = _step_tables(disc, config, np.asarray(inputs.t_s, dtype=float), np.asarray(inputs.mode))
+    state = KernelState.empty(B, n)
+    if K:
+        state.x[:] = prep.init(0)[None]
+    out = run_kernel(_kernel_arrays(prep, inputs, config), disc.C, cfg, tables, config.variant,
+                     config.j_ds, config.j_is, config.isolator_start_resolved == "detector", state, series)
     seen_before = np.zeros_like(prep.present)
     seen_before[1:] = np.logical_or.accumulate(prep.present[:-1], axis=0)
-    return BankOutputs(None, None, None, _time_major(prep.present), detected.reshape(B, n),
-                       isolated.reshape(B, n), _time_major(prep.restart & seen_before),
-                       peak_rc.reshape(B, n), peak_psi.reshape(B, n))
+    r_m, r_c, psi = out if out is not None else (None, None, None)
+    return BankOutputs(r_m, r_c, psi, _time_major(prep.present), state.detected, state.isolated,
+                       _time_major(prep.restart & seen_before), state.peak_rc, state.peak_psi)
 
 
 def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
     """The general path: observers fed with other observers' estimates (paper variants,
-    measured-inputs). One step at a time; estimates enter with a zero-order hold. It also
-    runs ``recovered-control`` step by step, as the reference for :func:`_run_linear`."""
+    measured-inputs). One step at a time; estimates enter with a zero-order hold. It runs
+    every observer variant step by step: the reference (test oracle) of :func:`_run_compiled`."""
     K, B, n = prep.h.shape
     t = np.asarray(inputs.t_s, dtype=float)
     dt = np.diff(t)

@@ -45,6 +45,48 @@ def test_filter_reference_and_compiled_paths_agree() -> None:
         assert np.max(np.abs(ref - fast)) <= 1e-9 * np.max(np.abs(ref))
 
 
+def test_filter_compiled_path_handles_gaps_restarts_and_uneven_steps() -> None:
+    """The compiled filter against the step-by-step reference: jittered steps, a long step,
+    restarts in some columns, both holds; to 1e-9 of the signal's scale."""
+    f = StateVariableFilter(0.5)
+    rng = np.random.default_rng(1)
+    K, N = 600, 6
+    t = np.cumsum(rng.uniform(0.05, 0.15, size=K))
+    t[300:] += 2.0  # a data gap
+    w = np.cumsum(rng.normal(size=(K, N)), axis=0) + 3.0
+    restart = np.zeros((K, N), dtype=bool)
+    restart[0] = True
+    restart[300] = True
+    restart[rng.integers(1, K, size=20), rng.integers(0, N, size=20)] = True
+    for first_order in (True, False):
+        ref = f.run(w, t, restart, first_order)
+        fast = f.run_compiled(w, t, restart, first_order)
+        assert np.max(np.abs(ref - fast)) <= 1e-9 * np.max(np.abs(ref))
+
+
+def test_control_residuals_with_gaps_equal_the_reference_filter(monkeypatch) -> None:
+    """A log with a data gap and jittered steps (the path that does not use lfilter): the
+    compiled filter gives the residuals of the step-by-step reference."""
+    import polars as pl
+
+    from forensic.trace import Trace
+
+    trace = _sim("paper-v2x-mixed", duration_s=40.0)
+    rng = np.random.default_rng(4)
+    times = trace.frame.filter(pl.col("vehicle") == 0)["t_ns"].to_numpy()
+    keep = times[(rng.random(times.size) > 0.1) | (np.arange(times.size) == 0)]
+    keep = keep[(keep < times[150]) | (keep > times[180])]  # a 3 s gap
+    _, inputs = trace_to_inputs(Trace(trace.frame.filter(pl.col("t_ns").is_in(keep.tolist())), trace.meta), 1.0)
+    config = BankConfig(variant="control-residual")
+    fast = control_residuals(inputs, config)
+    assert fast.restart[1:].any()
+    monkeypatch.setattr(StateVariableFilter, "run_compiled", StateVariableFilter.run)
+    ref = control_residuals(inputs, config)
+    for name in ("deviation_mps2", "iso_deviation_mps2", "j_det_mps2", "j_iso_mps2"):
+        np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=0, atol=1e-9, equal_nan=True)
+    np.testing.assert_array_equal(fast.evaluated, ref.evaluated)
+
+
 def test_filter_states_are_the_signal_and_its_derivatives() -> None:
     """A ramp of slope 1 after the transient: filtered value lags by 3 tau, slope 1, curvature 0."""
     f = StateVariableFilter(0.5)

@@ -42,6 +42,22 @@ def _flags(result) -> tuple[dict[int, float], dict[int, float]]:
     return det, iso
 
 
+def _assert_same(fast: ob.BankOutputs, ref: ob.BankOutputs, atol: float = 1e-9) -> None:
+    """The compiled path's outputs equal the reference path's (series, flags, peaks)."""
+    for name in ("r_m", "r_c", "psi_m"):
+        got, want = getattr(fast, name), getattr(ref, name)
+        if got is None or want is None:
+            continue
+        np.testing.assert_array_equal(np.isnan(got), np.isnan(want), err_msg=name)
+        np.testing.assert_allclose(got, want, rtol=0, atol=atol, equal_nan=True, err_msg=name)
+    np.testing.assert_array_equal(fast.detected_k, ref.detected_k)
+    np.testing.assert_array_equal(fast.isolated_k, ref.isolated_k)
+    np.testing.assert_allclose(fast.peak_r_c, ref.peak_r_c, rtol=0, atol=atol)
+    np.testing.assert_allclose(fast.peak_psi, ref.peak_psi, rtol=0, atol=atol)
+    np.testing.assert_array_equal(fast.valid, ref.valid)
+    np.testing.assert_array_equal(fast.gap_starts, ref.gap_starts)
+
+
 def test_analytic_single_observer_under_constant_v2v_offset() -> None:
     """One follower behind a constant-speed leader; from t0 it receives u_0 + delta.
 
@@ -132,14 +148,7 @@ def test_batch_equals_one_run_at_a_time() -> None:
 def test_fast_path_equals_step_by_step_reference(name: str) -> None:
     sc = BUILTIN_SCENARIOS[name].with_options(duration_s=60.0)
     _, inputs = trace_to_inputs(simulate(sc, builtin_profile(sc.profile, sc.duration_s)), 1.0)
-    cfg = ob.BankConfig()
-    disc = ob._Discretizer(cfg)
-    prep = ob._prepare(inputs, cfg, disc.C)
-    fast = ob._run_linear(inputs, cfg, disc, prep)
-    ref = ob._run_coupled(inputs, cfg, disc, prep)
-    np.testing.assert_allclose(fast[0], ref[0], atol=1e-9)
-    np.testing.assert_allclose(fast[1], ref[1], atol=1e-9)
-    assert (fast[2] == ref[2]).all()
+    _assert_same(ob.run_bank(inputs, ob.BankConfig()), ob.run_bank_reference(inputs, ob.BankConfig()))
 
 
 def test_literal_variant_masks_and_propagates_in_the_mixed_case() -> None:
@@ -331,11 +340,7 @@ def test_link_cut_dos_is_not_isolated_as_v2i_with_either_loss_policy() -> None:
     assert either.detected_k[0, 3] >= 0 and either.isolated_k[0, 3] < 0
     flags = ob.run_bank(inputs, ob.BankConfig(), series=False)
     np.testing.assert_allclose(flags.peak_psi, either.peak_psi, atol=1e-12)
-    cfg = ob.BankConfig()
-    disc = ob._Discretizer(cfg)
-    prep = ob._prepare(inputs, cfg, disc.C)
-    np.testing.assert_allclose(ob._run_linear(inputs, cfg, disc, prep)[1],
-                               ob._run_coupled(inputs, cfg, disc, prep)[1], atol=1e-9)
+    _assert_same(either, ob.run_bank_reference(inputs, ob.BankConfig()))
     with pytest.raises(ConfigError, match="v2v_loss"):
         ob.BankConfig(v2v_loss="nope").validate()
 
@@ -352,10 +357,49 @@ def test_fast_path_equals_reference_on_non_uniform_steps_with_a_mode_switch() ->
     assert np.unique(np.diff(inputs.t_s).round(6)).size > 2 and len(np.unique(inputs.mode)) == 2
     cfg = ob.BankConfig()
     disc = ob._Discretizer(cfg)
-    prep = ob._prepare(inputs, cfg, disc.C)
-    assert prep.u_iso_alt is not None
-    fast = ob._run_linear(inputs, cfg, disc, prep)
-    ref = ob._run_coupled(inputs, cfg, disc, prep)
-    np.testing.assert_allclose(fast[0], ref[0], atol=1e-9)
-    np.testing.assert_allclose(fast[1], ref[1], atol=1e-9)
-    assert (fast[2] == ref[2]).all()
+    assert ob._prepare(inputs, cfg, disc.C).u_iso_alt is not None
+    _assert_same(ob.run_bank(inputs, cfg), ob.run_bank_reference(inputs, cfg))
+
+
+def _hard_inputs() -> tuple[ob.BankInputs, np.ndarray]:
+    """Two runs with everything the recursion must follow: jittered (non-uniform) steps,
+    a mode switch in one run only, a data gap (restart) and a vehicle leaving and coming
+    back, V2V messages lost (both loss hypotheses), V2X and V2I attacks; with the truth."""
+    rng = np.random.default_rng(11)
+    sc = replace(BUILTIN_SCENARIOS["paper-v2x-mixed"], duration_s=40.0, rate_hz=20.0)
+    parts = []
+    for seed, schedule in ((0, ((30.0, 2),)), (1, ())):
+        trace = simulate(replace(sc, mode_schedule=schedule), builtin_profile(sc.profile, sc.duration_s), seed=seed)
+        parts.append(trace)
+    times = parts[0].frame.filter(pl.col("vehicle") == 0)["t_ns"].to_numpy()
+    keep = times[(rng.random(times.size) > 0.2) | (np.arange(times.size) == 0)]
+    ins = [trace_to_inputs(Trace(p.frame.filter(pl.col("t_ns").is_in(keep.tolist())), p.meta), 1.0)[1]
+           for p in parts]
+    stack = lambda name: np.concatenate([getattr(p, name) for p in ins], axis=0)  # noqa: E731
+    inputs = ob.BankInputs(ins[0].t_s, stack("gap_m"), stack("speed_mps"), stack("accel_mps2"),
+                           stack("u_rx_mps2"), stack("mode"), stack("valid"), stack("truth_u_mps2"))
+    t = inputs.t_s
+    gap = (t > 12.0) & (t < 14.5)  # vehicle 4 has no data for 2.5 s: a restart
+    inputs.valid[0, gap, 4] = False
+    inputs.gap_m[1, (t > 20.0) & (t < 21.7), 7] = np.nan  # a headway sensor dropout
+    inputs.valid[1, t > 35.0, 11] = False  # the last vehicle leaves
+    drop = rng.random(inputs.u_rx_mps2.shape) < 0.3
+    inputs.u_rx_mps2[drop] = np.nan
+    return inputs, t
+
+
+@pytest.mark.parametrize("variant", ["recovered-control", "measured-inputs", "paper", "paper-truth"])
+@pytest.mark.parametrize("v2v_loss", ["hold", "drop", "either"])
+def test_compiled_path_equals_reference_for_every_variant(variant: str, v2v_loss: str) -> None:
+    """Every observer variant and loss hypothesis through the compiled recursion against the
+    step-by-step reference, to 1e-9: non-uniform steps, mode switches, gaps, restarts."""
+    inputs, t = _hard_inputs()
+    assert np.unique(np.diff(t).round(6)).size > 2
+    for start in ("detector", "measured"):
+        cfg = ob.BankConfig(variant=variant, v2v_loss=v2v_loss, isolator_start=start)
+        ref = ob.run_bank_reference(inputs, cfg)
+        assert (ref.gap_starts.any(axis=1)).any() and (ref.detected_k >= 0).any()
+        _assert_same(ob.run_bank(inputs, cfg), ref)
+        flags = ob.run_bank(inputs, cfg, series=False)
+        assert flags.r_c is None
+        _assert_same(flags, ref)
