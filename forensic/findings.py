@@ -271,29 +271,74 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
     return events
 
 
-def residual_frame(result: ReplayResult) -> pl.DataFrame:
-    """The residual series (docs/findings-format.md), one row per (follower, sample)."""
+#: Residual columns stored as float32 (about 7 significant digits: a residual of 1000 m^2 is
+#: kept to 1e-4 m^2; flags are computed from the float64 values before storing).
+FLOAT32_COLUMNS = ("r_m", "r_c", "psi_m", "u_dev_mps2")
+#: Rows per row group of the residual file (bounded memory while writing).
+ROW_GROUP_ROWS = 1 << 20
+
+
+def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS):
+    """The residual series as Arrow tables of at most ``rows`` rows, in file order
+    (follower, then time); NaN residuals are nulls."""
+    import pyarrow as pa
+
     out = result.outputs
     cfg = result.config
     K, n = out.r_c.shape[1], out.r_c.shape[2]
     t_s = result.inputs.t_s
-    psi = out.psi_m[0]
-    frame = pl.DataFrame({
-        "t_ns": np.tile(result.t_ns, n),
-        "t_s": np.tile(t_s, n),
-        "vehicle": np.repeat(np.arange(1, n + 1, dtype=np.int16), K),
-        "r_m": out.r_m[0].T.ravel() if out.r_m is not None else np.full(K * n, np.nan),
-        "r_c": out.r_c[0].T.ravel(),
-        "psi_m": psi.T.ravel(),
-        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.j_ds).T.ravel(),
-        "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is).T.ravel(),
-        "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
-        "valid": out.valid[0].T.ravel(),
-    })
-    if out.deviation_mps2 is not None:
-        frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0].T.ravel()).fill_nan(None))
-    return frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
-                              pl.col("psi_m").fill_nan(None))
+    mode = result.inputs.mode[0].astype(np.int8)
+    step = max(1, min(K, rows))
+
+    def num(x: np.ndarray) -> pa.Array:
+        x32 = x.astype(np.float32)
+        return pa.array(x32, mask=np.isnan(x32))
+
+    for j in range(n):
+        for k0 in range(0, K, step):
+            k1 = min(k0 + step, K)
+            r_c = out.r_c[0, k0:k1, j]
+            psi = out.psi_m[0, k0:k1, j]
+            cols = {
+                "t_ns": pa.array(result.t_ns[k0:k1]),
+                "t_s": pa.array(t_s[k0:k1]),
+                "vehicle": pa.array(np.full(k1 - k0, j + 1, dtype=np.int16)),
+                "r_m": num(out.r_m[0, k0:k1, j] if out.r_m is not None else np.full(k1 - k0, np.nan)),
+                "r_c": num(r_c),
+                "psi_m": num(psi),
+                "v2x_flag": pa.array(np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds),
+                "v2i_flag": pa.array(np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is),
+                "mode_ref": pa.array(mode[k0:k1]),
+                "valid": pa.array(np.asarray(out.valid[0, k0:k1, j], dtype=bool)),
+            }
+            if out.deviation_mps2 is not None:
+                cols["u_dev_mps2"] = num(out.deviation_mps2[0, k0:k1, j])
+            yield pa.table(cols)
+
+
+def residual_frame(result: ReplayResult) -> pl.DataFrame:
+    """The residual series (docs/findings-format.md), one row per (follower, sample)."""
+    import pyarrow as pa
+
+    return pl.from_arrow(pa.concat_tables(list(_residual_pieces(result))))
+
+
+def write_residuals(result: ReplayResult, path: Path, meta: dict[str, Any]) -> None:
+    """Write the residual series to ``path`` one row group at a time (memory bounded by
+    :data:`ROW_GROUP_ROWS`, not by the log), with ``meta`` as the ``forensic.residuals``
+    key-value metadata."""
+    import pyarrow.parquet as pq
+
+    writer = None
+    try:
+        for piece in _residual_pieces(result):
+            if writer is None:
+                schema = piece.schema.with_metadata({RESIDUALS_KEY: json.dumps(meta, sort_keys=True)})
+                writer = pq.ParquetWriter(path, schema, compression="zstd")
+            writer.write_table(piece.replace_schema_metadata(schema.metadata))
+    finally:
+        if writer is not None:
+            writer.close()
 
 
 def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
@@ -310,9 +355,7 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     res_path = residuals_path_for(out)
     meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.j_ds, "J_IS": result.config.j_is},
             "variant": result.config.variant, "tool_version": __version__}
-    residual_frame(result).write_parquet(
-        res_path, compression="zstd", metadata={RESIDUALS_KEY: json.dumps(meta, sort_keys=True)}
-    )
+    write_residuals(result, res_path, meta)
     doc = build_findings(result, trace, trace_path, res_path)
     for role, path in extra_inputs or []:
         if path is not None:

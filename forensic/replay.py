@@ -97,7 +97,10 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     truth_u = np.full(shape, np.nan) if "truth_u_mps2" in frame.columns else None
     valid = np.zeros(shape, dtype=bool)
     gap_ns = int(gap_s * 1e9)
-    for veh, rows in frame.partition_by("vehicle", as_dict=True, maintain_order=True).items():
+    wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", "truth_u_mps2", *PAYLOAD_COLUMNS.values(),
+              "v2v_speed_rx_mps"]
+    cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
+    for veh, rows in cols.partition_by("vehicle", as_dict=True, maintain_order=True).items():
         i = int(veh[0]) if isinstance(veh, tuple) else int(veh)
         tv = rows["t_ns"].to_numpy()
         pos, exact = _sample_at(tv, t_ns)
@@ -160,9 +163,9 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
     message is taken at the grid point nearest its stamp (within ``P / 2``).
     """
     frame = trace.frame
-    union = np.unique(frame["t_ns"].to_numpy())
+    union = frame["t_ns"].unique().sort().to_numpy()  # multi-threaded, no hashing in numpy
     periods, worst = [], 0.0
-    for rows in frame.partition_by("vehicle", maintain_order=True):
+    for rows in frame.select("vehicle", "t_ns").partition_by("vehicle", maintain_order=True):
         tv = np.sort(rows["t_ns"].to_numpy())
         if tv.size < 3:
             continue
@@ -199,7 +202,9 @@ def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, n
         return np.zeros(t_grid.size, dtype=np.int64), np.zeros(t_grid.size, dtype=bool)
     pos = np.minimum(np.searchsorted(t_samples, t_grid), t_samples.size - 1)
     exact = t_samples[pos] == t_grid
-    if t_grid.size > 1 and not np.isin(t_samples, t_grid).all():
+    # Every sample on the grid (stamps strictly increasing: each exact match is a different
+    # sample), else the regular grid of a jittered log.
+    if t_grid.size > 1 and int(np.count_nonzero(exact)) != t_samples.size:
         # Regular grid: each sample to its nearest grid point.
         near = np.clip(np.round((t_samples - t_grid[0]) / np.median(np.diff(t_grid))).astype(np.int64),
                        0, t_grid.size - 1)

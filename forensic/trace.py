@@ -257,9 +257,22 @@ def read_trace(path: str | os.PathLike[str]) -> Trace:
     # give the file's own row numbers.
     if "vehicle" not in frame.columns or "t_ns" not in frame.columns:
         validate_frame(frame, str(p))  # raises: a contract column is missing
+    if _sorted_by_vehicle_time(frame):  # the usual file: no reordered copy (half the memory)
+        validate_frame(frame, str(p))
+        return Trace(frame, meta, p)
     frame = frame.with_row_index("__file_row").sort(["vehicle", "t_ns"], maintain_order=True)
     validate_frame(frame, str(p), row_col="__file_row")
     return Trace(frame.drop("__file_row"), meta, p)
+
+
+def _sorted_by_vehicle_time(frame: pl.DataFrame) -> bool:
+    """The rows are already in ``(vehicle, t_ns)`` order (sorting would leave them as they
+    are, so the file's row numbers are the positions)."""
+    if frame.height < 2:
+        return True
+    dv = pl.col("vehicle").cast(pl.Int64).diff()
+    ok = frame.select(((dv > 0) | ((dv == 0) & (pl.col("t_ns").diff() >= 0))).all().alias("ok"))
+    return bool(ok["ok"][0])
 
 
 def _indexed(frame: pl.DataFrame, row_col: str | None) -> pl.DataFrame:

@@ -403,3 +403,38 @@ def test_compiled_path_equals_reference_for_every_variant(variant: str, v2v_loss
         flags = ob.run_bank(inputs, cfg, series=False)
         assert flags.r_c is None
         _assert_same(flags, ref)
+
+
+def test_compiled_recursion_resumes_across_chunks_of_time() -> None:
+    """The kernel carried across chunks of time (a tiny chunk of 7 samples, each with its
+    one-sample look-ahead) gives exactly the single pass: series, flags and peaks."""
+    from forensic.bank_kernel import KernelState, run_kernel
+
+    inputs, t = _hard_inputs()
+    cfg = ob.BankConfig(variant="paper")
+    disc = ob._Discretizer(cfg)
+    prep = ob._prepare(inputs, cfg, disc.C)
+    cfg_idx, tables = ob._step_tables(disc, cfg, t, np.asarray(inputs.mode))
+    arrays = ob._kernel_arrays(prep, inputs, cfg)
+    K, B, n = prep.h.shape
+    whole = KernelState.empty(B, n)
+    whole.x[:] = prep.init(0)[None]
+    ref = run_kernel(arrays, disc.C, cfg_idx, tables, cfg.variant, cfg.j_ds, cfg.j_is, True, whole, True)
+    state = KernelState.empty(B, n)
+    state.x[:] = prep.init(0)[None]
+    parts = []
+    for k0 in range(0, K, 7):
+        k1 = min(k0 + 8, K)  # one look-ahead sample, unless the last chunk
+        last = k1 == K
+        piece = {name: a[:, k0:k1] for name, a in arrays.items()}
+        parts.append(run_kernel(piece, disc.C, cfg_idx[:, k0:k1], tables, cfg.variant, cfg.j_ds, cfg.j_is, True,
+                                state, True, last_chunk=last))
+        state.offset = k0 + 7
+        if last:
+            break
+    for c in range(3):
+        np.testing.assert_array_equal(np.concatenate([p[c] for p in parts], axis=1), ref[c])
+    np.testing.assert_array_equal(state.detected, whole.detected)
+    np.testing.assert_array_equal(state.isolated, whole.isolated)
+    np.testing.assert_array_equal(state.peak_psi, whole.peak_psi)
+    assert (whole.detected >= 0).any()
