@@ -490,13 +490,18 @@ def evaluate(setup: EvaluationSetup, base: BankConfig, variants: tuple[str, ...]
 def evaluate_grades(setup: EvaluationSetup, base: BankConfig, grades: list[Impairments],
                     variants: tuple[str, ...] = DEFAULT_VARIANTS, cusum: CusumConfig | None = None,
                     thresholds_source: str | None = None,
-                    thresholds: dict[str, dict[str, float]] | None = None) -> dict[str, Any]:
+                    thresholds: dict[str, dict[str, float]] | None = None,
+                    calibrate_per_grade: bool = False, calibration_runs: int = 40) -> dict[str, Any]:
     """The same campaign (same seeded runs) under each impairment grade.
 
     Args:
         setup: campaign size and grid; its ``impairments`` is replaced by each grade.
         base, variants, cusum, thresholds_source, thresholds: as :func:`evaluate`.
         grades: (G >= 1,) impairments, in the order to report.
+        calibrate_per_grade: each variant's thresholds derived for each grade, as
+            ``forensic replay``'s self-calibration does per log
+            (:func:`forensic.self_calibration.thresholds_for_impairments`, ``calibration_runs``
+            nominal drives of other seeds); given ``thresholds`` are kept.
 
     Returns:
         The evaluation document of the first grade (every field of :func:`evaluate`) plus
@@ -508,11 +513,25 @@ def evaluate_grades(setup: EvaluationSetup, base: BankConfig, grades: list[Impai
     """
     if not grades:
         raise ConfigError("--impairments: at least one grade")
-    docs = [evaluate(replace(setup, impairments=g), base, variants, cusum, thresholds_source, thresholds)
-            for g in grades]
+    from forensic.self_calibration import thresholds_for_impairments
+
+    docs, used = [], []
+    for g in grades:
+        per = dict(thresholds or {})
+        if calibrate_per_grade:
+            for v in variants:
+                if v not in per:
+                    per[v] = thresholds_for_impairments(
+                        replace(base, variant=v), g, n_vehicles=setup.n_vehicles, duration_s=setup.duration_s,
+                        rate_hz=setup.rate_hz, runs=calibration_runs, seed=setup.seed, noise_std=setup.noise_std)
+        used.append(per)
+        source = thresholds_source if not calibrate_per_grade else \
+            (thresholds_source or "") + ("; " if thresholds_source else "") + "calibrated per grade"
+        docs.append(evaluate(replace(setup, impairments=g), base, variants, cusum, source, per))
     out = dict(docs[0])
     out["impairment_grades"] = [
-        {"label": g.label, "impairments": g.to_json(), "runs": d["runs"], "detectors": d["detectors"]}
-        for g, d in zip(grades, docs, strict=True)
+        {"label": g.label, "impairments": g.to_json(), "runs": d["runs"], "detectors": d["detectors"],
+         **({"thresholds": {v: per[v] for v in sorted(per)}} if calibrate_per_grade else {})}
+        for g, d, per in zip(grades, docs, used, strict=True)
     ]
     return out

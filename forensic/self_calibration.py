@@ -287,3 +287,38 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
                    "psi": {"median": float(f"{np.median(psi):.6g}"), "max": float(f"{psi.max():.6g}")}},
         "impairments": report, "options": opts.to_json(),
     }
+
+
+def thresholds_for_impairments(config: Any, impairments: Impairments, *, n_vehicles: int = 12,
+                               duration_s: float = 60.0, rate_hz: float = 10.0, runs: int = 40, seed: int = 0,
+                               pfa: float = 0.005, profiles: tuple[str, ...] = ("highway", "urban"),
+                               noise_std: float = 0.1) -> dict[str, float]:
+    """``{"J_DS", "J_IS"}`` for a campaign whose logs all carry ``impairments``: what the
+    per-log calibration derives for such a log, on nominal drives of built-in leader windows
+    (the campaign's leaders, other seeds).
+
+    Raises:
+        ConfigError: invalid settings.
+    """
+    from forensic.batch import simulate_batch
+    from forensic.calibration import base_scenario, random_window
+    from forensic.observer import run_bank
+
+    if runs < 5:
+        raise ConfigError(f"calibration runs must be >= 5, got {runs}")
+    rng = np.random.default_rng([seed, 7919])
+    scenarios, leaders = [], []
+    for k in range(runs):
+        prof = profiles[k % len(profiles)]
+        scenarios.append(base_scenario(f"calibration-{k}", prof, duration_s, rate_hz, noise_std, n_vehicles,
+                                       int(rng.integers(0, 2**31 - 1)), impairments))
+        leaders.append(random_window(rng, prof, duration_s))
+    opened = replace(config, J_DS=float(np.nextafter(0.0, 1.0)), J_IS=float(np.finfo(float).max))
+    rc, psi = [], []
+    for a in range(0, runs, 20):
+        sim = simulate_batch(scenarios[a:a + 20], leaders[a:a + 20])
+        out = run_bank(sim.inputs, opened, series=False)
+        rc.append(out.peak_r_c.ravel())
+        psi.append(out.peak_psi.ravel())
+    j_ds, j_is = thresholds_from_maxima(np.concatenate(rc), np.concatenate(psi), pfa)
+    return {"J_DS": float(f"{j_ds:.6g}"), "J_IS": float(f"{j_is:.6g}")}

@@ -128,3 +128,18 @@ def test_attacks_are_not_in_the_calibration_runs(mid_trace) -> None:
     a = replay(mid_trace, BankConfig(), calibration=FAST).thresholds_source["calibration"]
     b = replay(tr, BankConfig(), calibration=FAST).thresholds_source["calibration"]
     assert b["J_DS"] == pytest.approx(a["J_DS"], rel=0.5)
+
+
+def test_evaluate_per_grade_with_calibrated_thresholds() -> None:
+    from forensic.evaluation import EvaluationSetup, evaluate_grades
+
+    setup = EvaluationSetup(runs=12, duration_s=30.0, rate_hz=10.0, workers=1)
+    doc = evaluate_grades(setup, BankConfig(), [GRADES["clean"], GRADES["mid"]], ("recovered-control",),
+                          calibrate_per_grade=True, calibration_runs=10)
+    clean, mid = doc["impairment_grades"]
+    j_clean = clean["thresholds"]["recovered-control"]["J_DS"]
+    j_mid = mid["thresholds"]["recovered-control"]["J_DS"]
+    assert j_mid > 10 * j_clean  # the mid grade's noise raises the threshold
+    d = mid["detectors"]["recovered-control"]
+    assert d["operating_threshold"] == pytest.approx(j_mid)
+    assert d["false_alarm_probability_vehicles"]["p"] <= 0.05
