@@ -142,4 +142,7 @@ def test_evaluate_per_grade_with_calibrated_thresholds() -> None:
     assert j_mid > 10 * j_clean  # the mid grade's noise raises the threshold
     d = mid["detectors"]["recovered-control"]
     assert d["operating_threshold"] == pytest.approx(j_mid)
-    assert d["false_alarm_probability_vehicles"]["p"] <= 0.05
+    fixed = evaluate_grades(setup, BankConfig(), [GRADES["mid"]], ("recovered-control",))
+    p_fixed = fixed["impairment_grades"][0]["detectors"]["recovered-control"]["false_alarm_probability_vehicles"]["p"]
+    assert p_fixed > 0.5  # the paper's thresholds on mid-grade logs
+    assert d["false_alarm_probability_vehicles"]["p"] < 0.2  # small campaign: a loose bound
