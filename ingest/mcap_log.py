@@ -22,7 +22,6 @@ from typing import Any
 
 from mcap.records import (
     Channel,
-    Chunk,
     ChunkIndex,
     DataEnd,
     Footer,
@@ -33,22 +32,36 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import StreamReader, breakup_chunk
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from forensic.errors import IngestError
 from forensic.provenance import input_record
 from forensic.trace import Trace
+from ingest.files import check_input, open_regular
+from ingest.inflate import InflateError, inflate
+from ingest.limits import Budget, Limits, option_name
+from ingest.mcap_records import (
+    CHUNK_OPCODE,
+    Broken,
+    ChunkHead,
+    chunk_records,
+    parse_fields,
+    read_chunk,
+    resync,
+)
 from ingest.registry import Ingester, IngestOptions, register
-from ingest.ros_types import complete_from, fallback_typestore, normalize_typename, typestore_for_schema
+from ingest.ros_types import (
+    check_definition,
+    complete_from,
+    fallback_typestore,
+    normalize_typename,
+    typestore_for_schema,
+)
 from ingest.v2x_assemble import build_trace
 from ingest.v2x_common import MSG_TYPES, Collector, load_topic_map
 
 MAGIC = b"\x89MCAP0\r\n"
-_CHUNK_OPCODE = 0x06
-#: A chunk claiming to inflate more than this many times its stored size is not trusted.
-_MAX_INFLATION = 1024
 #: Exceptions the mcap library and its decompressors raise on damaged bytes: McapError,
 #: CRCValidationError, struct.error, ZstdError, RuntimeError (lz4), UnicodeDecodeError,
 #: MemoryError/OverflowError on absurd lengths... (LIBRARY_NOTES); all are caught as damage.
@@ -56,41 +69,38 @@ _DAMAGE = (Exception,)
 Decoder = Callable[[bytes], Any]
 
 
-class _Broken(Exception):
-    """A record that cannot be read at ``offset`` (framing lost)."""
-
-    def __init__(self, offset: int, why: str) -> None:
-        super().__init__(why)
-        self.offset = offset
-        self.why = why
-
-
 def _describe(err: BaseException) -> str:
-    text = str(err) or type(err).__name__
+    text = " ".join((str(err) or type(err).__name__).split())
     return f"{type(err).__name__}: {text[:200]}"
 
 
 class _Scan:
     """One pass over one MCAP file, feeding a :class:`Collector`."""
 
-    def __init__(self, path: Path, mm: mmap.mmap, col: Collector, file: int, msg_dir: Path | None) -> None:
+    def __init__(self, path: Path, mm: mmap.mmap, col: Collector, file: int, msg_dir: Path | None,
+                 budget: Budget) -> None:
         self.path, self.mm, self.size = path, mm, len(mm)
         self.col, self.file, self.msg_dir = col, file, msg_dir
+        self.budget = budget
         self.schemas: dict[int, Schema] = {}
         self.channels: dict[int, Channel] = {}
         self.decoders: dict[int, tuple[str, str | None, Decoder | None]] = {}
         self.pending: list[tuple[int, int, bytes, str]] = []
         self.chunks = Counter[str]()
         self.damaged = False
-        self.lost_chunk: tuple[int, int] | None = None  # (chunk number, offset) awaiting its index
-        self.lost_by_channel: Counter[int] = Counter()
+        self.lost_chunk: dict[str, Any] | None = None  # a skipped chunk awaiting its message index
+        self.skipped: list[dict[str, Any]] = []  # skipped chunks: number, bytes, times, by_channel
+        self.broken: list[dict[str, Any]] = []  # byte ranges lost to broken framing
+        self.chunk_index: dict[int, ChunkIndex] = {}
+        self.read_by_channel: Counter[int] = Counter()
         self.statistics: Statistics | None = None
         self.messages = 0
+        self.last_time: int | None = None
         self.data_end = "not reached"
         self.summary = "not reached"
         self.footer = False
         self._fallback: Typestore | None = None
-        self._damage_text = ""
+        self._await_after: list[dict[str, Any]] = []
 
     # -- framing ------------------------------------------------------------------------
 
@@ -103,78 +113,61 @@ class _Scan:
                 for start, record in self._records(pos):
                     self._handle(start, record)
                 break
-            except _Broken as err:
+            except Broken as err:
                 self.damaged = True
-                nxt = self._resync(err.offset + 1)
+                self._close_lost()
+                nxt = resync(self.mm, err.offset + 1)
                 tail = (f"; skipped to the next intact chunk at byte {nxt}" if nxt is not None
                         else "; no intact chunk follows, the rest of the file is unread")
                 self._damage(f"byte {err.offset}", err.why + tail)
-                self._close_lost()
+                self.broken.append({"bytes": (err.offset, self.size if nxt is None else nxt),
+                                    "t_before": self.last_time, "t_after": None, "why": err.why})
+                self._await_after.append(self.broken[-1])
                 if nxt is None:
                     break
                 pos = nxt
         self._close_lost()
         self._finish()
 
-    def _records(self, pos: int) -> Iterator[tuple[int, McapRecord]]:
-        """Records from ``pos`` with their start offsets; raises :class:`_Broken` on damage."""
+    def _records(self, pos: int) -> Iterator[tuple[int, McapRecord | ChunkHead]]:
+        """Records from ``pos`` with their start offsets; raises :class:`Broken` on damage."""
         mm, size = self.mm, self.size
-        mm.seek(pos)
-        reader = StreamReader(mm, skip_magic=True, emit_chunks=True, validate_crcs=False, record_size_limit=size)
-        records = iter(reader.records)
         start = pos
-        while True:
-            if start == size:
-                return
+        while start < size:
             if start + 9 > size:
-                raise _Broken(start, f"the file ends inside a record header ({size - start} of 9 bytes): truncated file")
+                raise Broken(start, f"the file ends inside a record header ({size - start} of 9 bytes): truncated file")
             opcode, length = struct.unpack_from("<BQ", mm, start)
             if length > size - start - 9:
-                raise _Broken(start, f"record (opcode 0x{opcode:02x}) declares {length} bytes but only "
-                                     f"{size - start - 9} remain: truncated file or damaged length")
+                raise Broken(start, f"record (opcode 0x{opcode:02x}) declares {length} bytes but only "
+                                    f"{size - start - 9} remain: truncated file or damaged length")
+            if opcode == CHUNK_OPCODE:
+                if length > self.budget.limits.max_chunk_bytes:
+                    raise Broken(start, f"chunk record declares {length} bytes, over "
+                                        f"{option_name('max_chunk_bytes')} {self.budget.limits.max_chunk_bytes}")
+                head, note = read_chunk(mm, start, length)
+                if note:
+                    self._damage(f"byte {start}", note)
+                yield start, head
+                start = head.end
+                continue
             try:
-                record = next(records)
-            except StopIteration:
-                return
-            except _DAMAGE as err:
-                raise _Broken(start, f"unreadable record (opcode 0x{opcode:02x}): {_describe(err)}") from None
-            if mm.tell() != start + 9 + length:
-                raise _Broken(start, f"record (opcode 0x{opcode:02x}) fields overrun its declared length {length}")
-            yield start, record
-            if isinstance(record, Footer):
-                self._footer(start, record)
+                record = parse_fields(opcode, bytes(mm[start + 9:start + 9 + length]))
+            except Broken as err:
+                raise Broken(start, err.why) from None
+            if record is not None:
+                yield start, record
             start += 9 + length
             if isinstance(record, Footer):
+                self._footer(start - 9 - length, record)
                 self.footer = True
                 end = bytes(mm[start:start + 8])
                 if len(end) < 8:
-                    raise _Broken(start, f"the file ends inside the end magic ({len(end)} of 8 bytes): truncated file")
+                    raise Broken(start, f"the file ends inside the end magic ({len(end)} of 8 bytes): truncated file")
                 if end != MAGIC:
-                    raise _Broken(start, f"end magic is {end!r}, expected {MAGIC!r}")
+                    raise Broken(start, f"end magic is {end!r}, expected {MAGIC!r}")
                 if start + 8 != size:
                     self._damage(f"byte {start + 8}", f"{size - start - 8} bytes after the end magic ignored")
                 return
-
-    def _resync(self, pos: int) -> int | None:
-        """Offset of the next record that parses as a consistent chunk, or None."""
-        mm, size = self.mm, self.size
-        while True:
-            q = mm.find(bytes([_CHUNK_OPCODE]), pos)
-            if q < 0 or q + 9 + 40 > size:
-                return None
-            pos = q + 1
-            (length,) = struct.unpack_from("<Q", mm, q + 1)
-            if length < 40 or length > size - q - 9:
-                continue
-            (clen,) = struct.unpack_from("<I", mm, q + 9 + 28)
-            if clen > 8 or 40 + clen > length:
-                continue
-            (dlen,) = struct.unpack_from("<Q", mm, q + 9 + 32 + clen)
-            if 40 + clen + dlen != length:
-                continue
-            if bytes(mm[q + 9 + 32:q + 9 + 32 + clen]) not in (b"", b"zstd", b"lz4"):
-                continue
-            return q
 
     def _damage(self, location: str, message: str) -> None:
         self.damaged = True
@@ -182,14 +175,14 @@ class _Scan:
 
     # -- records ------------------------------------------------------------------------
 
-    def _handle(self, start: int, record: McapRecord) -> None:
+    def _handle(self, start: int, record: McapRecord | ChunkHead) -> None:
         if not isinstance(record, MessageIndex):
             self._close_lost()
-        if isinstance(record, Chunk):
+        if isinstance(record, ChunkHead):
             self._chunk(start, record)
         elif isinstance(record, MessageIndex):
             if self.lost_chunk is not None:
-                self.lost_by_channel[record.channel_id] += len(record.records)
+                self.lost_chunk["by_channel"][record.channel_id] += len(record.records)
         elif isinstance(record, Schema):
             self.schemas[record.id] = record
         elif isinstance(record, Channel):
@@ -202,6 +195,7 @@ class _Scan:
             self._data_end(start, record)
         elif isinstance(record, ChunkIndex):
             self.chunks["indexed"] += 1
+            self.chunk_index[record.chunk_start_offset] = record
         elif isinstance(record, Statistics):
             self.statistics = record
 
@@ -209,24 +203,28 @@ class _Scan:
         self.channels[channel.id] = channel
         self.decoders.pop(channel.id, None)
 
-    def _chunk(self, start: int, chunk: Chunk) -> None:
+    def _chunk(self, start: int, chunk: ChunkHead) -> None:
         number = self.chunks["seen"]
         self.chunks["seen"] += 1
         where = f"chunk {number} at byte {start}"
         if chunk.uncompressed_crc == 0:
             self.chunks["no_crc"] += 1
-        limit = max(len(chunk.data), 1) * _MAX_INFLATION + (1 << 20)
         try:
-            if chunk.compression not in ("", "zstd", "lz4"):
-                raise ValueError(f"unknown compression {chunk.compression!r}")
-            if chunk.uncompressed_size > limit:
-                raise ValueError(f"implausible uncompressed size {chunk.uncompressed_size}")
-            records = breakup_chunk(chunk, validate_crc=True)
-        except _DAMAGE as err:
+            data = inflate(chunk.compression, chunk.data, self.budget, declared=chunk.uncompressed_size)
+            if chunk.uncompressed_crc != 0 and zlib.crc32(data) != chunk.uncompressed_crc:
+                raise ValueError(f"chunk CRC mismatch (expected 0x{chunk.uncompressed_crc:08x}, "
+                                 f"computed 0x{zlib.crc32(data):08x})")
+            records = chunk_records(data)
+        except (InflateError, ValueError, Broken) as err:
             self.chunks["bad"] += 1
             self.damaged = True
-            self.lost_chunk = (number, start)
-            self._damage_text = _describe(err)
+            if isinstance(err, InflateError):
+                why = f"limit: {err}" if err.over_limit else str(err)
+            else:
+                why = err.why if isinstance(err, Broken) else _describe(err)
+            self.lost_chunk = {"number": number, "start": start, "end": chunk.end, "by_channel": Counter(),
+                               "t_ns": (chunk.message_start_time, chunk.message_end_time), "why": why,
+                               "indexed": False}
             return
         if chunk.uncompressed_crc != 0:
             self.chunks["verified"] += 1
@@ -240,20 +238,23 @@ class _Scan:
 
     def _close_lost(self) -> None:
         """Report a skipped chunk once the message index records after it are read."""
-        if self.lost_chunk is None:
+        lost = self.lost_chunk
+        if lost is None:
             return
-        number, start = self.lost_chunk
         self.lost_chunk = None
-        lost = sum(self.lost_by_channel.values())
-        topics = ", ".join(
+        by_channel = lost["by_channel"]
+        lost["indexed"] = bool(by_channel)
+        n = sum(by_channel.values())
+        detail = (f"{n} messages lost ({self._topics(by_channel)})" if by_channel
+                  else "its message count is unknown (no message index)")
+        self._damage(f"byte {lost['start']}, chunk {lost['number']}", f"chunk skipped ({lost['why']}); {detail}")
+        self.skipped.append(lost)
+
+    def _topics(self, by_channel: Counter[int]) -> str:
+        return ", ".join(
             f"{self.channels[c].topic if c in self.channels else f'channel {c}'}: {n}"
-            for c, n in sorted(self.lost_by_channel.items())
+            for c, n in sorted(by_channel.items())
         )
-        self.col.lost(self.file, lost)
-        detail = f"{lost} messages lost ({topics})" if lost else "its message count is unknown (no message index)"
-        self.lost_by_channel = Counter()
-        self._damage(f"byte {start}, chunk {number}",
-                        f"chunk skipped ({self._damage_text}); {detail}")
 
     def _crc(self, begin: int, end: int) -> int:
         view = memoryview(self.mm)
@@ -295,8 +296,13 @@ class _Scan:
 
     # -- messages -----------------------------------------------------------------------
 
-    def _message(self, msg: Message, where: str) -> None:
-        self.messages += 1
+    def _message(self, msg: Message, where: str, again: bool = False) -> None:
+        if not again:
+            self.messages += 1
+            self.read_by_channel[msg.channel_id] += 1
+            self.last_time = msg.log_time
+            while self._await_after:
+                self._await_after.pop()["t_after"] = msg.log_time
         channel = self.channels.get(msg.channel_id)
         if channel is None:
             self.pending.append((msg.channel_id, msg.log_time, msg.data, where))
@@ -337,12 +343,13 @@ class _Scan:
                 name, text = schema.name, _text(schema.data, where)
             else:
                 raise IngestError(f"{where}: CDR schema encoding {schema.encoding!r} is not supported (ros2msg)")
-            store, typename = typestore_for_schema(name, text, self._fallback, where)
+            store, typename = typestore_for_schema(name, text, self._fallback, where, self.budget.limits)
             return lambda data, s=store, t=typename: s.deserialize_cdr(data, t)
         if encoding == "ros1":
             if schema is None or schema.encoding != "ros1msg":
                 raise IngestError(f"{where}: ROS 1 channel without a ros1msg schema")
             typename = normalize_typename(schema.name)
+            check_definition(_text(schema.data, where), schema.name, where, self.budget.limits)
             store = get_typestore(Stores.EMPTY)
             try:
                 store.register(get_types_from_msg(_text(schema.data, where), typename))
@@ -362,12 +369,13 @@ class _Scan:
             if channel is None:
                 unknown[channel_id] += 1
                 continue
-            self._message(Message(channel_id=channel_id, log_time=log_time, data=data, publish_time=log_time, sequence=0), where)
-            self.messages -= 1
+            self._message(Message(channel_id=channel_id, log_time=log_time, data=data, publish_time=log_time,
+                                  sequence=0), where, again=True)
         for channel_id, n in sorted(unknown.items()):
             col.lost(f, n)
             self._damage(f"channel id {channel_id}",
-                       f"{n} messages on a channel whose definition was lost to damage: skipped")
+                         f"{n} messages on a channel whose definition was lost to damage: skipped")
+        self._account_unread()
         seen, bad, verified, no_crc = (self.chunks[k] for k in ("seen", "bad", "verified", "no_crc"))
         col.integrity(f, "mcap read through a read-only memory map")
         if seen:
@@ -390,9 +398,94 @@ class _Scan:
                                                     f"in {stats.chunk_count} chunks; the file holds {self.messages} in {seen}")
         if not self.footer:
             col.integrity(f, "mcap footer and end magic: missing (file truncated)")
-            self._damage(f"byte {self.size}", "the file has no footer: truncated; everything before was read")
+            col.files[f].lost_exact = False
+            after = "" if self.last_time is None else f" after log time {self.last_time} ns"
+            self._damage(f"byte {self.size}", f"the file has no footer: truncated at byte {self.size}; what the "
+                                              f"recording held{after} is missing and how much cannot be known "
+                                              "(no summary); everything before was read")
         else:
             col.integrity(f, "mcap footer and end magic: ok")
+
+    # -- loss accounting ----------------------------------------------------------------
+
+    def _indexed_counts(self, chunk_offset: int) -> Counter[int] | None:
+        """Messages per channel of the chunk at ``chunk_offset``, from the summary's chunk index
+        and the message index records it points to; None when they cannot be read."""
+        ci = self.chunk_index.get(chunk_offset)
+        if ci is None:
+            return None
+        counts: Counter[int] = Counter()
+        for channel_id, off in ci.message_index_offsets.items():
+            if off + 9 > self.size:
+                return None
+            opcode, length = struct.unpack_from("<BQ", self.mm, off)
+            if opcode != 0x07 or length > self.size - off - 9:
+                return None
+            try:
+                record = parse_fields(opcode, bytes(self.mm[off + 9:off + 9 + length]))
+            except Broken:
+                return None
+            if not isinstance(record, MessageIndex) or record.channel_id != channel_id:
+                return None
+            counts[channel_id] += len(record.records)
+        return counts
+
+    def _account_unread(self) -> None:
+        """Count what damaged chunks and broken ranges held, from the indexes and statistics.
+
+        Skipped chunks are counted from their message index records (right after them, or
+        through the summary's chunk index); byte ranges lost to broken framing from the chunk
+        index entries inside them. What the statistics record counts beyond what was read
+        or counted so is lost too. Without any of these the count is unknown, and the
+        provenance says the lost count is a lower bound.
+        """
+        col, f = self.col, self.file
+        located: Counter[int] = Counter()
+        exact = True
+        for lost in self.skipped:
+            counts = lost["by_channel"] if lost["indexed"] else self._indexed_counts(lost["start"])
+            if counts is None:
+                exact = False
+            else:
+                located += counts
+            col.unread(f, (lost["start"], lost["end"]), lost["t_ns"],
+                       None if counts is None else sum(counts.values()),
+                       f"chunk {lost['number']} skipped ({lost['why']})", warn=not lost["indexed"] and counts is not None)
+        for rng in self.broken:
+            a, b = rng["bytes"]
+            inside = [ci for off, ci in sorted(self.chunk_index.items()) if a <= off < b]
+            counts = Counter[int]()
+            known = bool(inside)
+            for ci in inside:
+                c = self._indexed_counts(ci.chunk_start_offset)
+                if c is None:
+                    known = False
+                    break
+                counts += c
+            if inside:
+                span: tuple[int | None, int | None] = (min(ci.message_start_time for ci in inside),
+                                                       max(ci.message_end_time for ci in inside))
+            else:
+                span = (rng["t_before"], rng["t_after"])
+            if known:
+                located += counts
+            elif b > a:
+                exact = False
+            col.unread(f, (a, b), span, sum(counts.values()) if known else None,
+                       f"framing lost at byte {a} (see its warning)" + (f": {self._topics(counts)}" if known and counts else ""))
+        if self.statistics is None:
+            col.files[f].lost_exact = exact and col.files[f].lost_exact
+            return
+        missing = Counter[int]()
+        for channel_id, n in self.statistics.channel_message_counts.items():
+            gap = n - self.read_by_channel[channel_id] - located[channel_id]
+            if gap > 0:
+                missing[channel_id] = gap
+        if missing:
+            total = sum(missing.values())
+            col.lost(f, total)
+            self._damage("summary statistics", f"the statistics record counts {total} more messages than were read "
+                                               f"or located in damaged chunks ({self._topics(missing)}): lost to damage")
 
 
 def _text(data: bytes, where: str) -> str:
@@ -402,25 +495,29 @@ def _text(data: bytes, where: str) -> str:
         raise IngestError(f"{where}: schema text is not UTF-8 ({err})") from None
 
 
-def read_mcap(path: Path, col: Collector, msg_dir: Path | None = None) -> None:
+def read_mcap(path: Path, col: Collector, msg_dir: Path | None = None, budget: Budget | None = None) -> None:
     """Read one MCAP file into ``col`` (one file record).
+
+    Args:
+        path: the MCAP file (a regular file; opened read-only, never blocking).
+        col: the collector of the recording.
+        msg_dir: a folder of ``.msg`` definitions for CDR channels.
+        budget: the ingest's decompression budget and limits (defaults when None).
 
     Raises:
         IngestError: the file cannot be opened, is empty or not MCAP, a mapped topic has an
-            unsupported encoding or type, or damage under ``--strict``.
+            unsupported encoding or type, a definition over the limits, or damage under
+            ``--strict``.
     """
     file = col.open_file(path)
-    try:
-        handle = open(path, "rb")  # noqa: SIM115 - closed below, after the map
-    except OSError as err:
-        raise IngestError(f"{path}: cannot open ({err.strerror or err})") from None
-    with handle:
+    budget = budget or Budget(Limits())
+    with open_regular(path, "an MCAP file") as handle:
         try:
             mm = mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ)
         except (ValueError, OSError) as err:
             raise IngestError(f"{path}: cannot map the file (empty or not a regular file: {err})") from None
         try:
-            _Scan(path, mm, col, file, msg_dir).run()
+            _Scan(path, mm, col, file, msg_dir, budget).run()
         finally:
             mm.close()
 
@@ -446,7 +543,8 @@ class McapIngester(Ingester):
             path = Path(path)
             if path.is_dir():
                 raise IngestError(f"{path}: is a folder; the mcap format reads .mcap files (a ROS 2 bag folder is --format ros2bag)")
-            read_mcap(path, col, options.msg_dir)
+            check_input(path)
+            read_mcap(path, col, options.msg_dir, options.shared_budget)
             try:
                 records.append(input_record(path, f"ingest.{self.name}", {"format": self.name, **options.to_json()}))
             except OSError as err:

@@ -8,6 +8,7 @@ a test checks that each of them registers (a forgotten import silently drops a p
 from __future__ import annotations
 
 import importlib
+import stat
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,6 +16,8 @@ from typing import Any
 
 from forensic.errors import IngestError
 from forensic.trace import Trace
+from ingest.files import check_input, open_regular
+from ingest.limits import Budget, Limits
 
 #: Every module of the ingester family, imported by :func:`load_all`.
 INGESTER_MODULES: tuple[str, ...] = (
@@ -42,6 +45,9 @@ class IngestOptions:
         msg_dir: a folder of ROS ``.msg`` definitions.
         strict: damaged input is an error instead of salvage with warnings.
         extra: ingester-specific options.
+        limits: resource bounds (:class:`ingest.limits.Limits`).
+        budget: the decompression budget shared by every input of one ingest (made from
+            ``limits`` when not given).
     """
 
     vehicle: str | None = None
@@ -51,6 +57,19 @@ class IngestOptions:
     msg_dir: Path | None = None
     strict: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    limits: Limits = field(default_factory=Limits)
+    budget: Budget | None = field(default=None, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.limits.validate()
+        if self.budget is None:
+            object.__setattr__(self, "budget", Budget(self.limits))
+
+    @property
+    def shared_budget(self) -> Budget:
+        """The decompression budget of this ingest."""
+        assert self.budget is not None  # set in __post_init__
+        return self.budget
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -60,6 +79,7 @@ class IngestOptions:
             "topic_map": str(self.topic_map) if self.topic_map else None,
             "msg_dir": str(self.msg_dir) if self.msg_dir else None,
             "strict": self.strict,
+            "limits": self.limits.to_json(),
             **self.extra,
         }
 
@@ -122,13 +142,11 @@ def read_head(path: Path) -> bytes:
     Raises:
         IngestError: the path does not exist or cannot be read.
     """
-    if path.is_dir():
+    if stat.S_ISDIR(check_input(path).st_mode):
         return b""
     try:
-        with open(path, "rb") as handle:
+        with open_regular(path) as handle:
             return handle.read(SNIFF_BYTES)
-    except FileNotFoundError:
-        raise IngestError(f"{path}: no such file") from None
     except OSError as err:
         raise IngestError(f"{path}: cannot read ({err.strerror or err})") from None
 
@@ -140,8 +158,6 @@ def detect_format(path: Path) -> str:
         IngestError: no ingester, or more than one, accepts it (lists the formats tried).
     """
     registry = load_all()
-    if not path.exists():
-        raise IngestError(f"{path}: no such file or folder")
     head = read_head(path)
     hits = [name for name, ing in registry.items() if ing.sniff(path, head)]
     if len(hits) == 1:
@@ -170,4 +186,6 @@ def ingest_sources(paths: Sequence[Path], fmt: str = "auto",
         fmt = formats.pop()
     if fmt not in registry:
         raise IngestError(f"unknown --format {fmt!r}; known: auto, {', '.join(sorted(registry))}")
+    for p in paths:  # a FIFO or a device is refused here, under every --format, before any open
+        check_input(Path(p))
     return registry[fmt].ingest([Path(p) for p in paths], options)

@@ -17,9 +17,13 @@ from rosbags.typesys.base import Nodetype
 from rosbags.typesys.store import Typestore
 
 from forensic.errors import IngestError
+from ingest.files import open_regular
+from ingest.limits import Limits, option_name
 
 #: The ``.msg`` definitions shipped with the package (``forensic_msgs``).
 SHIPPED_MSG_DIR = Path(__file__).with_name("msg")
+#: Largest .msg file read from --msg-dir.
+_MAX_MSG_FILE_BYTES = 1 << 20
 
 #: Message types of the V2X log convention (docs/v2x-log-convention.md).
 VEHICLE_STATE = "forensic_msgs/msg/VehicleState"
@@ -54,11 +58,42 @@ def read_msg_dir(folder: Path) -> dict[str, str]:
                 f"--msg-dir {folder}: {path} is not laid out as <package>/msg/<Name>.msg"
             )
         try:
-            text = path.read_text(encoding="utf-8")
+            with open_regular(path, "a .msg definition") as handle:
+                raw = handle.read(_MAX_MSG_FILE_BYTES + 1)
+            if len(raw) > _MAX_MSG_FILE_BYTES:
+                raise IngestError(f"--msg-dir {folder}: {path} is larger than {_MAX_MSG_FILE_BYTES} bytes")
+            text = raw.decode("utf-8")
+        except IngestError:
+            raise
         except (OSError, UnicodeDecodeError) as err:
             raise IngestError(f"--msg-dir {folder}: cannot read {path} ({err})") from None
         found[f"{path.parent.parent.name}/msg/{path.stem}"] = text
     return found
+
+
+def check_definition(text: str, typename: str, where: str, limits: Limits) -> None:
+    """Refuse a message definition larger than the limits before any parser sees it.
+
+    Fields are the lines that are not blank, comments, ``===`` separators or ``MSG:``
+    headers, over all the types the text defines.
+
+    Raises:
+        IngestError: over ``--max-schema-bytes`` or ``--max-schema-fields`` (names both).
+    """
+    size = len(text.encode("utf-8", "surrogatepass"))
+    if size > limits.max_schema_bytes:
+        raise IngestError(f"{where}: message definition {typename} is {size} bytes, over "
+                          f"{option_name('max_schema_bytes')} {limits.max_schema_bytes}")
+    if text.count("\n") < limits.max_schema_fields:
+        return
+    n = 0
+    for line in text.splitlines():
+        s = line.strip()
+        if s and not s.startswith(("#", "===", "MSG:")):
+            n += 1
+    if n > limits.max_schema_fields:
+        raise IngestError(f"{where}: message definition {typename} has {n} field lines, over "
+                          f"{option_name('max_schema_fields')} {limits.max_schema_fields}")
 
 
 def _register_texts(store: Typestore, texts: dict[str, str], where: str) -> None:
@@ -148,7 +183,8 @@ def complete_from(store: Typestore, typename: str, fallback: Typestore, where: s
     raise IngestError(f"{where}: message type {typename}: dependency chain too deep")
 
 
-def typestore_for_schema(typename: str, text: str, fallback: Typestore, where: str) -> tuple[Typestore, str]:
+def typestore_for_schema(typename: str, text: str, fallback: Typestore, where: str,
+                         limits: Limits | None = None) -> tuple[Typestore, str]:
     """A typestore that can decode ``typename`` from a ``ros2msg`` schema text.
 
     Args:
@@ -156,13 +192,15 @@ def typestore_for_schema(typename: str, text: str, fallback: Typestore, where: s
         text: the schema text with its dependencies (``MSG:`` sections); may be empty.
         fallback: where to look for types the text does not define.
         where: file and place for error messages.
+        limits: size limits of the definition (defaults when None).
 
     Returns:
         ``(store, normalized typename)``.
 
     Raises:
-        IngestError: the text does not parse or a type is known nowhere.
+        IngestError: the text is over the limits, does not parse, or a type is known nowhere.
     """
+    check_definition(text, typename, where, limits or Limits())
     name = normalize_typename(typename)
     store = get_typestore(Stores.EMPTY)
     if text.strip():

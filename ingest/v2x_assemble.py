@@ -429,6 +429,8 @@ def build_trace(col: Collector, records: list[dict[str, Any]]) -> Trace:
         entry["integrity"] = list(rec.integrity)
         entry["messages_other_topics"] = dict(sorted(rec.other_topics.items()))
         entry["messages_lost_to_damage"] = rec.lost
+        entry["messages_lost_exact"] = rec.lost_exact
+        entry["unread"] = list(rec.unread)
         entry["topic_map"] = col.topic_map.to_json()
         provenance.append(entry)
     meta = new_metadata(ids, model, provenance, warnings=col.warnings.items, attacks=None)

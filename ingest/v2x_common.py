@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from forensic.errors import IngestError
+from ingest.files import open_regular
 
 #: Message kinds of the convention.
 KINDS = ("state", "v2v_rx", "v2i_rx", "mode", "meta")
@@ -86,6 +87,8 @@ TOPIC_INDEX = "@topic"
 _INDEX_FIELDS = {"state": "vehicle", "v2v_rx": "receiver", "v2i_rx": "receiver"}
 _MISSING = object()
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+#: A topic map is a few lines of TOML.
+_MAX_TOPIC_MAP_BYTES = 1 << 20
 
 
 def _short(value: Any) -> str:
@@ -157,9 +160,13 @@ def load_topic_map(path: Path | None) -> TopicMap:
         return base
     where = f"--topic-map {path}"
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise IngestError(f"{where}: no such file") from None
+        with open_regular(Path(path), "a topic-map TOML") as handle:
+            raw = handle.read(_MAX_TOPIC_MAP_BYTES + 1)
+        if len(raw) > _MAX_TOPIC_MAP_BYTES:
+            raise IngestError(f"{where}: larger than {_MAX_TOPIC_MAP_BYTES} bytes; not a topic map")
+        data = tomllib.loads(raw.decode("utf-8"))
+    except IngestError as err:
+        raise IngestError(f"--topic-map {err}") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise IngestError(f"{where}: not a readable TOML file ({err})") from None
     unknown = sorted(set(data) - {"topics", "fields"})
@@ -341,6 +348,8 @@ class FileRecord:
     read: int = 0
     other_topics: Counter[str] = field(default_factory=Counter)
     lost: int = 0
+    unread: list[dict[str, Any]] = field(default_factory=list)
+    lost_exact: bool = True
 
 
 @dataclass
@@ -417,6 +426,38 @@ class Collector:
     def lost(self, file: int, count: int) -> None:
         """Count messages known to exist (from indexes) but lost to damage."""
         self.files[file].lost += count
+
+    def unread(self, file: int, byte_range: tuple[int, int], time_span_ns: tuple[int | None, int | None],
+               messages: int | None, message: str, warn: bool = True) -> None:
+        """A byte range of a file that could not be read, with what it held as far as known.
+
+        Args:
+            file: the file index.
+            byte_range: ``(first byte, byte after the last)`` not read.
+            time_span_ns: log times the range covers (from the container's own fields, or
+                the messages read just before and after it); None where unknown.
+            messages: messages lost in the range, when an index or statistics tell; None
+                when the count cannot be known (then ``messages_lost_to_damage`` is a lower
+                bound, and the provenance says so).
+            message: what happened, for the warning.
+            warn: add the located warning (False when the reader already warned).
+
+        Raises:
+            IngestError: in strict mode.
+        """
+        rec = self.files[file]
+        t0, t1 = time_span_ns
+        rec.unread.append({"bytes": [byte_range[0], byte_range[1]], "t_ns": [t0, t1], "messages": messages,
+                           "reason": message})
+        if messages:
+            rec.lost += messages
+        if not warn:
+            return
+        span = (f"; log times {'?' if t0 is None else t0}..{'?' if t1 is None else t1} ns"
+                if (t0, t1) != (None, None) else "")
+        count = f"{messages} messages lost" if messages is not None else "message count unknown"
+        self.damage(file, f"bytes {byte_range[0]}..{byte_range[1]}",
+                    f"{message}; {byte_range[1] - byte_range[0]} bytes not read ({count}{span})")
 
     def _location(self, topic: str, n: int, where: str) -> str:
         return f"topic {topic}, message {n}" + (f", {where}" if where else "")

@@ -13,6 +13,7 @@ from forensic.cli.app import app, console_err, handle_errors, write_stdout
 from forensic.errors import IngestError
 from forensic.provenance import dumps_deterministic
 from forensic.trace import Trace, write_trace
+from ingest.limits import HELP, Limits, limits_from
 from ingest.registry import IngestOptions, detect_format, ingest_sources
 
 
@@ -99,6 +100,19 @@ def ingest_command(
     strict: Annotated[bool, typer.Option(
         "--strict", help="Damaged input is an error instead of salvage with warnings.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+    max_line_bytes: Annotated[int | None, typer.Option(
+        "--max-line-bytes", help=f"{HELP['max_line_bytes']} Default {Limits.max_line_bytes}.")] = None,
+    max_chunk_bytes: Annotated[int | None, typer.Option(
+        "--max-chunk-bytes", help=f"{HELP['max_chunk_bytes']} Default {Limits.max_chunk_bytes}.")] = None,
+    max_inflation: Annotated[int | None, typer.Option(
+        "--max-inflation", help=f"{HELP['max_inflation']} Default {Limits.max_inflation}.")] = None,
+    max_decompressed_bytes: Annotated[int | None, typer.Option(
+        "--max-decompressed-bytes",
+        help=f"{HELP['max_decompressed_bytes']} Default {Limits.max_decompressed_bytes}.")] = None,
+    max_schema_bytes: Annotated[int | None, typer.Option(
+        "--max-schema-bytes", help=f"{HELP['max_schema_bytes']} Default {Limits.max_schema_bytes}.")] = None,
+    max_schema_fields: Annotated[int | None, typer.Option(
+        "--max-schema-fields", help=f"{HELP['max_schema_fields']} Default {Limits.max_schema_fields}.")] = None,
 ) -> None:
     """Read sources into one trace (SI units, provenance, row accounting, warnings)."""
     if list_platoons:
@@ -107,8 +121,11 @@ def ingest_command(
     if out is None:
         raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
     _check_out(out, sources)
+    limits = limits_from({"max_line_bytes": max_line_bytes, "max_chunk_bytes": max_chunk_bytes,
+                          "max_inflation": max_inflation, "max_decompressed_bytes": max_decompressed_bytes,
+                          "max_schema_bytes": max_schema_bytes, "max_schema_fields": max_schema_fields})
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
-                            msg_dir=msg_dir, strict=strict)
+                            msg_dir=msg_dir, strict=strict, limits=limits)
     trace = ingest_sources(sources, fmt, options)
     write_trace(trace, out)
     summary = _summary(trace, out, fmt if fmt != "auto" else detect_format(sources[0]))

@@ -254,7 +254,7 @@ def test_not_mcap_empty_and_folders_are_errors(tmp_path: Path) -> None:
         _ingest(tmp_path, b"")
     with pytest.raises(IngestError, match="is a folder"):
         McapIngester().ingest([tmp_path], IngestOptions())
-    with pytest.raises(IngestError, match="cannot open"):
+    with pytest.raises(IngestError, match="no such file"):
         McapIngester().ingest([tmp_path / "missing.mcap"], IngestOptions())
 
 

@@ -65,8 +65,9 @@ def test_corrupt_chunk_sample_warns_once_and_counts_the_loss() -> None:
     assert len(damage) == 1
     (w,) = damage
     assert w["location"] == "byte 2002, chunk 1"
-    assert w["message"] == ("chunk skipped (ZstdError: decompression error: Data corruption detected); 15 messages "
-                            "lost (/platoon/state: 6, /platoon/v2v_rx: 3, /platoon/v2i_rx: 4, /infrastructure/mode: 2)")
+    assert w["message"] == ("chunk skipped (zstd stream does not decompress (ZstdError: zstd decompress error: Data "
+                            "corruption detected)); 15 messages lost (/platoon/state: 6, /platoon/v2v_rx: 3, "
+                            "/platoon/v2i_rx: 4, /infrastructure/mode: 2)")
     prov = trace.meta["provenance"][0]
     lost = prov["messages_lost_to_damage"]
     assert lost == 15
@@ -81,9 +82,15 @@ def test_truncated_mcap_sample_salvages_the_first_chunks() -> None:
     assert [(w["location"], w["message"]) for w in trace.meta["warnings"]] == [
         ("byte 9595", "record (opcode 0x06) declares 625 bytes but only 38 remain: truncated file or damaged length; "
                       "no intact chunk follows, the rest of the file is unread"),
-        ("byte 9642", "the file has no footer: truncated; everything before was read"),
+        ("bytes 9595..9642", "framing lost at byte 9595 (see its warning); 47 bytes not read (message count "
+                             "unknown; log times 1400000000..? ns)"),
+        ("byte 9642", "the file has no footer: truncated at byte 9642; what the recording held after log time "
+                      "1400000000 ns is missing and how much cannot be known (no summary); everything before was read"),
     ]
     prov = trace.meta["provenance"][0]
+    assert prov["unread"] == [{"bytes": [9595, 9642], "t_ns": [1400000000, None], "messages": None,
+                               "reason": "framing lost at byte 9595 (see its warning)"}]
+    assert prov["messages_lost_exact"] is False
     assert prov["rows"] == {"read": 119, "kept": 119, "rejected": {}}
     assert "mcap chunk CRCs verified: 9 of 9 chunks" in prov["integrity"]
     assert "mcap footer and end magic: missing (file truncated)" in prov["integrity"]
