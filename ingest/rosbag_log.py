@@ -1,10 +1,15 @@
 """Ingesters ``ros2bag`` (sqlite3 or MCAP storage folders) and ``ros1bag`` (``.bag``).
 
-Bags are read with rosbags' ``AnyReader``. Message types come from the definitions stored
-in the bag; types the bag does not define are taken from a user's ``--msg-dir``, then from
-the shipped ``forensic_msgs`` and the standard ROS 2 types (:mod:`ingest.ros_types`). A type
-found nowhere is an :class:`~forensic.errors.IngestError` naming it. Bags are not salvaged:
-a damaged bag is an IngestError that says what failed (for an MCAP-storage bag, the
+ROS 1 bags are read by :class:`ingest.ros1_reader.Ros1Reader` (chunks trusted over the
+index, damage salvaged and counted). ROS 2 bag folders are read with rosbags' ``AnyReader``
+after checks: the folder holds regular files only (no FIFO, device, or link leaving it),
+every storage file passes its integrity check, message definitions are within the limits,
+and zstd file compression is inflated by this module into a temporary folder within the
+ingest's decompression budget. Message types come from the definitions stored in the bag;
+types the bag does not define are taken from a user's ``--msg-dir``, then from the shipped
+``forensic_msgs`` and the standard ROS 2 types (:mod:`ingest.ros_types`). A type found
+nowhere is an :class:`~forensic.errors.IngestError` naming it. ROS 2 bags are not salvaged:
+a damaged one is an IngestError that says what failed (for an MCAP-storage bag, the
 ``mcap`` ingester can salvage the intact chunks of its ``.mcap`` file).
 """
 
@@ -19,26 +24,33 @@ from contextlib import ExitStack, closing
 from pathlib import Path
 from typing import Any
 
+import yaml
 from rosbags.highlevel import AnyReader
 
 from forensic import __version__
 from forensic.errors import IngestError
 from forensic.provenance import input_record, sha256_file
 from forensic.trace import Trace
+from ingest.files import bag_folder_files, check_input, open_regular
+from ingest.inflate import InflateError, inflate_zstd_file
+from ingest.limits import Budget, Limits, option_name
 from ingest.mcap_log import MAGIC as MCAP_MAGIC
 from ingest.mcap_log import read_mcap
 from ingest.registry import Ingester, IngestOptions, register
+from ingest.ros1_reader import Ros1Reader
 from ingest.ros_types import complete_from, fallback_typestore
 from ingest.v2x_assemble import build_trace
 from ingest.v2x_common import KINDS, Collector, TopicMap, convention_topic_map, load_topic_map
 
 ROS1_MAGIC = b"#ROSBAG V2.0"
+#: A bag's metadata.yaml is a few kB; larger ones are refused before YAML parses them.
+_MAX_METADATA_BYTES = 16 << 20
 _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 _SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
 def _describe(err: BaseException) -> str:
-    text = str(err) or type(err).__name__
+    text = " ".join((str(err) or type(err).__name__).split())  # one line, whatever the library says
     return f"{type(err).__name__}: {text[:300]}"
 
 
@@ -49,7 +61,7 @@ def folder_record(path: Path, producer: str, options: dict[str, Any]) -> dict[st
     ``sha256sum`` prints them); ``files`` lists each file with its size and hash.
     """
     files = []
-    for p in sorted(q for q in path.rglob("*") if q.is_file()):
+    for p in bag_folder_files(path):
         files.append({"path": p.relative_to(path).as_posix(), "size_bytes": p.stat().st_size,
                       "sha256": sha256_file(p)})
     manifest = "".join(f"{f['sha256']}  {f['path']}\n" for f in files)
@@ -71,58 +83,155 @@ def _silent_map() -> TopicMap:
     return TopicMap(dict.fromkeys(KINDS, ""), base.fields, "verify")
 
 
-def _verify_ros2_storage(bag: Path, col: Collector, file: int) -> None:
-    """Integrity checks on a ROS 2 bag's storage files; damage is an IngestError.
+def _check_sqlite_definitions(db: sqlite3.Connection, p: Path, limits: Limits) -> None:
+    """Refuse message definitions over the limits in a ROS 2 database (before rosbags parses them).
 
     Raises:
-        IngestError: a storage file fails its check (sqlite3 integrity_check, MCAP CRCs).
+        IngestError: a definition over ``--max-schema-bytes`` or ``--max-schema-fields``.
     """
-    for p in sorted(bag.iterdir()):
+    has = db.execute("SELECT count(*) FROM sqlite_master WHERE type='table' AND name='message_definitions'").fetchone()
+    if not has or not has[0]:
+        return
+    row = db.execute(
+        "SELECT topic_type, length(CAST(encoded_message_definition AS BLOB)), "
+        "length(encoded_message_definition) - length(replace(encoded_message_definition, char(10), '')) "
+        "FROM message_definitions WHERE length(CAST(encoded_message_definition AS BLOB)) > ? "
+        "OR length(encoded_message_definition) - length(replace(encoded_message_definition, char(10), '')) > ? "
+        "LIMIT 1", (limits.max_schema_bytes, limits.max_schema_fields)).fetchone()
+    if row is not None:
+        name, size, lines = row
+        what = (f"is {size} bytes, over {option_name('max_schema_bytes')} {limits.max_schema_bytes}"
+                if size > limits.max_schema_bytes else
+                f"has {lines} lines, over {option_name('max_schema_fields')} {limits.max_schema_fields}")
+        raise IngestError(f"{p}: table message_definitions: message definition {name} {what}")
+
+
+def _verify_ros2_storage(bag: Path, col: Collector, file: int, files: list[Path], budget: Budget,
+                         inflated: dict[Path, Path]) -> None:
+    """Integrity checks on a ROS 2 bag's storage files; damage is an IngestError.
+
+    Args:
+        bag: the bag folder.
+        col, file: the collector and the bag's file record.
+        files: the bag's checked regular files.
+        budget: the decompression budget and limits.
+        inflated: ``.zstd`` storage file -> its decompressed copy (checked in its place).
+
+    Raises:
+        IngestError: a storage file fails its check (sqlite3 integrity_check, MCAP CRCs),
+            or holds a definition over the limits.
+    """
+    for original in files:
+        p = inflated.get(original, original)
         if p.suffix == ".db3":
             try:
                 with closing(sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro&immutable=1", uri=True)) as db:
                     result = [str(r[0]) for r in db.execute("PRAGMA integrity_check(5)").fetchall()]
+                    if result == ["ok"]:
+                        _check_sqlite_definitions(db, original, budget.limits)
             except (sqlite3.Error, UnicodeDecodeError, ValueError) as err:  # bad bytes in sqlite's messages too
-                raise IngestError(f"{p}: damaged bag: sqlite3 cannot read the database ({_describe(err)})") from None
+                raise IngestError(f"{original}: damaged bag: sqlite3 cannot read the database ({_describe(err)})") from None
             if result != ["ok"]:
-                raise IngestError(f"{p}: damaged bag: sqlite3 integrity_check failed: {'; '.join(result)}")
-            col.integrity(file, f"{p.name}: sqlite3 integrity_check ok (b-tree structure; sqlite3 keeps no data checksums)")
+                raise IngestError(f"{original}: damaged bag: sqlite3 integrity_check failed: "
+                                  f"{' '.join('; '.join(result).split())[:300]}")
+            col.integrity(file, f"{original.name}: sqlite3 integrity_check ok (b-tree structure; sqlite3 keeps no "
+                                "data checksums)")
         elif p.suffix == ".mcap":
             check = Collector(_silent_map(), strict=True)
             try:
-                read_mcap(p, check)
+                read_mcap(p, check, budget=budget)
             except IngestError as err:
                 raise IngestError(f"damaged bag: {err}; the mcap ingester (--format mcap {p}) can salvage "
                                   "the intact chunks") from None
             col.integrity(file, f"{p.name}: " + "; ".join(check.files[0].integrity))
-        elif p.name.endswith(".zstd"):
-            with open(p, "rb") as handle:
+        if original in inflated:
+            with open_regular(original) as handle:
                 head = handle.read(18)
             has_sum = head[:4] == _ZSTD_MAGIC and len(head) > 4 and bool(head[4] & 0x04)
-            col.integrity(file, f"{p.name}: zstd file compression, frame checksum {'present' if has_sum else 'absent'}; "
-                                "decompressed by rosbags into a temporary folder")
+            col.integrity(file, f"{original.name}: zstd file compression, frame checksum "
+                                f"{'present' if has_sum else 'absent'}; inflated to {p.stat().st_size} bytes in a "
+                                "temporary folder within the decompression budget")
+
+
+def _read_metadata(bag: Path) -> dict[str, Any]:
+    """The bag's metadata.yaml, bounded in size and parsed safely.
+
+    Raises:
+        IngestError: too large, not YAML, or not a mapping (one line).
+    """
+    with open_regular(bag / "metadata.yaml", "a bag's metadata.yaml") as handle:
+        raw = handle.read(_MAX_METADATA_BYTES + 1)
+    if len(raw) > _MAX_METADATA_BYTES:
+        raise IngestError(f"{bag / 'metadata.yaml'}: larger than {_MAX_METADATA_BYTES} bytes; not bag metadata")
+    try:
+        data = yaml.safe_load(raw)
+    except Exception as err:  # yaml raises several types (and tags like !!binary give bytes)
+        raise IngestError(f"{bag / 'metadata.yaml'}: not readable YAML ({_describe(err)})") from None
+    info = data.get("rosbag2_bagfile_information") if isinstance(data, dict) else None
+    if not isinstance(info, dict):
+        raise IngestError(f"{bag / 'metadata.yaml'}: no rosbag2_bagfile_information mapping")
+    return data
+
+
+def _inflate_bag(bag: Path, files: list[Path], tmp: Path, budget: Budget) -> tuple[Path, dict[Path, Path]]:
+    """A copy of a file-compressed bag with its ``.zstd`` storage inflated, within the budget.
+
+    Returns:
+        ``(folder to read, {original .zstd path: inflated path})``; the bag itself when it
+        has no file compression.
+
+    Raises:
+        IngestError: a ``.zstd`` file that does not decompress or inflates over the limits.
+    """
+    data = _read_metadata(bag)
+    info = data["rosbag2_bagfile_information"]
+    zstd = [p for p in files if p.parent == bag and p.name.endswith(".zstd")]
+    if info.get("compression_mode") != "file" and not zstd:
+        return bag, {}
+    out: dict[Path, Path] = {}
+    for p in zstd:
+        dest = tmp / p.name[: -len(".zstd")]
+        try:
+            inflate_zstd_file(p, dest, budget)
+        except InflateError as err:
+            raise IngestError(f"{p}: {err}") from None
+        out[p] = dest
+
+    def strip(name: Any) -> Any:
+        return name[: -len(".zstd")] if isinstance(name, str) and name.endswith(".zstd") else name
+
+    info["compression_mode"] = ""
+    info["compression_format"] = ""
+    if isinstance(info.get("relative_file_paths"), list):
+        info["relative_file_paths"] = [strip(n) for n in info["relative_file_paths"]]
+    for entry in info.get("files") or []:
+        if isinstance(entry, dict):
+            entry["path"] = strip(entry.get("path"))
+    for p in files:
+        if p.parent == bag and p not in out and p.name != "metadata.yaml":
+            (tmp / p.name).symlink_to(p.resolve())  # read-only use by rosbags
+    (tmp / "metadata.yaml").write_text(yaml.safe_dump(data, sort_keys=False), encoding="utf-8")
+    return tmp, out
 
 
 class _BagReader:
     """Reads one bag (ROS 1 file or ROS 2 folder) into a collector."""
 
-    def __init__(self, path: Path, ros1: bool, col: Collector, msg_dir: Path | None) -> None:
-        self.path, self.ros1, self.col, self.msg_dir = path, ros1, col, msg_dir
+    def __init__(self, path: Path, ros1: bool, col: Collector, msg_dir: Path | None, budget: Budget) -> None:
+        self.path, self.ros1, self.col, self.msg_dir, self.budget = path, ros1, col, msg_dir, budget
 
     def read(self) -> None:
         col, path = self.col, self.path
-        file = col.open_file(path)
         fallback = fallback_typestore(self.msg_dir)
         if self.ros1:
-            col.integrity(file, "ros1 bag: the format carries no checksums (record lengths and an index only)")
-        else:
-            _verify_ros2_storage(path, col, file)
+            Ros1Reader(path, col, fallback, self.budget).read()
+            return
+        file = col.open_file(path)
+        files = bag_folder_files(path)
         with ExitStack() as stack:
-            target = path
-            if self.ros1 and path.suffix != ".bag":
-                tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="forensic-bag-"))
-                target = Path(tmp) / (path.name + ".bag")
-                target.symlink_to(path.resolve())
+            tmp = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="forensic-bag-")))
+            target, inflated = _inflate_bag(path, files, tmp, self.budget)
+            _verify_ros2_storage(path, col, file, files, self.budget, inflated)
             try:
                 reader = AnyReader([target], default_typestore=fallback)
                 reader.open()
@@ -176,13 +285,12 @@ def _ingest_bags(name: str, paths: Sequence[Path], options: IngestOptions, ros1:
     opts = {"format": name, **options.to_json()}
     for path in paths:
         path = Path(path)
-        if not path.exists():
-            raise IngestError(f"{path}: no such file or folder")
+        check_input(path)
         if ros1 and path.is_dir():
             raise IngestError(f"{path}: is a folder; ros1bag reads .bag files (a ROS 2 bag folder is --format ros2bag)")
         if not ros1:
             _check_ros2_folder(path)
-        _BagReader(path, ros1, col, options.msg_dir).read()
+        _BagReader(path, ros1, col, options.msg_dir, options.shared_budget).read()
         try:
             records.append(input_record(path, f"ingest.{name}", opts) if ros1
                            else folder_record(path, f"ingest.{name}", opts))

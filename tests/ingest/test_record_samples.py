@@ -98,6 +98,13 @@ def test_truncated_mcap_sample_salvages_the_first_chunks() -> None:
         ingest_sources([LOGS / "broken" / "truncated.mcap"], options=IngestOptions(strict=True))
 
 
-def test_truncated_bag_sample_is_an_ingest_error() -> None:
-    with pytest.raises(IngestError, match=r"truncated\.bag: .*damaged"):
-        ingest_sources([LOGS / "broken" / "truncated.bag"])
+def test_truncated_bag_sample_reads_its_chunks_and_says_what_is_unread() -> None:
+    trace = ingest_sources([LOGS / "broken" / "truncated.bag"])
+    prov = trace.meta["provenance"][0]
+    assert prov["rows"] == {"read": 249, "kept": 249, "rejected": {}}
+    assert prov["unread"] == [{"bytes": [15449, 15856], "t_ns": [None, None], "messages": 0,
+                               "reason": "index section from byte 15449 unread (see its warning); it holds no messages"}]
+    assert prov["messages_lost_exact"] is True and prov["messages_lost_to_damage"] == 0
+    assert trace.meta["warnings"][0]["location"] == "byte 15449"
+    with pytest.raises(IngestError, match=r"truncated\.bag: byte 15449: .*--strict"):
+        ingest_sources([LOGS / "broken" / "truncated.bag"], options=IngestOptions(strict=True))

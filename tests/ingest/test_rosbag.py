@@ -86,15 +86,28 @@ def test_a_ros1_bag_is_found_by_content_whatever_its_name(tmp_path: Path) -> Non
     assert tree(tmp_path) == before
 
 
-def test_truncated_ros1_bags_are_clear_errors(tmp_path: Path) -> None:
+def test_truncated_ros1_bags_salvage_the_chunks_before_the_cut(tmp_path: Path) -> None:
     bag, _ = _good_bags()
     path = tmp_path / "cut.bag"
-    for cut in sorted({0, 5, 13, 100, 4096, 4200, len(bag) // 2, len(bag) - 10, len(bag) - 1}):
+    chunk_end = 8936  # the tiny bag: one chunk, then its index records, connections and chunk info
+    (tmp_path / "whole.bag").write_bytes(bag)
+    full = ingest_sources([tmp_path / "whole.bag"]).meta["provenance"][0]["rows"]
+    assert bag[chunk_end + 4:chunk_end + 40].find(b"op=\x04") >= 0
+    for cut in sorted({0, 5, 13, 100, 4096, 4200, chunk_end - 1, chunk_end, chunk_end + 30, len(bag) - 10,
+                       len(bag) - 1}):
         path.write_bytes(bag[:cut])
-        with pytest.raises(IngestError) as err:
-            Ros1BagIngester().ingest([path], IngestOptions())
-        assert str(path) in str(err.value)
-        assert "damaged" in str(err.value) or "no vehicle state" in str(err.value)
+        try:
+            trace = Ros1BagIngester().ingest([path], IngestOptions())
+        except IngestError as err:
+            assert str(path) in str(err) and "\n" not in str(err)
+            assert cut < chunk_end
+            continue
+        assert cut >= chunk_end  # the cut is in the index section: every message was in the chunk
+        prov = trace.meta["provenance"][0]
+        assert prov["rows"]["read"] == full["read"]
+        assert prov["messages_lost_exact"] is True and all(u["messages"] == 0 for u in prov["unread"])
+        with pytest.raises(IngestError, match="--strict"):
+            Ros1BagIngester().ingest([path], IngestOptions(strict=True))
 
 
 def test_flipped_ros1_bags_give_a_trace_or_an_ingest_error(tmp_path: Path) -> None:
@@ -164,7 +177,7 @@ def test_ros2_folder_problems_name_the_cause(tmp_path: Path) -> None:
     with pytest.raises(IngestError, match="has no metadata.yaml .*ros2 bag reindex"):
         ingest_sources([folder])
     (folder / "metadata.yaml").write_text("rosbag2_bagfile_information: [unclosed\n")
-    with pytest.raises(IngestError, match="cannot open the bag"):
+    with pytest.raises(IngestError, match="metadata.yaml: not readable YAML"):
         ingest_sources([folder])
     (folder / "metadata.yaml").write_text(files["metadata.yaml"].decode().replace("t.ros2.db3", "gone.db3"))
     with pytest.raises(IngestError, match="cannot open the bag.*missing"):
