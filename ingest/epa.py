@@ -28,7 +28,7 @@ from forensic.provenance import input_record
 from forensic.trace import Trace, new_metadata
 from ingest import units
 from ingest.accounting import RowAccount
-from ingest.files import is_number, read_small_file
+from ingest.files import check_lines_in, is_number, read_small_file
 from ingest.registry import SNIFF_BYTES, Ingester, IngestOptions, register
 
 PRODUCER = "ingest.epa"
@@ -220,7 +220,7 @@ class EpaIngester(Ingester):
         if options.vehicle or options.platoon or options.length:
             raise IngestError("epa: a drive schedule is one leader; --vehicle/--platoon/--length do not apply")
         path = Path(paths[0])
-        data = _read(path)
+        data = _read(path, options.limits.max_line_bytes)
         lines = _lines(data)
         comments, preamble, body = _split_preamble(lines)
         if not body:
@@ -262,13 +262,16 @@ class EpaIngester(Ingester):
         return Trace(frame, meta)
 
 
-def _read(path: Path) -> bytes:
-    """The whole file (small by nature), read-only.
+def _read(path: Path, max_line_bytes: int) -> bytes:
+    """The whole file (small by nature), read-only, with no line over ``max_line_bytes``.
 
     Raises:
-        IngestError: missing, a folder, unreadable or too large.
+        IngestError: missing, a folder, not a regular file, unreadable, too large, or a
+            line too long.
     """
-    return read_small_file(path, MAX_BYTES, "a drive schedule")
+    data = read_small_file(path, MAX_BYTES, "a drive schedule")
+    check_lines_in(data, path, max_line_bytes)
+    return data
 
 
 register(EpaIngester())

@@ -126,6 +126,24 @@ def check_line_lengths(path: Path, max_line_bytes: int) -> None:
                 start = q + 1
 
 
+def check_lines_in(data: bytes, path: Path, max_line_bytes: int) -> None:
+    """:func:`check_line_lengths` for a file already read into memory.
+
+    Raises:
+        IngestError: naming the line number and byte offset where the long line starts.
+    """
+    start, size = 0, len(data)
+    while size - start > max_line_bytes:
+        q = data.rfind(b"\n", start, start + max_line_bytes + 1)
+        if q < 0:
+            line = data.count(b"\n", 0, start) + 1
+            raise IngestError(
+                f"{path}: line {line} (byte offset {start}): line longer than "
+                f"{max_line_bytes} bytes (no line break within {option_name('max_line_bytes')}); not a table of "
+                "this format")
+        start = q + 1
+
+
 def _count_newlines(mm: mmap.mmap, end: int) -> int:
     """Newlines in ``mm[:end]``, read in 16 MiB pieces."""
     n, pos, step = 0, 0, 16 << 20

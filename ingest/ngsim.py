@@ -28,6 +28,8 @@ from forensic.provenance import input_record
 from forensic.trace import Trace, new_metadata
 from ingest import units
 from ingest.accounting import RowAccount
+from ingest.files import check_line_lengths
+from ingest.limits import Limits
 from ingest.ngsim_chains import MIN_PLATOON_S, Chain, FollowGraph, format_ref
 from ingest.ngsim_rows import (
     CSV_COLUMNS,
@@ -108,9 +110,9 @@ def scan_follow_graph(path: Path, layout: Layout) -> FollowGraph:
 
     keyed = lf.filter(~blank).select(
         cells.location().alias("loc"),
-        num("Vehicle_ID").alias("vid"),
+        cells.ident("Vehicle_ID").alias("vid"),
         num("Lane_ID").alias("lane"),
-        num("Preceding").alias("pred"),
+        cells.ident("Preceding").alias("pred"),
         num("Global_Time").alias("t"),
     )
     buckets = (
@@ -123,14 +125,17 @@ def scan_follow_graph(path: Path, layout: Layout) -> FollowGraph:
     return FollowGraph.from_buckets(df.with_columns(pl.col("n").cast(pl.Int64)), file_rows)
 
 
-def list_platoons(path: Path, top: int = 10, min_duration_s: float = MIN_PLATOON_S) -> list[Chain]:
+def list_platoons(path: Path, top: int = 10, min_duration_s: float = MIN_PLATOON_S,
+                  max_line_bytes: int = Limits.max_line_bytes) -> list[Chain]:
     """The longest platoon chains of an NGSIM file (what ``--list-platoons`` prints).
 
     Raises:
-        IngestError: not an NGSIM file, or unreadable.
+        IngestError: not an NGSIM file, unreadable, or a line over ``max_line_bytes``.
     """
     path = Path(path)
-    return scan_follow_graph(path, read_layout(path)).longest_chains(top, min_duration_s)
+    layout = read_layout(path)
+    check_line_lengths(path, max_line_bytes)
+    return scan_follow_graph(path, layout).longest_chains(top, min_duration_s)
 
 
 class NgsimIngester(Ingester):
@@ -153,6 +158,7 @@ class NgsimIngester(Ingester):
             raise IngestError(f"ngsim: ingest one file at a time (got {len(paths)})")
         path = Path(paths[0])
         layout = read_layout(path)
+        check_line_lengths(path, options.limits.max_line_bytes)
         if options.vehicle is not None and options.platoon is not None:
             raise IngestError("ngsim: give either --vehicle or --platoon, not both")
         if options.length is not None and options.platoon is None:

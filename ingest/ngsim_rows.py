@@ -76,6 +76,9 @@ CHECKS: tuple[Check, ...] = (
     Check("Space_Headway", "headway_m", False, units.ft_to_m, 0.0, 20000.0, "m"),
 )
 USED_COLUMNS: tuple[str, ...] = tuple(c.column for c in CHECKS)
+#: Vehicle id columns: decimal digits only (``1e3`` is not vehicle 1000, ``1.5`` not 1).
+ID_COLUMNS: tuple[str, ...] = ("Vehicle_ID", "Preceding")
+_DIGITS = r"^\+?[0-9]+$"
 #: Parsed value columns compared to tell identical from conflicting duplicates.
 VALUE_COLUMNS: tuple[str, ...] = tuple(c.out for c in CHECKS if c.out not in ("vid", "t_ms"))
 
@@ -148,6 +151,15 @@ class Cells:
         if self.layout.kind == "csv":
             cell = cell.str.replace_all(",", "", literal=True)
         return cell.cast(pl.Float64, strict=False)
+
+    def ident(self, name: str) -> pl.Expr:
+        """A vehicle id cell (``Vehicle_ID``, ``Preceding``) as Int64: decimal digits only
+        (thousands separators allowed in the CSV); null for anything else (``1e3``, ``1.5``,
+        ``NaN``, ``abc``), which is counted as a bad cell, never read as another id."""
+        cell = self.raw(name)
+        if self.layout.kind == "csv":
+            cell = cell.str.replace_all(",", "", literal=True)
+        return pl.when(cell.str.contains(_DIGITS)).then(cell.cast(pl.Int64, strict=False)).otherwise(None)
 
     def location(self) -> pl.Expr:
         """``Location`` as a stripped string: null when empty, ``""`` for layouts without it."""
@@ -240,8 +252,8 @@ def collect_selected(path: Path, layout: Layout, vehicle_ids: list[int], locatio
         IngestError: the file cannot be read.
     """
     lf, cells, blank = scan_raw(path, layout)
-    vid = cells.number("Vehicle_ID")
-    cond = ~blank & (vid.is_in([float(v) for v in vehicle_ids]) | vid.is_null())
+    vid = cells.ident("Vehicle_ID")
+    cond = ~blank & (vid.is_in(list(vehicle_ids)) | vid.is_null())
     if location is not None and layout.has_location:
         loc = cells.location()
         cond = cond & ((loc == location) | loc.is_null() | vid.is_null())
@@ -277,6 +289,8 @@ def validate_rows(raw: pl.DataFrame, layout: Layout, account: RowAccount) -> pl.
             bad = bad | (cell.str.contains(",", literal=True) & ~cell.str.contains(_THOUSANDS))
         if c.integer:
             bad = bad | (value.is_finite() & (value != value.floor()))
+        if c.column in ID_COLUMNS:
+            bad = bad | ~clean.str.contains(_DIGITS).fill_null(False)
         si = c.convert(value) if c.convert else value
         flags += [
             bad.fill_null(True).alias(f"__bad_{c.column}"),

@@ -41,7 +41,7 @@ from forensic.trace import Trace, conform, new_metadata
 from ingest import units
 from ingest.accounting import RowAccount
 from ingest.epa import derive
-from ingest.files import read_small_file
+from ingest.files import check_lines_in, read_small_file
 from ingest.registry import Ingester, IngestOptions, register
 
 PRODUCER = "ingest.openacc"
@@ -78,13 +78,16 @@ def sniff_openacc(head: bytes) -> bool:
     return False
 
 
-def _read(path: Path) -> bytes:
-    """The whole file (small by nature), read-only.
+def _read(path: Path, max_line_bytes: int) -> bytes:
+    """The whole file (small by nature), read-only, with no line over ``max_line_bytes``.
 
     Raises:
-        IngestError: missing, a folder, unreadable or too large.
+        IngestError: missing, a folder, not a regular file, unreadable, too large, or a
+            line too long.
     """
-    return read_small_file(path, MAX_BYTES, "an OpenACC CSV")
+    data = read_small_file(path, MAX_BYTES, "an OpenACC CSV")
+    check_lines_in(data, path, max_line_bytes)
+    return data
 
 
 class _Columns:
@@ -144,7 +147,7 @@ class OpenAccIngester(Ingester):
         if options.vehicle or options.platoon or options.length:
             raise IngestError("openacc: the file is one platoon; --vehicle/--platoon/--length do not apply")
         path = Path(paths[0])
-        text = _read(path).decode("utf-8", errors="replace")
+        text = _read(path, options.limits.max_line_bytes).decode("utf-8", errors="replace")
         rows = list(csv.reader(io.StringIO(text)))
         head_at = next((i for i, r in enumerate(rows[:MAX_PREAMBLE_LINES])
                         if is_header([f.strip().lstrip("\ufeff") for f in r])), None)

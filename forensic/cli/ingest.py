@@ -53,7 +53,7 @@ def _summary(trace: Trace, out: Path, fmt: str) -> dict[str, Any]:
     }
 
 
-def _list_platoons(sources: list[Path], fmt: str, as_json: bool) -> None:
+def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits) -> None:
     """Print the longest chains of NGSIM sources."""
     from ingest.ngsim import list_platoons
 
@@ -62,7 +62,7 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool) -> None:
         found = fmt if fmt != "auto" else detect_format(src)
         if found != "ngsim":
             raise IngestError(f"{src}: --list-platoons reads NGSIM trajectories; this input is {found!r}")
-        listing.append({"path": str(src), "chains": [c.to_json() for c in list_platoons(src)]})
+        listing.append({"path": str(src), "chains": [c.to_json() for c in list_platoons(src, max_line_bytes=limits.max_line_bytes)]})
     if as_json:
         write_stdout(dumps_deterministic(listing))
         return
@@ -115,15 +115,15 @@ def ingest_command(
         "--max-schema-fields", help=f"{HELP['max_schema_fields']} Default {Limits.max_schema_fields}.")] = None,
 ) -> None:
     """Read sources into one trace (SI units, provenance, row accounting, warnings)."""
+    limits = limits_from({"max_line_bytes": max_line_bytes, "max_chunk_bytes": max_chunk_bytes,
+                          "max_inflation": max_inflation, "max_decompressed_bytes": max_decompressed_bytes,
+                          "max_schema_bytes": max_schema_bytes, "max_schema_fields": max_schema_fields})
     if list_platoons:
-        _list_platoons(sources, fmt, as_json)
+        _list_platoons(sources, fmt, as_json, limits)
         return
     if out is None:
         raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
     _check_out(out, sources)
-    limits = limits_from({"max_line_bytes": max_line_bytes, "max_chunk_bytes": max_chunk_bytes,
-                          "max_inflation": max_inflation, "max_decompressed_bytes": max_decompressed_bytes,
-                          "max_schema_bytes": max_schema_bytes, "max_schema_fields": max_schema_fields})
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
                             msg_dir=msg_dir, strict=strict, limits=limits)
     trace = ingest_sources(sources, fmt, options)
