@@ -31,6 +31,10 @@ class ReplayResult:
         outputs: the bank outputs (B = 1).
         config: the bank configuration used.
         vehicle_ids: ids by platoon index.
+        mode_assumed: where ``mode_ref`` is null at the start of the trace (samples before
+            the infrastructure's first broadcast), the mode the bank ran with there:
+            ``{"until_ns", "samples", "mode", "source"}`` (source ``"first broadcast"`` or
+            ``"--mode"``); None when every grid time has a recorded mode before it.
     """
 
     t_ns: np.ndarray
@@ -38,6 +42,7 @@ class ReplayResult:
     outputs: BankOutputs
     config: BankConfig
     vehicle_ids: list[str]
+    mode_assumed: dict[str, Any] | None = None
 
 
 def model_of(trace: Trace) -> PlatoonModel:
@@ -61,8 +66,9 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None)
     Args:
         trace: a validated trace.
         gap_s: the longest step between samples that is interpolated over, s.
-        default_mode: mode index to use where ``mode_ref`` is null (None: such a trace is
-            an error).
+        default_mode: mode index to use where ``mode_ref`` is null (None: the first
+            broadcast's mode before it, :func:`mode_assumed`; a trace with no ``mode_ref``
+            at all is then an error).
 
     Returns:
         ``(t_ns, inputs)`` with inputs of batch size 1.
@@ -123,7 +129,41 @@ def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.nda
     return exact | inside
 
 
+def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any] | None:
+    """What the replay assumes where ``mode_ref`` is null before the first broadcast.
+
+    A log's ``mode_ref`` is null until the infrastructure's first mode broadcast
+    (docs/v2x-log-convention.md); the observers need a mode at every step. Those samples
+    are evaluated with ``default_mode`` when given (``--mode``), else with the first
+    broadcast's mode. This says so, explicitly, for the findings and the report.
+
+    Returns:
+        ``{"until_ns", "samples", "mode", "source"}``: grid times before the first
+        broadcast (``samples`` of them, up to ``until_ns`` exclusive) and the mode used; None
+        when there is no such stretch (or no broadcast at all and no default: the replay
+        refuses that trace).
+    """
+    frame = trace.frame
+    known = frame.filter(pl.col("mode_ref").is_not_null())
+    if known.height == 0:
+        if default_mode is None:
+            return None
+        return {"until_ns": None, "samples": int(frame["t_ns"].n_unique()), "mode": int(default_mode),
+                "source": "--mode"}
+    first_t = int(known["t_ns"].min())
+    before = int(frame.filter(pl.col("t_ns") < first_t)["t_ns"].n_unique())
+    if before == 0:
+        return None
+    first_mode = int(known.sort("t_ns")["mode_ref"][0])
+    return {"until_ns": first_t, "samples": before,
+            "mode": int(default_mode) if default_mode is not None else first_mode,
+            "source": "--mode" if default_mode is not None else "first broadcast"}
+
+
 def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | None, trace: Trace) -> np.ndarray:
+    """The mode per grid time: the latest ``mode_ref`` at or before it; before the first
+    broadcast ``default_mode`` or, without it, the first broadcast's mode (see
+    :func:`mode_assumed`, which reports that stretch)."""
     modes = (
         frame.filter(pl.col("mode_ref").is_not_null())
         .group_by("t_ns")
@@ -163,7 +203,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None) ->
         raise ConfigError(f"{where}: column 'mode_ref' holds modes {unknown} that are not in the mode "
                           f"table {sorted(config.model.modes)} of the platoon model")
     outputs = run_bank(inputs, config)
-    return ReplayResult(t_ns, inputs, outputs, config, trace.vehicle_ids)
+    return ReplayResult(t_ns, inputs, outputs, config, trace.vehicle_ids, mode_assumed(trace, default_mode))
 
 
 def excursions(t_s: np.ndarray, values: np.ndarray, threshold: float) -> list[dict[str, Any]]:

@@ -117,11 +117,15 @@ class _Accounts:
             self.kept[file] += n
 
 
-def _meta(col: Collector, acc: _Accounts) -> tuple[list[str] | None, dict[str, Any] | None]:
-    """The platoon description: the first valid ``/platoon/meta`` message."""
+def _meta(col: Collector, acc: _Accounts) -> tuple[list[str] | None, dict[str, Any] | None, str | None]:
+    """The platoon description: the first valid ``/platoon/meta`` message.
+
+    Returns:
+        ``(vehicle ids, model JSON, V2V loss policy)``; each None when not given.
+    """
     rows = col.rows["meta"]
     n = len(rows["file"])
-    chosen: tuple[list[str] | None, dict[str, Any] | None] | None = None
+    chosen: tuple[list[str] | None, dict[str, Any] | None, str | None] | None = None
     chosen_raw: tuple[Any, ...] | None = None
     for k in range(n):
         file, topic, msg, where = rows["file"][k], rows["topic"][k], rows["msg"][k], rows["where"][k]
@@ -135,16 +139,36 @@ def _meta(col: Collector, acc: _Accounts) -> tuple[list[str] | None, dict[str, A
                 col.warnings.add(path, loc, "platoon description differs from the first one; the first is used",
                                  key=f"{topic}|superseded")
             continue
-        ids, model, problem = _parse_meta(dict(zip(FIELDS["meta"], raw, strict=True)))
-        if problem and ids is None and model is None:
+        values = dict(zip(FIELDS["meta"], raw, strict=True))
+        ids, model, problem = _parse_meta(values)
+        policy = _loss_policy(values.get("v2v_loss_policy"), col, path, loc)
+        if problem and ids is None and model is None and policy is None:
             col.files[file].rejected["impossible_value"] += 1
             col.warnings.add(path, loc, f"platoon description rejected: {problem}", key=f"{topic}|impossible_value")
             continue
         if problem:
             col.warnings.add(path, loc, f"platoon description: {problem}")
-        chosen, chosen_raw = (ids, model), raw
+        chosen, chosen_raw = (ids, model, policy), raw
         acc.kept[file] += 1
-    return chosen if chosen is not None else (None, None)
+    return chosen if chosen is not None else (None, None, None)
+
+
+#: V2V loss policies a controller may follow (docs/trace-format.md); others are kept as recorded.
+KNOWN_LOSS_POLICIES = ("hold", "drop")
+
+
+def _loss_policy(value: Any, col: Collector, path: str, loc: str) -> str | None:
+    """The log's ``v2v_loss_policy``, kept as recorded (None when absent or empty)."""
+    if value is None or not str(value).strip():
+        return None
+    text = str(value).strip()
+    if len(text) > 64:
+        col.warnings.add(path, loc, f"v2v_loss_policy of {len(text)} characters ignored (not a policy name)")
+        return None
+    if text not in KNOWN_LOSS_POLICIES:
+        col.warnings.add(path, loc, f"v2v_loss_policy {text!r} is not one of {', '.join(KNOWN_LOSS_POLICIES)}; "
+                                    "kept as recorded")
+    return text
 
 
 def _parse_meta(m: dict[str, Any]) -> tuple[list[str] | None, dict[str, Any] | None, str]:
@@ -220,25 +244,20 @@ def _states(col: Collector, acc: _Accounts, meta_ids: list[str] | None) -> tuple
             pl.col("vehicle_id").fill_null(pl.col("first_id")).fill_null(pl.col("vehicle").cast(pl.String)),
         ).drop("first_id")
     ranks = _file_rank(st.filter(pl.col("reason").is_null()), len(col.files))
-    st = st.join(ranks, on="file", how="left").sort(["vehicle", "rank", "order"], nulls_last=True)
-    # Within a file: a stamp earlier than the vehicle's previous one is out of order; a
-    # repeated stamp is a duplicate. Across files (overlapping recordings): the first copy of
-    # a (vehicle, stamp) is kept, later ones are duplicates.
-    ok = st.filter(pl.col("reason").is_null()).with_columns(
-        pl.col("t_ns").cum_max().shift(1).over(["vehicle", "file"]).alias("prev_max")
-    ).with_columns(
-        pl.when(pl.col("t_ns") < pl.col("prev_max")).then(pl.lit("non_monotonic_time"))
-        .when(pl.col("t_ns") == pl.col("prev_max")).then(pl.lit("duplicate")).otherwise(None).alias("reason"),
-        pl.when(pl.col("t_ns") < pl.col("prev_max"))
-        .then(pl.format("stamp {} ns < {} ns of an earlier message", pl.col("t_ns"), pl.col("prev_max")))
-        .when(pl.col("t_ns") == pl.col("prev_max")).then(pl.format("second message at stamp {} ns", pl.col("t_ns")))
-        .otherwise(None).alias("detail"),
-    ).drop("prev_max")
-    later = pl.col("reason").is_null() & (pl.int_range(pl.len()).over(["vehicle", "t_ns", "reason"]) > 0)
+    st = st.join(ranks, on="file", how="left").sort(["vehicle", "t_ns", "rank", "order"], nulls_last=True)
+    # States are put in stamp order whatever the file order (a recorder may write in arrival
+    # order; split files may be given in any order): the stamp rules, not the position. A
+    # second state of a vehicle at the same stamp is a duplicate (the first file, then the
+    # first in the file, is kept).
+    ok = st.filter(pl.col("reason").is_null())
+    copy = pl.int_range(pl.len()).over(["vehicle", "t_ns"])
+    first_file = pl.col("file").first().over(["vehicle", "t_ns"])
     ok = ok.with_columns(
-        pl.when(later).then(pl.lit("duplicate")).otherwise(pl.col("reason")).alias("reason"),
-        pl.when(later).then(pl.format("second message at stamp {} ns (another file)", pl.col("t_ns")))
-        .otherwise(pl.col("detail")).alias("detail"),
+        pl.when(copy > 0).then(pl.lit("duplicate")).otherwise(None).alias("reason"),
+        pl.when(copy > 0).then(
+            pl.when(pl.col("file") == first_file).then(pl.format("second message at stamp {} ns", pl.col("t_ns")))
+            .otherwise(pl.format("second message at stamp {} ns (another file)", pl.col("t_ns"))))
+        .otherwise(None).alias("detail"),
     )
     acc.reject(st.filter(pl.col("reason").is_not_null()))
     acc.reject(ok)
@@ -354,25 +373,53 @@ def _mode_check(modes: set[int] | None) -> Check:
 
 def _mode_ref(col: Collector, acc: _Accounts, kept: pl.DataFrame, ranks: pl.DataFrame,
               modes: set[int] | None) -> pl.DataFrame:
-    """``mode_ref`` per state row: the infrastructure's latest mode at or before the sample."""
+    """``mode_ref`` per state row: the infrastructure's latest mode at or before the sample.
+
+    Null before the first broadcast (nothing is back-filled). Mode broadcasts are a state
+    repeated by the infrastructure, so a repetition in one file is not a duplicate (the same
+    broadcast in another file of an overlapping recording is). A broadcast is kept
+    when a sample reads it or when it repeats the mode the next sample reads. It is
+    ``superseded`` when another mode is broadcast at the same stamp (the last, in file
+    order, wins) or when it announces a mode that a later broadcast replaced before any
+    sample could read it (a change the trace cannot show: the warning says so), and
+    ``outside_samples`` after the last sample.
+    """
     md = _apply(_frame(col, "mode").join(ranks, on="file", how="left"), [_stamp(), _null("mode"), _mode_check(modes)])
     acc.reject(md)
-    ok = _first_copies(md.filter(pl.col("reason").is_null()), ["t_ns", "mode"])
+    ok = md.filter(pl.col("reason").is_null()).sort(["t_ns", "rank", "order"])
+    # The same broadcast in another file (overlapping recordings) is a duplicate; repeated
+    # within one file it is the infrastructure repeating its state.
+    other_file = pl.col("file") != pl.col("file").first().over(["t_ns", "mode"])
+    ok = ok.with_columns(pl.when(other_file).then(pl.lit("duplicate")).otherwise(None).alias("reason"),
+                         pl.when(other_file).then(pl.lit("same stamp and mode as a broadcast in another file"))
+                         .otherwise(None).alias("detail"))
     acc.reject(ok)
-    ok = ok.filter(pl.col("reason").is_null()).sort(["t_ns", "rank", "order"])
-    last = ok.group_by("t_ns", maintain_order=True).agg(pl.col("order").last().alias("win"))
+    ok = ok.filter(pl.col("reason").is_null())
+    last = ok.group_by("t_ns", maintain_order=True).agg(pl.col("order").last().alias("win"),
+                                                        pl.col("mode").last().alias("win_mode"))
     ok = ok.join(last, on="t_ns", how="left")
     t_end = int(kept["t_ns"].max())
     rows = kept.select("vehicle", "t_ns").sort("t_ns")
     winners = ok.filter(pl.col("order") == pl.col("win")).select(pl.col("t_ns").alias("mode_t"), "order", "mode")
     rows = rows.join_asof(winners, left_on="t_ns", right_on="mode_t", strategy="backward", check_sortedness=False)
     used = set(rows["order"].drop_nulls().to_list())
+    samples = rows.select(pl.col("t_ns").alias("sample_t"), pl.col("mode").alias("next_mode")).unique("sample_t").sort(
+        "sample_t")
+    ok = ok.sort("t_ns").join_asof(samples, left_on="t_ns", right_on="sample_t", strategy="forward",
+                                   check_sortedness=False)
     ok = ok.with_columns(
         pl.when(pl.col("order").is_in(sorted(used))).then(None)
-        .when(pl.col("order") != pl.col("win")).then(pl.lit("superseded"))
+        .when(pl.col("mode") != pl.col("win_mode")).then(pl.lit("superseded"))
         .when(pl.col("t_ns") > t_end).then(pl.lit("outside_samples"))
+        .when(pl.col("mode") == pl.col("next_mode")).then(None)
         .otherwise(pl.lit("superseded")).alias("reason"),
-        pl.format("mode {} at {} ns", pl.col("mode"), pl.col("t_ns")).alias("detail"),
+        pl.when(pl.col("mode") != pl.col("win_mode"))
+        .then(pl.format("mode {} at {} ns conflicts with mode {} broadcast at the same stamp", pl.col("mode"),
+                        pl.col("t_ns"), pl.col("win_mode")))
+        .when(pl.col("t_ns") > t_end).then(pl.format("mode {} at {} ns", pl.col("mode"), pl.col("t_ns")))
+        .otherwise(pl.format("mode {} at {} ns was replaced by mode {} before the next sample at {} ns: a change no "
+                             "sample shows", pl.col("mode"), pl.col("t_ns"), pl.col("next_mode"),
+                             pl.col("sample_t"))).alias("detail"),
     )
     acc.reject(ok)
     acc.keep(ok.filter(pl.col("reason").is_null()))
@@ -392,7 +439,7 @@ def build_trace(col: Collector, records: list[dict[str, Any]]) -> Trace:
             does not validate (names the inputs).
     """
     acc = _Accounts(col)
-    meta_ids, model = _meta(col, acc)
+    meta_ids, model, policy = _meta(col, acc)
     modes = {m["index"] for m in model["modes"]} if model else None
     kept, ids = _states(col, acc, meta_ids)
     ranks = kept.select("file", "rank").unique()
@@ -434,4 +481,6 @@ def build_trace(col: Collector, records: list[dict[str, Any]]) -> Trace:
         entry["topic_map"] = col.topic_map.to_json()
         provenance.append(entry)
     meta = new_metadata(ids, model, provenance, warnings=col.warnings.items, attacks=None)
+    meta["platoon"]["v2v_loss_policy"] = policy or "hold"
+    meta["platoon"]["v2v_loss_policy_source"] = "log" if policy else "default: the log does not say"
     return Trace(frame, meta)
