@@ -9,7 +9,6 @@ FIFO after the check cannot block either.
 
 from __future__ import annotations
 
-import mmap
 import os
 import stat
 from pathlib import Path
@@ -104,26 +103,26 @@ def read_small_file(path: Path, max_bytes: int, what: str) -> bytes:
 def check_line_lengths(path: Path, max_line_bytes: int) -> None:
     """Refuse a text file with a line longer than ``max_line_bytes`` (before any parser sees it).
 
-    Jumps from newline to the last newline within the next ``max_line_bytes + 1`` bytes of
-    a read-only map, so a file of N bytes costs about N / max_line_bytes searches.
+    Reads windows of ``max_line_bytes + 1`` bytes, each starting after the last line break
+    of the previous one, so a file of N bytes costs about N / max_line_bytes reads and the
+    memory used is one window, whatever the file.
 
     Raises:
         IngestError: naming the line number and byte offset where the long line starts.
     """
     with open_regular(path, "a table") as handle:
-        size = os.fstat(handle.fileno()).st_size
-        if size <= max_line_bytes:
-            return
-        with mmap.mmap(handle.fileno(), 0, access=mmap.ACCESS_READ) as mm:
-            start = 0  # first byte of the current line
-            while size - start > max_line_bytes:
-                q = mm.rfind(b"\n", start, start + max_line_bytes + 1)
-                if q < 0:
-                    line = _count_newlines(mm, start) + 1
-                    raise IngestError(
-                        f"{path}: line {line} (byte offset {start}): line longer than {max_line_bytes} bytes "
-                        f"(no line break within {option_name('max_line_bytes')}); not a table of this format")
-                start = q + 1
+        fd = handle.fileno()
+        size = os.fstat(fd).st_size
+        start, lines = 0, 0  # first byte of the current line, line breaks before it
+        while size - start > max_line_bytes:
+            window = os.pread(fd, max_line_bytes + 1, start)
+            q = window.rfind(b"\n")
+            if q < 0:
+                raise IngestError(
+                    f"{path}: line {lines + 1} (byte offset {start}): line longer than {max_line_bytes} bytes "
+                    f"(no line break within {option_name('max_line_bytes')}); not a table of this format")
+            lines += window.count(b"\n", 0, q + 1)
+            start += q + 1
 
 
 def check_lines_in(data: bytes, path: Path, max_line_bytes: int) -> None:
@@ -142,15 +141,6 @@ def check_lines_in(data: bytes, path: Path, max_line_bytes: int) -> None:
                 f"{max_line_bytes} bytes (no line break within {option_name('max_line_bytes')}); not a table of "
                 "this format")
         start = q + 1
-
-
-def _count_newlines(mm: mmap.mmap, end: int) -> int:
-    """Newlines in ``mm[:end]``, read in 16 MiB pieces."""
-    n, pos, step = 0, 0, 16 << 20
-    while pos < end:
-        n += mm[pos:min(pos + step, end)].count(b"\n")
-        pos += step
-    return n
 
 
 def bag_folder_files(folder: Path) -> list[Path]:

@@ -272,15 +272,24 @@ class Ros1Reader:
                                                         if isinstance(err, _Broken) else text)
             return
         where = f"chunk {chunk.number} at byte {start}"
-        for _, inner, r0, r1 in records:
+        for at, inner, r0, r1 in records:
             op = inner.get("op", b"")
             try:
                 if op == bytes([_OP_CONN]):
                     self._connection(start, inner, data[r0:r1])
                 elif op == bytes([_OP_MSG]):
                     self._message(start, inner, data[r0:r1], where, chunk)
+                else:
+                    raise _Broken(at, f"record with op {op[:4]!r} where a chunk holds connections and messages")
             except _Broken as err:
-                self._damage(where, f"record inside the chunk skipped: {err.why}")
+                # A damaged record inside a chunk is most likely a message (chunks hold few
+                # connection records): it is counted lost, and the index check below says
+                # which topic lost it.
+                is_conn = op == bytes([_OP_CONN])
+                if not is_conn:
+                    self.col.lost(self.file, 1)
+                self._damage(f"{where}, inner byte {at}", f"record inside the chunk skipped: {err.why}"
+                             + ("" if is_conn else " (counted as a lost message)"))
 
     # -- messages -----------------------------------------------------------------------
 

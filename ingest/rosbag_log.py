@@ -268,7 +268,11 @@ class _BagReader:
             raise IngestError(f"{path}: damaged bag: reading stopped after {n} messages ({_describe(err)})") from None
         expected = sum(max(c.msgcount, 0) for c in wanted)
         col.integrity(file, f"bag index/metadata: {expected} messages on mapped topics; {n} read")
-        if expected != n:
+        if expected > n:
+            col.lost(file, expected - n)
+            col.damage(file, "bag index", f"the bag's index lists {expected} messages on mapped topics, {n} were read: "
+                                          f"{expected - n} counted lost")
+        elif expected != n:
             col.damage(file, "bag index", f"the bag's index lists {expected} messages on mapped topics, {n} were read")
 
 
