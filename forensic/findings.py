@@ -14,7 +14,7 @@ import polars as pl
 from forensic import __version__
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
-from forensic.trace import Trace, summarize
+from forensic.trace import SPEED_COMMAND_TIME_S, Trace, payload_of, summarize
 
 FINDINGS_FORMAT = "forensic.findings/1"
 RESIDUALS_FORMAT = "forensic.residuals/1"
@@ -76,10 +76,10 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         iso_s = _round(t_s[k_iso]) if k_iso >= 0 else None
         verdict = "v2i" if iso_s is not None else ("v2v" if det_s is not None else "nominal")
         events: list[dict[str, Any]] = []
-        for ex in excursions(t_s, out.r_c[0, :, j], cfg.J_DS):
-            events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.J_DS, **_rounded(ex)})
-        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.J_IS):
-            events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.J_IS, **_rounded(ex)})
+        for ex in excursions(t_s, out.r_c[0, :, j], cfg.j_ds):
+            events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.j_ds, **_rounded(ex)})
+        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.j_is):
+            events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.j_is, **_rounded(ex)})
         events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
         own = valid_all[:, i]
         left = False
@@ -101,6 +101,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "peak_psi": _round(np.nanmax(np.abs(psi))) if np.isfinite(psi).any() else None,
             "evaluated_fraction": _round(float(out.valid[0, :, j].mean()), 4),
             "events": events,
+            **({"noise": out.noise[0]["vehicles"][j]} if out.noise else {}),
         })
         if det_s is not None:
             detected.append(i)
@@ -128,7 +129,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "source_provenance": trace.meta.get("provenance", []),
             "attacks_recorded": trace.meta.get("attacks"),
         },
-        "config": cfg.to_json(),
+        "config": {**cfg.to_json(), **({"thresholds_source": result.thresholds_source}
+                                         if result.thresholds_source else {})},
         "residuals": None,
         "summary": {
             "attacked": bool(detected),
@@ -139,8 +141,12 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         },
         "vehicles": vehicles,
         "truth": truth_onsets(trace),
-        "warnings": _model_warnings(trace),
+        "warnings": _model_warnings(trace) + _noise_warnings(trace, out.noise),
     }
+    if out.noise:
+        doc["noise"] = {"leader": out.noise[0]["leader"], "sample_period_s": out.noise[0]["sample_period_s"],
+                        "limits_detection": [v["index"] for v in out.noise[0]["vehicles"]
+                                             if smallest_detectable_mps2(v) > NOISE_LIMIT_MPS2]}
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
     return doc
@@ -151,14 +157,51 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     frame = trace.frame
     out = []
     followers = frame.filter(pl.col("vehicle") > 0)
-    if followers.height and followers["v2v_u_rx_mps2"].null_count() == followers.height:
-        out.append({"source": str(trace.path or "trace"), "location": "column v2v_u_rx_mps2",
+    payload = payload_of(trace.meta)
+    column = payload["column"] if payload["column"] in frame.columns else "v2v_u_rx_mps2"
+    if payload["kind"] != "control":
+        how = (f"(CMDSPEED - SPEED) / {SPEED_COMMAND_TIME_S:g} s from {column} and v2v_speed_rx_mps"
+               if payload["kind"] == "speed_command" else column)
+        out.append({"source": str(trace.path or "trace"), "location": f"metadata v2v_payload ({payload['kind']})",
+                    "code": "v2v_payload",
+                    "message": f"the V2V messages carry {payload['kind']}, not the predecessor's control "
+                               f"u_(i-1): the observer bank and the isolator used {how} as the feed-forward "
+                               "input; verdicts hold as far as the followers' controllers use that value"})
+    if followers.height and followers[column].null_count() == followers.height:
+        out.append({"source": str(trace.path or "trace"), "location": f"column {column}",
                     "message": "no V2V message recorded: the platoon may not run CACC (human drivers or "
                                "ACC); a flag then measures a departure from the paper's CACC model, not "
                                "necessarily an attack"})
     if frame["mode_ref"].null_count() == frame.height:
         out.append({"source": str(trace.path or "trace"), "location": "column mode_ref",
                     "message": "no infrastructure mode recorded: the bank ran with the mode given by --mode"})
+    return out
+
+
+#: A vehicle whose log's noise hides control discrepancies of this size (m/s^2, the smallest
+#: FDI bias the noise-aware detector is specified to catch) gets a warning.
+NOISE_LIMIT_MPS2 = 0.2
+
+
+def smallest_detectable_mps2(vehicle_noise: dict[str, Any]) -> float:
+    """The smallest control discrepancy the noise-aware detector can flag on a vehicle, m/s^2:
+    the lowest threshold over its filters and modes."""
+    return min(m["threshold_mps2"] for f in vehicle_noise["filters"] for m in f["modes"].values())
+
+
+def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[dict[str, Any]]:
+    """A warning per vehicle whose log is too noisy for the detector's specified sensitivity."""
+    if not noise:
+        return []
+    out = []
+    for v in noise[0]["vehicles"]:
+        limit = smallest_detectable_mps2(v)
+        if limit > NOISE_LIMIT_MPS2:
+            out.append({"source": str(trace.path or "trace"), "location": f"vehicle {v['index']}",
+                        "message": f"the log's noise limits what can be detected on vehicle {v['index']}: "
+                                   f"control discrepancies under {limit:.2f} m/s^2 are not distinguishable "
+                                   f"from noise (estimated noise: gap {v['sigma_gap_m']:.3g} m, speed "
+                                   f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2)"})
     return out
 
 
@@ -200,6 +243,8 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
             reason, column = f"no samples of its predecessor (vehicle {index - 1})", "t_ns"
         elif not has_gap[k:e].any():
             reason, column = "no headway measurement", "gap_m"
+        elif own[k:e].all() and pred[k:e].all() and has_gap[k:e].all():
+            reason, column = "the residual filter is settling after the start (noise-aware detector)", "t_ns"
         else:
             reason, column = "own, predecessor or headway data missing", "t_ns"
         events.append({"type": "not_evaluated", "start_s": _round(t_s[k]),
@@ -218,14 +263,16 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
         "t_ns": np.tile(result.t_ns, n),
         "t_s": np.tile(t_s, n),
         "vehicle": np.repeat(np.arange(1, n + 1, dtype=np.int16), K),
-        "r_m": out.r_m[0].T.ravel(),
+        "r_m": out.r_m[0].T.ravel() if out.r_m is not None else np.full(K * n, np.nan),
         "r_c": out.r_c[0].T.ravel(),
         "psi_m": psi.T.ravel(),
-        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.J_DS).T.ravel(),
-        "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.J_IS).T.ravel(),
+        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.j_ds).T.ravel(),
+        "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is).T.ravel(),
         "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
         "valid": out.valid[0].T.ravel(),
     })
+    if out.deviation_mps2 is not None:
+        frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0].T.ravel()).fill_nan(None))
     return frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
                               pl.col("psi_m").fill_nan(None))
 
@@ -242,7 +289,7 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     res_path = residuals_path_for(out)
-    meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.J_DS, "J_IS": result.config.J_IS},
+    meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.j_ds, "J_IS": result.config.j_is},
             "variant": result.config.variant, "tool_version": __version__}
     residual_frame(result).write_parquet(
         res_path, compression="zstd", metadata={RESIDUALS_KEY: json.dumps(meta, sort_keys=True)}

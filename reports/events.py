@@ -28,6 +28,10 @@ KINDS: dict[str, tuple[str, str, str]] = {
     "v2v_stopped": ("corroboration", "warning", "V2V messages stopped"),
     "v2v_stale": ("corroboration", "warning", "V2V messages stopped updating"),
     "v2v_sender_mismatch": ("corroboration", "warning", "V2V message from another sender"),
+    "v2v_content_differs": ("corroboration", "error", "V2V message received with other content than sent"),
+    "v2v_not_sent": ("corroboration", "error", "V2V message received that no log shows as sent"),
+    "v2v_replayed": ("corroboration", "error", "V2V message received long after it was sent"),
+    "v2v_claim_contradicts": ("corroboration", "warning", "V2V claim contradicts the sender's recorded state"),
     "truncated": ("data", "info", "more events of this kind omitted"),
 }
 
@@ -100,3 +104,12 @@ def fmt_s(x: float | None) -> str:
 def fmt_v(x: float | None) -> str:
     """A value for messages, 3 significant digits; ``-`` for None."""
     return "-" if x is None else f"{x:.3g}"
+
+
+def residual_units(findings: dict[str, Any]) -> tuple[str, str]:
+    """Units of ``r_c`` and ``|psi|`` as printed after a value: `` m^2`` and `` m`` for the
+    observer variants; none for the noise-aware variant, whose statistics are ratios to each
+    vehicle's derived threshold (its findings ``config.residual_units``)."""
+    if (findings.get("config") or {}).get("residual_units"):
+        return "", ""
+    return " m^2", " m"
