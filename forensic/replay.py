@@ -249,11 +249,11 @@ def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any
             return None
         return {"until_ns": None, "samples": int(frame["t_ns"].n_unique()), "mode": int(default_mode),
                 "source": "--mode"}
-    first_t = int(known["t_ns"].min())
+    first_t = int(known["t_ns"].to_numpy().min())
     before = int(frame.filter(pl.col("t_ns") < first_t)["t_ns"].n_unique())
     if before == 0:
         return None
-    first_mode = int(known.sort("t_ns")["mode_ref"][0])
+    first_mode = int(known.sort("t_ns")["mode_ref"].to_list()[0])
     return {"until_ns": first_t, "samples": before,
             "mode": int(default_mode) if default_mode is not None else first_mode,
             "source": "--mode" if default_mode is not None else "first broadcast"}

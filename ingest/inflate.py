@@ -13,7 +13,7 @@ import io
 from pathlib import Path
 from typing import BinaryIO
 
-import lz4.frame
+import lz4.frame  # type: ignore[import-untyped]
 import zstandard
 
 from ingest.limits import Budget, option_name

@@ -14,6 +14,7 @@ import io
 import mmap
 import struct
 from dataclasses import dataclass
+from typing import Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile
@@ -37,7 +38,7 @@ from mcap.records import (
 
 CHUNK_OPCODE = 0x06
 _MESSAGE_OPCODE = 0x05
-_READERS: dict[int, type] = {
+_READERS: dict[int, Any] = {
     0x01: Header, 0x02: Footer, 0x03: Schema, 0x04: Channel, 0x07: MessageIndex,
     0x08: ChunkIndex, 0x09: Attachment, 0x0A: AttachmentIndex, 0x0B: Statistics, 0x0C: Metadata,
     0x0D: MetadataIndex, 0x0E: SummaryOffset, 0x0F: DataEnd,
@@ -96,7 +97,7 @@ def parse_fields(opcode: int, body: bytes) -> McapRecord | None:
         Broken: a field overruns the body or does not decode (offset 0; the caller locates).
     """
     if opcode == _MESSAGE_OPCODE:
-        cls: type | None = Message
+        cls: Any = Message
     else:
         cls = _READERS.get(opcode)
     if cls is None:
