@@ -1,7 +1,7 @@
 """Per-vehicle incident timelines (``forensic.incidents/1``, docs/reports.md).
 
 Built from what the replay wrote (findings and residual series) and from the trace's
-recorded columns (corroborating evidence, :mod:`reports.evidence`). Nothing here reruns the
+recorded columns (corroborating evidence, :mod:`forensic.evidence`). Nothing here reruns the
 observer bank: detections and isolations are the findings' excursions, annotated with the
 residual values at those times.
 """
@@ -17,9 +17,9 @@ import numpy as np
 import polars as pl
 
 from forensic import __version__
+from forensic.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
+from forensic.evidence import EvidenceOptions, forward_fill, log_evidence
 from forensic.provenance import dumps_deterministic
-from reports.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
-from reports.evidence import EvidenceOptions, forward_fill, log_evidence
 from reports.sources import Bundle
 
 INCIDENTS_FORMAT = "forensic.incidents/1"

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from forensic import __version__
-from reports.events import FOXGLOVE_LEVELS
+from forensic.events import FOXGLOVE_LEVELS
 from reports.sources import Bundle
 
 _TIME = {"type": "object", "title": "time",

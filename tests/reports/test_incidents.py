@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
+from forensic.events import KINDS
 from forensic.provenance import dumps_deterministic
 from forensic.trace import read_trace
-from reports.events import KINDS
 from reports.incidents import INCIDENTS_FORMAT, build_incidents
 from reports.sources import findings_digest, load_bundle
 from tests.reports.conftest import write_modified

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import polars as pl
 
+from forensic.evidence import EvidenceOptions, forward_fill, keyed_runs, log_evidence, runs
 from forensic.trace import Trace, conform, new_metadata
-from reports.evidence import EvidenceOptions, forward_fill, keyed_runs, log_evidence, runs
 
 K = 100  # samples at 10 Hz: 10 s
 NAMES = {1: "highway", 2: "urban"}

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from forensic.events import fmt_s, fmt_v, make_event, round_s, source
 from forensic.trace import Trace
-from reports.events import fmt_s, fmt_v, make_event, round_s, source
 
 #: Trace column -> message kind of the V2X log convention (for citing the original topic).
 COLUMN_TOPIC_KIND = {
