@@ -15,6 +15,9 @@ from forensic import __version__
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
 from forensic.trace import Trace, summarize
+from forensic.trace_values import Warning as TraceWarning
+from forensic.trace_values import ns_to_s
+from forensic.verdict import NO_MODE_CODE, NO_V2V_CODE, NO_V2V_LOCATION, decide
 
 FINDINGS_FORMAT = "forensic.findings/1"
 RESIDUALS_FORMAT = "forensic.residuals/1"
@@ -43,7 +46,7 @@ def truth_onsets(trace: Trace) -> list[dict[str, Any]] | None:
         hit = trace.frame.filter(pl.col(col)).group_by("vehicle").agg(pl.col("t_ns").min()).sort("vehicle")
         for r in hit.iter_rows(named=True):
             out.append({"vehicle": int(r["vehicle"]), "channel": channel,
-                        "from_s": _round((r["t_ns"] - t0) / 1e9)})
+                        "from_s": _round(ns_to_s(r["t_ns"] - t0))})
     return sorted(out, key=lambda d: (d["vehicle"], d["channel"]))
 
 
@@ -107,6 +110,9 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         if iso_s is not None:
             isolated.append(i)
     firsts = [v["v2x_detected_s"] for v in vehicles if v["v2x_detected_s"] is not None]
+    model_warnings = _model_warnings(trace)
+    verdict = decide(detected, sum(1 for v in vehicles if v.get("evaluated_fraction")),
+                     not any(w["code"] == NO_V2V_CODE for w in model_warnings))
     summary = summarize(trace)
     inputs = []
     if trace_path is not None:
@@ -131,7 +137,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         "config": cfg.to_json(),
         "residuals": None,
         "summary": {
-            "attacked": bool(detected),
+            "attacked": verdict.attacked,
+            "verdict": str(verdict),
             "v2x_detected": detected,
             "v2i_isolated": isolated,
             "v2v_only": [i for i in detected if i not in isolated],
@@ -139,7 +146,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         },
         "vehicles": vehicles,
         "truth": truth_onsets(trace),
-        "warnings": _model_warnings(trace),
+        "warnings": model_warnings,
     }
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
@@ -149,16 +156,18 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
 def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     """What limits the reading of the verdicts, from what the trace did not record."""
     frame = trace.frame
+    src = str(trace.path or "trace")
     out = []
     followers = frame.filter(pl.col("vehicle") > 0)
     if followers.height and followers["v2v_u_rx_mps2"].null_count() == followers.height:
-        out.append({"source": str(trace.path or "trace"), "location": "column v2v_u_rx_mps2",
-                    "message": "no V2V message recorded: the platoon may not run CACC (human drivers or "
-                               "ACC); a flag then measures a departure from the paper's CACC model, not "
-                               "necessarily an attack"})
+        out.append(TraceWarning(
+            NO_V2V_CODE, src, NO_V2V_LOCATION,
+            "no V2V message recorded: the platoon may not run CACC (human drivers or ACC); a flag then "
+            "measures a departure from the paper's CACC model, not necessarily an attack").to_json())
     if frame["mode_ref"].null_count() == frame.height:
-        out.append({"source": str(trace.path or "trace"), "location": "column mode_ref",
-                    "message": "no infrastructure mode recorded: the bank ran with the mode given by --mode"})
+        out.append(TraceWarning(
+            NO_MODE_CODE, src, "column mode_ref",
+            "no infrastructure mode recorded: the bank ran in the default mode given to the replay").to_json())
     return out
 
 

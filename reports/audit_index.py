@@ -15,12 +15,21 @@ AUDIT_FORMAT = "forensic.audit/1"
 
 #: Columns of summary.csv, in order.
 CSV_COLUMNS = ("name", "source", "kind", "format", "status", "attacked", "v2x_detected", "v2i_isolated",
-               "v2v_only", "first_detection_s", "n_vehicles", "duration_s", "warnings", "report", "error")
+               "v2v_only", "first_detection_s", "n_vehicles", "duration_s", "warnings", "report", "error",
+               "verdict")
+
+#: First characters that make a spreadsheet read a cell as a formula (or shift it).
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
 
 
 def summary_document(rows: list[dict[str, Any]], skipped: list[dict[str, str]], inputs: list[str],
-                     variant: str, generated_at: str) -> dict[str, Any]:
-    """The audit summary: counts, one row per input (sorted by source) and what was skipped."""
+                     options: dict[str, Any], generated_at: str) -> dict[str, Any]:
+    """The audit summary: counts, one row per input (sorted by source) and what was skipped.
+
+    Args:
+        options: the replay options as JSON (``ReplayOptions.to_json``); ``variant`` is
+            also kept at the top level.
+    """
     logs = sorted(rows, key=lambda r: (r["source"], r["name"]))
     ok = [r for r in logs if r["status"] == "ok"]
     return {
@@ -28,15 +37,30 @@ def summary_document(rows: list[dict[str, Any]], skipped: list[dict[str, str]], 
         "tool_version": __version__,
         "generated_at": generated_at,
         "inputs": list(inputs),
-        "variant": variant,
+        "variant": options.get("variant"),
+        "options": options,
         "counts": {"found": len(logs), "audited": len(ok), "errors": len(logs) - len(ok),
-                   "attacked": sum(1 for r in ok if r.get("attacked")), "skipped": len(skipped)},
+                   "attacked": sum(1 for r in ok if r.get("attacked")),
+                   "model_departure": sum(1 for r in ok if r.get("verdict") == "model_departure"),
+                   "skipped": len(skipped)},
         "logs": logs,
         "skipped": skipped,
     }
 
 
+def neutralise(cell: str) -> str:
+    """A CSV cell a spreadsheet shows as text: a cell starting with ``= + - @``, tab or CR gets
+    a leading apostrophe (OWASP's advice against formula injection); control characters other
+    than those become spaces."""
+    cell = "".join(" " if (ord(c) < 32 and c not in "\t\r") or 127 <= ord(c) < 160 else c for c in cell)
+    return "'" + cell if cell.startswith(FORMULA_STARTS) else cell
+
+
 def _cell(value: Any) -> str:
+    return neutralise(_plain(value))
+
+
+def _plain(value: Any) -> str:
     if value is None:
         return ""
     if isinstance(value, bool):
@@ -49,7 +73,7 @@ def _cell(value: Any) -> str:
 
 
 def summary_csv(doc: dict[str, Any]) -> str:
-    """One CSV row per input (no wall-clock field)."""
+    """One CSV row per input (no wall-clock field); every cell neutralised (:func:`neutralise`)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
     w.writerow(CSV_COLUMNS)

@@ -20,6 +20,8 @@ from forensic import __version__
 from forensic.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
 from forensic.evidence import EvidenceOptions, forward_fill, log_evidence
 from forensic.provenance import dumps_deterministic
+from forensic.trace_values import warning_records
+from forensic.verdict import Verdict, findings_verdict
 from reports.sources import Bundle
 
 INCIDENTS_FORMAT = "forensic.incidents/1"
@@ -231,11 +233,8 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
         "vehicles": vehicles,
         "truth": fnd.get("truth"),
         "notes": notes,
-        "warnings": list(bundle.warnings) + [
-            {"source": str(w.get("source", "findings")), "location": str(w.get("location", "")),
-             "message": str(w.get("message", ""))}
-            for w in (fnd.get("warnings") or []) if isinstance(w, dict)
-        ],
+        "warnings": list(bundle.warnings) + warning_records(
+            [w for w in (fnd.get("warnings") or []) if isinstance(w, dict)], "findings"),
     }
 
 
@@ -254,7 +253,12 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
     evid = [e["t_s"] for v in vehicles if v["index"] in attacked for e in v["events"]
             if e["category"] == "corroboration"]
     monitored = sum(1 for v in vehicles if v["monitored"])
-    if attacked:
+    verdict = findings_verdict(fnd)
+    if verdict is Verdict.MODEL_DEPARTURE:
+        headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
+                    "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
+                    "attack by itself.")
+    elif verdict is Verdict.ATTACK:
         parts = []
         if v2i:
             iso = min(v["isolated_s"] for v in vehicles if v["index"] in v2i)
@@ -262,18 +266,16 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         if v2v:
             parts.append(f"V2V attack on {_list(v2v)}")
         headline = f"The platoon was attacked: {'; '.join(parts)}; first detection at {fmt_s(first)}."
+    elif verdict is Verdict.NOT_EVALUATED:
+        headline = (f"Not evaluated: none of the {monitored} monitored vehicles had a sample the observers "
+                    "could evaluate.")
     else:
         headline = f"No attack detected on the {monitored} monitored vehicles."
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
-    no_v2x = any(str(w.get("location", "")) == "column v2v_u_rx_mps2"
-                 for w in (fnd.get("warnings") or []) if isinstance(w, dict))
-    if attacked and no_v2x:
-        headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
-                    "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
-                    "attack by itself.")
     return {
-        "attacked": bool(attacked),
+        "attacked": verdict.attacked,
+        "verdict": str(verdict),
         "headline": headline,
         "attacked_vehicles": attacked,
         "v2i": v2i,

@@ -13,6 +13,7 @@ import copy
 import hashlib
 import json
 import os
+import stat
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from forensic.errors import ForensicError
 from forensic.findings import FINDINGS_FORMAT, RESIDUALS_FORMAT, RESIDUALS_KEY, residuals_path_for
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.trace import Trace, read_trace
+from forensic.trace_values import Warning as TraceWarning
 from reports.errors import ReportError
 
 #: Columns of the residual series the reporter uses (docs/findings-format.md).
@@ -66,7 +68,7 @@ class Bundle:
         residuals: the residual series, or None if missing or unreadable.
         trace: the trace, or None if missing, unreadable or not the one replayed.
         sources: the files read, with their verification status.
-        warnings: ``{"source", "location", "message"}`` records of what was wrong.
+        warnings: warning records (``code``, ``source``, ``location``, ``message``, ``count``).
     """
 
     findings_path: Path
@@ -74,11 +76,11 @@ class Bundle:
     residuals: pl.DataFrame | None
     trace: Trace | None
     sources: list[SourceFile] = field(default_factory=list)
-    warnings: list[dict[str, str]] = field(default_factory=list)
+    warnings: list[dict[str, Any]] = field(default_factory=list)
 
-    def warn(self, source: str, location: str, message: str) -> None:
-        """Record a warning."""
-        self.warnings.append({"source": source, "location": location, "message": message})
+    def warn(self, source: str, location: str, message: str, code: str = "input_file") -> None:
+        """Record a warning (a :class:`forensic.trace_values.Warning` record)."""
+        self.warnings.append(TraceWarning(code, source, location, message).to_json())
 
     def source(self, role: str) -> SourceFile | None:
         """The source file of a role, if any."""
@@ -146,7 +148,33 @@ def load_bundle(findings_path: str | os.PathLike[str], trace_override: str | os.
     return bundle
 
 
-def _verify(bundle: Bundle, role: str, path: Path, expected: str | None) -> SourceFile:
+def _regular_size(path: Path) -> int | None:
+    """The size of a regular file, or None (missing, a folder, FIFO, device or socket)."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_size if stat.S_ISREG(st.st_mode) else None
+
+
+def _verify(bundle: Bundle, role: str, path: Path, expected: str | None, expected_size: int | None = None,
+            trusted: bool = False) -> SourceFile | None:
+    """Check a file the findings name against its recorded size and sha256 *before* it is read.
+
+    A file that is not regular, or whose size or sha256 differs from the record, is not read
+    (a warning says why) unless ``trusted`` (the user named it explicitly): then it is used
+    with a warning. Returns None when the file must not be read.
+    """
+    size = _regular_size(path)
+    if size is None:
+        bundle.sources.append(SourceFile(role, str(path), None, expected, "rejected"))
+        bundle.warn(role, str(path), "not a regular file; not read")
+        return None
+    if expected_size is not None and size != expected_size and not trusted:
+        bundle.sources.append(SourceFile(role, str(path), None, expected, "mismatch"))
+        bundle.warn(role, str(path), f"size {size} B differs from {expected_size} B recorded in the findings; "
+                    "not the replayed file, not read")
+        return None
     actual = sha256_file(path)
     if expected is None:
         status = "unverified"
@@ -155,7 +183,11 @@ def _verify(bundle: Bundle, role: str, path: Path, expected: str | None) -> Sour
     else:
         status = "mismatch"
         bundle.warn(role, str(path), f"sha256 {actual} differs from {expected} recorded in the findings; "
-                    "the file changed since the replay (used anyway)")
+                    + ("the file changed since the replay (used anyway: named explicitly)" if trusted
+                       else "the file changed since the replay; not read"))
+        if not trusted:
+            bundle.sources.append(SourceFile(role, str(path), actual, expected, status))
+            return None
     src = SourceFile(role, str(path), actual, expected, status)
     bundle.sources.append(src)
     return src
@@ -170,6 +202,8 @@ def _load_residuals(bundle: Bundle) -> None:
         bundle.warn("residuals", str(path), "residual series not found; residual plots and evidence values omitted")
         return
     src = _verify(bundle, "residuals", path, rec.get("sha256"))
+    if src is None:
+        return
     try:
         meta_raw = (pq.read_metadata(path).metadata or {}).get(RESIDUALS_KEY.encode())
         meta = json.loads(meta_raw) if meta_raw else {}
@@ -196,7 +230,9 @@ def _trace_candidates(bundle: Bundle, recorded: str) -> list[Path]:
 
 
 def _load_trace(bundle: Bundle, override: str | os.PathLike[str] | None) -> None:
-    rec = next((i for i in bundle.findings.get("inputs") or [] if i.get("role") == "trace"), None)
+    inputs = bundle.findings.get("inputs")
+    rec = next((i for i in (inputs if isinstance(inputs, list) else [])
+                if isinstance(i, dict) and i.get("role") == "trace" and isinstance(i.get("path"), str)), None)
     expected = rec.get("sha256") if rec else None
     if override is not None:
         path: Path | None = Path(override)
@@ -207,13 +243,18 @@ def _load_trace(bundle: Bundle, override: str | os.PathLike[str] | None) -> None
                     "kinematics plots omitted (pass --trace)")
         return
     else:
-        path = next((c for c in _trace_candidates(bundle, rec["path"]) if c.is_file()), None)
+        path = next((c for c in _trace_candidates(bundle, str(rec["path"])) if os.path.lexists(c)), None)
         if path is None:
             bundle.sources.append(SourceFile("trace", rec["path"], None, expected, "missing"))
             bundle.warn("trace", rec["path"], "trace not found; log evidence and kinematics plots omitted "
                         "(pass --trace)")
             return
-    src = _verify(bundle, "trace", path, expected)
+    size = rec.get("size_bytes") if rec else None
+    checked = _verify(bundle, "trace", path, expected, size if isinstance(size, int) else None,
+                      trusted=override is not None)
+    if checked is None:
+        return
+    src = checked
     try:
         trace = read_trace(path)
     except ForensicError as err:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 from rich.console import Console
@@ -9,8 +10,27 @@ from rich.markup import escape
 from rich.table import Table
 
 from forensic.events import fmt_s
+from forensic.verdict import Verdict
 
 _LEVEL_STYLE = {"error": "bold red", "warning": "yellow", "info": "cyan"}
+
+#: C0 controls, DEL and C1 controls: never written to a terminal from data.
+_CONTROLS = re.compile("[\x00-\x1f\x7f-\x9f]")
+
+
+def strip_controls(text: str) -> str:
+    """Text safe for a terminal: every control character (an escape sequence's ESC, CR, BEL,
+    newlines, ...) shown as ``\\xNN`` instead of acting on the terminal; one line."""
+    return _CONTROLS.sub(lambda m: f"\\x{ord(m.group()):02x}", text)
+
+
+class SafeConsole(Console):
+    """A rich console that strips control characters from every string it renders (cells of
+    tables included), so a vehicle id or path holding an escape sequence cannot drive the
+    terminal. Rich's own styling is added after, and still works."""
+
+    def render_str(self, text: str, *args: Any, **kwargs: Any) -> Any:
+        return super().render_str(strip_controls(text), *args, **kwargs)
 
 
 def _cite(src: dict[str, Any]) -> str:
@@ -56,7 +76,9 @@ def print_warnings(doc: dict[str, Any], console: Console) -> None:
 def print_report(doc: dict[str, Any], console: Console) -> None:
     """Print the headline, notes, the verdict table and the timelines of vehicles with events."""
     s = doc["summary"]
-    console.print(f"[bold {'red' if s['attacked'] else 'green'}]{escape(s['headline'])}[/]")
+    verdict = Verdict(s["verdict"]) if s.get("verdict") in Verdict._value2member_map_ else (
+        Verdict.ATTACK if s.get("attacked") else Verdict.NONE)
+    console.print(f"[bold {verdict.colour}]{escape(s['headline'])}[/]")
     for n in doc["notes"]:
         console.print(f"note: {escape(n)}")
     console.print(summary_table(doc))

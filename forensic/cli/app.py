@@ -9,17 +9,19 @@ from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
-from rich.console import Console
 
 from forensic import __version__
+from forensic.app.guard import OutputGuard
 from forensic.errors import ForensicError
+from reports.terminal import SafeConsole, strip_controls
 
-#: Exit codes: 0 done, 1 findings (where asked), 2 usage, 3 input errors.
+#: Exit codes: 0 done, 1 findings (where asked), 2 usage, 3 input errors, 130 interrupted.
 EXIT_FINDINGS = 1
 EXIT_USAGE = 2
 EXIT_INPUT = 3
+EXIT_INTERRUPTED = 130
 
-console_err = Console(stderr=True, highlight=False, soft_wrap=True)
+console_err = SafeConsole(stderr=True, highlight=False, soft_wrap=True)
 
 app = typer.Typer(
     name="forensic",
@@ -49,44 +51,56 @@ def _root(
     """Offline log forensics for CAV platoons."""
 
 
+def one_line(text: str) -> str:
+    """A message on one line, safe for a terminal (control characters shown as ``\\xNN``)."""
+    return strip_controls(" ".join(str(text).split()))
+
+
+def fail(message: str) -> None:
+    """Print ``error: MESSAGE`` as one line on stderr."""
+    console_err.print(f"error: {one_line(message)}", markup=False, highlight=False)
+
+
 def handle_errors(func: F) -> F:
-    """Turn project errors into one clear line on stderr and exit code 3."""
+    """Turn every error into one line on stderr: project and OS errors exit 3, an interrupt
+    130, anything else (a bug) 3 with its type named; never a traceback."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
         except ForensicError as err:
-            console_err.print(f"error: {err}", markup=False, highlight=False)
+            fail(str(err))
             raise typer.Exit(EXIT_INPUT) from None
         except OSError as err:
             where = f"{err.filename}: " if err.filename else ""
-            console_err.print(f"error: {where}{err.strerror or err}", markup=False, highlight=False)
+            fail(f"{where}{err.strerror or err}")
+            raise typer.Exit(EXIT_INPUT) from None
+        except KeyboardInterrupt:
+            fail("interrupted")
+            raise typer.Exit(EXIT_INTERRUPTED) from None
+        except MemoryError:
+            fail("out of memory")
+            raise typer.Exit(EXIT_INPUT) from None
+        except (typer.Exit, typer.Abort, click_exceptions()):
+            raise
+        except Exception as err:  # a bug: still one line, and the exit code of an error
+            fail(f"internal error ({type(err).__name__}: {err}); please report it")
             raise typer.Exit(EXIT_INPUT) from None
 
     return wrapper  # type: ignore[return-value]
 
 
-def refuse_overwriting_inputs(inputs: list[Path | None], outputs: list[tuple[str, Path | None]]) -> None:
-    """Evidence is never written to: refuse an output that is an input, or a folder.
+def click_exceptions() -> type[BaseException]:
+    """The base class of Typer's usage errors (Typer vendors its own Click)."""
+    from typer import BadParameter
 
-    Args:
-        inputs: the files the command reads (None entries are ignored).
-        outputs: ``(option name, path)`` of each file the command would write.
+    return next(c for c in BadParameter.__mro__ if c.__name__ == "ClickException")
 
-    Raises:
-        ConfigError: an output path is one of the inputs or an existing folder.
-    """
-    from forensic.errors import ConfigError
 
-    resolved = {p.resolve() for p in inputs if p is not None and p.exists()}
-    for option, out in outputs:
-        if out is None:
-            continue
-        if out.exists() and out.is_dir():
-            raise ConfigError(f"{option} {out}: is a directory; give a file name")
-        if out.exists() and out.resolve() in resolved:
-            raise ConfigError(f"{option} {out}: is an input; inputs are never written to")
+def output_guard(inputs: list[Path | None]) -> OutputGuard:
+    """The output guard of a command reading ``inputs`` (:mod:`forensic.app.guard`)."""
+    return OutputGuard.reading(inputs)
 
 
 def write_stdout(text: str) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -12,8 +12,23 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors
-from forensic.observer import DEFAULT_VARIANT, VARIANTS
+from forensic.app.audit import DEFAULT_LOG_MEMORY_MB, DEFAULT_LOG_TIMEOUT_S, Limits
+from forensic.app.options import DEFAULT_GAP_S
+from forensic.cli.app import EXIT_INTERRUPTED, app, console_err, fail, handle_errors, one_line
+from forensic.cli.replay_options import (
+    GainsOpt,
+    GapOpt,
+    IsolatorStartOpt,
+    JdsOpt,
+    JisOpt,
+    ModeOpt,
+    ThresholdsOpt,
+    V2vLossOpt,
+    VariantOpt,
+    replay_options,
+)
+from forensic.observer import DEFAULT_VARIANT
+from forensic.verdict import Verdict
 
 
 def default_workers() -> int:
@@ -25,24 +40,34 @@ def default_workers() -> int:
 @handle_errors
 def audit_command(
     paths: Annotated[list[Path], typer.Argument(metavar="PATH...", help="Log or trace files, or folders searched recursively.")],
-    out: Annotated[Path, typer.Option("--out", help="Output folder: index.html, summary.json, summary.csv, logs/NAME/.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder (new, or one holding no earlier audit): index.html, summary.json, summary.csv, logs/NAME-HASH/.")],
     workers: Annotated[int | None, typer.Option("--workers", help="Local worker processes (default min(2, CPUs)).")] = None,
     scheduler: Annotated[str | None, typer.Option("--scheduler", help="Run on a Dask cluster: tcp://HOST:PORT.")] = None,
-    fail_on_findings: Annotated[bool, typer.Option("--fail-on-findings", help="Exit 1 when any log shows an attack.")] = False,
-    variant: Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")] = DEFAULT_VARIANT,
+    fail_on_findings: Annotated[bool, typer.Option("--fail-on-findings", help="Exit 1 when any log's verdict is an attack.")] = False,
+    log_timeout: Annotated[float, typer.Option("--log-timeout", help="Seconds one log may take in a local worker; then it is stopped and listed as an error.")] = DEFAULT_LOG_TIMEOUT_S,
+    log_memory: Annotated[int, typer.Option("--log-memory", help="Address-space limit of a local worker, MiB; a log over it is listed as an error.")] = DEFAULT_LOG_MEMORY_MB,
+    variant: VariantOpt = DEFAULT_VARIANT,
+    gains: GainsOpt = None,
+    thresholds: ThresholdsOpt = None,
+    j_ds: JdsOpt = None,
+    j_is: JisOpt = None,
+    mode: ModeOpt = None,
+    gap_s: GapOpt = DEFAULT_GAP_S,
+    isolator_start: IsolatorStartOpt = None,
+    v2v_loss: V2vLossOpt = None,
 ) -> None:
     """Audit many logs: per log findings, residuals, incidents and an HTML report, plus an index.
 
-    Exit codes: 0 done (at least one log audited), 1 with --fail-on-findings when any log
-    shows an attack, 2 usage, 3 when nothing was found or no input could be audited.
+    Takes every option of `forensic replay`. Exit codes: 0 done (at least one log audited),
+    1 with --fail-on-findings when any log's verdict is an attack, 2 usage, 3 when nothing
+    was found or no input could be audited, 130/143 interrupted (SIGINT/SIGTERM).
     """
-    from reports.audit import discover, exit_code, output_names, run_jobs
-    from reports.audit_index import summary_document, write_index
+    from forensic.app.audit import Interrupted, exit_code
+    from forensic.app.audit_run import run_audit
     from reports.errors import ReportError
     from reports.incidents import utc_now
 
-    if variant not in VARIANTS:
-        raise typer.BadParameter(f"{variant!r}; known variants: {', '.join(VARIANTS)}", param_hint="--variant")
+    options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
     if workers is not None and workers < 1:
         raise typer.BadParameter(f"must be >= 1, got {workers}", param_hint="--workers")
     if workers is not None and scheduler is not None:
@@ -51,52 +76,64 @@ def audit_command(
     if scheduler is not None and "://" not in scheduler:
         raise typer.BadParameter(f"expected an address like tcp://HOST:PORT, got {scheduler!r}",
                                  param_hint="--scheduler")
-    candidates, skipped = discover(paths, out)
-    generated_at = utc_now()
-    inputs = [p.as_posix() for p in paths]
-    if not candidates:
-        write_index(summary_document([], skipped, inputs, variant, generated_at), out)
-        raise ReportError(f"no logs or traces found in {', '.join(inputs)} ({len(skipped)} file(s) skipped)")
-    names = output_names(candidates)
-    jobs = [{"path": os.path.abspath(c.path), "display": c.display, "kind": c.kind, "name": name,
-             "out": os.path.abspath(out / "logs" / name), "variant": variant, "generated_at": generated_at}
-            for c, name in zip(candidates, names, strict=True)]
-    where = f"Dask scheduler {scheduler}" if scheduler else f"{workers or default_workers()} local process(es)"
-    console_err.print(f"auditing {len(jobs)} input(s) on {where}", markup=False, highlight=False)
+    limits = Limits(timeout_s=log_timeout, memory_mb=log_memory)
+    try:
+        limits.validate()
+    except ValueError as err:
+        raise typer.BadParameter(str(err), param_hint="--log-timeout" if "time" in str(err) else "--log-memory") from None
+    n_workers = workers or default_workers()
+    where = f"Dask scheduler {scheduler}" if scheduler else f"{n_workers} local process(es)"
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console_err, disable=not console_err.is_terminal, transient=True) as progress:
-        task = progress.add_task("audit", total=len(jobs))
-        rows = run_jobs(jobs, workers or default_workers(), scheduler,
-                        on_done=lambda row: progress.advance(task))
-    doc = summary_document(rows, skipped, inputs, variant, generated_at)
-    written = write_index(doc, out)
-    print_summary(doc, Console())
-    for r in doc["logs"]:
-        if r["status"] != "ok":
-            where = "" if r["source"] in r["error"] else f"{r['source']}: "
-            console_err.print(f"error: {where}{r['error']}", markup=False, highlight=False)
-    c = doc["counts"]
-    console_err.print(f"wrote {written['html']}: {c['audited']} audited, {c['errors']} error(s), "
-                      f"{c['attacked']} with findings, {c['skipped']} skipped", markup=False, highlight=False)
-    code = exit_code(rows, fail_on_findings)
+        task = progress.add_task("audit", total=None)
+
+        def started(n: int) -> None:
+            progress.update(task, total=n)
+            console_err.print(f"auditing {n} input(s) on {where}", markup=False, highlight=False)
+
+        try:
+            outcome = run_audit(paths, out, options, utc_now(), n_workers, scheduler, limits,
+                                on_start=started, on_done=lambda row: progress.advance(task))
+        except Interrupted as stop:
+            progress.stop()
+            fail(f"interrupted by {stop}: every worker stopped; nothing written to {out}")
+            raise typer.Exit(EXIT_INTERRUPTED if stop.signum == 2 else 128 + stop.signum) from None
+    doc = outcome.summary
+    print_summary(doc)
+    for r in outcome.rows:
+        if r.status != "ok" and r.error:
+            fail(r.error)
+    c: dict[str, Any] = doc["counts"]  # type: ignore[assignment]
+    if not outcome.rows:
+        raise ReportError(f"no logs or traces found in {', '.join(p.as_posix() for p in paths)} "
+                          f"({c['skipped']} entries skipped; {outcome.written['json']} lists them)")
+    console_err.print(f"wrote {outcome.written['html']}: {c['audited']} audited, {c['errors']} error(s), "
+                      f"{c['attacked']} with an attack, {c['model_departure']} with model departures only, "
+                      f"{c['skipped']} skipped", markup=False, highlight=False)
+    code = exit_code(outcome.rows, fail_on_findings)
     if code == 3:
-        raise ReportError(f"none of the {len(rows)} input(s) could be audited")
+        raise ReportError(f"none of the {len(outcome.rows)} input(s) could be audited")
     raise typer.Exit(code)
 
 
-def print_summary(doc: dict, console: Console) -> None:
-    """One table row per input: source, status, verdict."""
+def print_summary(doc: dict[str, Any], console: Console | None = None) -> None:
+    """One table row per input: source, status, verdict (coloured by the verdict)."""
+    from reports.terminal import SafeConsole
+
+    console = console or SafeConsole()
     table = Table(title=f"audit ({doc['variant']})", title_justify="left", expand=True)
-    for col, ratio in (("log", 3), ("status", 1), ("V2X detected", 1), ("V2I isolated", 1),
+    for col, ratio in (("log", 3), ("status", 1), ("verdict", 1), ("V2X detected", 1), ("V2I isolated", 1),
                        ("first detection", 1), ("report / error", 4)):
         table.add_column(col, overflow="fold", ratio=ratio)
     for r in doc["logs"]:
         if r["status"] == "ok":
+            verdict = Verdict(r.get("verdict") or ("attack" if r.get("attacked") else "none"))
             fd = "-" if r["first_detection_s"] is None else f"{r['first_detection_s']:.2f} s"
-            table.add_row(escape(r["source"]), "ok", " ".join(map(str, r["v2x_detected"])) or "-",
+            table.add_row(escape(r["source"]), "ok", str(verdict), " ".join(map(str, r["v2x_detected"])) or "-",
                           " ".join(map(str, r["v2i_isolated"])) or "-", fd, escape(r["outputs"].get("html", "-")),
-                          style="bold red" if r["attacked"] else None)
+                          style=f"bold {verdict.colour}" if verdict.flagged else None)
         else:
-            err = r["error"] if len(r["error"]) <= 90 else r["error"][:87] + "..."
-            table.add_row(escape(r["source"]), "error", "-", "-", "-", escape(err), style="yellow")
+            err = one_line(r["error"] or "")
+            err = err if len(err) <= 90 else err[:87] + "..."
+            table.add_row(escape(r["source"]), "error", "-", "-", "-", "-", escape(err), style="yellow")
     console.print(table)

@@ -10,13 +10,15 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from forensic.app.guard import write_text_atomic
 from forensic.calibration import UNITS, CalibrationSetup, calibrate
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
-from forensic.cli.replay import bank_config
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.replay_options import replay_options
 from forensic.errors import ConfigError
 from forensic.model import PlatoonModel
 from forensic.observer import DEFAULT_VARIANT, VARIANTS
 from forensic.provenance import dumps_deterministic
+from reports.terminal import SafeConsole
 
 
 def parse_list(text: str, option: str) -> tuple[str, ...]:
@@ -59,19 +61,19 @@ def calibrate_command(
                              rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
                              chunk_runs=chunk, workers=workers, is_null=is_null)
     setup.validate()
-    config = bank_config(PlatoonModel(), variant, gains, None, None, None, 1.0)
-    if out is not None and out.is_dir():
-        raise ConfigError(f"--out {out}: is a directory")
+    config = replay_options(variant, gains).bank_config(PlatoonModel())
+    trace_profiles = [Path(p.rsplit(":", 1)[0] if p.rsplit(":", 1)[-1] in ("highway", "urban") else p)
+                      for p in setup.profiles if p.endswith(".parquet") or ".parquet:" in p]
+    output_guard([gains, *trace_profiles]).check("--out", out)
     doc = calibrate(setup, config, gains_source=str(gains) if gains else None)
     text = dumps_deterministic(doc)
     if out is not None:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(text, encoding="utf-8")
-        console_err.print(f"wrote {out}")
+        write_text_atomic(out, text)
+        console_err.print(f"wrote {out}", markup=False)
     if as_json:
         write_stdout(text)
     else:
-        print_thresholds(doc, Console())
+        print_thresholds(doc, SafeConsole())
 
 
 def print_thresholds(doc: dict, console: Console) -> None:

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 
 import typer
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.design import DesignResult, design_gains
 from forensic.design_config import load_design_config
 from forensic.gains import write_gains
@@ -29,6 +29,7 @@ def design_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print the gains and the verdict as JSON on stdout.")] = False,
 ) -> None:
     """Design certified observer gains per driving mode and check Theorem 1 as printed."""
+    output_guard([config]).check("--out", out)
     cfg = load_design_config(config).with_mu(mu)
     result = design_gains(cfg)
     if out is not None:

@@ -12,15 +12,17 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from forensic.app.guard import write_text_atomic
 from forensic.calibration import load_cusum, load_thresholds
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.cli.calibrate import parse_list
-from forensic.cli.replay import bank_config
+from forensic.cli.replay_options import replay_options
 from forensic.errors import ConfigError
 from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, evaluate
 from forensic.model import PlatoonModel
 from forensic.observer import VARIANTS
 from forensic.provenance import dumps_deterministic
+from reports.terminal import SafeConsole
 
 
 def thresholds_by_variant(paths: list[Path]) -> dict[str | None, Path]:
@@ -63,7 +65,7 @@ def evaluate_command(
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
 ) -> None:
     """Run a seeded attack campaign; compare the bank's variants and a CUSUM baseline."""
-    from forensic.evaluation_html import render_html
+    from reports.evaluation import render_html
 
     names = parse_list(variants, "--variants")
     for v in names:
@@ -73,7 +75,11 @@ def evaluate_command(
                             chunk_runs=chunk, workers=workers)
     setup.validate()
     by_variant = thresholds_by_variant(list(thresholds or []))
-    base = bank_config(PlatoonModel(), names[0], gains, None, None, None, 1.0)
+    guard = output_guard([gains, *by_variant.values()])
+    guard.check_all([("--out", out), ("--html", html)])
+    if out is not None and html is not None and os.path.abspath(out) == os.path.abspath(html):
+        raise ConfigError(f"--out and --html name the same file {out}")
+    base = replay_options(names[0], gains).bank_config(PlatoonModel())
     overrides = {}
     for v in names:
         path = by_variant.get(v, by_variant.get(None))
@@ -92,15 +98,12 @@ def evaluate_command(
     text = dumps_deterministic(doc)
     for path, content in ((out, text), (html, render_html(doc) if html else None)):
         if path is not None and content is not None:
-            if path.is_dir():
-                raise ConfigError(f"{path}: is a directory")
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(content, encoding="utf-8")
-            console_err.print(f"wrote {path}")
+            write_text_atomic(path, content)
+            console_err.print(f"wrote {path}", markup=False)
     if as_json:
         write_stdout(text)
     else:
-        print_table(doc, Console())
+        print_table(doc, SafeConsole())
 
 
 def print_table(doc: dict, console: Console) -> None:

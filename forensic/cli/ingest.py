@@ -6,28 +6,14 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import IngestError
 from forensic.provenance import dumps_deterministic
 from forensic.trace import Trace, write_trace
 from ingest.registry import IngestOptions, detect_format, ingest_sources
-
-
-def _check_out(out: Path, sources: list[Path]) -> None:
-    """Refuse an output that would overwrite an input (evidence is never written to).
-
-    Raises:
-        IngestError: ``out`` is one of the sources or a folder.
-    """
-    if out.is_dir():
-        raise IngestError(f"--out {out}: is a folder, expected a trace file path (.parquet)")
-    target = out.resolve()
-    for src in sources:
-        if src.exists() and src.resolve() == target:
-            raise IngestError(f"--out {out}: is an input; inputs are never written to")
+from reports.terminal import SafeConsole
 
 
 def _summary(trace: Trace, out: Path, fmt: str) -> dict[str, Any]:
@@ -65,7 +51,7 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool) -> None:
     if as_json:
         write_stdout(dumps_deterministic(listing))
         return
-    out = Console()
+    out = SafeConsole()
     for item in listing:
         table = Table(title=f"longest platoon chains in {item['path']}")
         for col in ("--platoon", "vehicles", "ids (leader first)", "lane", "about s"):
@@ -106,7 +92,7 @@ def ingest_command(
         return
     if out is None:
         raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
-    _check_out(out, sources)
+    output_guard([*sources, topic_map, msg_dir]).check("--out", out)
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
                             msg_dir=msg_dir, strict=strict)
     trace = ingest_sources(sources, fmt, options)

@@ -9,43 +9,23 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
-from forensic.errors import ConfigError
-from forensic.observer import DEFAULT_VARIANT, VARIANTS, BankConfig
+from forensic.app.options import DEFAULT_GAP_S
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.replay_options import (
+    GainsOpt,
+    GapOpt,
+    IsolatorStartOpt,
+    JdsOpt,
+    JisOpt,
+    ModeOpt,
+    ThresholdsOpt,
+    V2vLossOpt,
+    VariantOpt,
+    replay_options,
+)
+from forensic.observer import DEFAULT_VARIANT
 from forensic.provenance import dumps_deterministic
-from forensic.replay import model_of, replay
-from forensic.trace import read_trace
-
-
-def bank_config(trace_model, variant: str, gains: Path | None, thresholds: Path | None,
-                j_ds: float | None, j_is: float | None, gap_s: float,
-                isolator_start: str | None = None, v2v_loss: str | None = None) -> BankConfig:
-    """Build the bank configuration from CLI options.
-
-    Raises:
-        ConfigError: unknown variant or an invalid gains/thresholds file.
-    """
-    if variant not in VARIANTS:
-        raise ConfigError(f"--variant {variant!r}: known variants: {', '.join(VARIANTS)}")
-    kwargs: dict = {"variant": variant, "model": trace_model, "gap_s": gap_s,
-                    "isolator_start": isolator_start, "v2v_loss": v2v_loss}
-    if gains is not None:
-        from forensic.gains import load_gains
-
-        loaded = load_gains(gains, trace_model)
-        kwargs["C"] = loaded.C
-        kwargs["detector_gains"] = {m: lm[0] for m, lm in loaded.gains.items()}
-        kwargs["isolator_gains"] = {m: lm[1] for m, lm in loaded.gains.items()}
-    if thresholds is not None:
-        from forensic.calibration import load_thresholds
-
-        j = load_thresholds(thresholds)
-        kwargs["J_DS"], kwargs["J_IS"] = j["J_DS"], j["J_IS"]
-    if j_ds is not None:
-        kwargs["J_DS"] = j_ds
-    if j_is is not None:
-        kwargs["J_IS"] = j_is
-    return BankConfig(**kwargs)
+from reports.terminal import SafeConsole
 
 
 @app.command("replay")
@@ -54,44 +34,33 @@ def replay_command(
     trace_path: Annotated[Path, typer.Argument(metavar="TRACE", help="A trace file (.parquet).")],
     out: Annotated[Path, typer.Option("--out", help="Findings file to write (FINDINGS.json); the residual series goes beside it.")],
     as_json: Annotated[bool, typer.Option("--json", help="Print the findings JSON on stdout.")] = False,
-    variant: Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")] = DEFAULT_VARIANT,
-    gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
-    thresholds: Annotated[Path | None, typer.Option("--thresholds", help="Thresholds file from `forensic calibrate`.")] = None,
-    j_ds: Annotated[float | None, typer.Option("--j-ds", help="V2X detection threshold on r_c, m^2 (default 0.25).")] = None,
-    j_is: Annotated[float | None, typer.Option("--j-is", help="V2I isolation threshold on |psi|, m (default 0.75).")] = None,
-    mode: Annotated[str | None, typer.Option("--mode", help="Mode (name or index) where the trace has no mode_ref.")] = None,
-    gap_s: Annotated[float, typer.Option("--gap", help="Longest step between samples that is not a data gap, s.")] = 1.0,
-    isolator_start: Annotated[
-        str | None,
-        typer.Option("--isolator-start", help="Isolator state at the V2X flag: detector (as printed) or measured "
-                     "(default: detector for the paper variants, measured otherwise)."),
-    ] = None,
-    v2v_loss: Annotated[
-        str | None,
-        typer.Option("--v2v-loss", help="What a vehicle does while V2V messages are lost: hold (the last one), "
-                     "drop (the feed-forward) or either (default: hold for the paper variants, either otherwise)."),
-    ] = None,
+    variant: VariantOpt = DEFAULT_VARIANT,
+    gains: GainsOpt = None,
+    thresholds: ThresholdsOpt = None,
+    j_ds: JdsOpt = None,
+    j_is: JisOpt = None,
+    mode: ModeOpt = None,
+    gap_s: GapOpt = DEFAULT_GAP_S,
+    isolator_start: IsolatorStartOpt = None,
+    v2v_loss: V2vLossOpt = None,
 ) -> None:
     """Run the V2X detectors and V2I isolators over a trace; write findings and residuals."""
-    from forensic.findings import residuals_path_for, write_findings
+    from forensic.app.pipeline import replay_trace
+    from forensic.findings import residuals_path_for
 
-    refuse_overwriting_inputs([trace_path, gains, thresholds],
-                              [("--out", out), ("--out (residual series)", residuals_path_for(out))])
-    trace = read_trace(trace_path)
-    model = model_of(trace)
-    config = bank_config(model, variant, gains, thresholds, j_ds, j_is, gap_s, isolator_start, v2v_loss)
-    default_mode = model.mode_by_name(mode).index if mode is not None else None
-    result = replay(trace, config, default_mode)
-    doc = write_findings(result, trace, trace_path, out,
-                         extra_inputs=[("gains", gains), ("thresholds", thresholds)])
+    options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
+    output_guard([trace_path, gains, thresholds]).check_all(
+        [("--out", out), ("--out (residual series)", residuals_path_for(out))])
+    replayed = replay_trace(trace_path, options, out)
+    doc = replayed.findings
     if as_json:
         write_stdout(dumps_deterministic(doc))
     else:
-        print_verdicts(doc, Console())
+        print_verdicts(doc, SafeConsole())
     s = doc["summary"]
     console_err.print(
         f"wrote {out}: {len(s['v2x_detected'])} vehicle(s) detected, {len(s['v2i_isolated'])} isolated "
-        f"(variant {config.variant})"
+        f"(variant {replayed.config.variant}; verdict {replayed.verdict})", markup=False
     )
 
 

@@ -6,9 +6,8 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 
-from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 
 
 @app.command("report")
@@ -23,32 +22,31 @@ def report_command(
     """Summarise findings as per-vehicle incident timelines with evidence from the log.
 
     The residual series is read from beside the findings and the trace from the path the
-    findings record (its sha256 is checked; a changed or missing file is a warning).
+    findings record; each is checked (a regular file, its recorded size and sha256) before
+    it is read, and a changed, missing or irregular file is a warning and is not read.
     """
+    from forensic.app.pipeline import build_report
     from forensic.findings import residuals_path_for
     from forensic.provenance import dumps_deterministic
     from reports.html import render_report, write_text
-    from reports.incidents import build_incidents, write_incidents
+    from reports.incidents import write_incidents
     from reports.mcap_export import export_mcap
-    from reports.sources import load_bundle
-    from reports.terminal import print_report, print_warnings
+    from reports.terminal import SafeConsole, print_report, print_warnings
 
     json_file = None if json_out is None or str(json_out) == "-" else json_out
-    refuse_overwriting_inputs([findings, trace, residuals_path_for(findings)],
-                              [("--html", html), ("--json", json_file), ("--mcap", mcap)])
-    bundle = load_bundle(findings, trace)
-    read = [src.path for src in bundle.sources if src.path is not None]
-    refuse_overwriting_inputs([Path(p) for p in read], [("--html", html), ("--json", json_file), ("--mcap", mcap)])
-    doc = build_incidents(bundle)
+    outputs = [("--html", html), ("--json", json_file), ("--mcap", mcap)]
+    output_guard([findings, trace, residuals_path_for(findings)]).check_all(outputs)
+    bundle, doc = build_report(findings, trace)
+    output_guard([Path(src.path) for src in bundle.sources if src.path is not None]).check_all(outputs)
     print_warnings(doc, console_err)
     to_stdout = json_out is not None and str(json_out) == "-"
     if to_stdout:
         write_stdout(dumps_deterministic(doc))
     else:
-        print_report(doc, Console())
+        print_report(doc, SafeConsole())
     wrote = []
-    if json_out is not None and not to_stdout:
-        wrote.append(str(write_incidents(doc, json_out)))
+    if json_file is not None:
+        wrote.append(str(write_incidents(doc, json_file)))
     if html is not None:
         wrote.append(str(write_text(render_report(bundle, doc), html)))
     if mcap is not None:

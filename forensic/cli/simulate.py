@@ -2,21 +2,23 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, refuse_overwriting_inputs, write_stdout
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import ConfigError
 from forensic.profiles import builtin_profile, profile_from_trace
 from forensic.provenance import dumps_deterministic, input_record
 from forensic.scenarios import BUILTIN_SCENARIOS, get_scenario
 from forensic.simulator import simulate
 from forensic.trace import read_trace, write_trace
+from forensic.trace_values import Warning as TraceWarning
 from ingest.record import record_format_for, record_trace
+from reports.terminal import SafeConsole
 
 
 @app.command("scenarios")
@@ -37,7 +39,7 @@ def scenarios_command(
             for a in s.attacks
         ) or "none"
         table.add_row(s.name, s.profile, f"{s.duration_s:g}", attacks, s.paper_claim)
-    Console().print(table)
+    SafeConsole().print(table)
 
 
 @app.command("simulate")
@@ -74,14 +76,17 @@ def simulate_command(
     sc = sc.with_options(duration_s=duration, seed=seed, rate_hz=rate)
     if leader is None:
         leader = builtin_profile(sc.profile, sc.duration_s)
-    refuse_overwriting_inputs([profile], [("--out", out)])
+    scenario_file = Path(scenario) if scenario.endswith(".toml") else None
+    guard = output_guard([profile, scenario_file])
+    guard.check("--out", out)
     if record is not None:  # refuse before writing anything
         record_format_for(record)
-        if record.exists():
+        guard.check("--record", record, folder=record.is_dir())
+        if os.path.lexists(record):
             raise ConfigError(f"--record {record}: exists already; a recording is never overwritten")
     trace = simulate(sc, leader, provenance=provenance)
     for w in trace.meta["warnings"]:
-        console_err.print(f"warning: {w['location']}: {w['message']}", markup=False, highlight=False)
+        console_err.print(f"warning: {TraceWarning.from_json(w).line()}", markup=False, highlight=False)
     write_trace(trace, out)
     if record is not None:
         record_trace(trace, record)

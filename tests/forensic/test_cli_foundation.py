@@ -141,7 +141,7 @@ def test_input_errors_are_one_line_exit_3(runner: CliRunner, tmp_path: Path) -> 
                     str(bad), "attacks[0].window_s: required")
     _one_line_error(runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path / "z.parquet"),
                                         "--duration", "0"]), "--duration must be > 0")
-    _one_line_error(runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path)]), "is a directory")
+    _one_line_error(runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path)]), "is a folder")
     text = tmp_path / "notes.parquet"
     text.write_text("hello")
     _one_line_error(runner.invoke(app, ["inspect", str(text)]), str(text), "not a Parquet trace")

@@ -20,9 +20,9 @@ from forensic.evaluation import (
     detector_metrics,
     evaluate,
 )
-from forensic.evaluation_html import render_html
 from forensic.observer import BankConfig
 from forensic.provenance import dumps_deterministic
+from reports.evaluation import render_html
 
 SMALL = EvaluationSetup(runs=24, duration_s=20.0, rate_hz=10.0, chunk_runs=24)
 

@@ -40,7 +40,7 @@ def test_replay_refuses_to_overwrite_its_trace(trace_file: Path, tmp_path: Path)
     folder = tmp_path / "adir"
     folder.mkdir()
     result = runner.invoke(app, ["replay", str(trace_file), "--out", str(folder)])
-    assert result.exit_code == 3 and "directory" in result.output
+    assert result.exit_code == 3 and "is a folder" in result.output
     assert not (tmp_path / "adir.residuals.parquet").exists()
 
 

@@ -102,7 +102,7 @@ def test_variant_option(traces: dict[str, Path], tmp_path: Path) -> None:
     assert doc["config"]["variant"] == "paper"
     bad = runner.invoke(app, ["replay", str(traces["paper-v2x-mixed"]), "--out", str(tmp_path / "x.json"),
                               "--variant", "nope"])
-    assert bad.exit_code == 3 and "known variants" in bad.output and "Traceback" not in bad.output
+    assert bad.exit_code == 2 and "known variants" in bad.output and "Traceback" not in bad.output  # usage, as audit
 
 
 def test_threshold_options(traces: dict[str, Path], tmp_path: Path) -> None:

@@ -11,9 +11,9 @@ import polars as pl
 import pytest
 from typer.testing import CliRunner
 
+from forensic.app.discover import Candidate, discover, output_names, slug
 from forensic.cli.app import EXIT_FINDINGS, EXIT_INPUT, EXIT_USAGE, app
 from forensic.trace import Trace, read_trace, write_trace
-from reports.audit import Candidate, discover, output_names, slug
 
 runner = CliRunner()
 STAMP = re.compile(r'("generated_at": ")[^"]*(")|(generated_at )\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ')
@@ -62,19 +62,22 @@ def test_summary_lists_errors_and_logs(first_run: tuple[Path, int, str, str], in
     assert code == 0, stderr
     doc = json.loads((out / "summary.json").read_text())
     assert doc["format"] == "forensic.audit/1"
-    assert doc["counts"] == {"found": 3, "audited": 2, "errors": 1, "attacked": 1, "skipped": 2}
+    assert doc["counts"] == {"found": 3, "audited": 2, "errors": 1, "attacked": 1, "model_departure": 0,
+                             "skipped": 3}
     rows = {Path(r["source"]).name: r for r in doc["logs"]}
     assert rows["garbage.bin"]["status"] == "error" and "garbage.bin" in rows["garbage.bin"]["error"]
     assert rows["mixed.parquet"]["attacked"] and rows["mixed.parquet"]["v2i_isolated"] == [6]
     assert rows["nominal.parquet"]["status"] == "ok" and not rows["nominal.parquet"]["attacked"]
     assert set(rows["garbage.bin"]) == set(rows["mixed.parquet"])
-    assert {Path(s["path"]).name for s in doc["skipped"]} == {"README.md", "old.residuals.parquet"}
-    assert rows["mixed.parquet"]["name"] == "good__mixed.parquet"
+    assert {Path(s["path"]).name for s in doc["skipped"]} == {"README.md", "old.residuals.parquet", ".hidden"}
+    name = rows["mixed.parquet"]["name"]
+    assert re.fullmatch(r"good__mixed\.parquet-[0-9a-f]{8}", name)
+    assert rows["mixed.parquet"]["verdict"] == "attack" and rows["nominal.parquet"]["verdict"] == "none"
     for rel in rows["mixed.parquet"]["outputs"].values():
         assert (out / rel).is_file()
     assert set(rows["mixed.parquet"]["outputs"]) == {"findings", "residuals", "incidents", "html"}
     index = (out / "index.html").read_text()
-    assert 'href="logs/good__mixed.parquet/report.html"' in index and "garbage.bin" in index
+    assert f'href="logs/{name}/report.html"' in index and "garbage.bin" in index
     csv = (out / "summary.csv").read_text().splitlines()
     assert csv[0].startswith("name,source,kind,format,status,attacked") and len(csv) == 4
     assert "error: " in stderr and "garbage.bin" in stderr
@@ -118,12 +121,15 @@ def test_trace_without_mode_ref_is_listed_with_its_error(nominal_run: Path, tmp_
     assert "no mode_ref" in row["error"] and "nomode.parquet" in row["error"]
 
 
-def test_rerun_in_parallel_is_byte_identical(first_run: tuple[Path, int, str, str], inputs: Path) -> None:
+def test_rerun_in_parallel_is_byte_identical(first_run: tuple[Path, int, str, str], inputs: Path,
+                                             tmp_path: Path) -> None:
     out = first_run[0]
     before = snapshot(out)
-    code, _, _ = audit(str(inputs), "--out", str(out))  # default: 2 local processes
+    code, _, stderr = audit(str(inputs), "--out", str(out))  # an earlier audit is never overwritten
+    assert code == EXIT_INPUT and "never overwrites" in stderr and snapshot(out) == before
+    code, _, _ = audit(str(inputs), "--out", str(tmp_path / "again"))  # default: 2 local processes
     assert code == 0
-    assert snapshot(out) == before
+    assert snapshot(tmp_path / "again") == before
 
 
 def test_dask_cluster_gives_the_same_summary(first_run: tuple[Path, int, str, str], inputs: Path,
@@ -154,12 +160,17 @@ def test_names_are_deterministic_and_collision_safe() -> None:
     cands = [Candidate(Path(p), p, rel, "log") for p, rel in
              [("r1/x.mcap", "x.mcap"), ("r2/x.mcap", "x.mcap"), ("r1/X.MCAP", "X.MCAP"), ("r1/y.mcap", "y.mcap")]]
     names = output_names(cands)
-    assert names[3] == "y.mcap"
+    assert re.fullmatch(r"y\.mcap-[0-9a-f]{8}", names[3])
     assert len({n.lower() for n in names}) == 4
     assert all(re.fullmatch(r"[xX]\.(mcap|MCAP)-[0-9a-f]{8}", n) for n in names[:3])
     assert output_names(cands) == names
     long = [Candidate(Path("z"), "z", "d/" * 60 + "f.bag", "log")]
     assert len(output_names(long)[0]) == 80 + 9
+    # A file literally named like another's slug still gets its own folder (different resolved path).
+    twins = [Candidate(Path("r/a/b.mcap"), "r/a/b.mcap", "a/b.mcap", "log"),
+             Candidate(Path("r/a__b.mcap"), "r/a__b.mcap", "a__b.mcap", "log")]
+    a, b = output_names(twins)
+    assert a != b and a.split("-")[0] == b.split("-")[0] == "a__b.mcap"
 
 
 def test_discovery(tmp_path: Path, nominal_run: Path) -> None:
@@ -174,4 +185,4 @@ def test_discovery(tmp_path: Path, nominal_run: Path) -> None:
     shutil.copy(nominal_run.with_suffix(".parquet"), out / "logs" / "old.parquet")
     found, skipped = discover([root, root / "t.parquet"], out)
     assert [(c.rel, c.kind) for c in found] == [("run1_ros2", "log"), ("t.parquet", "trace")]
-    assert skipped == []
+    assert [(s.path, s.reason.split(" (")[0]) for s in skipped] == [(out.as_posix(), "inside the --out folder")]

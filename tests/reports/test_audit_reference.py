@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from reports.audit import discover
+from forensic.app.discover import discover
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples"
 
@@ -16,7 +16,7 @@ def test_reference_drives_in_folders_are_skipped_with_a_reason(tmp_path: Path) -
     shutil.copy(SAMPLES / "logs" / "paper-v2i-fdi.mcap", tmp_path / "log.mcap")
     candidates, skipped = discover([tmp_path], tmp_path / "out")
     assert [c.rel for c in candidates] == ["log.mcap"]
-    reasons = {Path(s["path"]).name: s["reason"] for s in skipped}
+    reasons = {Path(s.path).name: s.reason for s in skipped}
     assert set(reasons) == {"cycle.txt", "ngsim.csv"}
     assert reasons["cycle.txt"].startswith("reference drive (epa)")
     assert reasons["ngsim.csv"].startswith("reference drive (ngsim)")

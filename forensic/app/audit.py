@@ -1,0 +1,372 @@
+"""The batch audit: every input through the pipeline, each in its own bounded worker.
+
+Evidence safety (docs/evidence-safety.md): the audit writes only into a folder it creates
+in this run (a fresh temporary folder beside ``--out``) and moves its entries into place at
+the end, never over an existing entry; nothing it did not create is deleted or
+overwritten.
+
+Bounded resources: locally each log runs in its own worker process (forked from a
+preloaded server) under a time limit and an address-space limit (:class:`Limits`); a log
+that exceeds one, or crashes its worker, becomes an error row naming it, and the others
+finish. SIGINT and SIGTERM stop every worker before the command exits. On a Dask cluster
+(``--scheduler``) the cluster's own worker limits apply.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import multiprocessing.connection
+import multiprocessing.context
+import os
+import re
+import signal
+import socket
+import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future, as_completed
+from contextlib import contextmanager, suppress
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+from forensic.app.discover import Candidate
+from forensic.app.options import ReplayOptions
+from forensic.errors import ConfigError, ForensicError
+
+#: Defaults of the per-log limits (``--log-timeout``, ``--log-memory``).
+DEFAULT_LOG_TIMEOUT_S = 600.0
+DEFAULT_LOG_MEMORY_MB = 4096
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Per-log resource limits of a local audit worker.
+
+    Attributes:
+        timeout_s: wall-clock seconds one log may take (ingest, replay and report).
+        memory_mb: address-space limit of the worker process, MiB (``RLIMIT_AS``).
+    """
+
+    timeout_s: float = DEFAULT_LOG_TIMEOUT_S
+    memory_mb: int = DEFAULT_LOG_MEMORY_MB
+
+    def validate(self) -> None:
+        """Raises: ConfigError: a limit that is not positive."""
+        if not self.timeout_s > 0:
+            raise ConfigError(f"per-log time limit {self.timeout_s!r} s: expected > 0")
+        if self.memory_mb < 256:
+            raise ConfigError(f"per-log memory limit {self.memory_mb} MiB: expected >= 256")
+
+
+@dataclass(frozen=True)
+class AuditJob:
+    """One input to audit.
+
+    Attributes:
+        path: absolute path of the log, bag folder or trace.
+        display: the input as shown in the summary.
+        kind: ``log``, ``trace``, ``missing`` or ``refused``.
+        name: its output folder name (``logs/NAME``).
+        root: the folder this run writes into (the temporary audit folder), absolute.
+        options: the replay options (paths absolute).
+        generated_at: the audit's one wall-clock field.
+        reason: why a ``missing``/``refused`` input is not audited.
+    """
+
+    path: str
+    display: str
+    kind: str
+    name: str
+    root: str
+    options: ReplayOptions
+    generated_at: str
+    reason: str | None = None
+
+
+@dataclass(frozen=True)
+class AuditRow:
+    """One row of ``summary.json`` / ``summary.csv`` (error rows hold None where nothing is known)."""
+
+    name: str
+    source: str
+    kind: str
+    status: str = "error"
+    format: str | None = None
+    error: str | None = None
+    verdict: str | None = None
+    attacked: bool | None = None
+    headline: str | None = None
+    v2x_detected: list[int] | None = None
+    v2i_isolated: list[int] | None = None
+    v2v_only: list[int] | None = None
+    first_detection_s: float | None = None
+    corroborated: list[int] | None = None
+    evidence_without_detection: list[int] | None = None
+    n_vehicles: int | None = None
+    duration_s: float | None = None
+    warnings: int | None = None
+    source_sha256: str | None = None
+    outputs: dict[str, str] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> AuditRow:
+        return cls(**{f.name: doc[f.name] for f in fields(cls) if f.name in doc})
+
+
+def absolute_options(options: ReplayOptions) -> ReplayOptions:
+    """The options with their files as absolute paths (workers run in the audit folder)."""
+    return replace(options, gains=None if options.gains is None else Path(os.path.abspath(options.gains)),
+                   thresholds=None if options.thresholds is None else Path(os.path.abspath(options.thresholds)))
+
+
+def make_jobs(candidates: Sequence[Candidate], names: Sequence[str], root: Path, options: ReplayOptions,
+              generated_at: str) -> list[AuditJob]:
+    """One job per candidate, writing into ``root/logs/NAME``."""
+    opts = absolute_options(options)
+    return [AuditJob(os.path.abspath(c.path), c.display, c.kind, name, os.path.abspath(root), opts,
+                     generated_at, c.reason)
+            for c, name in zip(candidates, names, strict=True)]
+
+
+def audit_one(job: AuditJob) -> AuditRow:
+    """Ingest (if a log), replay and report one input; never raises.
+
+    Outputs go to ``logs/NAME`` under ``job.root``; paths recorded in them are relative
+    to the audit folder when the worker runs inside it.
+    """
+    from forensic.app.pipeline import relative_outputs, run_log
+
+    base = AuditRow(name=job.name, source=job.display, kind=job.kind)
+    try:
+        if job.kind in ("missing", "refused"):
+            raise ConfigError(f"{job.display}: {job.reason}")
+        root = Path(job.root)
+        out = Path("logs") / job.name if Path.cwd() == root else root / "logs" / job.name
+        result = run_log(Path(job.path), job.kind, job.options, out, job.generated_at)
+        s = result.incidents["summary"]
+        t = result.incidents["trace"]
+        return replace(
+            base, status="ok", format=result.format, verdict=str(result.verdict), attacked=result.verdict.attacked,
+            headline=s["headline"], v2x_detected=result.findings["summary"]["v2x_detected"],
+            v2i_isolated=s["v2i"], v2v_only=s["v2v"], first_detection_s=s["first_detection_s"],
+            corroborated=s["corroborated"], evidence_without_detection=s["evidence_without_detection"],
+            n_vehicles=t["n_vehicles"], duration_s=t["duration_s"], warnings=t["warnings"],
+            source_sha256=result.source_sha256, outputs=relative_outputs(result, root if out.is_absolute()
+                                                                         else Path(".")))
+    except ForensicError as err:
+        error = str(err)
+    except MemoryError:
+        error = "exceeded the per-log memory limit"
+    except ImportError as err:
+        error = f"ingester registry unavailable ({type(err).__name__}: {err})"
+    except Exception as err:  # one bad log never stops the audit
+        error = f"internal error while auditing {job.display}: {type(err).__name__}: {err}"
+    if job.path != job.display:
+        error = error.replace(job.path, job.display)
+    if job.display not in error:
+        error = f"{job.display}: {error}"
+    return replace(base, error=one_line(error))
+
+
+def one_line(text: str) -> str:
+    """A message on one line (newlines and runs of spaces collapsed)."""
+    return re.sub(r"\s+", " ", text).strip()
+
+
+# ---- local workers: one process per log, with limits -------------------------------------
+
+
+def _mp_context() -> multiprocessing.context.BaseContext:
+    """``forkserver`` where available (a clean, preloaded server forks the workers; forking the
+    CLI process itself, with its threads, is unsafe with polars), ``spawn`` elsewhere."""
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["forensic.app.audit", "forensic.app.pipeline"])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+def _worker(job: AuditJob, memory_mb: int, conn: multiprocessing.connection.Connection) -> None:
+    """Body of a worker process: limits, then one log; the row goes back on ``conn``."""
+    import resource
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops its workers itself
+    limit = int(memory_mb) * 1024 * 1024
+    with suppress(ValueError, OSError):
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+    with suppress(OSError):
+        os.chdir(job.root)
+    row = audit_one(job)
+    conn.send(row.to_json())
+    conn.close()
+
+
+@dataclass
+class _Running:
+    job: int
+    process: multiprocessing.process.BaseProcess
+    conn: multiprocessing.connection.Connection
+    deadline: float
+
+
+class Interrupted(Exception):  # noqa: N818 - a signal, not an error
+    """SIGINT or SIGTERM arrived; every worker has been stopped."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Turn SIGINT and SIGTERM into :class:`Interrupted` while the block runs."""
+
+    def handler(signum: int, frame: FrameType | None) -> None:
+        raise Interrupted(signum)
+
+    previous = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    for s in previous:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def run_local(jobs: Sequence[AuditJob], workers: int, limits: Limits,
+              on_done: Callable[[AuditRow], None] | None = None) -> list[AuditRow]:
+    """Run every job in its own worker process, at most ``workers`` at a time; rows in job order.
+
+    Raises:
+        Interrupted: SIGINT/SIGTERM (all workers are stopped first).
+    """
+    ctx = _mp_context()
+    rows: list[AuditRow | None] = [None] * len(jobs)
+    pending = list(range(len(jobs)))[::-1]
+    running: list[_Running] = []
+
+    def finish(r: _Running, row: AuditRow) -> None:
+        rows[r.job] = row
+        running.remove(r)
+        r.conn.close()
+        if on_done is not None:
+            on_done(row)
+
+    def failed(job: AuditJob, error: str) -> AuditRow:
+        return AuditRow(name=job.name, source=job.display, kind=job.kind, error=f"{job.display}: {error}")
+
+    with stop_on_signals():
+        try:
+            while pending or running:
+                while pending and len(running) < workers:
+                    k = pending.pop()
+                    recv, send = ctx.Pipe(duplex=False)
+                    proc = ctx.Process(target=_worker, args=(jobs[k], limits.memory_mb, send), daemon=True)
+                    proc.start()
+                    send.close()
+                    running.append(_Running(k, proc, recv, time.monotonic() + limits.timeout_s))
+                wait_s = max(0.0, min(r.deadline for r in running) - time.monotonic())
+                multiprocessing.connection.wait([r.conn for r in running] + [r.process.sentinel for r in running],
+                                                timeout=min(wait_s, 1.0))
+                for r in list(running):
+                    job = jobs[r.job]
+                    if r.conn.poll():
+                        try:
+                            row = AuditRow.from_json(r.conn.recv())
+                        except (EOFError, OSError):
+                            row = failed(job, "the worker process died while auditing this log")
+                        r.process.join()
+                        finish(r, row)
+                    elif not r.process.is_alive():
+                        code = r.process.exitcode
+                        finish(r, failed(job, f"the worker process died while auditing this log (exit code "
+                                              f"{code}; a crash in a reader library or the memory limit of "
+                                              f"{limits.memory_mb} MiB)"))
+                    elif time.monotonic() > r.deadline:
+                        r.process.kill()
+                        r.process.join()
+                        finish(r, failed(job, f"exceeded the per-log time limit of {limits.timeout_s:g} s; "
+                                              "stopped"))
+        finally:
+            for r in running:
+                r.process.kill()
+            for r in running:
+                r.process.join()
+                r.conn.close()
+    return [r for r in rows if r is not None]
+
+
+# ---- Dask cluster ------------------------------------------------------------------------
+
+
+def _probe(scheduler: str) -> None:
+    """Fail fast on a refused ``tcp://HOST:PORT`` (the Dask client would retry until its timeout).
+
+    Raises:
+        ConfigError: the address refuses connections.
+    """
+    m = re.fullmatch(r"tcp://\[?([^\]/]+?)\]?:(\d+)/?", scheduler)
+    if m is None:
+        return
+    try:
+        socket.create_connection((m.group(1), int(m.group(2))), timeout=5).close()
+    except OSError as err:
+        raise ConfigError(f"scheduler {scheduler}: cannot connect ({err.strerror or err})") from None
+
+
+def run_cluster(jobs: Sequence[AuditJob], scheduler: str,
+                on_done: Callable[[AuditRow], None] | None = None) -> list[AuditRow]:
+    """Run the jobs on a Dask cluster's executor; rows in job order.
+
+    Raises:
+        ConfigError: the scheduler cannot be reached or distributed is not installed.
+        Interrupted: SIGINT/SIGTERM (the client is closed first).
+    """
+    try:
+        import distributed
+    except ImportError as err:
+        raise ConfigError(f"a Dask scheduler needs dask distributed ({err})") from None
+    _probe(scheduler)
+    try:
+        client = distributed.Client(scheduler, timeout="10s")
+    except (OSError, TimeoutError, ValueError) as err:
+        raise ConfigError(f"scheduler {scheduler}: cannot connect ({type(err).__name__}: {err})") from None
+    executor = client.get_executor()
+    rows: list[AuditRow | None] = [None] * len(jobs)
+    futures: dict[Future[AuditRow], int] = {}
+    with stop_on_signals():
+        try:
+            futures = {executor.submit(audit_one, job): k for k, job in enumerate(jobs)}
+            for fut in as_completed(futures):
+                k = futures[fut]
+                try:
+                    row = fut.result()
+                except Exception as err:  # a cluster-side failure (worker killed, lost connection)
+                    job = jobs[k]
+                    row = AuditRow(name=job.name, source=job.display, kind=job.kind,
+                                   error=one_line(f"{job.display}: worker failed: {type(err).__name__}: {err}"))
+                rows[k] = row
+                if on_done is not None:
+                    on_done(row)
+        finally:
+            for fut in futures:
+                fut.cancel()
+            executor.shutdown(wait=False)
+            client.close()
+    return [r for r in rows if r is not None]
+
+
+def exit_code(rows: Sequence[AuditRow], fail_on_findings: bool) -> int:
+    """The audit's exit code (docs/reports.md): 3 when no input could be audited; else 1 when
+    ``fail_on_findings`` and any audited log's verdict is ``attack``; else 0."""
+    from forensic.verdict import Verdict
+
+    ok = [r for r in rows if r.status == "ok"]
+    if not ok:
+        return 3
+    return max(Verdict(r.verdict or "none").exit_code(fail_on_findings) for r in ok)

@@ -1,0 +1,49 @@
+"""The replay options, declared once: ``forensic replay`` and ``forensic audit`` take the same."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from forensic.app.options import DEFAULT_GAP_S, ReplayOptions
+from forensic.errors import ConfigError
+from forensic.kinds import IsolatorStart, LossPolicy
+from forensic.observer import DEFAULT_VARIANT, VARIANTS
+
+VariantOpt = Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")]
+GainsOpt = Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")]
+ThresholdsOpt = Annotated[Path | None, typer.Option("--thresholds", help="Thresholds file from `forensic calibrate`.")]
+JdsOpt = Annotated[float | None, typer.Option("--j-ds", help="V2X detection threshold on r_c, m^2 (default 0.25).")]
+JisOpt = Annotated[float | None, typer.Option("--j-is", help="V2I isolation threshold on |psi|, m (default 0.75).")]
+ModeOpt = Annotated[str | None, typer.Option("--mode", help="Mode (name or index) where the trace has no mode_ref.")]
+GapOpt = Annotated[float, typer.Option("--gap", help="Longest step between samples that is not a data gap, s.")]
+IsolatorStartOpt = Annotated[str | None, typer.Option(
+    "--isolator-start", help=f"Isolator state at the V2X flag: {' or '.join(IsolatorStart)} (detector: as printed; "
+    "default: detector for the paper variants, measured otherwise).")]
+V2vLossOpt = Annotated[str | None, typer.Option(
+    "--v2v-loss", help=f"What a vehicle does while V2V messages are lost: {', '.join(LossPolicy)} (hold the last "
+    "one, drop the feed-forward, or either; default: hold for the paper variants, either otherwise).")]
+
+#: Option names, in the order the commands declare them (the audit test walks these).
+REPLAY_OPTION_NAMES = ("--variant", "--gains", "--thresholds", "--j-ds", "--j-is", "--mode", "--gap",
+                       "--isolator-start", "--v2v-loss")
+
+
+def replay_options(variant: str = DEFAULT_VARIANT, gains: Path | None = None, thresholds: Path | None = None,
+                   j_ds: float | None = None, j_is: float | None = None, mode: str | None = None,
+                   gap_s: float = DEFAULT_GAP_S, isolator_start: str | None = None,
+                   v2v_loss: str | None = None) -> ReplayOptions:
+    """Typed options from the command line; an unknown value is a usage error (exit 2).
+
+    Raises:
+        typer.BadParameter: an unknown variant, isolator start or loss policy, or a bad gap.
+    """
+    try:
+        return ReplayOptions.parse(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
+    except ConfigError as err:
+        text = str(err)
+        hint = ("--variant" if text.startswith("variant") else "--isolator-start" if text.startswith("isolator")
+                else "--v2v-loss" if text.startswith("V2V") else "--gap")
+        raise typer.BadParameter(text, param_hint=hint) from None

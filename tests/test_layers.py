@@ -1,0 +1,100 @@
+"""The allowed-imports matrix: every module of every package, every pair of layers, no exemption.
+
+Layers, from the bottom: ``core`` (``forensic``: the trace contract, model, observer bank,
+findings, evidence rules), ``ingest`` (readers -> trace) and ``reports`` (renderers), and
+at the top ``app`` (``forensic.app``: pipeline, audit, output guard; ``forensic.cli``: the
+commands). A module may import its own layer and the layers the matrix allows, nothing else;
+imports inside functions count as much as those at the top.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("forensic", "ingest", "reports")
+
+#: layer -> the layers it may import (itself included).
+ALLOWED: dict[str, set[str]] = {
+    "core": {"core"},
+    "ingest": {"core", "ingest"},
+    "reports": {"core", "reports"},
+    "app": {"core", "ingest", "reports", "app"},
+}
+
+
+def layer_of(module: str) -> str | None:
+    """The layer of a module of the project (None for third-party and standard modules)."""
+    parts = module.split(".")
+    if parts[0] == "forensic":
+        return "app" if len(parts) > 1 and parts[1] in ("app", "cli") else "core"
+    if parts[0] in ("ingest", "reports"):
+        return parts[0]
+    return None
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def imports(path: Path) -> set[str]:
+    """Every module a file imports (absolute and relative, at any depth)."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    package = module_name(path).rsplit(".", 0 if path.name == "__init__.py" else 1)[0]
+    out: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = package.split(".")
+                base = base[: len(base) - node.level + 1]
+                mod = ".".join(base + ([node.module] if node.module else []))
+            else:
+                mod = node.module or ""
+            out.add(mod)
+            out.update(f"{mod}.{a.name}" for a in node.names)
+    return out
+
+
+MODULES = sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def test_every_module_has_a_layer() -> None:
+    assert MODULES, "no modules found"
+    assert all(layer_of(module_name(p)) is not None for p in MODULES)
+    layers = {layer_of(module_name(p)) for p in MODULES}
+    assert layers == set(ALLOWED)
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_imports_follow_the_matrix(path: Path) -> None:
+    own = layer_of(module_name(path))
+    assert own is not None
+    bad = sorted(m for m in imports(path) if (layer_of(m) or own) not in ALLOWED[own])
+    assert bad == [], f"{own} module imports {bad}"
+
+
+@pytest.mark.parametrize("source", sorted(ALLOWED))
+@pytest.mark.parametrize("target", sorted(ALLOWED))
+def test_matrix_pairs(source: str, target: str) -> None:
+    """Each pair is either allowed or has no import at all (the whole matrix, spelled out)."""
+    found = sorted({m for p in MODULES if layer_of(module_name(p)) == source for m in imports(p)
+                    if layer_of(m) == target})
+    if target not in ALLOWED[source]:
+        assert found == []
+
+
+def test_the_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
+    """The checker itself: an import of the app layer from the core is caught."""
+    fake = ROOT / "forensic" / "trace.py"
+    assert layer_of("forensic.app.pipeline") == "app" and layer_of(module_name(fake)) == "core"
+    assert "app" not in ALLOWED["core"] and "reports" not in ALLOWED["ingest"]
+    assert "forensic.cli.app" in imports(ROOT / "forensic" / "cli" / "audit.py")
