@@ -18,11 +18,14 @@ import pyarrow.parquet as pq
 
 from forensic import __version__
 from forensic.errors import TraceFormatError
+from forensic.trace_values import NS_PER_S, Warning, ns_to_s, s_to_ns, warning_records
 
 FORMAT_NAME = "forensic.trace"
 FORMAT_VERSION = 1
 OLDEST_READABLE_VERSION = 1
 METADATA_KEY = "forensic.trace"
+
+__all__ = ["NS_PER_S", "Trace", "Warning", "ns_to_s", "read_trace", "s_to_ns", "write_trace"]
 
 #: Columns every trace has, with their dtypes (the contract).
 CONTRACT_COLUMNS: dict[str, pl.DataType] = {
@@ -92,7 +95,7 @@ class Trace:
 
     @property
     def duration_s(self) -> float:
-        return (int(self.frame["t_ns"].max()) - self.t0_ns) / 1e9
+        return ns_to_s(int(self.frame["t_ns"].max()) - self.t0_ns)
 
     def has_truth(self) -> bool:
         return "truth_v2v" in self.frame.columns
@@ -117,7 +120,7 @@ def new_metadata(
             "v2v_loss_policy": "hold",
         },
         "provenance": provenance,
-        "warnings": warnings or [],
+        "warnings": warning_records(warnings or []),
         "attacks": attacks,
     }
     if extra:
@@ -187,12 +190,12 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise TraceFormatError(f"{p}: Parquet file has no '{METADATA_KEY}' metadata; not a trace")
     try:
         meta = json.loads(raw)
-    except json.JSONDecodeError as err:
+    except ValueError as err:  # JSONDecodeError, or bytes that are not UTF-8
         raise TraceFormatError(f"{p}: metadata is not valid JSON ({err})") from None
-    if meta.get("format") != FORMAT_NAME:
-        raise TraceFormatError(f"{p}: metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
     if not isinstance(meta, dict):
         raise TraceFormatError(f"{p}: metadata is a JSON {type(meta).__name__}, expected an object")
+    if meta.get("format") != FORMAT_NAME:
+        raise TraceFormatError(f"{p}: metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
     for key, kind, label in (("platoon", dict, "an object"), ("provenance", list, "a list"),
                              ("warnings", list, "a list"), ("attacks", list, "a list or null")):
         if key in meta and meta[key] is not None and not isinstance(meta[key], kind):
@@ -320,7 +323,7 @@ def summarize(trace: Trace) -> dict[str, Any]:
         .sort("vehicle")
     )
     dt_med = per_vehicle["dt_median_ns"].drop_nulls()
-    rate = 1e9 / float(dt_med.median()) if len(dt_med) and float(dt_med.median()) > 0 else None
+    rate = NS_PER_S / float(dt_med.median()) if len(dt_med) and float(dt_med.median()) > 0 else None
     vehicles = []
     for r in per_vehicle.iter_rows(named=True):
         vehicles.append(
@@ -328,8 +331,8 @@ def summarize(trace: Trace) -> dict[str, Any]:
                 "index": r["vehicle"],
                 "id": r["vehicle_id"],
                 "samples": r["samples"],
-                "start_s": (r["t_first_ns"] - trace.t0_ns) / 1e9,
-                "end_s": (r["t_last_ns"] - trace.t0_ns) / 1e9,
+                "start_s": ns_to_s(r["t_first_ns"] - trace.t0_ns),
+                "end_s": ns_to_s(r["t_last_ns"] - trace.t0_ns),
                 "speed_max_mps": r["speed_max_mps"],
                 "gap_min_m": r["gap_min_m"],
                 "v2v_messages": r["v2v_messages"],
@@ -348,7 +351,7 @@ def summarize(trace: Trace) -> dict[str, Any]:
             for r in hit.iter_rows(named=True):
                 truth.append(
                     {"vehicle": r["vehicle"], "channel": channel,
-                     "from_s": (r["t_ns"] - trace.t0_ns) / 1e9}
+                     "from_s": ns_to_s(r["t_ns"] - trace.t0_ns)}
                 )
     return {
         "path": str(trace.path) if trace.path else None,
@@ -363,7 +366,7 @@ def summarize(trace: Trace) -> dict[str, Any]:
         "columns": frame.columns,
         "vehicles": vehicles,
         "provenance": trace.meta.get("provenance", []),
-        "warnings": trace.meta.get("warnings", []),
+        "warnings": trace.meta.get("warnings") or [],
         "attacks": trace.meta.get("attacks"),
         "truth_attack_onsets": truth,
     }

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from forensic.errors import IngestError
+from forensic.trace_values import Warning as TraceWarning
 
 #: Reasons a row fails validation (damage; ``--strict`` turns any of them into an error).
 VALIDATION_REASONS: tuple[str, ...] = ("bad_cell", "nan", "impossible_value", "duplicate", "non_monotonic")
@@ -30,7 +31,8 @@ class RowAccount:
         read: rows read (data rows examined; blank lines and comments are not rows).
         kept: rows that became trace samples.
         rejected: rows left out, by reason (one reason per row).
-        warnings: located warning records, in the order they were found.
+        warnings: located warning records (:class:`forensic.trace_values.Warning` records plus
+            the row-rejection ``reason``, None for an oddity), in the order they were found.
     """
 
     source: str
@@ -51,17 +53,13 @@ class RowAccount:
             return
         self.rejected[reason] += count
         self.warnings.append(
-            {"source": self.source, "location": location, "reason": reason,
-             "message": message, "count": count}
-        )
+            {**TraceWarning(reason, self.source, location, message, count).to_json(), "reason": reason})
 
-    def warn(self, count: int, location: str, message: str) -> None:
+    def warn(self, count: int, location: str, message: str, code: str = "oddity") -> None:
         """Record an oddity that does not reject rows (``count`` rows concerned)."""
         if count > 0:
             self.warnings.append(
-                {"source": self.source, "location": location, "reason": None,
-                 "message": message, "count": count}
-            )
+                {**TraceWarning(code, self.source, location, message, count).to_json(), "reason": None})
 
     @property
     def damaged(self) -> int:

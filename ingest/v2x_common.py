@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from forensic.errors import IngestError
+from forensic.trace_values import Warning as TraceWarning
 
 #: Message kinds of the convention.
 KINDS = ("state", "v2v_rx", "v2i_rx", "mode", "meta")
@@ -351,15 +352,21 @@ class WarningLog:
     _index: dict[tuple[str, str, str], int] = field(default_factory=dict)
 
     def add(self, source: str, location: str, message: str, key: str | None = None,
-            count: int = 1) -> None:
-        """Add a warning; with ``key``, one record per ``(source, key)`` carries the count."""
+            count: int = 1, code: str | None = None) -> None:
+        """Add a warning; with ``key``, one record per ``(source, key)`` carries the count.
+
+        ``code`` defaults to the reason after the last ``|`` of ``key`` (``TOPIC|malformed``
+        -> ``malformed``), else ``damage`` (container damage).
+        """
         if key is not None:
             k = (source, key, "")
             if k in self._index:
                 self.items[self._index[k]]["count"] += count
                 return
             self._index[k] = len(self.items)
-        self.items.append({"source": source, "location": location, "message": message, "count": count})
+        if code is None:
+            code = key.rsplit("|", 1)[-1] if key and "|" in key else "damage"
+        self.items.append(TraceWarning(code, source, location, message, count).to_json())
 
 
 class Collector:
