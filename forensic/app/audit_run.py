@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from forensic.app.audit import AuditRow, Limits, make_jobs, run_cluster, run_local
-from forensic.app.discover import Candidate, Skipped, discover, output_names
+from forensic.app.discover import OUT_REASON, Candidate, Skipped, discover, output_names
 from forensic.app.guard import OutputGuard, OutputRefused
 from forensic.app.options import ReplayOptions
 
@@ -40,15 +40,17 @@ class AuditOutcome:
     written: dict[str, Path]
 
 
-def check_destination(out: Path, candidates: Sequence[Candidate], options: ReplayOptions) -> None:
+def check_destination(out: Path, candidates: Sequence[Candidate], options: ReplayOptions,
+                      skipped: Sequence[Skipped] = ()) -> None:
     """Refuse an output folder over evidence or over an earlier audit's entries.
 
     Raises:
         OutputRefused: ``out`` is, or is inside, an input; is not a folder; or already
             holds an entry the audit would create.
     """
+    inside = [Path(s.path) for s in skipped if s.reason == OUT_REASON]  # never written over either
     guard = OutputGuard.reading([c.path for c in candidates if c.kind in ("log", "trace")]
-                                + [p for _, p in options.input_files()])
+                                + [p for _, p in options.input_files()] + inside)
     guard.check("--out", out, folder=True)
     if out.exists():
         clash = [name for name in AUDIT_ENTRIES if os.path.lexists(out / name)]
@@ -86,7 +88,7 @@ def run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generate
     from reports.audit_index import summary_document, write_index
 
     candidates, skipped = discover(paths, out)
-    check_destination(out, candidates, options)
+    check_destination(out, candidates, options, skipped)
     out_parent = Path(os.path.abspath(out)).parent
     out_parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{Path(os.path.abspath(out)).name}.audit-{os.getpid()}-",

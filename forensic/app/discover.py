@@ -46,6 +46,10 @@ MAX_ENTRIES = 1_000_000
 
 Kind = Literal["log", "trace", "missing", "refused"]
 
+#: Why an entry inside the output folder is not audited.
+OUT_REASON = ("inside the --out folder (outputs are not re-audited; the audit never writes over it); move it "
+              "out of the output folder to audit it")
+
 
 @dataclass(frozen=True)
 class Candidate:
@@ -195,6 +199,20 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
             return
         add(Candidate(entry, display, rel, kind))
 
+    def list_inside_out(entry: Path) -> None:
+        """List the files of the output folder one by one (never audited, never followed)."""
+        if entry.is_dir() and not entry.is_symlink():
+            try:
+                inner = sorted(os.scandir(entry), key=lambda e: e.name)
+            except OSError:
+                inner = []
+            for e in inner:
+                budget[0] -= 1
+                if budget[0] >= 0:
+                    list_inside_out(Path(e.path))
+            return
+        skipped.append(Skipped(entry.as_posix(), OUT_REASON))
+
     def walk(folder: Path, root: Path) -> None:
         try:
             entries = sorted(os.scandir(folder), key=lambda e: e.name)
@@ -212,8 +230,7 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
             if e.name.startswith("."):
                 skipped.append(Skipped(display, "hidden entry (not searched)"))
             elif inside_out(entry):
-                skipped.append(Skipped(display, "inside the --out folder (not searched: outputs are not "
-                                                "re-audited); move it out of the output folder to audit it"))
+                list_inside_out(entry)
             elif e.is_symlink() and e.is_dir():
                 skipped.append(Skipped(display, "symbolic link to a folder (not followed)"))
             elif e.is_dir(follow_symlinks=False):

@@ -57,14 +57,15 @@ def calibrate_command(
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
 ) -> None:
     """Derive J_DS and J_IS for a target false-alarm probability from nominal runs."""
-    setup = CalibrationSetup(runs=runs, profiles=parse_list(profiles, "--profiles"), duration_s=duration,
+    profile_list = parse_list(profiles, "--profiles")
+    trace_profiles = [Path(p.rsplit(":", 1)[0] if p.rsplit(":", 1)[-1] in ("highway", "urban") else p)
+                      for p in profile_list if p.endswith(".parquet") or ".parquet:" in p]
+    output_guard([gains, *trace_profiles]).check("--out", out)
+    setup = CalibrationSetup(runs=runs, profiles=profile_list, duration_s=duration,
                              rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
                              chunk_runs=chunk, workers=workers, is_null=is_null)
     setup.validate()
     config = replay_options(variant, gains).bank_config(PlatoonModel())
-    trace_profiles = [Path(p.rsplit(":", 1)[0] if p.rsplit(":", 1)[-1] in ("highway", "urban") else p)
-                      for p in setup.profiles if p.endswith(".parquet") or ".parquet:" in p]
-    output_guard([gains, *trace_profiles]).check("--out", out)
     doc = calibrate(setup, config, gains_source=str(gains) if gains else None)
     text = dumps_deterministic(doc)
     if out is not None:

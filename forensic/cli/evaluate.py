@@ -67,6 +67,10 @@ def evaluate_command(
     """Run a seeded attack campaign; compare the bank's variants and a CUSUM baseline."""
     from reports.evaluation import render_html
 
+    guard = output_guard([gains, *(thresholds or [])])
+    guard.check_all([("--out", out), ("--html", html)])
+    if out is not None and html is not None and os.path.abspath(out) == os.path.abspath(html):
+        raise ConfigError(f"--out and --html name the same file {out}")
     names = parse_list(variants, "--variants")
     for v in names:
         if v not in VARIANTS:
@@ -75,10 +79,6 @@ def evaluate_command(
                             chunk_runs=chunk, workers=workers)
     setup.validate()
     by_variant = thresholds_by_variant(list(thresholds or []))
-    guard = output_guard([gains, *by_variant.values()])
-    guard.check_all([("--out", out), ("--html", html)])
-    if out is not None and html is not None and os.path.abspath(out) == os.path.abspath(html):
-        raise ConfigError(f"--out and --html name the same file {out}")
     base = replay_options(names[0], gains).bank_config(PlatoonModel())
     overrides = {}
     for v in names:

@@ -185,4 +185,5 @@ def test_discovery(tmp_path: Path, nominal_run: Path) -> None:
     shutil.copy(nominal_run.with_suffix(".parquet"), out / "logs" / "old.parquet")
     found, skipped = discover([root, root / "t.parquet"], out)
     assert [(c.rel, c.kind) for c in found] == [("run1_ros2", "log"), ("t.parquet", "trace")]
-    assert [(s.path, s.reason.split(" (")[0]) for s in skipped] == [(out.as_posix(), "inside the --out folder")]
+    assert [(s.path, s.reason.split(" (")[0]) for s in skipped] == [
+        ((out / "logs" / "old.parquet").as_posix(), "inside the --out folder")]
