@@ -201,8 +201,9 @@ def _worker(job: AuditJob, memory_mb: int, conn: multiprocessing.connection.Conn
     with suppress(OSError):
         os.chdir(job.root)
     row = audit_one(job)
-    conn.send(row.to_json())
-    conn.close()
+    with suppress(OSError):  # the parent stopped (a signal): nobody to tell
+        conn.send(row.to_json())
+        conn.close()
 
 
 @dataclass
@@ -211,6 +212,9 @@ class _Running:
     process: multiprocessing.process.BaseProcess
     conn: multiprocessing.connection.Connection
     deadline: float
+
+
+_STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
 
 
 class Interrupted(Exception):  # noqa: N818 - a signal, not an error
@@ -264,12 +268,18 @@ def run_local(jobs: Sequence[AuditJob], workers: int, limits: Limits,
         try:
             while pending or running:
                 while pending and len(running) < workers:
-                    k = pending.pop()
-                    recv, send = ctx.Pipe(duplex=False)
-                    proc = ctx.Process(target=_worker, args=(jobs[k], limits.memory_mb, send), daemon=True)
-                    proc.start()
-                    send.close()
-                    running.append(_Running(k, proc, recv, time.monotonic() + limits.timeout_s))
+                    # A signal between start() and append() would orphan the worker: hold it until
+                    # the worker is on the list (it is then delivered, and every worker stopped).
+                    signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+                    try:
+                        k = pending.pop()
+                        recv, send = ctx.Pipe(duplex=False)
+                        proc = ctx.Process(target=_worker, args=(jobs[k], limits.memory_mb, send), daemon=True)
+                        proc.start()
+                        send.close()
+                        running.append(_Running(k, proc, recv, time.monotonic() + limits.timeout_s))
+                    finally:
+                        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
                 wait_s = max(0.0, min(r.deadline for r in running) - time.monotonic())
                 multiprocessing.connection.wait([r.conn for r in running] + [r.process.sentinel for r in running],
                                                 timeout=min(wait_s, 1.0))

@@ -93,6 +93,9 @@ def run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generate
     out_parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{Path(os.path.abspath(out)).name}.audit-{os.getpid()}-",
                                 dir=out_parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it private; the final folder gets the usual mode
     try:
         names = output_names(candidates)
         jobs = make_jobs(candidates, names, tmp, options, generated_at)

@@ -231,7 +231,7 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
                 skipped.append(Skipped(display, "hidden entry (not searched)"))
             elif inside_out(entry):
                 list_inside_out(entry)
-            elif e.is_symlink() and e.is_dir():
+            elif e.is_symlink() and os.path.isdir(entry):  # isdir never raises (a looping link is False)
                 skipped.append(Skipped(display, "symbolic link to a folder (not followed)"))
             elif e.is_dir(follow_symlinks=False):
                 if _is_bag(entry):

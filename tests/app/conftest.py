@@ -43,7 +43,7 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> Inputs:
 
     root = tmp_path_factory.mktemp("app-inputs")
     trace = root / "t.parquet"
-    code, _, err = cli("simulate", "paper-v2i-fdi", "--duration", "8", "--out", trace)
+    code, _, err = cli("simulate", "paper-v2i-fdi", "--duration", "30", "--out", trace)
     assert code == 0, err
     t = read_trace(trace)
     frame = t.frame.with_columns(pl.lit(None, dtype=pl.Float64).alias("v2v_u_rx_mps2"))
