@@ -218,7 +218,7 @@ def read_trace(path: str | os.PathLike[str]) -> Trace:
     p = Path(path)
     meta = read_metadata(p)
     try:
-        frame = pl.read_parquet(p)
+        frame = pl.read_parquet(p, glob=False)  # a path holding [ or * is a name, not a pattern
     except Exception as err:
         raise TraceFormatError(f"{p}: cannot read Parquet rows ({type(err).__name__}: {err})") from None
     # Any row order is accepted (files from DuckDB or pyarrow need not be sorted); messages

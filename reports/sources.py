@@ -209,7 +209,7 @@ def _load_residuals(bundle: Bundle) -> None:
         meta = json.loads(meta_raw) if meta_raw else {}
         if meta.get("format") != RESIDUALS_FORMAT:
             raise ReportError(f"metadata format is {meta.get('format')!r}, expected {RESIDUALS_FORMAT!r}")
-        frame = pl.read_parquet(path)
+        frame = pl.read_parquet(path, glob=False)
         missing = [c for c in RESIDUAL_COLUMNS if c not in frame.columns]
         if missing:
             raise ReportError(f"lacks columns {missing}")

@@ -6,12 +6,13 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from forensic.cli.app import app, handle_errors, write_stdout
 from forensic.provenance import dumps_deterministic
 from forensic.trace import read_trace, summarize
+from forensic.trace_values import Warning as TraceWarning
+from reports.terminal import SafeConsole
 
 
 @app.command("inspect")
@@ -25,7 +26,7 @@ def inspect_command(
     if as_json:
         write_stdout(dumps_deterministic(summary))
         return
-    out = Console()
+    out = SafeConsole()
     rate = summary["sample_rate_hz"]
     out.print(
         f"{summary['path']}: {summary['format']} v{summary['version']}, {summary['rows']} rows, "
@@ -47,7 +48,7 @@ def inspect_command(
     warnings = summary["warnings"]
     out.print(f"warnings: {len(warnings)}")
     for w in warnings[:20]:
-        out.print(f"  {w}", markup=False)
+        out.print(f"  {TraceWarning.from_json(w).line()}", markup=False)
     if summary["truth_attack_onsets"]:
         out.print("ground truth (simulated):")
         for a in summary["truth_attack_onsets"]:

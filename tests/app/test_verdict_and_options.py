@@ -1,0 +1,129 @@
+"""One verdict drives the headline, the summary row, the exit code and the colour; the audit
+takes every replay option and gives, per log, the findings `forensic replay` gives."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from rich.console import Console
+
+from forensic.app.options import ReplayOptions
+from forensic.calibration import THRESHOLDS_FORMAT
+from forensic.cli.audit import print_summary
+from forensic.kinds import IsolatorStart, LossPolicy, Variant
+from forensic.observer import VARIANTS
+from forensic.verdict import Verdict, decide, findings_verdict
+from tests.app.conftest import Inputs, cli
+
+#: Sections of a findings document that depend only on the trace and the options.
+SAME = ("config", "summary", "vehicles", "warnings", "truth", "trace")
+
+
+def test_vocabularies_match_the_bank() -> None:
+    assert {v.value for v in Variant} == set(VARIANTS)
+    assert {m.value for m in LossPolicy} == {"hold", "drop", "either"}
+    assert {m.value for m in IsolatorStart} == {"detector", "measured"}
+
+
+@pytest.mark.parametrize(("flagged", "evaluated", "v2v", "expected"), [
+    ([3], 5, True, Verdict.ATTACK), ([3], 5, False, Verdict.MODEL_DEPARTURE),
+    ([], 5, True, Verdict.NONE), ([], 0, True, Verdict.NOT_EVALUATED), ([], 0, False, Verdict.NOT_EVALUATED),
+])
+def test_decide(flagged: list[int], evaluated: int, v2v: bool, expected: Verdict) -> None:
+    v = decide(flagged, evaluated, v2v)
+    assert v is expected
+    assert v.attacked == (v is Verdict.ATTACK)
+    assert v.exit_code(True) == (1 if v is Verdict.ATTACK else 0) and v.exit_code(False) == 0
+
+
+def test_old_findings_without_a_verdict_field_are_still_read() -> None:
+    old = {"summary": {"v2x_detected": [2]}, "vehicles": [{"monitored": True, "evaluated_fraction": 1.0}],
+           "warnings": [{"source": "t", "location": "column v2v_u_rx_mps2", "message": "no V2V"}]}
+    assert findings_verdict(old) is Verdict.MODEL_DEPARTURE
+    old["warnings"] = []
+    assert findings_verdict(old) is Verdict.ATTACK
+
+
+def _audit_rows(out: Path) -> dict[str, dict]:
+    doc = json.loads((out / "summary.json").read_text())
+    return {Path(r["source"]).name: r for r in doc["logs"]}
+
+
+def test_a_log_without_v2v_is_not_an_attack_anywhere(inputs: Inputs, tmp_path: Path) -> None:
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(inputs.nov2v, folder / "nov2v.parquet")
+    out = tmp_path / "out"
+    code, stdout, stderr = cli("audit", folder, "--out", out, "--workers", "1", "--fail-on-findings")
+    row = _audit_rows(out)["nov2v.parquet"]
+    assert row["verdict"] == "model_departure", row
+    assert code == 0, stderr
+    assert row["attacked"] is False and row["v2x_detected"]
+    assert "not evidence of an attack" in row["headline"]
+    incidents = json.loads((out / row["outputs"]["incidents"]).read_text())
+    assert incidents["summary"]["attacked"] is False and incidents["summary"]["verdict"] == "model_departure"
+    findings = json.loads((out / row["outputs"]["findings"]).read_text())
+    assert findings["summary"]["verdict"] == "model_departure" and findings["summary"]["attacked"] is False
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["counts"]["attacked"] == 0 and doc["counts"]["model_departure"] == 1
+    csv = (out / "summary.csv").read_text().splitlines()
+    assert csv[1].split(",")[5] == "false" and csv[1].endswith(",model_departure")
+    console = Console(record=True, force_terminal=True, color_system="truecolor", width=200)
+    print_summary(doc, console)
+    assert "\x1b[1;33m" in console.export_text(styles=True)  # bold yellow, not red
+    # The same log with its V2V messages is an attack, and fails the audit.
+    shutil.copy(inputs.trace, folder / "with_v2v.parquet")
+    code, _, _ = cli("audit", folder, "--out", tmp_path / "out2", "--workers", "1", "--fail-on-findings")
+    rows = _audit_rows(tmp_path / "out2")
+    assert rows["with_v2v.parquet"]["verdict"] == "attack" and rows["with_v2v.parquet"]["attacked"] is True
+    assert code == 1
+
+
+def test_report_headline_and_colour_follow_the_verdict(inputs: Inputs, tmp_path: Path) -> None:
+    findings = tmp_path / "f.json"
+    assert cli("replay", inputs.nov2v, "--out", findings)[0] == 0
+    code, stdout, _ = cli("report", findings)
+    assert code == 0 and "Departures from the CACC model" in stdout
+    code, stdout, _ = cli("report", findings, "--json", "-")
+    assert json.loads(stdout)["summary"]["verdict"] == "model_departure"
+
+
+def test_the_audit_takes_every_replay_option(inputs: Inputs, tmp_path: Path) -> None:
+    thresholds = tmp_path / "thr.json"
+    thresholds.write_text(json.dumps({"format": THRESHOLDS_FORMAT, "J_DS": 0.4, "J_IS": 0.9}))
+    options = ["--variant", "paper", "--gains", str(inputs.gains), "--thresholds", str(thresholds),
+               "--gap", "0.5", "--isolator-start", "measured", "--v2v-loss", "drop", "--mode", "highway"]
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(inputs.trace, folder / "t.parquet")
+    code, _, stderr = cli("audit", folder, "--out", tmp_path / "out", "--workers", "1", *options)
+    assert code == 0, stderr
+    row = _audit_rows(tmp_path / "out")["t.parquet"]
+    audited = json.loads((tmp_path / "out" / row["outputs"]["findings"]).read_text())
+    code, _, stderr = cli("replay", folder / "t.parquet", "--out", tmp_path / "r.json", *options)
+    assert code == 0, stderr
+    replayed = json.loads((tmp_path / "r.json").read_text())
+    for key in SAME:
+        assert audited[key] == replayed[key], key
+    assert audited["config"]["variant"] == "paper" and audited["config"]["thresholds"] == {"J_DS": 0.4, "J_IS": 0.9}
+    assert {i["role"] for i in audited["inputs"]} == {"trace", "gains", "thresholds"}
+    doc = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert doc["options"]["v2v_loss"] == "drop" and doc["variant"] == "paper"
+    # --j-ds/--j-is override the file, in both commands alike.
+    code, _, _ = cli("audit", folder, "--out", tmp_path / "out2", "--workers", "1", *options, "--j-ds", "1e6")
+    assert code == 0 and _audit_rows(tmp_path / "out2")["t.parquet"]["v2x_detected"] == []
+
+
+def test_replay_options_refuse_unknown_values() -> None:
+    from forensic.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="known variants: paper"):
+        ReplayOptions.parse("nope")
+    with pytest.raises(ConfigError, match="known V2V loss policies"):
+        ReplayOptions.parse(v2v_loss="sometimes")
+    with pytest.raises(ConfigError, match="positive"):
+        ReplayOptions.parse(gap_s=0.0)
+    assert ReplayOptions.parse("paper", isolator_start="detector").isolator_start is IsolatorStart.DETECTOR
