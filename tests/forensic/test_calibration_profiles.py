@@ -24,7 +24,18 @@ def test_calibrate_on_a_trace_leader(tmp_path: Path) -> None:
                                  "--rate", "10", "--json"])
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
-    assert doc["J_DS"] > 0 and doc["J_IS"] > 0
+    # 6 runs at pfa 0.01 allow floor(0.06) = 0 false alarms: each threshold is the largest
+    # nominal maximum (not the clamp at the smallest positive float), and none exceeds it.
+    for name in ("J_DS", "J_IS"):
+        ci = doc["ci"][name]
+        assert doc[name] == ci["maxima_quantiles"]["1"] > 1e-6, name
+        assert ci["achieved"]["alarms"] == 0 and ci["achieved"]["threshold"] == doc[name]
+        assert ci["threshold_ci"][0] <= doc[name]
+    # The drive matters: the built-in urban profile gives other thresholds.
+    builtin = runner.invoke(app, ["calibrate", "--runs", "6", "--profiles", "urban", "--duration", "20",
+                                  "--rate", "10", "--json"])
+    assert builtin.exit_code == 0, builtin.output
+    assert json.loads(builtin.stdout)["J_DS"] != doc["J_DS"]
     assert doc["inputs"] == [{"path": str(drive), "role": "leader profile", "sha256": sha256_file(drive),
                               "size_bytes": drive.stat().st_size}]
 

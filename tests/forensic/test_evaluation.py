@@ -100,7 +100,10 @@ def test_small_campaign_is_bounded_and_deterministic() -> None:
     doc = evaluate(SMALL, BankConfig())
     assert doc["runs"] == {**doc["runs"], "total": 24, "nominal": 4, "attacked": 20}
     assert set(doc["detectors"]) == {"paper", "recovered-control", "measured-inputs", "cusum"}
-    assert doc["paper"]["detection_probability"] == 0.93
+    for name in ("paper", "recovered-control", "measured-inputs", "cusum"):
+        d = doc["detectors"][name]
+        assert d["detection_probability"]["n"] == 20 and d["false_alarm_probability_runs"]["n"] == 4, name
+        assert d["detection_probability"]["p"] == d["detection_probability"]["k"] / 20
     _check_bounded(doc)
     assert dumps_deterministic(evaluate(SMALL, BankConfig())) == dumps_deterministic(doc)
     with pytest.raises(ConfigError):

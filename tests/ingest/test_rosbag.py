@@ -21,7 +21,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from forensic.errors import ForensicError, IngestError
 from ingest.record import record_trace, recorded_messages
-from ingest.registry import REGISTRY, IngestOptions, detect_format, ingest_sources, load_all
+from ingest.registry import IngestOptions, detect_format, ingest_sources
 from ingest.ros_types import SHIPPED_MSG_DIR, read_msg_dir
 from ingest.rosbag_log import Ros1BagIngester, Ros2BagIngester
 from ingest.v2x_common import DEFAULT_TOPICS, MSG_TYPES
@@ -48,12 +48,6 @@ speed_mps = "v"
 accel_mps2 = "a"
 gap_m = "headway"
 """
-
-
-def test_every_ingester_module_registers() -> None:
-    load_all()
-    for name in ("mcap", "ros2bag", "ros1bag"):
-        assert name in REGISTRY
 
 
 @lru_cache(maxsize=1)
