@@ -3,8 +3,8 @@ detection-delay histogram (the paper's Fig. "stat"), as inline SVG.
 
 jinja2 with autoescape on; no script, no external resource; a Content-Security-Policy of
 ``default-src 'none'`` (inline styles only) so that nothing in the page can load anything.
-Geometry is computed here from numbers; every string reaches the page through the
-autoescaping template.
+The plots are drawn by :mod:`reports.svg`, the same code as the incident report's; every
+string reaches the page escaped (the template autoescapes, the SVG code escapes its text).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any
 import jinja2
 import numpy as np
 
-PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b")
+from reports.svg import PALETTE, Bar, Chart, Dot, Marker, Series, legend, render
 
 _TEMPLATE = """<!DOCTYPE html>
 <html lang="en">
@@ -27,10 +27,8 @@ body { font-family: sans-serif; margin: 2em; max-width: 1100px; color: #222; }
 table { border-collapse: collapse; margin: 1em 0; }
 th, td { border: 1px solid #bbb; padding: 3px 8px; text-align: right; }
 th:first-child, td:first-child { text-align: left; }
-svg { background: #fff; border: 1px solid #ddd; margin: 0.5em 1em 0.5em 0; }
-.axis { stroke: #444; stroke-width: 1; }
-.grid { stroke: #eee; stroke-width: 1; }
-text { font-size: 11px; fill: #222; }
+figure { margin: 0.5em 0; }
+svg { background: #fff; max-width: 100%; height: auto; }
 .small { color: #555; font-size: 0.9em; }
 </style>
 </head>
@@ -53,26 +51,7 @@ at J_DS = {{ doc.paper.J_DS }} over {{ doc.paper.runs }} runs and detection with
 <td>{{ row.auc }}</td><td>{{ row.pd5 }}</td></tr>
 {% endfor %}
 </table>
-{% for plot in plots %}
-<svg width="{{ plot.w }}" height="{{ plot.h }}" viewBox="0 0 {{ plot.w }} {{ plot.h }}" role="img">
-<title>{{ plot.title }}</title>
-<text x="{{ plot.w / 2 }}" y="16" text-anchor="middle">{{ plot.title }}</text>
-{% for t in plot.xticks %}<line class="grid" x1="{{ t.p }}" y1="{{ plot.top }}" x2="{{ t.p }}" y2="{{ plot.bottom }}"/>
-<text x="{{ t.p }}" y="{{ plot.bottom + 14 }}" text-anchor="middle">{{ t.label }}</text>{% endfor %}
-{% for t in plot.yticks %}<line class="grid" x1="{{ plot.left }}" y1="{{ t.p }}" x2="{{ plot.right }}" y2="{{ t.p }}"/>
-<text x="{{ plot.left - 4 }}" y="{{ t.p + 4 }}" text-anchor="end">{{ t.label }}</text>{% endfor %}
-<line class="axis" x1="{{ plot.left }}" y1="{{ plot.bottom }}" x2="{{ plot.right }}" y2="{{ plot.bottom }}"/>
-<line class="axis" x1="{{ plot.left }}" y1="{{ plot.top }}" x2="{{ plot.left }}" y2="{{ plot.bottom }}"/>
-<text x="{{ (plot.left + plot.right) / 2 }}" y="{{ plot.h - 6 }}" text-anchor="middle">{{ plot.xlabel }}</text>
-<text x="12" y="{{ (plot.top + plot.bottom) / 2 }}" text-anchor="middle" transform="rotate(-90 12 {{ (plot.top + plot.bottom) / 2 }})">{{ plot.ylabel }}</text>
-{% for s in plot.series %}
-{% if s.points %}<polyline fill="none" stroke="{{ s.color }}" stroke-width="1.8"{% if s.dash %} stroke-dasharray="{{ s.dash }}"{% endif %} points="{{ s.points }}"/>{% endif %}
-{% for b in s.bars %}<rect x="{{ b.x }}" y="{{ b.y }}" width="{{ b.w }}" height="{{ b.h }}" fill="{{ s.color }}" fill-opacity="0.75"/>{% endfor %}
-{% if s.marker %}<circle cx="{{ s.marker.x }}" cy="{{ s.marker.y }}" r="4" fill="{{ s.color }}"/>{% endif %}
-{% endfor %}
-{% if plot.legend %}{% for s in plot.series %}<rect x="{{ plot.right - 150 }}" y="{{ plot.top + 6 + 14 * loop.index0 }}" width="10" height="10" fill="{{ s.color }}"/>
-<text x="{{ plot.right - 136 }}" y="{{ plot.top + 15 + 14 * loop.index0 }}">{{ s.name }}</text>{% endfor %}{% endif %}
-</svg>
+{% for plot in plots %}<figure>{{ plot }}</figure>
 {% endfor %}
 <h2>By attack class</h2>
 <table>
@@ -98,117 +77,77 @@ def _rate(r: dict[str, Any] | None) -> str:
     return f"{r['p']:.3f} [{lo:.3f}, {hi:.3f}]"
 
 
-class _Axes:
-    """A linear (or log-x) plot box: data -> pixel coordinates."""
-
-    def __init__(self, title: str, xlabel: str, ylabel: str, xlim: tuple[float, float],
-                 ylim: tuple[float, float], w: int = 520, h: int = 380) -> None:
-        self.title, self.xlabel, self.ylabel = title, xlabel, ylabel
-        self.xlim, self.ylim = xlim, ylim
-        self.w, self.h = w, h
-        self.left, self.right, self.top, self.bottom = 56, w - 14, 28, h - 40
-
-    def x(self, v: float) -> float:
-        a, b = self.xlim
-        return round(self.left + (v - a) / (b - a) * (self.right - self.left), 2)
-
-    def y(self, v: float) -> float:
-        a, b = self.ylim
-        return round(self.bottom - (v - a) / (b - a) * (self.bottom - self.top), 2)
-
-    def ticks(self, xs: list[float], ys: list[float], xfmt: str = "{:g}", yfmt: str = "{:g}") -> dict[str, Any]:
-        return {"xticks": [{"p": self.x(v), "label": xfmt.format(v)} for v in xs],
-                "yticks": [{"p": self.y(v), "label": yfmt.format(v)} for v in ys]}
-
-    def frame(self) -> dict[str, Any]:
-        return {"title": self.title, "xlabel": self.xlabel, "ylabel": self.ylabel, "w": self.w, "h": self.h,
-                "left": self.left, "right": self.right, "top": self.top, "bottom": self.bottom}
+def _color(j: int) -> str:
+    return PALETTE[j % len(PALETTE)]
 
 
-def _roc_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
-    ax = _Axes("ROC: detection (sweep of the threshold)", "false-alarm probability (nominal runs)",
-               "detection probability", (0.0, 1.0), (0.0, 1.0))
-    series = []
+def _curve(label: str, pts: list[tuple[float, float]], color: str, dash: str = "") -> Series:
+    xy = np.asarray(pts, dtype=float).reshape(-1, 2)
+    return Series(label, xy[:, 0], xy[:, 1], color, width=1.8, dash=dash)
+
+
+def _roc_chart(doc: dict[str, Any], names: list[str]) -> Chart:
+    chart = Chart("ROC: detection (sweep of the threshold)", "detection probability", x_range=(0.0, 1.0),
+                  y_range=(0.0, 1.0), width=560, height=380, x_label="false-alarm probability (nominal runs)")
     for j, name in enumerate(names):
         d = doc["detectors"][name]
         roc = d["roc"]
         pts = sorted({(p, q) for p, q in zip(roc["pfa"], roc["pd"], strict=True) if p is not None and q is not None})
-        pts = [(0.0, 0.0), *pts, (1.0, 1.0)]
+        chart.series.append(_curve(name, [(0.0, 0.0), *pts, (1.0, 1.0)], _color(j)))
         op = (d["false_alarm_probability_runs"]["p"], d["detection_probability"]["p"])
-        marker = {"x": ax.x(op[0]), "y": ax.y(op[1])} if None not in op else None
-        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": [], "marker": marker, "dash": "",
-                       "points": " ".join(f"{ax.x(p)},{ax.y(q)}" for p, q in pts)})
-    ticks = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
-    return {**ax.frame(), **ax.ticks(ticks, ticks), "series": series, "legend": True}
+        if None not in op:
+            chart.dots.append(Dot(float(op[0]), float(op[1]), _color(j), f"{name}: operating threshold"))
+    return chart
 
 
-def _iso_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
-    ax = _Axes("ROC: V2I isolation (sweep of J_IS)", "false isolation rate (detected, not V2I-attacked)",
-               "isolation rate (detected, V2I-attacked)", (0.0, 1.0), (0.0, 1.0))
-    series = []
+def _iso_chart(doc: dict[str, Any], names: list[str]) -> Chart:
+    chart = Chart("ROC: V2I isolation (sweep of J_IS)", "isolation rate (detected, V2I-attacked)",
+                  x_range=(0.0, 1.0), y_range=(0.0, 1.0), width=560, height=380,
+                  x_label="false isolation rate (detected, not V2I-attacked)")
     for j, name in enumerate(names):
         roc = doc["detectors"][name].get("roc_isolation")
-        if not roc:
-            continue
-        pts = sorted({(p, q) for p, q in zip(roc["fpr"], roc["tpr"], strict=True) if p is not None and q is not None})
-        pts = [(0.0, 0.0), *pts, (1.0, 1.0)]
-        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": [], "marker": None, "dash": "",
-                       "points": " ".join(f"{ax.x(p)},{ax.y(q)}" for p, q in pts)})
-    ticks = [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]
-    return {**ax.frame(), **ax.ticks(ticks, ticks), "series": series, "legend": True}
+        if roc:
+            pts = sorted({(p, q) for p, q in zip(roc["fpr"], roc["tpr"], strict=True)
+                          if p is not None and q is not None})
+            chart.series.append(_curve(name, [(0.0, 0.0), *pts, (1.0, 1.0)], _color(j)))
+    return chart
 
 
-def _sweep_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
+def _sweep_chart(doc: dict[str, Any], names: list[str]) -> Chart:
     """P_D (solid) and P_FA (dashed) against log10 J_DS, for the observer variants."""
-    ax = _Axes("Sweep of J_DS: P_D (solid), P_FA nominal runs (dashed)", "log10 J_DS (m^2)",
-               "probability", (-3.0, 3.0), (0.0, 1.0))
-    series = []
+    chart = Chart("Sweep of J_DS: P_D (solid), P_FA nominal runs (dashed)", "probability", x_range=(-3.0, 3.0),
+                  y_range=(0.0, 1.0), width=560, height=380, x_label="log10 J_DS (m^2)")
     for j, name in enumerate(names):
         d = doc["detectors"][name]
         if d.get("kind") != "observer":
             continue
         roc = d["roc"]
-        color = PALETTE[j % len(PALETTE)]
-        for key, dash in (("pd", ""), ("pfa", "5,4")):
-            pts = [(np.log10(t), p) for t, p in zip(roc["thresholds"], roc[key], strict=True) if p is not None]
-            series.append({"name": f"{name} {key}", "color": color, "bars": [], "marker": None, "dash": dash,
-                           "points": " ".join(f"{ax.x(a)},{ax.y(b)}" for a, b in pts)})
-        op = d["operating_threshold"]
-        if op:
-            x = ax.x(float(np.log10(op)))
-            series.append({"name": f"{name} J_DS", "color": color, "bars": [], "marker": None, "dash": "1,3",
-                           "points": f"{x},{ax.y(0.0)} {x},{ax.y(1.0)}"})
-    series = [s for s in series if not s["name"].endswith("J_DS")] + [s for s in series if s["name"].endswith("J_DS")]
-    return {**ax.frame(), **ax.ticks([-3.0, -2.0, -1.0, 0.0, 1.0, 2.0, 3.0], [0.0, 0.2, 0.4, 0.6, 0.8, 1.0]),
-            "series": series, "legend": False}
+        for key, dash in (("pd", ""), ("pfa", "5 4")):
+            pts = [(float(np.log10(t)), p) for t, p in zip(roc["thresholds"], roc[key], strict=True) if p is not None]
+            chart.series.append(_curve(f"{name} {key}", pts, _color(j), dash))
+        if d["operating_threshold"]:
+            chart.markers.append(Marker(float(np.log10(d["operating_threshold"])), f"{name} J_DS", _color(j)))
+    return chart
 
 
-def _delay_plot(doc: dict[str, Any], names: list[str]) -> dict[str, Any]:
+def _delay_chart(doc: dict[str, Any], names: list[str]) -> Chart:
     hists = [doc["detectors"][n]["delay_histogram"] for n in names]
     edges = np.asarray(hists[0]["edges_s"], dtype=float)
     # Trim the empty tail (keep at least 10 bins).
     last = max([int(np.max(np.nonzero(h["counts"])[0])) if any(h["counts"]) else 0 for h in hists] + [9])
     edges = edges[: last + 2]
-    hists = [{"counts": h["counts"][: last + 1]} for h in hists]
-    top = max([max(h["counts"]) for h in hists] + [1])
-    ymax = float(np.ceil(top / 10.0) * 10)
-    ax = _Axes("Detection delay at the operating threshold", "delay from attack start, s",
-               "attacked runs", (float(edges[0]), float(edges[-1])), (0.0, ymax), w=560)
-    series = []
+    counts = [h["counts"][: last + 1] for h in hists]
+    top = max([max(c) for c in counts] + [1])
+    chart = Chart("Detection delay at the operating threshold", "attacked runs",
+                  x_range=(float(edges[0]), float(edges[-1])), y_range=(0.0, float(np.ceil(top / 10.0) * 10)),
+                  width=560, height=380, x_label="delay from attack start, s")
     k = len(names)
-    for j, (name, h) in enumerate(zip(names, hists, strict=True)):
-        bars = []
-        for e0, e1, c in zip(edges[:-1], edges[1:], h["counts"], strict=True):
-            if c == 0:
-                continue
-            x0 = ax.x(e0 + (e1 - e0) * j / k)
-            x1 = ax.x(e0 + (e1 - e0) * (j + 1) / k)
-            bars.append({"x": x0, "y": ax.y(c), "w": round(max(x1 - x0, 0.5), 2), "h": round(ax.y(0) - ax.y(c), 2)})
-        series.append({"name": name, "color": PALETTE[j % len(PALETTE)], "bars": bars, "marker": None, "points": "", "dash": ""})
-    step = max(1.0, float(np.ceil((edges[-1] - edges[0]) / 10.0)))
-    xt = list(np.arange(edges[0], edges[-1] + 1e-9, step))
-    yt = list(np.linspace(0.0, ymax, 6))
-    return {**ax.frame(), **ax.ticks(xt, yt, "{:g}", "{:.0f}"), "series": series, "legend": True}
+    for j, c in enumerate(counts):
+        for e0, e1, n in zip(edges[:-1], edges[1:], c, strict=True):
+            if n:
+                chart.bars.append(Bar(float(e0 + (e1 - e0) * j / k), float(e0 + (e1 - e0) * (j + 1) / k), float(n),
+                                      _color(j)))
+    return chart
 
 
 def render_html(doc: dict[str, Any]) -> str:
@@ -238,6 +177,8 @@ def render_html(doc: dict[str, Any]) -> str:
             cells.append({"pd": _fmt(c["detection_probability"]), "delay": _fmt(c["mean_delay_s"], 2),
                           "iso": _fmt(c.get("isolation_accuracy_vehicles"))})
         classes.append({"label": lab, "runs": doc["runs"]["by_class"].get(lab, 0), "cells": cells})
-    plots = [_roc_plot(doc, names), _sweep_plot(doc, names), _iso_plot(doc, names), _delay_plot(doc, names)]
+    plots = [render(c) for c in (_roc_chart(doc, names), _sweep_chart(doc, names), _iso_chart(doc, names),
+                                 _delay_chart(doc, names))]
+    plots.append(legend([(name, _color(j), False) for j, name in enumerate(names)], width=560))
     env = jinja2.Environment(autoescape=True, undefined=jinja2.StrictUndefined)
     return env.from_string(_TEMPLATE).render(doc=doc, rows=rows, plots=plots, names=names, classes=classes)

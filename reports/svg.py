@@ -39,6 +39,7 @@ class Series:
     color: str
     width: float = 1.2
     opacity: float = 1.0
+    dash: str = ""
 
 
 @dataclass
@@ -47,6 +48,26 @@ class Marker:
 
     x: float
     label: str
+    color: str
+
+
+@dataclass
+class Dot:
+    """A point (an operating point) at ``(x, y)``."""
+
+    x: float
+    y: float
+    color: str
+    label: str = ""
+
+
+@dataclass
+class Bar:
+    """A histogram bar from ``x0`` to ``x1``, height ``y`` (from 0)."""
+
+    x0: float
+    x1: float
+    y: float
     color: str
 
 
@@ -64,6 +85,10 @@ class Chart:
         y_floor: lower end of a log axis (required when ``log_y``).
         x_range: ``(x0, x1)``; default from the data.
         width, height: size in px.
+        x_label: the quantity and unit of the x axis.
+        y_range: ``(y0, y1)`` of a linear axis; default from the data.
+        dots: points drawn over the lines (operating points).
+        bars: histogram bars drawn under the lines.
     """
 
     title: str
@@ -76,6 +101,10 @@ class Chart:
     x_range: tuple[float, float] | None = None
     width: int = 960
     height: int = 250
+    x_label: str = "time, s"
+    y_range: tuple[float, float] | None = None
+    dots: list[Dot] = field(default_factory=list)
+    bars: list[Bar] = field(default_factory=list)
 
 
 LEFT, RIGHT, TOP, BOTTOM = 64, 86, 26, 34
@@ -194,6 +223,8 @@ def _ranges(chart: Chart) -> tuple[float, float, float, float]:
     if x1 <= x0:
         x1 = x0 + 1.0
     refs = [h for h, _ in chart.hlines]
+    if chart.y_range is not None and not chart.log_y:
+        return x0, x1, float(chart.y_range[0]), float(chart.y_range[1])
     if chart.log_y:
         floor = float(chart.y_floor or 1e-3)
         top = max([float(y.max()) for y in ys] + refs + [floor * 10])
@@ -217,12 +248,21 @@ def render(chart: Chart) -> Markup:
     out.append(f'<clipPath id="{_clip_id(chart)}"><rect x="{LEFT}" y="{TOP}" width="{sc.pw}" '
                f'height="{sc.ph}"/></clipPath>')
     out.append(f'<g clip-path="url(#{_clip_id(chart)})">')
+    for b in chart.bars:
+        bx0, bx1 = float(sc.fx(b.x0)), float(sc.fx(b.x1))
+        by, base = float(sc.fy(b.y)), float(sc.fy(0.0))
+        out.append(f'<rect x="{bx0:.1f}" y="{by:.1f}" width="{max(bx1 - bx0, 0.5):.1f}" '
+                   f'height="{max(base - by, 0.0):.1f}" fill="{escape(b.color)}" fill-opacity="0.75"/>')
     for s in chart.series:
         d = path_data(sc.fx(s.x), sc.fy(s.y))
         if d:
             op = "" if s.opacity >= 1 else f' stroke-opacity="{s.opacity:.2f}"'
+            dash = f' stroke-dasharray="{escape(s.dash)}"' if s.dash else ""
             out.append(f'<path d="{d}" fill="none" stroke="{escape(s.color)}" stroke-width="{s.width:.1f}"'
-                       f'{op} stroke-linejoin="round"><title>{escape(s.label)}</title></path>')
+                       f'{op}{dash} stroke-linejoin="round"><title>{escape(s.label)}</title></path>')
+    for dot in chart.dots:
+        out.append(f'<circle cx="{float(sc.fx(dot.x)):.1f}" cy="{float(sc.fy(dot.y)):.1f}" r="4" '
+                   f'fill="{escape(dot.color)}"><title>{escape(dot.label)}</title></circle>')
     for yv, _label in chart.hlines:
         py = float(sc.fy(yv))
         out.append(f'<line x1="{LEFT}" x2="{LEFT + sc.pw}" y1="{py:.1f}" y2="{py:.1f}" stroke="#c00000" '
@@ -241,7 +281,7 @@ def render(chart: Chart) -> Markup:
     out.append(f'<text x="{LEFT}" y="{TOP - 8}" font-size="13" font-weight="bold" fill="#222222">'
                f"{escape(chart.title)}</text>")
     out.append(f'<text x="{LEFT + sc.pw / 2:.1f}" y="{h - 4}" font-size="11" text-anchor="middle" '
-               f'fill="#444444">time, s</text>')
+               f'fill="#444444">{escape(chart.x_label)}</text>')
     out.append(f'<text transform="translate(13 {TOP + sc.ph / 2:.1f}) rotate(-90)" font-size="11" '
                f'text-anchor="middle" fill="#444444">{escape(chart.y_label)}</text>')
     out.append("</svg>")
