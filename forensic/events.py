@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from forensic.trace_values import ns_to_s
+
 #: kind -> (category, level, title). Levels map to foxglove.Log levels in the MCAP export.
 KINDS: dict[str, tuple[str, str, str]] = {
     "v2x_detection": ("detection", "error", "V2X attack detected"),
@@ -77,8 +79,8 @@ def make_event(kind: str, t_ns: int, t0_ns: int, vehicle: int | None, message: s
         "level": level,
         "vehicle": vehicle,
         "t_ns": int(t_ns),
-        "t_s": round_s((int(t_ns) - t0_ns) / 1e9),
-        "end_s": None if end_ns is None else round_s((int(end_ns) - t0_ns) / 1e9),
+        "t_s": round_s(ns_to_s(int(t_ns) - t0_ns)),
+        "end_s": None if end_ns is None else round_s(ns_to_s(int(end_ns) - t0_ns)),
         "message": message,
         "source": src,
         "evidence": dict(sorted((evidence or {}).items())),

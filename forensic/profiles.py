@@ -14,6 +14,7 @@ import polars as pl
 
 from forensic.errors import ConfigError
 from forensic.trace import Trace
+from forensic.trace_values import ns_array_to_s
 
 
 @dataclass(frozen=True)
@@ -126,6 +127,6 @@ def profile_from_trace(trace: Trace, vehicle: int = 0) -> LeaderProfile:
         raise ConfigError(f"{where}: vehicle {vehicle} has {rows.height} samples; a profile needs >= 2")
     t_ns = rows["t_ns"].to_numpy()
     t0 = int(t_ns[0])
-    t_s = (t_ns - t0) / 1e9
+    t_s = ns_array_to_s(t_ns, t0)
     speed = np.maximum(rows["speed_mps"].to_numpy().astype(float), 0.0)
     return LeaderProfile(str(where), t_s, speed, t0)

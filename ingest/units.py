@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import TypeVar
 
+from forensic.trace_values import NS_PER_S as _CONTRACT_NS_PER_S
+
 #: Metres per international foot (exact).
 M_PER_FT = 0.3048
 #: Metres per international mile (exact: 5280 ft).
@@ -21,7 +23,7 @@ MPS_PER_MPH = M_PER_MI / S_PER_H
 MPS_PER_KPH = 1000.0 / S_PER_H
 #: Nanoseconds per millisecond and per second (integers: timestamps stay exact).
 NS_PER_MS = 1_000_000
-NS_PER_S = 1_000_000_000
+NS_PER_S = _CONTRACT_NS_PER_S  # the trace contract's (forensic.trace_values)
 
 T = TypeVar("T")
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from forensic.errors import IngestError
+from forensic.trace_values import NS_PER_S, s_to_ns
 from forensic.trace_values import Warning as TraceWarning
 
 #: Message kinds of the convention.
@@ -239,8 +240,8 @@ def stamp_ns(value: Any) -> int:
     """
     if type(value) is dict and "sec" in value:
         sec, nsec = value["sec"], value.get("nsec", value.get("nanosec", _MISSING))
-        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < 1_000_000_000:
-            return sec * 1_000_000_000 + nsec
+        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < NS_PER_S:
+            return sec * NS_PER_S + nsec
     if isinstance(value, bool):
         raise Malformed(f"a time, got {value!r}")
     if isinstance(value, int):
@@ -248,14 +249,14 @@ def stamp_ns(value: Any) -> int:
     if isinstance(value, float):
         if not math.isfinite(value) or abs(value) > 9.2e9:
             raise Malformed(f"a finite time in s, got {value!r}")
-        return round(value * 1e9)
+        return s_to_ns(value)
     if isinstance(value, dict):
         sec, nsec = value.get("sec", _MISSING), value.get("nsec", value.get("nanosec", _MISSING))
     else:
         sec, nsec = getattr(value, "sec", _MISSING), getattr(value, "nanosec", getattr(value, "nsec", _MISSING))
     if sec is _MISSING or nsec is _MISSING:
         raise Malformed(f"a time {{sec, nsec}}, got {type(value).__name__}")
-    total = as_int(sec) * 1_000_000_000 + as_int(nsec)
+    total = as_int(sec) * NS_PER_S + as_int(nsec)
     if not _INT64_MIN <= total <= _INT64_MAX:
         raise Malformed(f"a time in the int64 ns range, got sec={_short(sec)}")
     return total

@@ -20,7 +20,7 @@ from forensic import __version__
 from forensic.events import fmt_s, fmt_v, make_event, round_s, sort_key, source
 from forensic.evidence import EvidenceOptions, forward_fill, log_evidence
 from forensic.provenance import dumps_deterministic
-from forensic.trace_values import warning_records
+from forensic.trace_values import s_to_ns, warning_records
 from forensic.verdict import Verdict, findings_verdict
 from reports.sources import Bundle
 
@@ -66,11 +66,11 @@ def _series_by_vehicle(residuals: pl.DataFrame | None) -> dict[int, _Series]:
 def _t_ns(t0: int, t_s: float | None, series: _Series | None, k: int | None) -> int:
     if series is not None and k is not None:
         return int(series.t_ns[k])
-    return t0 + int(round((t_s or 0.0) * 1e9))
+    return t0 + s_to_ns(t_s or 0.0)
 
 
 def _end_ns(t0: int, end_s: float | None) -> int | None:
-    return None if end_s is None else t0 + int(round(end_s * 1e9))
+    return None if end_s is None else t0 + s_to_ns(end_s)
 
 
 def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | None) -> list[dict[str, Any]]:
@@ -100,7 +100,7 @@ def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | Non
                        f"{(end or 0) - (start or 0):.2f} s; the observer restarts after it (not an attack)")
             else:
                 msg = f"samples end at {fmt_s(start)}, before the end of the log (left the platoon or stopped recording)"
-            out.append(make_event(typ, t0 + int(round((start or 0.0) * 1e9)), t0, i, msg,
+            out.append(make_event(typ, t0 + s_to_ns(start or 0.0), t0, i, msg,
                                   source("findings", fnd_file, [col]),
                                   {"start_s": start, "end_s": end}, _end_ns(t0, end)))
     return out

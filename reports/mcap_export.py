@@ -22,6 +22,7 @@ import numpy as np
 
 from forensic import __version__
 from forensic.events import FOXGLOVE_LEVELS
+from forensic.trace_values import NS_PER_S
 from reports.sources import Bundle
 
 _TIME = {"type": "object", "title": "time",
@@ -60,7 +61,7 @@ LOG_SCHEMA = {
 def stamp(t_ns: int) -> dict[str, int]:
     """``{"sec", "nsec"}`` of a non-negative time in ns."""
     t = max(int(t_ns), 0)
-    return {"sec": t // 1_000_000_000, "nsec": t % 1_000_000_000}
+    return {"sec": t // NS_PER_S, "nsec": t % NS_PER_S}
 
 
 def _dumps(obj: Any) -> bytes:

@@ -11,6 +11,7 @@ import numpy as np
 import polars as pl
 from markupsafe import Markup
 
+from forensic.trace_values import NS_PER_S
 from reports.sources import Bundle
 from reports.svg import PALETTE, Chart, Marker, Series, legend, render
 
@@ -36,7 +37,7 @@ def color(i: int) -> str:
 def _series(frame: pl.DataFrame, value: pl.Expr, t0: int, attacked: set[int],
             ids: list[str]) -> list[Series]:
     out = []
-    data = frame.select("vehicle", ((pl.col("t_ns") - t0) / 1e9).alias("t"), value.alias("y"))
+    data = frame.select("vehicle", ((pl.col("t_ns") - t0) / NS_PER_S).alias("t"), value.alias("y"))
     for part in data.partition_by("vehicle", maintain_order=True):
         i = int(part["vehicle"][0])
         strong = i in attacked
