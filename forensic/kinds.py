@@ -20,6 +20,7 @@ class Variant(StrEnum):
     PAPER_TRUTH = "paper-truth"
     MEASURED_INPUTS = "measured-inputs"
     RECOVERED_CONTROL = "recovered-control"
+    CONTROL_RESIDUAL = "control-residual"
 
 
 class ObserverKind(StrEnum):
