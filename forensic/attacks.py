@@ -121,7 +121,9 @@ def parse_attack(data: Any, where: str, n_vehicles: int, mode_lookup: Any) -> At
             raise ConfigError(
                 f"{_field(where, 'vehicles')}: {v!r} is not a follower index in 1..{n_vehicles - 1}"
             )
-    start = _number(data, "start_s", where, required=True)
+    start_or_none = _number(data, "start_s", where, required=True)
+    assert start_or_none is not None  # required: _number raised otherwise
+    start = start_or_none
     if start < 0:
         raise ConfigError(f"{_field(where, 'start_s')}: must be >= 0, got {start}")
     end = _number(data, "end_s", where, required=False)
@@ -141,7 +143,7 @@ def parse_attack(data: Any, where: str, n_vehicles: int, mode_lookup: Any) -> At
             mode = int(mode_lookup(data["mode"]))
         except ConfigError as err:
             raise ConfigError(f"{_field(where, 'mode')}: {err}") from None
-    return Attack(channel, kind, tuple(sorted(set(vehicles))), start, end, value, mode, window)
+    return Attack(str(channel), str(kind), tuple(sorted(set(vehicles))), start, end, value, mode, window)
 
 
 def _number(data: dict, name: str, where: str, required: bool) -> float | None:

@@ -51,6 +51,7 @@ from forensic.lmi import (
     lyapunov_lmi,
     max_eig,
     min_eig,
+    scalar_value,
     solve,
     sym,
     uncertainty_input,
@@ -198,7 +199,7 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
         )
     Pv = _sym_value(P)
     L = np.linalg.solve(Pv, np.asarray(Y.value, dtype=float))
-    gw, gs = float(gamma_w.value), float(gamma_s.value)
+    gw, gs = scalar_value(gamma_w), scalar_value(gamma_s)
     recheck = _recheck_synthesis(config, A, L, Pv, gw, gs)
     if not recheck["passed"]:
         raise ModelError(
@@ -354,7 +355,7 @@ def _analyse_brl(AL: np.ndarray, B: np.ndarray, s: Any) -> dict[str, Any]:
     status, _ = solve(cp.Problem(cp.Minimize(gamma), cons), s.solver)
     out: dict[str, Any] = {"status": status, "gamma": None}
     if status == SOLVED:
-        Pv, g = _sym_value(P), float(gamma.value)
+        Pv, g = _sym_value(P), scalar_value(gamma)
         out.update({"gamma": g, "P_min_eig": min_eig(Pv), "trace_P": float(np.trace(Pv)),
                     "lmi_max_eig": max_eig(brl_lmi(Pv @ AL, Pv, B, g, np.block))})
         out["verified"] = bool(out["P_min_eig"] > 0 and out["lmi_max_eig"] < 0)
@@ -373,7 +374,7 @@ def _analyse_gkyp(AL: np.ndarray, b: np.ndarray, s: Any) -> dict[str, Any]:
     status, _ = solve(cp.Problem(cp.Maximize(beta), cons), s.solver)
     out: dict[str, Any] = {"status": status, "band_rad_s": w, "beta": None}
     if status == SOLVED:
-        Qv, Pgv, bv = _sym_value(Q), _sym_value(Pg), float(beta.value)
+        Qv, Pgv, bv = _sym_value(Q), _sym_value(Pg), scalar_value(beta)
         out.update({"beta": bv, "Q_min_eig": min_eig(Qv),
                     "lmi_max_eig": max_eig(gkyp_lowband_lmi(AL, b, Qv, Pgv, bv, w, np.block))})
         out["verified"] = bool(out["Q_min_eig"] > 0 and out["lmi_max_eig"] < 0)

@@ -173,7 +173,8 @@ def design_config_from_dict(data: dict[str, Any]) -> DesignConfig:
                 raise ConfigError(f"design.solver: expected a string, got {value!r}")
         elif isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"design.{key}: expected a number, got {value!r}")
-    settings = DesignSettings(**{k: (v if k == "solver" else float(v)) for k, v in design.items()})
+    values: dict[str, Any] = {k: (v if k == "solver" else float(v)) for k, v in design.items()}
+    settings = DesignSettings(**values)
     return DesignConfig(model=model, C=C, settings=settings)
 
 

@@ -147,7 +147,7 @@ def runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def keyed_runs(mask: np.ndarray, key: np.ndarray) -> list[tuple[int, int]]:
     """Maximal runs of True over which ``key`` stays the same."""
-    out = []
+    out: list[tuple[int, int]] = []
     for s, e in runs(mask):
         cut = np.nonzero(key[s + 1:e] != key[s:e - 1])[0] + s + 1
         bounds = [s, *cut.tolist(), e]

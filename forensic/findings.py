@@ -63,7 +63,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     out = result.outputs
     cfg = result.config
     t_s = result.inputs.t_s
-    n = out.r_c.shape[2]
+    r_c_all, psi_all = _series(result)
+    n = r_c_all.shape[2]
     vehicles: list[dict[str, Any]] = [{
         "index": 0, "id": result.vehicle_ids[0], "monitored": False, "verdict": "nominal",
         "v2x_detected_s": None, "v2i_isolated_s": None, "events": [],
@@ -79,9 +80,9 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         iso_s = _round(t_s[k_iso]) if k_iso >= 0 else None
         verdict = "v2i" if iso_s is not None else ("v2v" if det_s is not None else "nominal")
         events: list[dict[str, Any]] = []
-        for ex in excursions(t_s, out.r_c[0, :, j], cfg.j_ds):
+        for ex in excursions(t_s, r_c_all[0, :, j], cfg.j_ds):
             events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.j_ds, **_rounded(ex)})
-        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.j_is):
+        for ex in excursions(t_s, np.abs(psi_all[0, :, j]), cfg.j_is):
             events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.j_is, **_rounded(ex)})
         events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
         own = valid_all[:, i]
@@ -95,8 +96,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         events.extend(_not_evaluated_events(t_s, out.valid[0, :, j], own, valid_all[:, i - 1],
                                             np.isfinite(result.inputs.gap_m[0, :, i]), left, i))
         events.sort(key=lambda e: (e["start_s"] if e["start_s"] is not None else -1.0, e["type"]))
-        r_c = out.r_c[0, :, j]
-        psi = out.psi_m[0, :, j]
+        r_c = r_c_all[0, :, j]
+        psi = psi_all[0, :, j]
         vehicles.append({
             "index": i, "id": result.vehicle_ids[i], "monitored": True, "verdict": verdict,
             "v2x_detected_s": det_s, "v2i_isolated_s": iso_s,
@@ -226,7 +227,7 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
 
     Each says why: no samples of the vehicle, none of its predecessor, or no headway.
     """
-    events = []
+    events: list[dict[str, Any]] = []
     bad = ~valid
     if not bad.any():
         return events
@@ -251,21 +252,34 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
     return events
 
 
+def _series(result: ReplayResult) -> tuple[np.ndarray, np.ndarray]:
+    """``(r_c, psi_m)``, each (1, K, n): a replay always keeps its series.
+
+    Raises:
+        ValueError: the replay was run without series (a programming error).
+    """
+    out = result.outputs
+    if out.r_c is None or out.psi_m is None:
+        raise ValueError("findings need the residual series; replay with series kept")
+    return out.r_c, out.psi_m
+
+
 def residual_frame(result: ReplayResult) -> pl.DataFrame:
     """The residual series (docs/findings-format.md), one row per (follower, sample)."""
     out = result.outputs
     cfg = result.config
-    K, n = out.r_c.shape[1], out.r_c.shape[2]
+    r_c_all, psi_all = _series(result)
+    K, n = r_c_all.shape[1], r_c_all.shape[2]
     t_s = result.inputs.t_s
-    psi = out.psi_m[0]
+    psi = psi_all[0]
     frame = pl.DataFrame({
         "t_ns": np.tile(result.t_ns, n),
         "t_s": np.tile(t_s, n),
         "vehicle": np.repeat(np.arange(1, n + 1, dtype=np.int16), K),
         "r_m": out.r_m[0].T.ravel() if out.r_m is not None else np.full(K * n, np.nan),
-        "r_c": out.r_c[0].T.ravel(),
+        "r_c": r_c_all[0].T.ravel(),
         "psi_m": psi.T.ravel(),
-        "v2x_flag": (np.nan_to_num(out.r_c[0], nan=-1.0) > cfg.j_ds).T.ravel(),
+        "v2x_flag": (np.nan_to_num(r_c_all[0], nan=-1.0) > cfg.j_ds).T.ravel(),
         "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is).T.ravel(),
         "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
         "valid": out.valid[0].T.ravel(),

@@ -97,6 +97,17 @@ def gkyp_lowband_lmi(
     return sym(Mx.T @ Pi @ Mx + Theta)
 
 
+def scalar_value(expr: Any) -> float:
+    """The solved value of a scalar cvxpy variable or expression.
+
+    Raises:
+        ValueError: the problem has no solution (the value is None).
+    """
+    if expr.value is None:
+        raise ValueError("no solved value (the problem was not solved)")
+    return float(expr.value)
+
+
 def max_eig(M: np.ndarray) -> float:
     """Largest eigenvalue of the symmetric part of ``M``."""
     return float(np.linalg.eigvalsh(sym(np.asarray(M, dtype=float))).max())

@@ -14,6 +14,7 @@ result does not depend on the step, and any step length can be used (non-uniform
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -21,6 +22,16 @@ import numpy as np
 from scipy.linalg import expm
 
 from forensic.errors import ConfigError
+
+
+def _three(values: Iterable[float]) -> tuple[float, float, float]:
+    """Exactly three gains ``(k_p, k_d, k_dd)``.
+
+    Raises:
+        ValueError: not three values.
+    """
+    a, b, c = values
+    return (a, b, c)
 
 
 @dataclass(frozen=True)
@@ -136,7 +147,7 @@ class PlatoonModel:
         try:
             modes = {
                 int(m["index"]): DrivingMode(
-                    int(m["index"]), str(m["name"]), tuple(float(g) for g in m["gains"]),
+                    int(m["index"]), str(m["name"]), _three(float(g) for g in m["gains"]),
                     float(m["time_headway_s"]),
                 )
                 for m in data["modes"]

@@ -33,7 +33,7 @@ import cvxpy as cp
 import numpy as np
 
 from forensic.design_config import DesignConfig
-from forensic.lmi import N_RESIDUAL, SOLVED, max_eig, solve, sym
+from forensic.lmi import N_RESIDUAL, SOLVED, max_eig, scalar_value, solve, sym
 from forensic.model import matrices_for
 from forensic.paper import PAPER_GAINS
 
@@ -147,10 +147,10 @@ def _check_dss(A: np.ndarray, C: np.ndarray, margin: float, solver: str) -> dict
         "null_space_basis": V.T.tolist(),
     }
     if best_status == SOLVED:
-        pv, cv, zv = float(p.value), float(c.value), np.asarray(z.value, dtype=float)
+        pv, cv, zv = scalar_value(p), scalar_value(c), np.asarray(z.value, dtype=float)
         L2 = lambda2_literal(A, C, pv, zv, cv)
         out.update({
-            "best_margin": float(t.value),
+            "best_margin": scalar_value(t),
             "best_solution": {"p": pv, "c": cv, "z": zv.tolist()},
             "best_lambda2_max_eig": max_eig(L2),
             "best_vT_lambda2_v": [float(v @ L2 @ v) for v in V.T],
@@ -193,7 +193,7 @@ def _check_robustness(D: np.ndarray, solver: str) -> dict[str, Any]:
         status, _ = solve(cp.Problem(cp.Minimize(rho1), cons), solver)
         solved.append({
             "gamma_1_cap": cap, "status": status,
-            "rho_1": float(rho1.value) if status == SOLVED else None,
+            "rho_1": scalar_value(rho1) if status == SOLVED else None,
             "rho_1_expected": 1.0 / (cap - 2.0),
         })
     points = [

@@ -18,7 +18,15 @@ import pyarrow.parquet as pq
 
 from forensic import __version__
 from forensic.errors import TraceFormatError
-from forensic.trace_values import NS_PER_S, Warning, ns_to_s, s_to_ns, warning_records
+from forensic.trace_values import (
+    NS_PER_S,
+    Warning,
+    ns_to_s,
+    s_to_ns,
+    scalar_float,
+    scalar_int,
+    warning_records,
+)
 
 FORMAT_NAME = "forensic.trace"
 FORMAT_VERSION = 1
@@ -81,7 +89,7 @@ class Trace:
 
     @property
     def n_vehicles(self) -> int:
-        return int(self.frame["vehicle"].max()) + 1 if self.frame.height else 0
+        return scalar_int(self.frame["vehicle"].max()) + 1 if self.frame.height else 0
 
     @property
     def vehicle_ids(self) -> list[str]:
@@ -91,11 +99,11 @@ class Trace:
 
     @property
     def t0_ns(self) -> int:
-        return int(self.frame["t_ns"].min())
+        return scalar_int(self.frame["t_ns"].min())
 
     @property
     def duration_s(self) -> float:
-        return ns_to_s(int(self.frame["t_ns"].max()) - self.t0_ns)
+        return ns_to_s(scalar_int(self.frame["t_ns"].max()) - self.t0_ns)
 
     def has_truth(self) -> bool:
         return "truth_v2v" in self.frame.columns
@@ -323,7 +331,8 @@ def summarize(trace: Trace) -> dict[str, Any]:
         .sort("vehicle")
     )
     dt_med = per_vehicle["dt_median_ns"].drop_nulls()
-    rate = NS_PER_S / float(dt_med.median()) if len(dt_med) and float(dt_med.median()) > 0 else None
+    dt = scalar_float(dt_med.median()) if len(dt_med) else 0.0
+    rate = NS_PER_S / dt if dt > 0 else None
     vehicles = []
     for r in per_vehicle.iter_rows(named=True):
         vehicles.append(

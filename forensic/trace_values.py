@@ -37,6 +37,28 @@ def ns_array_to_s(t_ns: npt.ArrayLike, t0_ns: int = 0) -> npt.NDArray[np.float64
     return (np.asarray(t_ns, dtype=np.int64) - np.int64(t0_ns)).astype(np.float64) / NS_PER_S
 
 
+def scalar_int(value: object) -> int:
+    """A column aggregate (``frame["t_ns"].max()``) as an int.
+
+    Raises:
+        ValueError: the aggregate is null (an empty column) or not a whole number.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"expected a whole number, got {value!r}")
+    return int(value)
+
+
+def scalar_float(value: object) -> float:
+    """A column aggregate as a float.
+
+    Raises:
+        ValueError: the aggregate is null or not a number.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"expected a number, got {value!r}")
+    return float(value)
+
+
 #: Keys of a warning record, in the order documented.
 WARNING_KEYS = ("code", "source", "location", "message", "count")
 

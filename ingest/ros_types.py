@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Any, cast
 
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.base import Nodetype
@@ -112,7 +113,7 @@ def dependencies(store: Typestore, typename: str) -> list[str]:
             if node == Nodetype.NAME:
                 stack.append(str(arg))
             elif node in (Nodetype.ARRAY, Nodetype.SEQUENCE):
-                sub, _count = arg
+                sub, _count = cast(tuple[Any, int], arg)
                 if sub[0] == Nodetype.NAME:
                     stack.append(str(sub[1]))
     return seen

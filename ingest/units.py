@@ -30,42 +30,42 @@ T = TypeVar("T")
 
 def ft_to_m(value: T) -> T:
     """Length: feet -> metres."""
-    return value * M_PER_FT  # type: ignore[operator]
+    return value * M_PER_FT  # type: ignore[operator,return-value]
 
 
 def ftps_to_mps(value: T) -> T:
     """Speed: feet per second -> metres per second."""
-    return value * M_PER_FT  # type: ignore[operator]
+    return value * M_PER_FT  # type: ignore[operator,return-value]
 
 
 def ftps2_to_mps2(value: T) -> T:
     """Acceleration: feet per second squared -> metres per second squared."""
-    return value * M_PER_FT  # type: ignore[operator]
+    return value * M_PER_FT  # type: ignore[operator,return-value]
 
 
 def mph_to_mps(value: T) -> T:
     """Speed: miles per hour -> metres per second."""
-    return value * MPS_PER_MPH  # type: ignore[operator]
+    return value * MPS_PER_MPH  # type: ignore[operator,return-value]
 
 
 def mps_to_mph(value: T) -> T:
     """Speed: metres per second -> miles per hour (for human summaries)."""
-    return value / MPS_PER_MPH  # type: ignore[operator]
+    return value / MPS_PER_MPH  # type: ignore[operator,return-value]
 
 
 def kph_to_mps(value: T) -> T:
     """Speed: kilometres per hour -> metres per second."""
-    return value * MPS_PER_KPH  # type: ignore[operator]
+    return value * MPS_PER_KPH  # type: ignore[operator,return-value]
 
 
 def m_to_mi(value: T) -> T:
     """Length: metres -> miles (for human summaries)."""
-    return value / M_PER_MI  # type: ignore[operator]
+    return value / M_PER_MI  # type: ignore[operator,return-value]
 
 
 def ms_to_ns(value: T) -> T:
     """Time: integer milliseconds -> integer nanoseconds (exact for integers)."""
-    return value * NS_PER_MS  # type: ignore[operator]
+    return value * NS_PER_MS  # type: ignore[operator,return-value]
 
 
 def s_to_ns(value: float) -> int:
@@ -75,4 +75,4 @@ def s_to_ns(value: float) -> int:
 
 def ns_to_s(value: T) -> T:
     """Time: nanoseconds -> seconds (float)."""
-    return value / NS_PER_S  # type: ignore[operator]
+    return value / NS_PER_S  # type: ignore[operator,return-value]

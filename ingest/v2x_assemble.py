@@ -17,6 +17,7 @@ import polars as pl
 from forensic.errors import ForensicError, IngestError
 from forensic.model import PlatoonModel
 from forensic.trace import PLAUSIBLE_RANGES, Trace, conform, new_metadata, validate_frame
+from forensic.trace_values import scalar_int
 from ingest.v2x_common import FIELDS, Collector
 
 _RANGES = {name: (low, high, unit) for name, low, high, unit in PLAUSIBLE_RANGES}
@@ -80,8 +81,8 @@ def _apply(df: pl.DataFrame, checks: list[Check]) -> pl.DataFrame:
     """Add ``reason`` and ``detail`` (null when kept) from the first failing check."""
     if not checks or df.height == 0:
         return df.with_columns(pl.lit(None, pl.String).alias("reason"), pl.lit(None, pl.String).alias("detail"))
-    reason = pl.when(checks[0][1]).then(pl.lit(checks[0][0]))
-    detail = pl.when(checks[0][1]).then(checks[0][2])
+    reason: Any = pl.when(checks[0][1]).then(pl.lit(checks[0][0]))
+    detail: Any = pl.when(checks[0][1]).then(checks[0][2])
     for r, bad, d in checks[1:]:
         reason = reason.when(bad).then(pl.lit(r))
         detail = detail.when(bad).then(d)
@@ -362,7 +363,7 @@ def _mode_ref(col: Collector, acc: _Accounts, kept: pl.DataFrame, ranks: pl.Data
     ok = ok.filter(pl.col("reason").is_null()).sort(["t_ns", "rank", "order"])
     last = ok.group_by("t_ns", maintain_order=True).agg(pl.col("order").last().alias("win"))
     ok = ok.join(last, on="t_ns", how="left")
-    t_end = int(kept["t_ns"].max())
+    t_end = scalar_int(kept["t_ns"].max())
     rows = kept.select("vehicle", "t_ns").sort("t_ns")
     winners = ok.filter(pl.col("order") == pl.col("win")).select(pl.col("t_ns").alias("mode_t"), "order", "mode")
     rows = rows.join_asof(winners, left_on="t_ns", right_on="mode_t", strategy="backward", check_sortedness=False)

@@ -448,7 +448,7 @@ class Collector:
 
     def _compile(self, kind: str) -> list[_Getter]:
         """Per value of a kind: how to get it (log time, topic index, absent, key or path)."""
-        spec = []
+        spec: list[tuple[str, int, tuple[str, ...], bool, Any]] = []
         for name, (_default, required) in FIELDS[kind].items():
             path = self.topic_map.fields[kind][name]
             if path == LOG_TIME:

@@ -111,7 +111,7 @@ def _excursion_event(t0: int, i: int, typ: str, first: bool, ev: dict[str, Any],
                      k: int | None, res_file: str | None,
                      units: tuple[str, str] = (" m^2", " m")) -> dict[str, Any]:
     start, end = ev.get("start_s"), ev.get("end_s")
-    thr = float(ev.get("threshold"))
+    thr = float(ev["threshold"])
     v2x = typ == "v2x_excursion"
     evidence: dict[str, Any] = {"residual": "r_c" if v2x else "|psi|", "threshold": thr,
                                 "peak": ev.get("peak"), "peak_s": ev.get("peak_s"), "end_s": end,
@@ -161,7 +161,8 @@ def _platoon_modes(bundle: Bundle, names: dict[int, str]) -> tuple[int | None, l
         role, file = "trace", str(bundle.trace.path) if bundle.trace.path else None
     elif bundle.residuals is not None:
         frame = bundle.residuals.filter(pl.col("vehicle") == pl.col("vehicle").min())
-        role, file = "residuals", (bundle.source("residuals").path if bundle.source("residuals") else None)
+        res_src = bundle.source("residuals")
+        role, file = "residuals", (res_src.path if res_src is not None else None)
     else:
         return None, []
     grid = frame.group_by("t_ns").agg(pl.col("mode_ref").first()).sort("t_ns")

@@ -234,8 +234,9 @@ def _load_trace(bundle: Bundle, override: str | os.PathLike[str] | None) -> None
     rec = next((i for i in (inputs if isinstance(inputs, list) else [])
                 if isinstance(i, dict) and i.get("role") == "trace" and isinstance(i.get("path"), str)), None)
     expected = rec.get("sha256") if rec else None
+    path: Path | None
     if override is not None:
-        path: Path | None = Path(override)
+        path = Path(override)
         if not path.is_file():
             raise ReportError(f"--trace {path}: no such trace file")
     elif rec is None or not rec.get("path"):
@@ -249,6 +250,7 @@ def _load_trace(bundle: Bundle, override: str | os.PathLike[str] | None) -> None
             bundle.warn("trace", rec["path"], "trace not found; log evidence and kinematics plots omitted "
                         "(pass --trace)")
             return
+    assert path is not None  # every branch above that found none returned
     size = rec.get("size_bytes") if rec else None
     checked = _verify(bundle, "trace", path, expected, size if isinstance(size, int) else None,
                       trusted=override is not None)

@@ -180,7 +180,7 @@ def one_line(text: str) -> str:
 # ---- local workers: one process per log, with limits -------------------------------------
 
 
-def _mp_context() -> multiprocessing.context.BaseContext:
+def _mp_context() -> multiprocessing.context.ForkServerContext | multiprocessing.context.SpawnContext:
     """``forkserver`` where available (a clean, preloaded server forks the workers; forking the
     CLI process itself, with its threads, is unsafe with polars), ``spawn`` elsewhere."""
     if "forkserver" in multiprocessing.get_all_start_methods():
@@ -343,10 +343,10 @@ def run_cluster(jobs: Sequence[AuditJob], scheduler: str,
         raise ConfigError(f"a Dask scheduler needs dask distributed ({err})") from None
     _probe(scheduler)
     try:
-        client = distributed.Client(scheduler, timeout="10s")
+        client = distributed.Client(scheduler, timeout="10s")  # type: ignore[no-untyped-call]
     except (OSError, TimeoutError, ValueError) as err:
         raise ConfigError(f"scheduler {scheduler}: cannot connect ({type(err).__name__}: {err})") from None
-    executor = client.get_executor()
+    executor = client.get_executor()  # type: ignore[no-untyped-call]
     rows: list[AuditRow | None] = [None] * len(jobs)
     futures: dict[Future[AuditRow], int] = {}
     with stop_on_signals():
@@ -367,7 +367,7 @@ def run_cluster(jobs: Sequence[AuditJob], scheduler: str,
             for fut in futures:
                 fut.cancel()
             executor.shutdown(wait=False)
-            client.close()
+            client.close()  # type: ignore[no-untyped-call]
     return [r for r in rows if r is not None]
 
 

@@ -111,7 +111,7 @@ def run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generate
     _move_into_place(tmp, out)
     written = {"json": out / "summary.json", "csv": out / "summary.csv", "html": out / "index.html"}
     by_name = {r.name: r for r in rows}
-    ordered = tuple(by_name[str(r["name"])] for r in doc["logs"])  # type: ignore[attr-defined]
+    ordered = tuple(by_name[str(r["name"])] for r in doc["logs"])
     return AuditOutcome(doc, ordered, written)
 
 

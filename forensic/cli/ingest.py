@@ -42,7 +42,7 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool) -> None:
     """Print the longest chains of NGSIM sources."""
     from ingest.ngsim import list_platoons
 
-    listing = []
+    listing: list[dict[str, Any]] = []
     for src in sources:
         found = fmt if fmt != "auto" else detect_format(src)
         if found != "ngsim":
