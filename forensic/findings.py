@@ -24,6 +24,27 @@ RESIDUALS_FORMAT = "forensic.residuals/1"
 RESIDUALS_KEY = "forensic.residuals"
 
 
+#: Tolerance of "at or after the flag time" (times in findings are rounded to 1 us), s.
+FLAG_TIME_TOL_S = 1e-9
+
+
+def thresholds_of(doc: dict[str, Any]) -> tuple[float, float]:
+    """``(J_DS, J_IS)`` a findings or incidents document was replayed with (its
+    ``config.thresholds``); the paper's values for a document that does not say."""
+    from forensic import paper
+
+    thr = (doc.get("config") or {}).get("thresholds") or {}
+    j_ds, j_is = thr.get("J_DS"), thr.get("J_IS")
+    return (float(j_ds) if isinstance(j_ds, int | float) else paper.J_DS,
+            float(j_is) if isinstance(j_is, int | float) else paper.J_IS)
+
+
+def flagged_since(t_s: float, since_s: float | None) -> bool:
+    """Whether a vehicle flagged at ``since_s`` (None: never) is flagged at ``t_s`` (a flag,
+    once raised, stays raised: the bank latches detections and isolations)."""
+    return since_s is not None and t_s >= since_s - FLAG_TIME_TOL_S
+
+
 def residuals_path_for(findings_path: str | os.PathLike[str]) -> Path:
     """``X.json`` -> ``X.residuals.parquet`` beside it."""
     p = Path(findings_path)

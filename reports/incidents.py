@@ -19,6 +19,7 @@ import polars as pl
 from forensic import __version__
 from forensic.events import fmt_s, fmt_v, make_event, residual_units, round_s, sort_key, source
 from forensic.evidence import EvidenceOptions, forward_fill, log_evidence
+from forensic.findings import thresholds_of
 from forensic.provenance import dumps_deterministic
 from forensic.trace_values import s_to_ns, warning_records
 from forensic.verdict import Verdict, findings_verdict
@@ -90,8 +91,8 @@ def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | Non
             seen[typ] += 1
             k = series.at(start) if series is not None and start is not None else None
             if ev.get("threshold") is None:
-                thr = (bundle.findings.get("config") or {}).get("thresholds") or {}
-                ev = dict(ev, threshold=thr.get("J_DS" if typ == "v2x_excursion" else "J_IS"))
+                j_ds, j_is = thresholds_of(bundle.findings)
+                ev = dict(ev, threshold=j_ds if typ == "v2x_excursion" else j_is)
             out.append(_excursion_event(t0, i, typ, first, ev, series, k, res_file,
                                         residual_units(bundle.findings)))
         elif typ in ("data_gap", "left_platoon"):

@@ -22,6 +22,7 @@ import numpy as np
 
 from forensic import __version__
 from forensic.events import FOXGLOVE_LEVELS
+from forensic.findings import flagged_since, thresholds_of
 from forensic.trace_values import NS_PER_S
 from reports.sources import Bundle
 
@@ -104,8 +105,7 @@ def export_mcap(bundle: Bundle, incidents: dict[str, Any], path: str | os.PathLi
 
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    thr = (incidents.get("config") or {}).get("thresholds") or {}
-    j_ds, j_is = float(thr.get("J_DS", 0.25)), float(thr.get("J_IS", 0.75))
+    j_ds, j_is = thresholds_of(incidents)
     ids = {v["index"]: v["id"] for v in incidents["vehicles"]}
     det = {v["index"]: v["detected_s"] for v in incidents["vehicles"]}
     iso = {v["index"]: v["isolated_s"] for v in incidents["vehicles"]}
@@ -142,8 +142,8 @@ def export_mcap(bundle: Bundle, incidents: dict[str, Any], path: str | os.PathLi
                     })))
                     records.append((int(t_ns[k]), flag_ch, _dumps({
                         "timestamp": ts, "vehicle": i, "v2x_flag": bool(fx[k]), "v2i_flag": bool(fi[k]),
-                        "v2x_detected": bool(d_s is not None and t_s[k] >= d_s - 1e-9),
-                        "v2i_isolated": bool(i_s is not None and t_s[k] >= i_s - 1e-9),
+                        "v2x_detected": flagged_since(float(t_s[k]), d_s),
+                        "v2i_isolated": flagged_since(float(t_s[k]), i_s),
                     })))
         for t_ns_ev, msg in log_messages(incidents):
             records.append((int(t_ns_ev), log_ch, _dumps(msg)))

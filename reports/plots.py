@@ -12,6 +12,7 @@ import polars as pl
 from markupsafe import Markup
 
 from forensic.events import residual_units
+from forensic.findings import thresholds_of
 from forensic.trace_values import NS_PER_S
 from reports.sources import Bundle
 from reports.svg import PALETTE, Chart, Marker, Series, legend, render
@@ -56,8 +57,7 @@ def figures(bundle: Bundle, incidents: dict[str, Any]) -> tuple[list[Figure], Ma
     summary = incidents["summary"]
     attacked = set(summary["attacked_vehicles"])
     x_range = (0.0, float(fnd["trace"].get("duration_s") or 1.0))
-    thr = (fnd.get("config") or {}).get("thresholds") or {}
-    j_ds, j_is = float(thr.get("J_DS", 0.25)), float(thr.get("J_IS", 0.75))
+    j_ds, j_is = thresholds_of(fnd)
     rc_unit, psi_unit = residual_units(fnd)
     rc_axis = f"r_c,{rc_unit}" if rc_unit else "r_c / threshold"
     psi_axis = f"|psi|,{psi_unit}" if psi_unit else "|psi| / threshold"

@@ -126,23 +126,20 @@ class OutputGuard:
             return False
         return any(_identity(f) == ident for folder in self.folders for f in _files_below(folder))
 
-    def check(self, what: str, path: str | os.PathLike[str] | None, folder: bool = False) -> Path | None:
+    def check(self, what: str, path: str | os.PathLike[str] | None, folder: bool = False) -> None:
         """Refuse writing ``path`` (named ``what`` in the message) over evidence.
 
         Args:
             what: how the message names the output (an option or a role).
-            path: the output; None is passed through.
+            path: the output; None (an output not asked for) is accepted.
             folder: the output is a folder (else a file).
-
-        Returns:
-            ``path`` as a Path (None for None).
 
         Raises:
             OutputRefused: ``path`` is, or is inside, an input; is a hard link of an input;
                 or exists and is not a regular file (a folder for ``folder``).
         """
         if path is None:
-            return None
+            return
         out = Path(path)
         if out.is_symlink() and Path(os.path.abspath(out)) in self.files:
             raise OutputRefused(f"{what} {out}: is an input; inputs are never written to")
@@ -169,7 +166,6 @@ class OutputGuard:
                 if not parent.is_dir():
                     raise OutputRefused(f"{what} {out}: {parent} is not a folder")
                 break
-        return out
 
     def check_all(self, outputs: Iterable[tuple[str, str | os.PathLike[str] | None]]) -> None:
         """:meth:`check` each ``(what, path)`` file output.

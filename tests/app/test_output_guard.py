@@ -196,13 +196,17 @@ def test_guard_api(tmp_path: Path) -> None:
     data = tmp_path / "in.bin"
     data.write_bytes(b"evidence")
     guard = OutputGuard.reading([data, None, tmp_path / "missing"])
-    assert guard.check("out", tmp_path / "new.json") == tmp_path / "new.json"
-    assert guard.check("out", None) is None
+    guard.check("out", tmp_path / "new.json")
+    guard.check("out", None)
     with pytest.raises(OutputRefused, match="is an input"):
         guard.check("out", data)
     os.mkfifo(tmp_path / "fifo")
     with pytest.raises(OutputRefused, match="not a regular file"):
         guard.check("out", tmp_path / "fifo")
     with pytest.raises(OutputRefused, match="not a folder"):
-        guard.check("out", data.parent / "in.bin" / "x", folder=False) if False else guard.check(
-            "out", tmp_path / "fifo", folder=True)
+        guard.check("out", tmp_path / "fifo", folder=True)
+    with pytest.raises(OutputRefused, match="is not a folder"):
+        guard.check("out", data / "x.json")  # a parent that is a file
+    with pytest.raises(OutputRefused, match="hard link"):
+        os.link(data, tmp_path / "twin.bin")
+        guard.check("out", tmp_path / "twin.bin")

@@ -151,4 +151,4 @@ def test_calibrate_cli_rejects_bad_options() -> None:
     assert result.exit_code == 3
     assert "moon" in result.output
     result = runner.invoke(app, ["calibrate", "--runs", "4", "--variant", "nope"])
-    assert result.exit_code == 3
+    assert result.exit_code == 2 and "known variants" in result.output  # a usage error, as in replay and audit
