@@ -33,6 +33,7 @@ from typing import Any
 from forensic.app.discover import Candidate
 from forensic.app.options import ReplayOptions
 from forensic.errors import ConfigError, ForensicError
+from ingest.registry import INGESTER_MODULES
 
 #: Defaults of the per-log limits (``--log-timeout``, ``--log-memory``).
 DEFAULT_LOG_TIMEOUT_S = 600.0
@@ -180,12 +181,17 @@ def one_line(text: str) -> str:
 # ---- local workers: one process per log, with limits -------------------------------------
 
 
+#: Modules the fork server imports once, so that each per-log worker starts with them loaded.
+PRELOAD = ["forensic.app.audit", "forensic.app.pipeline", "forensic.findings", "forensic.replay", "forensic.trace",
+           "ingest.registry", *INGESTER_MODULES, "reports.incidents", "reports.html", "reports.sources"]
+
+
 def _mp_context() -> multiprocessing.context.ForkServerContext | multiprocessing.context.SpawnContext:
     """``forkserver`` where available (a clean, preloaded server forks the workers; forking the
     CLI process itself, with its threads, is unsafe with polars), ``spawn`` elsewhere."""
     if "forkserver" in multiprocessing.get_all_start_methods():
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["forensic.app.audit", "forensic.app.pipeline"])
+        ctx.set_forkserver_preload(PRELOAD)
         return ctx
     return multiprocessing.get_context("spawn")
 

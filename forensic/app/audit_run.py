@@ -102,6 +102,9 @@ def run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generate
         if on_start is not None:
             on_start(len(jobs))
         rows = run_cluster(jobs, scheduler, on_done) if scheduler else run_local(jobs, workers, limits, on_done)
+        for row in rows:  # a log that failed leaves no partial outputs (this run made them)
+            if row.status != "ok":
+                shutil.rmtree(tmp / "logs" / row.name, ignore_errors=True)
         doc = summary_document([r.to_json() for r in rows], [s.to_json() for s in skipped],
                                [Path(p).as_posix() for p in paths], options.to_json(), generated_at)
         write_index(doc, tmp)

@@ -177,6 +177,24 @@ class OutputGuard:
             self.check(what, path)
 
 
+def refuse_irregular_inputs(paths: Iterable[str | os.PathLike[str] | None]) -> None:
+    """Refuse an input that is a FIFO, a device or a socket before anything opens it (opening
+    a FIFO blocks for ever; a device never ends).
+
+    Raises:
+        OutputRefused: an input exists and is neither a regular file nor a folder.
+    """
+    for item in paths:
+        if item is None or not os.path.lexists(item):
+            continue
+        try:
+            mode = os.stat(item).st_mode
+        except OSError:
+            continue  # a broken link: the reader names it
+        if not (stat.S_ISREG(mode) or stat.S_ISDIR(mode)):
+            raise OutputRefused(f"{item}: not a regular file (a FIFO, device or socket); never read")
+
+
 def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     """Write UTF-8 text through a temporary file beside ``path``, then rename it into place
     (a reader never sees half a file; an interrupted write leaves no partial output)."""

@@ -8,6 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from forensic.app.guard import refuse_irregular_inputs
 from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import IngestError
 from forensic.provenance import dumps_deterministic
@@ -87,6 +88,7 @@ def ingest_command(
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
 ) -> None:
     """Read sources into one trace (SI units, provenance, row accounting, warnings)."""
+    refuse_irregular_inputs([*sources, topic_map])
     if list_platoons:
         _list_platoons(sources, fmt, as_json)
         return

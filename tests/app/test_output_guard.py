@@ -210,3 +210,12 @@ def test_guard_api(tmp_path: Path) -> None:
     with pytest.raises(OutputRefused, match="hard link"):
         os.link(data, tmp_path / "twin.bin")
         guard.check("out", tmp_path / "twin.bin")
+
+
+@pytest.mark.parametrize("fmt", ["auto", "epa", "openacc", "ngsim", "mcap"])
+def test_a_fifo_as_input_is_refused_before_it_is_opened(tmp_path: Path, fmt: str) -> None:
+    fifo = tmp_path / "in.fifo"
+    os.mkfifo(fifo)
+    code, stdout, stderr = cli("ingest", fifo, "--format", fmt, "--out", tmp_path / "t.parquet")
+    assert code == 3 and "not a regular file" in stderr and stderr.count("\n") == 1
+    assert not (tmp_path / "t.parquet").exists()
