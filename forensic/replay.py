@@ -19,7 +19,12 @@ import polars as pl
 from forensic.errors import ConfigError, TraceFormatError
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
-from forensic.self_calibration import SelfCalibrationOptions, estimate_impairments, needs_calibration, self_calibrate
+from forensic.self_calibration import (
+    SelfCalibrationOptions,
+    estimate_impairments,
+    needs_calibration,
+    self_calibrate,
+)
 from forensic.trace import Trace
 
 
