@@ -191,6 +191,8 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise TraceFormatError(f"{p}: no such trace file")
     try:
         kv = pq.read_metadata(p).metadata or {}
+    except MemoryError:  # a memory limit, not a damaged file (pyarrow's ArrowMemoryError is one)
+        raise
     except Exception as err:  # pyarrow raises several types for non-Parquet input
         raise TraceFormatError(f"{p}: not a Parquet trace ({type(err).__name__}: {err})") from None
     raw = kv.get(METADATA_KEY.encode())
@@ -227,6 +229,8 @@ def read_trace(path: str | os.PathLike[str]) -> Trace:
     meta = read_metadata(p)
     try:
         frame = pl.read_parquet(p, glob=False)  # a path holding [ or * is a name, not a pattern
+    except MemoryError:
+        raise
     except Exception as err:
         raise TraceFormatError(f"{p}: cannot read Parquet rows ({type(err).__name__}: {err})") from None
     # Any row order is accepted (files from DuckDB or pyarrow need not be sorted); messages

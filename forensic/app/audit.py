@@ -161,7 +161,7 @@ def audit_one(job: AuditJob) -> AuditRow:
     except ForensicError as err:
         error = str(err)
     except MemoryError:
-        error = "exceeded the per-log memory limit"
+        error = "ran out of memory (the per-log memory limit, --log-memory)"
     except ImportError as err:
         error = f"ingester registry unavailable ({type(err).__name__}: {err})"
     except Exception as err:  # one bad log never stops the audit

@@ -160,3 +160,16 @@ def test_two_logs_with_the_same_slug_get_their_own_folders(tmp_path: Path, input
         assert incidents["summary"]["headline"] == r["headline"]
         findings = json.loads((tmp_path / "out" / r["outputs"]["findings"]).read_text())
         assert findings["inputs"][0]["path"] == os.path.abspath(r["source"])
+
+
+def test_a_log_over_the_memory_limit_is_an_error_row(tmp_path: Path, inputs: Inputs) -> None:
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(inputs.trace, folder / "t.parquet")
+    code, _, stderr = cli("audit", folder, "--out", tmp_path / "out", "--workers", "1", "--log-memory", "256")
+    assert code == 3, stderr  # the only log could not be audited
+    (row,) = json.loads((tmp_path / "out" / "summary.json").read_text())["logs"]
+    assert row["status"] == "error" and "memory limit" in row["error"] and "t.parquet" in row["error"]
+    assert "Traceback" not in stderr
+    code, _, _ = cli("audit", folder, "--out", tmp_path / "o2", "--log-memory", "100")
+    assert code == 2  # below the smallest limit: a usage error
