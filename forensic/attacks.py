@@ -26,6 +26,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from forensic.config_values import field as _field
+from forensic.config_values import number_field
 from forensic.errors import ConfigError
 
 #: Tolerance in s on attack start and end times (sample times k * dt carry rounding).
@@ -82,10 +84,6 @@ class Attack:
         }
 
 
-def _field(where: str, name: str) -> str:
-    return f"{where}.{name}" if where else name
-
-
 def parse_attack(data: Any, where: str, n_vehicles: int, mode_lookup: Any) -> Attack:
     """Validate one attack table (from TOML or JSON).
 
@@ -121,16 +119,16 @@ def parse_attack(data: Any, where: str, n_vehicles: int, mode_lookup: Any) -> At
             raise ConfigError(
                 f"{_field(where, 'vehicles')}: {v!r} is not a follower index in 1..{n_vehicles - 1}"
             )
-    start_or_none = _number(data, "start_s", where, required=True)
+    start_or_none = number_field(data, "start_s", where, required=True)
     assert start_or_none is not None  # required: _number raised otherwise
     start = start_or_none
     if start < 0:
         raise ConfigError(f"{_field(where, 'start_s')}: must be >= 0, got {start}")
-    end = _number(data, "end_s", where, required=False)
+    end = number_field(data, "end_s", where, required=False)
     if end is not None and end <= start:
         raise ConfigError(f"{_field(where, 'end_s')}: must be > start_s ({start}), got {end}")
-    value = _number(data, "value", where, required=channel == "v2v" and kind in ("fdi", "fdi-offset"))
-    window = _number(data, "window_s", where, required=kind == "replay")
+    value = number_field(data, "value", where, required=channel == "v2v" and kind in ("fdi", "fdi-offset"))
+    window = number_field(data, "window_s", where, required=kind == "replay")
     if kind == "replay" and (window is None or window <= 0 or window > start):
         raise ConfigError(
             f"{_field(where, 'window_s')}: must be > 0 and <= start_s ({start}), got {window}"
@@ -145,15 +143,3 @@ def parse_attack(data: Any, where: str, n_vehicles: int, mode_lookup: Any) -> At
             raise ConfigError(f"{_field(where, 'mode')}: {err}") from None
     return Attack(str(channel), str(kind), tuple(sorted(set(vehicles))), start, end, value, mode, window)
 
-
-def _number(data: dict, name: str, where: str, required: bool) -> float | None:
-    value = data.get(name)
-    if value is None:
-        if required:
-            raise ConfigError(f"{_field(where, name)}: required")
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise ConfigError(f"{_field(where, name)}: expected a number, got {value!r}")
-    if value != value or value in (float("inf"), float("-inf")):
-        raise ConfigError(f"{_field(where, name)}: must be finite")
-    return float(value)

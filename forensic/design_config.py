@@ -28,14 +28,13 @@ Every field is validated and an error names it (``design.mu: ...``).
 
 from __future__ import annotations
 
-import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from forensic.config_values import finite, model_table, no_unknown, read_toml, table
 from forensic.errors import ConfigError
 from forensic.model import PlatoonModel
 from forensic.paper import DEFAULT_C
@@ -58,18 +57,18 @@ class DesignSettings:
     solver: str = "CLARABEL"
 
     def __post_init__(self) -> None:
-        _check_number("design.mu", self.mu, lo=0.0, hi=1.0)
-        _check_number("design.decay_rate_per_s", self.decay_rate_per_s, lo=0.0)
-        _check_number("design.trace_bound", self.trace_bound, lo=0.0, strict=True)
-        _check_number("design.lyapunov_min_eig", self.lyapunov_min_eig, lo=0.0, strict=True)
+        finite(self.mu, "design.mu", lo=0.0, hi=1.0)
+        finite(self.decay_rate_per_s, "design.decay_rate_per_s", lo=0.0)
+        finite(self.trace_bound, "design.trace_bound", lo=0.0, strict_lo=True)
+        finite(self.lyapunov_min_eig, "design.lyapunov_min_eig", lo=0.0, strict_lo=True)
         if 4 * self.lyapunov_min_eig > self.trace_bound:
             raise ConfigError(
                 f"design.lyapunov_min_eig: 4 x {self.lyapunov_min_eig!r} exceeds design.trace_bound "
                 f"{self.trace_bound!r}: no P can satisfy both"
             )
-        _check_number("design.gain_bound", self.gain_bound, lo=0.0, strict=True)
-        _check_number("design.sensitivity_band_rad_s", self.sensitivity_band_rad_s, lo=0.0, strict=True)
-        _check_number("design.lmi_margin", self.lmi_margin, lo=0.0, strict=True)
+        finite(self.gain_bound, "design.gain_bound", lo=0.0, strict_lo=True)
+        finite(self.sensitivity_band_rad_s, "design.sensitivity_band_rad_s", lo=0.0, strict_lo=True)
+        finite(self.lmi_margin, "design.lmi_margin", lo=0.0, strict_lo=True)
         if self.lmi_margin > 1e-2:
             raise ConfigError(f"design.lmi_margin: expected a small number (<= 0.01), got {self.lmi_margin!r}")
         if self.solver not in KNOWN_SOLVERS:
@@ -137,12 +136,7 @@ def load_design_config(path: str | Path | None) -> DesignConfig:
     if path is None:
         return DesignConfig()
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(f"config {p}: cannot read ({err.strerror or err})") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"config {p}: not valid TOML ({err})") from None
+    data = read_toml(p, "config")
     try:
         return design_config_from_dict(data)
     except ConfigError as err:
@@ -155,18 +149,14 @@ def design_config_from_dict(data: dict[str, Any]) -> DesignConfig:
     Raises:
         ConfigError: an unknown table or field, or an invalid value (named in the message).
     """
-    _no_unknown(data, {"model", "observer", "design"}, "")
-    model = _parse_model(data.get("model", {}))
-    observer = data.get("observer", {})
-    if not isinstance(observer, dict):
-        raise ConfigError("observer: expected a table")
-    _no_unknown(observer, {"C"}, "observer.")
+    no_unknown(data, {"model", "observer", "design"}, "")
+    model = model_table(data.get("model", {}))
+    observer = table(data.get("observer", {}), "observer")
+    no_unknown(observer, {"C"}, "observer")
     C = _parse_matrix(observer["C"], "observer.C") if "C" in observer else np.array(DEFAULT_C)
-    design = data.get("design", {})
-    if not isinstance(design, dict):
-        raise ConfigError("design: expected a table")
+    design = table(data.get("design", {}), "design")
     known = set(DesignSettings().to_json())
-    _no_unknown(design, known, "design.")
+    no_unknown(design, known, "design")
     for key, value in design.items():
         if key == "solver":
             if not isinstance(value, str):
@@ -178,30 +168,6 @@ def design_config_from_dict(data: dict[str, Any]) -> DesignConfig:
     return DesignConfig(model=model, C=C, settings=settings)
 
 
-def _no_unknown(table: dict[str, Any], known: set[str], prefix: str) -> None:
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ConfigError(f"{prefix}{unknown[0]}: unknown field (known: {sorted(known)})")
-
-
-def _parse_model(data: Any) -> PlatoonModel:
-    if not isinstance(data, dict):
-        raise ConfigError("model: expected a table")
-    base = PlatoonModel().to_json()
-    _no_unknown(data, set(base), "model.")
-    if "modes" in data:
-        if not isinstance(data["modes"], list) or not data["modes"]:
-            raise ConfigError("model.modes: expected a non-empty list of [[model.modes]] tables")
-        for k, m in enumerate(data["modes"]):
-            for key in ("index", "name", "gains", "time_headway_s"):
-                if not isinstance(m, dict) or key not in m:
-                    raise ConfigError(f"model.modes[{k}].{key}: required")
-    try:
-        return PlatoonModel.from_json({**base, **data})
-    except ConfigError as err:
-        raise ConfigError(f"model: {err}") from None
-
-
 def _parse_matrix(value: Any, where: str) -> np.ndarray:
     if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
         raise ConfigError(f"{where}: expected a q x 4 matrix (a list of rows)")
@@ -209,15 +175,5 @@ def _parse_matrix(value: Any, where: str) -> np.ndarray:
         if len(row) != 4:
             raise ConfigError(f"{where}: row {i} has {len(row)} entries, expected 4")
         for j, x in enumerate(row):
-            if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
-                raise ConfigError(f"{where}[{i}][{j}]: expected a finite number, got {x!r}")
+            finite(x, f"{where}[{i}][{j}]")
     return np.array(value, dtype=float)
-
-
-def _check_number(name: str, value: Any, lo: float, hi: float | None = None, strict: bool = False) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{name}: expected a finite number, got {value!r}")
-    if (value <= lo) if strict else (value < lo):
-        raise ConfigError(f"{name}: expected a number {'>' if strict else '>='} {lo:g}, got {value!r}")
-    if hi is not None and value > hi:
-        raise ConfigError(f"{name}: expected a number <= {hi:g}, got {value!r}")
