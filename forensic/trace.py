@@ -188,6 +188,8 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     """
     p = Path(path)
     if not p.is_file():
+        if os.path.lexists(p) and not p.is_dir():
+            raise TraceFormatError(f"{p}: not a regular file (a FIFO, device or socket); never read")
         raise TraceFormatError(f"{p}: no such trace file")
     try:
         kv = pq.read_metadata(p).metadata or {}

@@ -106,6 +106,8 @@ def read_findings(path: str | os.PathLike[str]) -> dict[str, Any]:
         ReportError: missing, not JSON, or not ``forensic.findings/1``.
     """
     p = Path(path)
+    if os.path.lexists(p) and _regular_size(p) is None and not p.is_dir():
+        raise ReportError(f"{p}: not a regular file (a FIFO, device or socket); never read")
     try:
         text = p.read_text(encoding="utf-8")
     except FileNotFoundError:

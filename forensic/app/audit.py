@@ -30,7 +30,7 @@ from pathlib import Path
 from types import FrameType
 from typing import Any
 
-from forensic.app.discover import Candidate
+from forensic.app.discover import MAX_ENTRIES, Candidate
 from forensic.app.options import ReplayOptions
 from forensic.errors import ConfigError, ForensicError
 from ingest.registry import INGESTER_MODULES
@@ -47,10 +47,12 @@ class Limits:
     Attributes:
         timeout_s: wall-clock seconds one log may take (ingest, replay and report).
         memory_mb: address-space limit of the worker process, MiB (``RLIMIT_AS``).
+        max_entries: folder entries the walk looks at, at most (the audit as a whole).
     """
 
     timeout_s: float = DEFAULT_LOG_TIMEOUT_S
     memory_mb: int = DEFAULT_LOG_MEMORY_MB
+    max_entries: int = MAX_ENTRIES
 
     def validate(self) -> None:
         """Raises: ConfigError: a limit that is not positive."""
@@ -58,6 +60,8 @@ class Limits:
             raise ConfigError(f"per-log time limit {self.timeout_s!r} s: expected > 0")
         if self.memory_mb < 256:
             raise ConfigError(f"per-log memory limit {self.memory_mb} MiB: expected >= 256")
+        if self.max_entries < 1:
+            raise ConfigError(f"entry limit {self.max_entries}: expected >= 1")
 
 
 @dataclass(frozen=True)

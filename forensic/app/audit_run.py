@@ -87,7 +87,7 @@ def run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generate
     """
     from reports.audit_index import summary_document, write_index
 
-    candidates, skipped = discover(paths, out)
+    candidates, skipped = discover(paths, out, limits.max_entries)
     check_destination(out, candidates, options, skipped)
     out_parent = Path(os.path.abspath(out)).parent
     out_parent.mkdir(parents=True, exist_ok=True)

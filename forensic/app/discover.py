@@ -41,7 +41,7 @@ REFERENCE_FORMATS = frozenset({"ngsim", "epa"})
 #: The longest slug in an output name (the hash suffix comes on top).
 MAX_NAME = 80
 
-#: Entries examined at most by one audit's walk.
+#: Entries examined at most by one audit's walk (``--max-entries``).
 MAX_ENTRIES = 1_000_000
 
 Kind = Literal["log", "trace", "missing", "refused"]
@@ -165,8 +165,10 @@ def _is_bag(folder: Path) -> bool:
     return (folder / "metadata.yaml").is_file()
 
 
-def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], list[Skipped]]:
-    """Find the inputs under ``paths``.
+def discover(paths: Sequence[Path], out_dir: Path,
+             max_entries: int = MAX_ENTRIES) -> tuple[list[Candidate], list[Skipped]]:
+    """Find the inputs under ``paths``, looking at ``max_entries`` folder entries at most (the
+    rest is listed as not searched).
 
     Returns:
         ``(candidates sorted by display path, skipped entries sorted by path)``.
@@ -174,7 +176,7 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
     out_res = os.path.realpath(out_dir)
     found: dict[str, Candidate] = {}
     skipped: list[Skipped] = []
-    budget = [MAX_ENTRIES]
+    budget = [max_entries]
 
     def add(c: Candidate) -> None:
         found.setdefault(c.resolved, c)
@@ -222,7 +224,7 @@ def discover(paths: Sequence[Path], out_dir: Path) -> tuple[list[Candidate], lis
         for e in entries:
             budget[0] -= 1
             if budget[0] < 0:
-                skipped.append(Skipped(folder.as_posix(), f"more than {MAX_ENTRIES} entries: the rest not searched"))
+                skipped.append(Skipped(folder.as_posix(), f"more than {max_entries} entries: the rest not searched"))
                 return
             entry = Path(e.path)
             display = entry.as_posix()

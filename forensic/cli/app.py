@@ -11,7 +11,7 @@ from typing import Annotated, Any, TypeVar
 import typer
 
 from forensic import __version__
-from forensic.app.guard import OutputGuard
+from forensic.app.guard import OutputGuard, refuse_irregular_inputs
 from forensic.errors import ForensicError
 from reports.terminal import SafeConsole, strip_controls
 
@@ -99,7 +99,13 @@ def click_exceptions() -> type[BaseException]:
 
 
 def output_guard(inputs: list[Path | None]) -> OutputGuard:
-    """The output guard of a command reading ``inputs`` (:mod:`forensic.app.guard`)."""
+    """The output guard of a command reading ``inputs`` (:mod:`forensic.app.guard`); an input
+    that is a FIFO, device or socket is refused first (opening it could block for ever).
+
+    Raises:
+        OutputRefused: an input is not a regular file or folder.
+    """
+    refuse_irregular_inputs(inputs)
     return OutputGuard.reading(inputs)
 
 

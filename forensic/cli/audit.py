@@ -13,6 +13,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from forensic.app.audit import DEFAULT_LOG_MEMORY_MB, DEFAULT_LOG_TIMEOUT_S, Limits
+from forensic.app.discover import MAX_ENTRIES
 from forensic.app.options import DEFAULT_GAP_S
 from forensic.cli.app import EXIT_INTERRUPTED, app, console_err, fail, handle_errors, one_line
 from forensic.cli.replay_options import (
@@ -46,6 +47,7 @@ def audit_command(
     fail_on_findings: Annotated[bool, typer.Option("--fail-on-findings", help="Exit 1 when any log's verdict is an attack.")] = False,
     log_timeout: Annotated[float, typer.Option("--log-timeout", help="Seconds one log may take in a local worker; then it is stopped and listed as an error.")] = DEFAULT_LOG_TIMEOUT_S,
     log_memory: Annotated[int, typer.Option("--log-memory", help="Address-space limit of a local worker, MiB; a log over it is listed as an error.")] = DEFAULT_LOG_MEMORY_MB,
+    max_entries: Annotated[int, typer.Option("--max-entries", help="Folder entries the search looks at, at most; the rest is listed as not searched.")] = MAX_ENTRIES,
     variant: VariantOpt = DEFAULT_VARIANT,
     gains: GainsOpt = None,
     thresholds: ThresholdsOpt = None,
@@ -76,11 +78,12 @@ def audit_command(
     if scheduler is not None and "://" not in scheduler:
         raise typer.BadParameter(f"expected an address like tcp://HOST:PORT, got {scheduler!r}",
                                  param_hint="--scheduler")
-    limits = Limits(timeout_s=log_timeout, memory_mb=log_memory)
+    limits = Limits(timeout_s=log_timeout, memory_mb=log_memory, max_entries=max_entries)
     try:
         limits.validate()
     except ValueError as err:
-        raise typer.BadParameter(str(err), param_hint="--log-timeout" if "time" in str(err) else "--log-memory") from None
+        hint = "--log-timeout" if "time" in str(err) else "--log-memory" if "memory" in str(err) else "--max-entries"
+        raise typer.BadParameter(str(err), param_hint=hint) from None
     n_workers = workers or default_workers()
     where = f"Dask scheduler {scheduler}" if scheduler else f"{n_workers} local process(es)"
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),

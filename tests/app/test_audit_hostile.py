@@ -55,6 +55,9 @@ def test_the_walk_follows_no_cycle_and_reads_regular_files_only(tmp_path: Path, 
     assert reasons["self"].startswith("broken or looping symbolic link")
     assert reasons["a"].startswith("broken or looping") and reasons["b"].startswith("broken or looping")
     assert reasons["pipe"] == "not a regular file (a FIFO); never read"
+    # The walk's entry limit: what is beyond it is listed, not searched.
+    _, limited = discover([folder], tmp_path / "out", max_entries=3)
+    assert any(s.reason.startswith("more than 3 entries") for s in limited)
     # Named on the command line, a FIFO is an error row, never opened.
     found, _ = discover([folder / "pipe"], tmp_path / "out")
     assert [(c.kind, c.reason) for c in found] == [("refused", "not a regular file (a FIFO); never read")]

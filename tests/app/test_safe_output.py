@@ -136,3 +136,15 @@ def test_report_checks_the_trace_before_reading_it(inputs: Inputs, tmp_path: Pat
         assert trace_src["status"] in ("mismatch", "rejected"), (make, trace_src)
         assert any(expected in w["message"] for w in incidents["warnings"]), (make, incidents["warnings"])
         assert "no trace" in " ".join(incidents["notes"])
+
+
+@pytest.mark.parametrize("command", ["inspect", "replay", "report", "replay-gains", "design", "calibrate"])
+def test_a_fifo_named_as_any_input_never_blocks(command: str, inputs: Inputs, tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    args = {"inspect": ["inspect", fifo], "replay": ["replay", fifo, "--out", tmp_path / "f.json"],
+            "report": ["report", fifo], "replay-gains": ["replay", inputs.trace, "--gains", fifo, "--out",
+                                                         tmp_path / "f.json"],
+            "design": ["design", "--config", fifo], "calibrate": ["calibrate", "--gains", fifo]}[command]
+    err = _one_line_error(*cli(*args))
+    assert "not a regular file" in err
