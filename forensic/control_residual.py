@@ -44,12 +44,13 @@ from scipy import signal as sps
 from scipy.integrate import quad
 from scipy.linalg import expm, solve_discrete_lyapunov
 from scipy.optimize import brentq
-from scipy.stats import norm
+from scipy.special import ndtr
 
 from forensic.model import PlatoonModel
 
 #: Robust scale of a Gaussian from the median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
+_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
 #: Third differences of white noise: variance 1 + 9 + 9 + 1 = 20 times the noise variance.
 _D3_GAIN = np.sqrt(20.0)
 
@@ -343,7 +344,8 @@ def _upcrossing_threshold(rate_per_h: float, dt_s: float, c: float) -> float:
     def entries(g: float) -> float:
         # P(z_{k-1} <= g < z_k) = int_{-inf}^{g} phi(x) Q((g - c x) / s) dx, integrated
         # directly (the difference of two tail probabilities cancels badly when c -> 1).
-        val, _ = quad(lambda x: norm.pdf(x) * norm.sf((g - c * x) / s), g - 40.0, g, limit=200, points=[g - s])
+        val, _ = quad(lambda x: np.exp(-0.5 * x * x) * _INV_SQRT_2PI * ndtr((c * x - g) / s), g - 40.0, g,
+                      limit=200, points=[g - s])
         return 2.0 * val
 
     if entries(1.0) <= per_sample:
@@ -596,7 +598,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     foh = [gap[:, :, 1:], speed[:, :, 1:], pred_speed, accel[:, :, 1:], accel[:, :, :-1],
            accel_true[:, :, 1:], accel_true[:, :, :-1]]
     steps = np.diff(t)
-    uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0])  # to the ns
     simple = uniform and bool(present.all())
     dt_med = float(np.median(steps)) if K > 1 else 0.1
     modes = np.asarray(inputs.mode)  # (B, K)
@@ -619,7 +621,16 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     kin_report: list[np.ndarray] = []
     for tau in opts.taus:
         svf = StateVariableFilter(tau)
-        X = _filtered(svf, foh, received, t, restart, simple)
+        # The leader's acceleration is its control u_0 (paper), an input that follower 1's
+        # controller holds between samples like a message: zero-order hold, in column 0.
+        leader = np.zeros((B, K, n))
+        leader[:, :, 0] = np.nan_to_num(accel[:, :, 0])
+        leader_true = np.zeros((B, K, n))
+        leader_true[:, :, 0] = np.nan_to_num(accel_true[:, :, 0])
+        X = _filtered(svf, foh, [*received, leader, leader_true], t, restart, simple)
+        for name, Z in (("pred_accel", X.received[-2]), ("true_pred_accel", X.received[-1])):
+            getattr(X, name)[:, :, :, 0] = Z[:, :, :, 0]
+        X.received = X.received[:-2]
         P, L1 = svf.stationary(dt_med, first_order=True)
         settled = _tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
         # The kinematic disturbance of every vehicle (leader included), from its own filtered
@@ -649,6 +660,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
             for i in range(n):
                 wa[:, :, i], wv[:, :, i], wq[:, :, i] = blend_weights(
                     eo[:, i], P, s_a[:, i + 1], s_v[:, i + 1], q_kin[:, i + 1])
+                if i == 0:  # the leader's control is its recorded acceleration (u_0 = a_0, paper)
+                    pa[:, :, 0], pv[:, :, 0], pq[:, :, 0] = ep[:, :1], 0.0, 0.0
+                    continue
                 pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
                     ep[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
             meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
@@ -675,6 +689,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                 chans = [(s_a[:, 1:], wa), (s_v[:, 1:], wv), (np.sqrt(q_kin[:, 1:]), wq)]
                 if label == "det":
                     chans += [(s_a[:, :-1], pa), (s_v[:, :-1], pv), (np.sqrt(q_kin[:, :-1]), pq)]
+                    # The leader's recorded acceleration stands for the control follower 1
+                    # received: its noise was not in the loop.
                 if not opts.noise_in_loop:
                     def meas_w(name: str) -> np.ndarray:
                         return np.broadcast_to(vec(name)[:, None, :], (3, B, n))

@@ -14,10 +14,10 @@ import polars as pl
 from forensic import __version__
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
-from forensic.trace import Trace, summarize
+from forensic.trace import SPEED_COMMAND_TIME_S, Trace, payload_of, summarize
 from forensic.trace_values import Warning as TraceWarning
 from forensic.trace_values import ns_to_s
-from forensic.verdict import NO_MODE_CODE, NO_V2V_CODE, NO_V2V_LOCATION, decide
+from forensic.verdict import NO_MODE_CODE, NO_V2V_CODE, decide
 
 FINDINGS_FORMAT = "forensic.findings/1"
 RESIDUALS_FORMAT = "forensic.residuals/1"
@@ -187,9 +187,19 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     src = str(trace.path or "trace")
     out = []
     followers = frame.filter(pl.col("vehicle") > 0)
-    if followers.height and followers["v2v_u_rx_mps2"].null_count() == followers.height:
+    payload = payload_of(trace.meta)
+    column = payload["column"] if payload["column"] in frame.columns else "v2v_u_rx_mps2"
+    if payload["kind"] != "control":
+        how = (f"(CMDSPEED - SPEED) / {SPEED_COMMAND_TIME_S:g} s from {column} and v2v_speed_rx_mps"
+               if payload["kind"] == "speed_command" else column)
         out.append(TraceWarning(
-            NO_V2V_CODE, src, NO_V2V_LOCATION,
+            "v2v_payload", src, f"metadata v2v_payload ({payload['kind']})",
+            f"the V2V messages carry {payload['kind']}, not the predecessor's control u_(i-1): the observer "
+            f"bank and the isolator used {how} as the feed-forward input; verdicts hold as far as the "
+            "followers' controllers use that value").to_json())
+    if followers.height and followers[column].null_count() == followers.height:
+        out.append(TraceWarning(
+            NO_V2V_CODE, src, f"column {column}",
             "no V2V message recorded: the platoon may not run CACC (human drivers or ACC); a flag then "
             "measures a departure from the paper's CACC model, not necessarily an attack").to_json())
     if frame["mode_ref"].null_count() == frame.height:

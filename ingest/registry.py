@@ -24,6 +24,9 @@ INGESTER_MODULES: tuple[str, ...] = (
     "ingest.rosbag_log",
     "ingest.ngsim_mat",
     "ingest.openacc",
+    "ingest.carma",
+    "ingest.etsi_cam",
+    "ingest.j2735_json",
 )
 
 #: Bytes read from the start of a file for sniffing.
@@ -73,6 +76,11 @@ class Ingester:
 
     name: str = ""
     description: str = ""
+    #: Formats this one is a specialisation of (a CARMA bag is also a ROS bag): when both
+    #: sniff a file, the specialised one is chosen.
+    refines: tuple[str, ...] = ()
+    #: Reads one log per vehicle and merges a folder of them into one platoon trace.
+    per_vehicle: bool = False
 
     def sniff(self, path: Path, head: bytes) -> bool:
         """Cheap, content-based check whether ``path`` is in this format.
@@ -144,12 +152,22 @@ def detect_format(path: Path) -> str:
         raise IngestError(f"{path}: no such file or folder")
     head = read_head(path)
     hits = [name for name, ing in registry.items() if ing.sniff(path, head)]
+    refined = {base for name in hits for base in registry[name].refines}
+    hits = [name for name in hits if name not in refined]
     if len(hits) == 1:
         return hits[0]
     tried = ", ".join(sorted(registry))
     if not hits:
         raise IngestError(f"{path}: unknown input format (tried: {tried}); pass --format")
     raise IngestError(f"{path}: ambiguous input format, matches {', '.join(hits)}; pass --format")
+
+
+def per_vehicle_format(folder: Path) -> str | None:
+    """The per-vehicle format whose logs a folder (not itself a ROS 2 bag) holds, or None."""
+    if not folder.is_dir() or (folder / "metadata.yaml").is_file():
+        return None
+    hits = [name for name, ing in load_all().items() if ing.per_vehicle and ing.sniff(folder, b"")]
+    return hits[0] if len(hits) == 1 else None
 
 
 def ingest_sources(paths: Sequence[Path], fmt: str = "auto",

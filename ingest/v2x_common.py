@@ -356,8 +356,9 @@ class WarningLog:
             count: int = 1, code: str | None = None) -> None:
         """Add a warning; with ``key``, one record per ``(source, key)`` carries the count.
 
-        ``code`` defaults to the reason after the last ``|`` of ``key`` (``TOPIC|malformed``
-        -> ``malformed``), else ``damage`` (container damage).
+        ``code`` is a short machine-readable kind (``unavailable``, ``clock_offset``...); it
+        defaults to the reason after the last ``|`` of ``key`` (``TOPIC|malformed`` ->
+        ``malformed``), else ``damage`` (container damage).
         """
         if key is not None:
             k = (source, key, "")

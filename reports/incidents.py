@@ -23,6 +23,7 @@ from forensic.findings import thresholds_of
 from forensic.provenance import dumps_deterministic
 from forensic.trace_values import s_to_ns, warning_records
 from forensic.verdict import Verdict, findings_verdict
+from reports.sent_received import sent_received
 from reports.sources import Bundle
 
 INCIDENTS_FORMAT = "forensic.incidents/1"
@@ -199,6 +200,8 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
     if bundle.trace is not None:
         log_events, notes = log_evidence(bundle.trace, str(bundle.trace.path) if bundle.trace.path else None,
                                          names, options)
+        for i, evs in sent_received(bundle.trace).items():
+            log_events.setdefault(i, []).extend(evs)
     else:
         notes.append("no trace: corroborating evidence from the log columns not available")
     vehicles = []

@@ -4,6 +4,7 @@ Inputs are found in files and folders recursively, in sorted order:
 
 - ``*.parquet`` with ``forensic.trace`` metadata: a trace, replayed as is;
 - a folder holding ``metadata.yaml``: a ROS 2 bag, one log;
+- a folder of per-vehicle V2X logs (CARMA bags, CAM logs, ODE BSM files): one recording;
 - any other regular file: a log for the ingester registry (``--format auto`` sniffing); a
   file no ingester recognises is listed with its error.
 
@@ -162,7 +163,18 @@ def _file_type(path: Path) -> str | None:
 
 
 def _is_bag(folder: Path) -> bool:
-    return (folder / "metadata.yaml").is_file()
+    """A ROS 2 bag folder, or a folder of per-vehicle V2X logs of one drive (CARMA bags, CAM
+    logs, ODE BSM files): each is one log."""
+    return (folder / "metadata.yaml").is_file() or _per_vehicle_recording(folder)
+
+
+def _per_vehicle_recording(folder: Path) -> bool:
+    from ingest.registry import per_vehicle_format
+
+    try:
+        return per_vehicle_format(folder) is not None
+    except ForensicError:
+        return False
 
 
 def discover(paths: Sequence[Path], out_dir: Path,
