@@ -168,9 +168,21 @@ def _is_bag(folder: Path) -> bool:
     return (folder / "metadata.yaml").is_file() or _per_vehicle_recording(folder)
 
 
+def _plain_folder(folder: Path) -> bool:
+    """Whether every entry of a folder is a regular file or a folder (no link, FIFO, device or
+    socket): only such a folder is handed to the ingesters' sniffers, which open its files."""
+    try:
+        with os.scandir(folder) as entries:
+            return all(e.is_file(follow_symlinks=False) or e.is_dir(follow_symlinks=False) for e in entries)
+    except OSError:
+        return False
+
+
 def _per_vehicle_recording(folder: Path) -> bool:
     from ingest.registry import per_vehicle_format
 
+    if not _plain_folder(folder):
+        return False  # walked instead: its odd entries are listed with their reasons
     try:
         return per_vehicle_format(folder) is not None
     except ForensicError:

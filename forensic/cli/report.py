@@ -7,6 +7,7 @@ from typing import Annotated
 
 import typer
 
+from forensic.app.guard import OutputGuard
 from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 
 
@@ -37,7 +38,8 @@ def report_command(
     outputs = [("--html", html), ("--json", json_file), ("--mcap", mcap)]
     output_guard([findings, trace, residuals_path_for(findings)]).check_all(outputs)
     bundle, doc = build_report(findings, trace)
-    output_guard([Path(src.path) for src in bundle.sources if src.path is not None]).check_all(outputs)
+    # The files the findings named (already checked: an irregular one was not read).
+    OutputGuard.reading([Path(src.path) for src in bundle.sources if src.path is not None]).check_all(outputs)
     print_warnings(doc, console_err)
     to_stdout = json_out is not None and str(json_out) == "-"
     if to_stdout:
