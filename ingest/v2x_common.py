@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from forensic.errors import IngestError
+from forensic.trace_values import NS_PER_S, s_to_ns
+from forensic.trace_values import Warning as TraceWarning
 from ingest.files import open_regular
 
 #: Message kinds of the convention.
@@ -245,8 +247,8 @@ def stamp_ns(value: Any) -> int:
     """
     if type(value) is dict and "sec" in value:
         sec, nsec = value["sec"], value.get("nsec", value.get("nanosec", _MISSING))
-        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < 1_000_000_000:
-            return sec * 1_000_000_000 + nsec
+        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < NS_PER_S:
+            return sec * NS_PER_S + nsec
     if isinstance(value, bool):
         raise Malformed(f"a time, got {value!r}")
     if isinstance(value, int):
@@ -254,14 +256,14 @@ def stamp_ns(value: Any) -> int:
     if isinstance(value, float):
         if not math.isfinite(value) or abs(value) > 9.2e9:
             raise Malformed(f"a finite time in s, got {value!r}")
-        return round(value * 1e9)
+        return s_to_ns(value)
     if isinstance(value, dict):
         sec, nsec = value.get("sec", _MISSING), value.get("nsec", value.get("nanosec", _MISSING))
     else:
         sec, nsec = getattr(value, "sec", _MISSING), getattr(value, "nanosec", getattr(value, "nsec", _MISSING))
     if sec is _MISSING or nsec is _MISSING:
         raise Malformed(f"a time {{sec, nsec}}, got {type(value).__name__}")
-    total = as_int(sec) * 1_000_000_000 + as_int(nsec)
+    total = as_int(sec) * NS_PER_S + as_int(nsec)
     if not _INT64_MIN <= total <= _INT64_MAX:
         raise Malformed(f"a time in the int64 ns range, got sec={_short(sec)}")
     return total
@@ -363,8 +365,9 @@ class WarningLog:
             count: int = 1, code: str | None = None) -> None:
         """Add a warning; with ``key``, one record per ``(source, key)`` carries the count.
 
-        ``code`` is a short machine-readable kind (``unavailable``, ``clock_offset``...);
-        records without one keep the original four fields.
+        ``code`` is a short machine-readable kind (``unavailable``, ``clock_offset``...); it
+        defaults to the reason after the last ``|`` of ``key`` (``TOPIC|malformed`` ->
+        ``malformed``), else ``damage`` (container damage).
         """
         if key is not None:
             k = (source, key, "")
@@ -372,10 +375,9 @@ class WarningLog:
                 self.items[self._index[k]]["count"] += count
                 return
             self._index[k] = len(self.items)
-        item: dict[str, Any] = {"source": source, "location": location, "message": message, "count": count}
-        if code is not None:
-            item["code"] = code
-        self.items.append(item)
+        if code is None:
+            code = key.rsplit("|", 1)[-1] if key and "|" in key else "damage"
+        self.items.append(TraceWarning(code, source, location, message, count).to_json())
 
 
 class Collector:
@@ -488,7 +490,7 @@ class Collector:
 
     def _compile(self, kind: str) -> list[_Getter]:
         """Per value of a kind: how to get it (log time, topic index, absent, key or path)."""
-        spec = []
+        spec: list[tuple[str, int, tuple[str, ...], bool, Any]] = []
         for name, (_default, required) in FIELDS[kind].items():
             path = self.topic_map.fields[kind][name]
             if path == LOG_TIME:

@@ -6,29 +6,16 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.app.guard import refuse_irregular_inputs
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import IngestError
 from forensic.provenance import dumps_deterministic
 from forensic.trace import Trace, write_trace
 from ingest.limits import HELP, Limits, limits_from
 from ingest.registry import IngestOptions, detect_format, ingest_sources
-
-
-def _check_out(out: Path, sources: list[Path]) -> None:
-    """Refuse an output that would overwrite an input (evidence is never written to).
-
-    Raises:
-        IngestError: ``out`` is one of the sources or a folder.
-    """
-    if out.is_dir():
-        raise IngestError(f"--out {out}: is a folder, expected a trace file path (.parquet)")
-    target = out.resolve()
-    for src in sources:
-        if src.exists() and src.resolve() == target:
-            raise IngestError(f"--out {out}: is an input; inputs are never written to")
+from reports.terminal import SafeConsole
 
 
 def _summary(trace: Trace, out: Path, fmt: str) -> dict[str, Any]:
@@ -57,7 +44,7 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits)
     """Print the longest chains of NGSIM sources."""
     from ingest.ngsim import list_platoons
 
-    listing = []
+    listing: list[dict[str, Any]] = []
     for src in sources:
         found = fmt if fmt != "auto" else detect_format(src)
         if found != "ngsim":
@@ -66,7 +53,7 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits)
     if as_json:
         write_stdout(dumps_deterministic(listing))
         return
-    out = Console()
+    out = SafeConsole()
     for item in listing:
         table = Table(title=f"longest platoon chains in {item['path']}")
         for col in ("--platoon", "vehicles", "ids (leader first)", "lane", "about s"):
@@ -121,6 +108,7 @@ def ingest_command(
         "--max-schema-fields", help=f"{HELP['max_schema_fields']} Default {Limits.max_schema_fields}.")] = None,
 ) -> None:
     """Read sources into one trace (SI units, provenance, row accounting, warnings)."""
+    refuse_irregular_inputs([*sources, topic_map, mode_map])
     limits = limits_from({"max_line_bytes": max_line_bytes, "max_chunk_bytes": max_chunk_bytes,
                           "max_inflation": max_inflation, "max_decompressed_bytes": max_decompressed_bytes,
                           "max_schema_bytes": max_schema_bytes, "max_schema_fields": max_schema_fields})
@@ -129,7 +117,7 @@ def ingest_command(
         return
     if out is None:
         raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
-    _check_out(out, sources)
+    output_guard([*sources, topic_map, msg_dir, mode_map]).check("--out", out)
     extra: dict[str, Any] = {}
     if mode_map is not None:
         extra["mode_map"] = str(mode_map)
