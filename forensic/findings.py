@@ -15,10 +15,34 @@ from forensic import __version__
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
 from forensic.trace import SPEED_COMMAND_TIME_S, Trace, payload_of, summarize
+from forensic.trace_values import Warning as TraceWarning
+from forensic.trace_values import ns_to_s
+from forensic.verdict import NO_MODE_CODE, NO_V2V_CODE, decide
 
 FINDINGS_FORMAT = "forensic.findings/1"
 RESIDUALS_FORMAT = "forensic.residuals/1"
 RESIDUALS_KEY = "forensic.residuals"
+
+
+#: Tolerance of "at or after the flag time" (times in findings are rounded to 1 us), s.
+FLAG_TIME_TOL_S = 1e-9
+
+
+def thresholds_of(doc: dict[str, Any]) -> tuple[float, float]:
+    """``(J_DS, J_IS)`` a findings or incidents document was replayed with (its
+    ``config.thresholds``); the paper's values for a document that does not say."""
+    from forensic import paper
+
+    thr = (doc.get("config") or {}).get("thresholds") or {}
+    j_ds, j_is = thr.get("J_DS"), thr.get("J_IS")
+    return (float(j_ds) if isinstance(j_ds, int | float) else paper.J_DS,
+            float(j_is) if isinstance(j_is, int | float) else paper.J_IS)
+
+
+def flagged_since(t_s: float, since_s: float | None) -> bool:
+    """Whether a vehicle flagged at ``since_s`` (None: never) is flagged at ``t_s`` (a flag,
+    once raised, stays raised: the bank latches detections and isolations)."""
+    return since_s is not None and t_s >= since_s - FLAG_TIME_TOL_S
 
 
 def residuals_path_for(findings_path: str | os.PathLike[str]) -> Path:
@@ -43,7 +67,7 @@ def truth_onsets(trace: Trace) -> list[dict[str, Any]] | None:
         hit = trace.frame.filter(pl.col(col)).group_by("vehicle").agg(pl.col("t_ns").min()).sort("vehicle")
         for r in hit.iter_rows(named=True):
             out.append({"vehicle": int(r["vehicle"]), "channel": channel,
-                        "from_s": _round((r["t_ns"] - t0) / 1e9)})
+                        "from_s": _round(ns_to_s(r["t_ns"] - t0))})
     return sorted(out, key=lambda d: (d["vehicle"], d["channel"]))
 
 
@@ -60,7 +84,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     out = result.outputs
     cfg = result.config
     t_s = result.inputs.t_s
-    n = out.r_c.shape[2]
+    r_c_all, psi_all = _series(result)
+    n = r_c_all.shape[2]
     vehicles: list[dict[str, Any]] = [{
         "index": 0, "id": result.vehicle_ids[0], "monitored": False, "verdict": "nominal",
         "v2x_detected_s": None, "v2i_isolated_s": None, "events": [],
@@ -76,9 +101,9 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         iso_s = _round(t_s[k_iso]) if k_iso >= 0 else None
         verdict = "v2i" if iso_s is not None else ("v2v" if det_s is not None else "nominal")
         events: list[dict[str, Any]] = []
-        for ex in excursions(t_s, out.r_c[0, :, j], cfg.j_ds):
+        for ex in excursions(t_s, r_c_all[0, :, j], cfg.j_ds):
             events.append({"type": "v2x_excursion", "residual": "r_c", "threshold": cfg.j_ds, **_rounded(ex)})
-        for ex in excursions(t_s, np.abs(out.psi_m[0, :, j]), cfg.j_is):
+        for ex in excursions(t_s, np.abs(psi_all[0, :, j]), cfg.j_is):
             events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.j_is, **_rounded(ex)})
         events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
         own = valid_all[:, i]
@@ -92,8 +117,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         events.extend(_not_evaluated_events(t_s, out.valid[0, :, j], own, valid_all[:, i - 1],
                                             np.isfinite(result.inputs.gap_m[0, :, i]), left, i))
         events.sort(key=lambda e: (e["start_s"] if e["start_s"] is not None else -1.0, e["type"]))
-        r_c = out.r_c[0, :, j]
-        psi = out.psi_m[0, :, j]
+        r_c = r_c_all[0, :, j]
+        psi = psi_all[0, :, j]
         vehicles.append({
             "index": i, "id": result.vehicle_ids[i], "monitored": True, "verdict": verdict,
             "v2x_detected_s": det_s, "v2i_isolated_s": iso_s,
@@ -108,6 +133,9 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         if iso_s is not None:
             isolated.append(i)
     firsts = [v["v2x_detected_s"] for v in vehicles if v["v2x_detected_s"] is not None]
+    model_warnings = _model_warnings(trace)
+    verdict = decide(detected, sum(1 for v in vehicles if v.get("evaluated_fraction")),
+                     not any(w["code"] == NO_V2V_CODE for w in model_warnings))
     summary = summarize(trace)
     inputs = []
     if trace_path is not None:
@@ -133,7 +161,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
                                          if result.thresholds_source else {})},
         "residuals": None,
         "summary": {
-            "attacked": bool(detected),
+            "attacked": verdict.attacked,
+            "verdict": str(verdict),
             "v2x_detected": detected,
             "v2i_isolated": isolated,
             "v2v_only": [i for i in detected if i not in isolated],
@@ -141,8 +170,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         },
         "vehicles": vehicles,
         "truth": truth_onsets(trace),
-        "warnings": _model_warnings(trace) + _noise_warnings(trace, out.noise)
-        + _calibration_warnings(trace, result),
+        "warnings": model_warnings + _noise_warnings(trace, out.noise) + _calibration_warnings(trace, result),
     }
     if out.noise:
         doc["noise"] = {"leader": out.noise[0]["leader"], "sample_period_s": out.noise[0]["sample_period_s"],
@@ -156,6 +184,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
 def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     """What limits the reading of the verdicts, from what the trace did not record."""
     frame = trace.frame
+    src = str(trace.path or "trace")
     out = []
     followers = frame.filter(pl.col("vehicle") > 0)
     payload = payload_of(trace.meta)
@@ -163,19 +192,20 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     if payload["kind"] != "control":
         how = (f"(CMDSPEED - SPEED) / {SPEED_COMMAND_TIME_S:g} s from {column} and v2v_speed_rx_mps"
                if payload["kind"] == "speed_command" else column)
-        out.append({"source": str(trace.path or "trace"), "location": f"metadata v2v_payload ({payload['kind']})",
-                    "code": "v2v_payload",
-                    "message": f"the V2V messages carry {payload['kind']}, not the predecessor's control "
-                               f"u_(i-1): the observer bank and the isolator used {how} as the feed-forward "
-                               "input; verdicts hold as far as the followers' controllers use that value"})
+        out.append(TraceWarning(
+            "v2v_payload", src, f"metadata v2v_payload ({payload['kind']})",
+            f"the V2V messages carry {payload['kind']}, not the predecessor's control u_(i-1): the observer "
+            f"bank and the isolator used {how} as the feed-forward input; verdicts hold as far as the "
+            "followers' controllers use that value").to_json())
     if followers.height and followers[column].null_count() == followers.height:
-        out.append({"source": str(trace.path or "trace"), "location": f"column {column}",
-                    "message": "no V2V message recorded: the platoon may not run CACC (human drivers or "
-                               "ACC); a flag then measures a departure from the paper's CACC model, not "
-                               "necessarily an attack"})
+        out.append(TraceWarning(
+            NO_V2V_CODE, src, f"column {column}",
+            "no V2V message recorded: the platoon may not run CACC (human drivers or ACC); a flag then "
+            "measures a departure from the paper's CACC model, not necessarily an attack").to_json())
     if frame["mode_ref"].null_count() == frame.height:
-        out.append({"source": str(trace.path or "trace"), "location": "column mode_ref",
-                    "message": "no infrastructure mode recorded: the bank ran with the mode given by --mode"})
+        out.append(TraceWarning(
+            NO_MODE_CODE, src, "column mode_ref",
+            "no infrastructure mode recorded: the bank ran in the default mode given to the replay").to_json())
     return out
 
 
@@ -198,11 +228,12 @@ def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[di
     for v in noise[0]["vehicles"]:
         limit = smallest_detectable_mps2(v)
         if limit > NOISE_LIMIT_MPS2:
-            out.append({"source": str(trace.path or "trace"), "location": f"vehicle {v['index']}",
-                        "message": f"the log's noise limits what can be detected on vehicle {v['index']}: "
-                                   f"control discrepancies under {limit:.2f} m/s^2 are not distinguishable "
-                                   f"from noise (estimated noise: gap {v['sigma_gap_m']:.3g} m, speed "
-                                   f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2)"})
+            out.append(TraceWarning(
+                "noise_limits_detection", str(trace.path or "trace"), f"vehicle {v['index']}",
+                f"the log's noise limits what can be detected on vehicle {v['index']}: "
+                f"control discrepancies under {limit:.2f} m/s^2 are not distinguishable "
+                f"from noise (estimated noise: gap {v['sigma_gap_m']:.3g} m, speed "
+                f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2)").to_json())
     return out
 
 
@@ -216,12 +247,12 @@ def _calibration_warnings(trace: Trace, result: ReplayResult) -> list[dict[str, 
     observer = not (result.config.to_json().get("residual_units"))
     size = (f"headway deviations under about {cal['J_DS'] ** 0.5:.2f} m (J_DS = {cal['J_DS']:.3g} m^2)" if observer
             else f"control discrepancies under {cal['J_DS']:.3g} times each vehicle's noise threshold")
-    return [{"source": str(trace.path or "trace"), "location": "thresholds",
-             "message": f"the log's noise limits what can be detected: thresholds derived for this log "
-                        f"(estimated noise gap {est['noise_gap_m']:.3g} m, speed {est['noise_speed_mps']:.3g} m/s, "
-                        f"acceleration {est['noise_accel_mps2']:.3g} m/s^2) hold false alarms at "
-                        f"{cal['false_alarms_per_vehicle_hour']:g} per vehicle-hour; {size} are not "
-                        f"told apart from noise"}]
+    return [TraceWarning(
+        "noise_limits_detection", str(trace.path or "trace"), "thresholds",
+        f"the log's noise limits what can be detected: thresholds derived for this log "
+        f"(estimated noise gap {est['noise_gap_m']:.3g} m, speed {est['noise_speed_mps']:.3g} m/s, "
+        f"acceleration {est['noise_accel_mps2']:.3g} m/s^2) hold false alarms at "
+        f"{cal['false_alarms_per_vehicle_hour']:g} per vehicle-hour; {size} are not told apart from noise").to_json()]
 
 
 def _rounded(ex: dict[str, Any]) -> dict[str, Any]:
@@ -246,7 +277,7 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
 
     Each says why: no samples of the vehicle, none of its predecessor, or no headway.
     """
-    events = []
+    events: list[dict[str, Any]] = []
     bad = ~valid
     if not bad.any():
         return events
@@ -271,6 +302,18 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
     return events
 
 
+def _series(result: ReplayResult) -> tuple[np.ndarray, np.ndarray]:
+    """``(r_c, psi_m)``, each (1, K, n): a replay always keeps its series.
+
+    Raises:
+        ValueError: the replay was run without series (a programming error).
+    """
+    out = result.outputs
+    if out.r_c is None or out.psi_m is None:
+        raise ValueError("findings need the residual series; replay with series kept")
+    return out.r_c, out.psi_m
+
+
 #: Residual columns stored as float32 (about 7 significant digits: a residual of 1000 m^2 is
 #: kept to 1e-4 m^2; flags are computed from the float64 values before storing).
 FLOAT32_COLUMNS = ("r_m", "r_c", "psi_m", "u_dev_mps2")
@@ -285,7 +328,8 @@ def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS):
 
     out = result.outputs
     cfg = result.config
-    K, n = out.r_c.shape[1], out.r_c.shape[2]
+    r_c_all, psi_all = _series(result)
+    K, n = r_c_all.shape[1], r_c_all.shape[2]
     t_s = result.inputs.t_s
     mode = result.inputs.mode[0].astype(np.int8)
     step = max(1, min(K, rows))
@@ -297,8 +341,8 @@ def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS):
     for j in range(n):
         for k0 in range(0, K, step):
             k1 = min(k0 + step, K)
-            r_c = out.r_c[0, k0:k1, j]
-            psi = out.psi_m[0, k0:k1, j]
+            r_c = r_c_all[0, k0:k1, j]
+            psi = psi_all[0, k0:k1, j]
             cols = {
                 "t_ns": pa.array(result.t_ns[k0:k1]),
                 "t_s": pa.array(t_s[k0:k1]),

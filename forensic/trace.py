@@ -18,11 +18,22 @@ import pyarrow.parquet as pq
 
 from forensic import __version__
 from forensic.errors import TraceFormatError
+from forensic.trace_values import (
+    NS_PER_S,
+    Warning,
+    ns_to_s,
+    s_to_ns,
+    scalar_float,
+    scalar_int,
+    warning_records,
+)
 
 FORMAT_NAME = "forensic.trace"
 FORMAT_VERSION = 2
 OLDEST_READABLE_VERSION = 1
 METADATA_KEY = "forensic.trace"
+
+__all__ = ["NS_PER_S", "Trace", "Warning", "ns_to_s", "read_trace", "s_to_ns", "write_trace"]
 
 #: Columns every trace has, with their dtypes (the contract).
 CONTRACT_COLUMNS: dict[str, pl.DataType] = {
@@ -113,7 +124,7 @@ class Trace:
 
     @property
     def n_vehicles(self) -> int:
-        return int(self.frame["vehicle"].max()) + 1 if self.frame.height else 0
+        return scalar_int(self.frame["vehicle"].max()) + 1 if self.frame.height else 0
 
     @property
     def vehicle_ids(self) -> list[str]:
@@ -123,11 +134,11 @@ class Trace:
 
     @property
     def t0_ns(self) -> int:
-        return int(self.frame["t_ns"].min())
+        return scalar_int(self.frame["t_ns"].min())
 
     @property
     def duration_s(self) -> float:
-        return (int(self.frame["t_ns"].max()) - self.t0_ns) / 1e9
+        return ns_to_s(scalar_int(self.frame["t_ns"].max()) - self.t0_ns)
 
     def has_truth(self) -> bool:
         return "truth_v2v" in self.frame.columns
@@ -152,7 +163,7 @@ def new_metadata(
             "v2v_loss_policy": "hold",
         },
         "provenance": provenance,
-        "warnings": warnings or [],
+        "warnings": warning_records(warnings or []),
         "attacks": attacks,
     }
     if extra:
@@ -212,9 +223,13 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     """
     p = Path(path)
     if not p.is_file():
+        if os.path.lexists(p) and not p.is_dir():
+            raise TraceFormatError(f"{p}: not a regular file (a FIFO, device or socket); never read")
         raise TraceFormatError(f"{p}: no such trace file")
     try:
         kv = pq.read_metadata(p).metadata or {}
+    except MemoryError:  # a memory limit, not a damaged file (pyarrow's ArrowMemoryError is one)
+        raise
     except Exception as err:  # pyarrow raises several types for non-Parquet input
         raise TraceFormatError(f"{p}: not a Parquet trace ({type(err).__name__}: {err})") from None
     raw = kv.get(METADATA_KEY.encode())
@@ -222,12 +237,12 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
         raise TraceFormatError(f"{p}: Parquet file has no '{METADATA_KEY}' metadata; not a trace")
     try:
         meta = json.loads(raw)
-    except json.JSONDecodeError as err:
+    except ValueError as err:  # JSONDecodeError, or bytes that are not UTF-8
         raise TraceFormatError(f"{p}: metadata is not valid JSON ({err})") from None
-    if meta.get("format") != FORMAT_NAME:
-        raise TraceFormatError(f"{p}: metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
     if not isinstance(meta, dict):
         raise TraceFormatError(f"{p}: metadata is a JSON {type(meta).__name__}, expected an object")
+    if meta.get("format") != FORMAT_NAME:
+        raise TraceFormatError(f"{p}: metadata format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
     for key, kind, label in (("platoon", dict, "an object"), ("provenance", list, "a list"),
                              ("warnings", list, "a list"), ("attacks", list, "a list or null")):
         if key in meta and meta[key] is not None and not isinstance(meta[key], kind):
@@ -250,7 +265,9 @@ def read_trace(path: str | os.PathLike[str]) -> Trace:
     p = Path(path)
     meta = read_metadata(p)
     try:
-        frame = pl.read_parquet(p)
+        frame = pl.read_parquet(p, glob=False)  # a path holding [ or * is a name, not a pattern
+    except MemoryError:
+        raise
     except Exception as err:
         raise TraceFormatError(f"{p}: cannot read Parquet rows ({type(err).__name__}: {err})") from None
     # Any row order is accepted (files from DuckDB or pyarrow need not be sorted); messages
@@ -373,7 +390,8 @@ def summarize(trace: Trace) -> dict[str, Any]:
         .sort("vehicle")
     )
     dt_med = per_vehicle["dt_median_ns"].drop_nulls()
-    rate = 1e9 / float(dt_med.median()) if len(dt_med) and float(dt_med.median()) > 0 else None
+    dt = scalar_float(dt_med.median()) if len(dt_med) else 0.0
+    rate = NS_PER_S / dt if dt > 0 else None
     vehicles = []
     for r in per_vehicle.iter_rows(named=True):
         vehicles.append(
@@ -381,8 +399,8 @@ def summarize(trace: Trace) -> dict[str, Any]:
                 "index": r["vehicle"],
                 "id": r["vehicle_id"],
                 "samples": r["samples"],
-                "start_s": (r["t_first_ns"] - trace.t0_ns) / 1e9,
-                "end_s": (r["t_last_ns"] - trace.t0_ns) / 1e9,
+                "start_s": ns_to_s(r["t_first_ns"] - trace.t0_ns),
+                "end_s": ns_to_s(r["t_last_ns"] - trace.t0_ns),
                 "speed_max_mps": r["speed_max_mps"],
                 "gap_min_m": r["gap_min_m"],
                 "v2v_messages": r["v2v_messages"],
@@ -401,7 +419,7 @@ def summarize(trace: Trace) -> dict[str, Any]:
             for r in hit.iter_rows(named=True):
                 truth.append(
                     {"vehicle": r["vehicle"], "channel": channel,
-                     "from_s": (r["t_ns"] - trace.t0_ns) / 1e9}
+                     "from_s": ns_to_s(r["t_ns"] - trace.t0_ns)}
                 )
     return {
         "path": str(trace.path) if trace.path else None,
@@ -416,7 +434,7 @@ def summarize(trace: Trace) -> dict[str, Any]:
         "columns": frame.columns,
         "vehicles": vehicles,
         "provenance": trace.meta.get("provenance", []),
-        "warnings": trace.meta.get("warnings", []),
+        "warnings": trace.meta.get("warnings") or [],
         "attacks": trace.meta.get("attacks"),
         "truth_attack_onsets": truth,
     }
