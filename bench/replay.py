@@ -1,27 +1,37 @@
-"""Benchmark of the observer bank: vehicle-steps per second, against a naive implementation.
+"""Benchmark of the observer bank and of `forensic replay`, each figure beside its baseline
+measured in the same run on this machine.
 
-Prints, measured in this run on this machine:
-  (a) one 12-vehicle trace of the full UDDS length (1369 s) at 10 Hz and at 100 Hz:
-      the bank alone and the whole replay (grid + bank);
-  (b) a batch of 720 runs (60 s at 100 Hz each), processed in chunks of runs;
-  the naive per-step, per-vehicle Python implementation of the same equations (the default
-  variant, `recovered-control`) on a subset, checked to give the same residuals, and the
-  ratios. Targets (issue 3): >= 10 million vehicle-steps/s for the batch, >= 300x naive.
+Prints:
+  (a) whole-process `forensic replay` of one long 12-vehicle 10 Hz trace (default 24 h,
+      `forensic simulate nominal-highway --duration 86400`, generated first and not timed):
+      wall and CPU time, vehicle-steps/s, peak RSS of the replay process (os.wait4), beside
+      the plain per-vehicle, per-step Python loop with exact discretisation (`naive_bank`)
+      on the first minutes of the same trace; target (issue 13) >= 50x, under 1 GB;
+  (b) a log with +-5 ms stamp jitter against the same log without jitter (one-minute
+      12-vehicle 10 Hz paper-v2x-mixed drive): replay time (median of repeats, in this
+      process) and verdicts; target within 10 %, the same verdicts;
+  (c) the batched bank: 720 runs of 60 s at 100 Hz (12 vehicles), flags and peaks only,
+      with series, and split between 2 processes, beside the naive loop; target 30 M
+      vehicle-steps/s;
+  (d) whole-process `forensic evaluate --runs 720` (three variants and the CUSUM baseline);
+      target under 30 s.
 
-The batch is timed keeping only flags and peaks (what a Monte Carlo campaign needs,
-`run_bank(..., series=False)`), keeping the full residual series, and with the runs split
-between the machine's 2 cores (2 processes, each banking its share; the inputs are built
-before a common start and not timed). The targets are judged on the best of these.
+The machine is shared: the load average is printed with the figures; read the ratios.
 
-Run: python bench/replay.py [--runs 720] [--chunk 240] [--naive-runs 2]
+Run: python bench/replay.py [--duration 86400] [--runs 720] [--skip a,b,c,d]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import multiprocessing
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -31,10 +41,14 @@ from forensic.profiles import builtin_profile
 from forensic.replay import replay, trace_to_inputs
 from forensic.scenarios import BUILTIN_SCENARIOS
 from forensic.simulator import simulate
+from forensic.trace import read_trace
+
+FORENSIC = [str(Path(sys.executable).with_name("forensic"))]  # the installed command
 
 
 def naive_bank(inputs: ob.BankInputs, config: ob.BankConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The same detector/isolator equations, one vehicle and one step at a time.
+    """The detector/isolator equations of the default variant, one vehicle and one step at
+    a time (plain Python, exact discretisation): the baseline.
 
     Returns ``(r_c, psi)`` of shape (B, K, n) like :func:`forensic.observer.run_bank`.
     """
@@ -45,6 +59,16 @@ def naive_bank(inputs: ob.BankInputs, config: ob.BankConfig) -> tuple[np.ndarray
     sigma = config.model.engine_time_constant_s
     r_c = np.full((B, K, n), np.nan)
     psi = np.full((B, K, n), np.nan)
+
+    def rec(sig: np.ndarray, k: int) -> float:
+        if k == 0:
+            return sig[0] + sigma * (sig[1] - sig[0]) / (t[1] - t[0])
+        if k == K - 1:
+            return sig[k] + sigma * (sig[k] - sig[k - 1]) / (t[k] - t[k - 1])
+        hb, hf = t[k] - t[k - 1], t[k + 1] - t[k]
+        sb, sf = (sig[k] - sig[k - 1]) / hb, (sig[k + 1] - sig[k]) / hf
+        return sig[k] + sigma * (sb * hf + sf * hb) / (hb + hf)
+
     for b in range(B):
         for i in range(1, n + 1):
             h = inputs.gap_m[b, :, i]
@@ -53,29 +77,16 @@ def naive_bank(inputs: ob.BankInputs, config: ob.BankConfig) -> tuple[np.ndarray
             vp = inputs.speed_mps[b, :, i - 1]
             ap = inputs.accel_mps2[b, :, i - 1]
             urx = inputs.u_rx_mps2[b, :, i]
-            x_det = None
-            x_iso = None
+            x_det = np.array([h[0], v[0], a[0], rec(a, 0)])
+            x_iso = x_det.copy()
             active = False
             last_rx = np.nan
             for k in range(K):
-                # Recovered predecessor control (leader: u_0 = a_0) and own control.
-                def rec(sig: np.ndarray, k: int) -> float:
-                    if k == 0:
-                        return sig[0] + sigma * (sig[1] - sig[0]) / (t[1] - t[0])
-                    if k == K - 1:
-                        return sig[k] + sigma * (sig[k] - sig[k - 1]) / (t[k] - t[k - 1])
-                    hb, hf = t[k] - t[k - 1], t[k + 1] - t[k]
-                    sb, sf = (sig[k] - sig[k - 1]) / hb, (sig[k + 1] - sig[k]) / hf
-                    return sig[k] + sigma * (sb * hf + sf * hb) / (hb + hf)
-
-                if x_det is None:
-                    x_det = np.array([h[k], v[k], a[k], rec(a, k)])
-                    x_iso = x_det.copy()
                 r = h[k] - x_det[0]
                 r_c[b, k, i - 1] = r * r
                 if not active and r * r > config.j_ds:
                     active = True
-                    x_iso = x_det.copy()
+                    x_iso = np.array([h[k], v[k], a[k], rec(a, k)])
                 if active:
                     psi[b, k, i - 1] = h[k] - x_iso[0]
                 if not np.isnan(urx[k]):
@@ -98,6 +109,92 @@ def naive_bank(inputs: ob.BankInputs, config: ob.BankConfig) -> tuple[np.ndarray
     return r_c, psi
 
 
+def _load() -> str:
+    one, five, fifteen = os.getloadavg()
+    return f"load average {one:.1f} {five:.1f} {fifteen:.1f}"
+
+
+def _timed_process(args: list[str]) -> tuple[float, float, float, int]:
+    """Run a command; ``(wall s, CPU s, peak RSS MB, exit code)`` of that process alone."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode != 0:
+        err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+        raise SystemExit(f"{' '.join(args)} failed ({proc.returncode}): {err[-2000:]}")
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, proc.returncode
+
+
+def _naive_rate(inputs: ob.BankInputs, config: ob.BankConfig, samples: int) -> float:
+    """Vehicle-steps/s of :func:`naive_bank` on the first ``samples`` samples."""
+    sub = ob.BankInputs(inputs.t_s[:samples], *(getattr(inputs, f)[:, :samples] for f in
+                                                ("gap_m", "speed_mps", "accel_mps2", "u_rx_mps2", "mode", "valid")))
+    t0 = time.perf_counter()
+    naive_rc, _ = naive_bank(sub, config)
+    dt = time.perf_counter() - t0
+    fast = ob.run_bank(sub, config)
+    diff = float(np.nanmax(np.abs(naive_rc - fast.r_c)))
+    B, K, n = sub.shape
+    print(f"    baseline, plain per-step loop: {B * K * n} vehicle-steps in {dt:.2f} s = "
+          f"{B * K * n / dt / 1e3:.1f} k/s (max |r_c - compiled r_c| {diff:.1e})")
+    return B * K * n / dt
+
+
+def long_trace(duration_s: float, tmp: Path) -> None:
+    print(f"(a) whole-process `forensic replay` of a {duration_s / 3600:g} h 12-vehicle 10 Hz trace "
+          "(nominal-highway)")
+    trace_path = tmp / "long.parquet"
+    subprocess.run([*FORENSIC, "simulate", "nominal-highway", "--duration", str(duration_s), "--out",
+                    str(trace_path)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    out = tmp / "long" / "FINDINGS.json"
+    wall, cpu, rss, _ = _timed_process([*FORENSIC, "replay", str(trace_path), "--out", str(out)])
+    doc = json.loads(out.read_text())
+    K = round(duration_s * 10) + 1
+    steps = K * 11
+    print(f"    replay: {steps} vehicle-steps, wall {wall:.1f} s, CPU {cpu:.1f} s = "
+          f"{steps / wall / 1e6:.2f} M/s (wall), {steps / cpu / 1e6:.2f} M/s (CPU); peak RSS {rss:.0f} MB; "
+          f"detected {doc['summary']['v2x_detected']}; {_load()}")
+    trace = read_trace(trace_path)
+    _, inputs = trace_to_inputs(trace, 1.0)
+    del trace
+    naive = _naive_rate(inputs, ob.BankConfig(), 3000)
+    ratio = steps / wall / naive
+    print(f"    ratio whole process (wall) / plain loop: {ratio:.0f}x (CPU: {steps / cpu / naive:.0f}x); "
+          f"target >= 50x: {'met' if ratio >= 50 else 'NOT met'}; peak RSS under 1 GB: "
+          f"{'met' if rss < 1024 else 'NOT met'}")
+
+
+def jitter(repeats: int = 11) -> None:
+    print("(b) +-5 ms stamp jitter against the same log without jitter (paper-v2x-mixed, 60 s, 10 Hz)")
+    sc = BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=60.0, rate_hz=10.0)
+    profile = builtin_profile(sc.profile, sc.duration_s)
+    from dataclasses import replace
+
+    plain = simulate(sc, profile, seed=0)
+    jittered = simulate(replace(sc, impairments=replace(sc.impairments, jitter_s=0.005)), profile, seed=0)
+    traces = {"no jitter": plain, "+-5 ms jitter": jittered}
+    times: dict[str, list[float]] = {name: [] for name in traces}
+    results = {}
+    for _ in range(repeats):  # interleaved, so that the load of the machine hits both alike
+        for name, trace in traces.items():
+            t0 = time.perf_counter()
+            results[name] = replay(trace, ob.BankConfig())
+            times[name].append(time.perf_counter() - t0)
+    rows = {}
+    for name, res in results.items():
+        verdicts = (res.outputs.detected_k[0] >= 0).tolist(), (res.outputs.isolated_k[0] >= 0).tolist()
+        grid = res.thresholds_source["grid"]
+        rows[name] = (float(np.median(times[name])), verdicts, grid)
+        print(f"    {name:14s}: replay {rows[name][0] * 1e3:.0f} ms (median of {repeats}), grid {grid['kind']} "
+              f"{grid['points']} points; V2X {np.flatnonzero(verdicts[0]) + 1}, V2I {np.flatnonzero(verdicts[1]) + 1}")
+    ratio = rows["+-5 ms jitter"][0] / rows["no jitter"][0]
+    same = rows["+-5 ms jitter"][1] == rows["no jitter"][1]
+    print(f"    jittered / plain time: {ratio:.2f}; same verdicts: {same}; target within 10 %: "
+          f"{'met' if ratio <= 1.1 and same else 'NOT met'}")
+
+
 def _inputs_for(name: str, duration_s: float, rate_hz: float, seeds: range) -> ob.BankInputs:
     sc = BUILTIN_SCENARIOS[name].with_options(duration_s=duration_s, rate_hz=rate_hz)
     profile = builtin_profile(sc.profile, sc.duration_s)
@@ -113,13 +210,20 @@ def _tile(inputs: ob.BankInputs, reps: int) -> ob.BankInputs:
                          rep(inputs.u_rx_mps2), rep(inputs.mode), rep(inputs.valid))
 
 
+def _take(inputs: ob.BankInputs, runs: int) -> ob.BankInputs:
+    return ob.BankInputs(inputs.t_s, inputs.gap_m[:runs], inputs.speed_mps[:runs], inputs.accel_mps2[:runs],
+                         inputs.u_rx_mps2[:runs], inputs.mode[:runs], inputs.valid[:runs])
+
+
 def _parallel_worker(args: tuple) -> tuple[float, float, int]:
     """One worker of the 2-process batch: build its runs (not timed), wait, bank them."""
     barrier, runs, chunk = args
     reuse_freed_memory()
+    os.environ.setdefault("NUMBA_NUM_THREADS", "1")
     base = _inputs_for("paper-v2x-mixed", 60.0, 100.0, range(12))
     part = _take(_tile(base, -(-chunk // 12)), chunk)
     config = ob.BankConfig()
+    ob.run_bank(_take(part, 1), config, series=False)  # load the compiled code before the start
     barrier.wait()
     start = time.time()
     done = 0
@@ -130,85 +234,73 @@ def _parallel_worker(args: tuple) -> tuple[float, float, int]:
     return start, time.time(), runs * part.shape[1] * part.shape[2]
 
 
-def _take(inputs: ob.BankInputs, runs: int) -> ob.BankInputs:
-    return ob.BankInputs(inputs.t_s, inputs.gap_m[:runs], inputs.speed_mps[:runs], inputs.accel_mps2[:runs],
-                         inputs.u_rx_mps2[:runs], inputs.mode[:runs], inputs.valid[:runs])
-
-
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--runs", type=int, default=720)
-    parser.add_argument("--chunk", type=int, default=240, help="runs per bank call")
-    parser.add_argument("--naive-runs", type=int, default=2, help="runs of the batch timed with the naive code")
-    args = parser.parse_args()
-    reuse_freed_memory()  # as the CLI does (forensic/memory.py)
+def batch(runs: int, chunk_runs: int) -> None:
+    print(f"(c) batched bank: {runs} runs, 60 s at 100 Hz, 12 vehicles (paper-v2x-mixed, 12 seeds tiled)")
     config = ob.BankConfig()
-    print(f"machine: {os.cpu_count()} cores; variant {config.variant}")
-
-    print("(a) one 12-vehicle trace, full UDDS length (1369 s), nominal-urban")
-    for rate in (10.0, 100.0):
-        sc = BUILTIN_SCENARIOS["nominal-urban"].with_options(duration_s=1369.0, rate_hz=rate)
-        trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s))
-        _, inputs = trace_to_inputs(trace, 1.0)
-        B, K, n = inputs.shape
-        t0 = time.perf_counter()
-        ob.run_bank(inputs, config)
-        bank_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        replay(trace, config)
-        whole_s = time.perf_counter() - t0
-        steps = B * K * n
-        print(f"    {rate:5.0f} Hz: {steps:>9d} vehicle-steps  bank {bank_s:6.2f} s = "
-              f"{steps / bank_s / 1e6:6.2f} M/s   replay incl. grid {whole_s:6.2f} s = {steps / whole_s / 1e6:6.2f} M/s")
-
-    print(f"(b) batch of {args.runs} runs, 60 s at 100 Hz, 12 vehicles (paper-v2x-mixed, 12 seeds tiled)")
     base = _inputs_for("paper-v2x-mixed", 60.0, 100.0, range(12))
-    chunk = _take(_tile(base, -(-args.chunk // 12)), args.chunk)
+    chunk = _take(_tile(base, -(-chunk_runs // 12)), chunk_runs)
     Bc, K, n = chunk.shape
-    batch_steps = args.runs * K * n
+    ob.run_bank(_take(chunk, 1), config)
+    steps = runs * K * n
     rates = {}
     for series in (False, True):
         done = 0
         t0 = time.perf_counter()
-        while done < args.runs:
-            take = min(Bc, args.runs - done)
+        while done < runs:
+            take = min(Bc, runs - done)
             ob.run_bank(chunk if take == Bc else _take(chunk, take), config, series=series)
             done += take
-        batch_s = time.perf_counter() - t0
-        rates[series] = batch_steps / batch_s
-        what = "flags and peaks (Monte Carlo)" if not series else "with full residual series"
-        print(f"    bank, {what}: {batch_steps} vehicle-steps in {batch_s:.2f} s = "
-              f"{rates[series] / 1e6:.2f} M vehicle-steps/s (chunks of {Bc} runs)")
-    batch_rate = rates[False]
+        dt = time.perf_counter() - t0
+        rates[series] = steps / dt
+        what = "with full residual series" if series else "flags and peaks (Monte Carlo)"
+        print(f"    one process, {what}: {steps} vehicle-steps in {dt:.2f} s = {rates[series] / 1e6:.1f} M/s")
+    best = rates[False]
     workers = min(2, os.cpu_count() or 1)
     if workers > 1:
         ctx = multiprocessing.get_context("spawn")
         with ctx.Manager() as manager:
             barrier = manager.Barrier(workers)
-            share = [args.runs // workers + (1 if w < args.runs % workers else 0) for w in range(workers)]
+            share = [runs // workers + (1 if w < runs % workers else 0) for w in range(workers)]
             with ctx.Pool(workers) as pool:
                 spans = pool.map(_parallel_worker, [(barrier, r, min(Bc, r)) for r in share])
         wall = max(e for _, e, _ in spans) - min(s for s, _, _ in spans)
-        par_rate = sum(n for _, _, n in spans) / wall
-        print(f"    bank, flags and peaks, {workers} processes (runs split between them): "
-              f"{sum(n for _, _, n in spans)} vehicle-steps in {wall:.2f} s = {par_rate / 1e6:.2f} M vehicle-steps/s")
-        batch_rate = max(batch_rate, par_rate)
-    nr = max(1, args.naive_runs)
-    sub = _take(base, nr)
-    t0 = time.perf_counter()
-    naive_rc, naive_psi = naive_bank(sub, config)
-    naive_s = time.perf_counter() - t0
-    naive_steps = nr * K * n
-    naive_rate = naive_steps / naive_s
-    fast = ob.run_bank(sub, config)
-    diff = float(np.nanmax(np.abs(naive_rc - fast.r_c)))
-    same_flags = bool(np.array_equal(np.isfinite(naive_psi), np.isfinite(fast.psi_m)))
-    print(f"    naive per-step, per-vehicle Python: {naive_steps} vehicle-steps in {naive_s:.2f} s = "
-          f"{naive_rate / 1e3:.1f} k vehicle-steps/s (max |r_c difference| {diff:.2e}, same isolator activations: {same_flags})")
-    ratio = batch_rate / naive_rate
-    print(f"    ratio batch / naive: {ratio:.0f}x (with series: {rates[True] / naive_rate:.0f}x)")
-    print(f"targets: batch >= 10 M vehicle-steps/s: {'met' if batch_rate >= 1e7 else 'NOT met'} "
-          f"({batch_rate / 1e6:.1f} M/s); >= 300x naive: {'met' if ratio >= 300 else 'NOT met'} ({ratio:.0f}x)")
+        par = sum(x for _, _, x in spans) / wall
+        print(f"    {workers} processes, flags and peaks: {sum(x for _, _, x in spans)} vehicle-steps in "
+              f"{wall:.2f} s = {par / 1e6:.1f} M/s")
+        best = max(best, par)
+    naive = _naive_rate(_take(base, 1), config, K)
+    print(f"    best / plain loop: {best / naive:.0f}x; target >= 30 M vehicle-steps/s: "
+          f"{'met' if best >= 3e7 else 'NOT met'} ({best / 1e6:.1f} M/s); {_load()}")
+
+
+def evaluate_process(runs: int, tmp: Path) -> None:
+    print(f"(d) whole-process `forensic evaluate --runs {runs}` (paper, recovered-control, measured-inputs, CUSUM)")
+    wall, cpu, rss, _ = _timed_process([*FORENSIC, "evaluate", "--runs", str(runs), "--out",
+                                        str(tmp / "evaluation.json")])
+    print(f"    wall {wall:.1f} s, CPU {cpu:.1f} s (this process; its workers: children), peak RSS {rss:.0f} MB; "
+          f"target under 30 s: {'met' if wall < 30 else 'NOT met'}; {_load()}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--duration", type=float, default=86400.0, help="length of the long trace, s")
+    parser.add_argument("--runs", type=int, default=720)
+    parser.add_argument("--chunk", type=int, default=240, help="runs per bank call")
+    parser.add_argument("--skip", default="", help="sections to skip, e.g. a,d")
+    args = parser.parse_args()
+    reuse_freed_memory()  # as the CLI does (forensic/memory.py)
+    skip = set(args.skip.split(",")) if args.skip else set()
+    print(f"machine: {os.cpu_count()} cores; variant {ob.DEFAULT_VARIANT}; {_load()}")
+    with tempfile.TemporaryDirectory(prefix="bench-replay-") as d:
+        tmp = Path(d)
+        if "a" not in skip:
+            long_trace(args.duration, tmp)
+        if "b" not in skip:
+            jitter()
+        if "c" not in skip:
+            batch(args.runs, args.chunk)
+        if "d" not in skip:
+            evaluate_process(args.runs, tmp)
 
 
 if __name__ == "__main__":

@@ -253,6 +253,11 @@ class BankOutputs:
     noise: list[dict[str, Any]] | None = None
 
 
+#: Discretisations shared by every bank of the process, keyed by the continuous matrices
+#: and the step length (exact float): the first-seen step of each configuration decides.
+_SHARED_STEPS: dict[tuple[bytes, bytes, bytes, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+
 class _Discretizer:
     """Cached exact discretisation of one observer per (mode, gain kind, step length)."""
 
@@ -284,6 +289,13 @@ class _Discretizer:
         if hit is not None:
             return hit
         A, Bf, Bz = self.continuous(mode, kind)
+        # Across banks of one process (chunks of a campaign, logs of an audit), the same
+        # matrices and the same step (bit for bit) give the same result: computed once.
+        shared_key = (A.tobytes(), Bf.tobytes(), Bz.tobytes(), float(dt_s))
+        hit = _SHARED_STEPS.get(shared_key)
+        if hit is not None:
+            self._cache[key] = hit
+            return hit
         nf, nz = Bf.shape[1], Bz.shape[1]
         size = 4 + 2 * nf + nz
         big = np.zeros((size, size))
@@ -302,6 +314,9 @@ class _Discretizer:
         G_next = np.concatenate([G2, np.zeros_like(Gz)], axis=1)
         hit = (Phi, G_now, G_next)
         self._cache[key] = hit
+        if len(_SHARED_STEPS) > 4096:
+            _SHARED_STEPS.clear()
+        _SHARED_STEPS[shared_key] = hit
         return hit
 
 

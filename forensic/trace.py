@@ -376,7 +376,9 @@ def summarize(trace: Trace) -> dict[str, Any]:
     """A JSON-ready summary of a trace (what ``forensic inspect`` prints)."""
     frame = trace.frame
     per_vehicle = (
-        frame.group_by("vehicle")
+        frame.select("vehicle", "vehicle_id", "t_ns", "speed_mps", "gap_m", "v2v_u_rx_mps2")
+        .lazy()
+        .group_by("vehicle")
         .agg(
             pl.col("vehicle_id").first(),
             pl.len().alias("samples"),
@@ -388,6 +390,7 @@ def summarize(trace: Trace) -> dict[str, Any]:
             pl.col("v2v_u_rx_mps2").is_not_null().sum().alias("v2v_messages"),
         )
         .sort("vehicle")
+        .collect()
     )
     dt_med = per_vehicle["dt_median_ns"].drop_nulls()
     dt = scalar_float(dt_med.median()) if len(dt_med) else 0.0
