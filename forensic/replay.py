@@ -106,8 +106,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", "truth_u_mps2", *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
     cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
-    for veh, rows in cols.partition_by("vehicle", as_dict=True, maintain_order=True).items():
-        i = int(veh[0]) if isinstance(veh, tuple) else int(veh)
+    for i, rows in vehicle_rows(cols):
         tv = rows["t_ns"].to_numpy()
         pos, exact = _sample_at(tv, t_ns)
         valid[0, :, i] = _supported(tv, t_ns, gap_ns)
@@ -155,6 +154,21 @@ def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
     return col(PAYLOAD_COLUMNS["control"])
 
 
+def vehicle_rows(frame: pl.DataFrame):
+    """``(vehicle index, rows)`` per vehicle in the frame's order of first appearance; rows
+    are zero-copy slices when the frame is grouped by vehicle (a trace read from a file
+    always is), else partitions."""
+    veh = frame["vehicle"].to_numpy()
+    if veh.size and bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
+        starts = np.flatnonzero(np.concatenate([[True], veh[1:] != veh[:-1]]))
+        ends = np.concatenate([starts[1:], [veh.size]])
+        for a, b in zip(starts, ends, strict=True):
+            yield int(veh[a]), frame.slice(int(a), int(b - a))
+        return
+    for key, rows in frame.partition_by("vehicle", as_dict=True, maintain_order=True).items():
+        yield int(key[0]) if isinstance(key, tuple) else int(key), rows
+
+
 #: Stamps jittered by up to this fraction of the nominal period are put on a regular grid.
 JITTER_TOLERANCE = 0.25
 
@@ -171,7 +185,7 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
     frame = trace.frame
     union = frame["t_ns"].unique().sort().to_numpy()  # multi-threaded, no hashing in numpy
     periods, worst = [], 0.0
-    for rows in frame.select("vehicle", "t_ns").partition_by("vehicle", maintain_order=True):
+    for _, rows in vehicle_rows(frame.select("vehicle", "t_ns")):
         tv = np.sort(rows["t_ns"].to_numpy())
         if tv.size < 3:
             continue
