@@ -106,19 +106,28 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", "truth_u_mps2", *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
     cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
+    t_grid_f: np.ndarray | None = None
     for i, rows in vehicle_rows(cols):
         tv = rows["t_ns"].to_numpy()
         pos, exact = _sample_at(tv, t_ns)
-        valid[0, :, i] = _supported(tv, t_ns, gap_ns)
+        # A vehicle sampled at every grid point (the usual simulated or resampled log): its
+        # values are the samples themselves (interpolation at a node returns the node).
+        every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
+        valid[0, :, i] = True if every_point else _supported(tv, t_ns, gap_ns)
         for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
             col = rows[name].to_numpy().astype(float)
             good = ~np.isnan(col)
+            if every_point and good.all():
+                target[0, :, i] = col
+                continue
             if not good.any():
                 continue
+            if t_grid_f is None:
+                t_grid_f = t_ns.astype(float)
             # Each column is interpolated only between its own present values, so a
             # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
             tg = tv[good]
-            vals = np.interp(t_ns.astype(float), tg.astype(float), col[good])
+            vals = np.interp(t_grid_f, tg.astype(float), col[good])
             target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
         rx = feedforward_mps2(rows, kind)
         u_rx[0, exact, i] = rx[pos[exact]]
