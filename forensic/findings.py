@@ -186,9 +186,9 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     frame = trace.frame
     src = str(trace.path or "trace")
     out = []
-    followers = frame.filter(pl.col("vehicle") > 0)
     payload = payload_of(trace.meta)
     column = payload["column"] if payload["column"] in frame.columns else "v2v_u_rx_mps2"
+    followers = frame.select("vehicle", column).filter(pl.col("vehicle") > 0)  # only what is read
     if payload["kind"] != "control":
         how = (f"(CMDSPEED - SPEED) / {SPEED_COMMAND_TIME_S:g} s from {column} and v2v_speed_rx_mps"
                if payload["kind"] == "speed_command" else column)

@@ -270,7 +270,7 @@ def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any
         when there is no such stretch (or no broadcast at all and no default: the replay
         refuses that trace).
     """
-    frame = trace.frame
+    frame = trace.frame.select("t_ns", "mode_ref")  # a filtered copy of these columns only
     known = frame.filter(pl.col("mode_ref").is_not_null())
     if known.height == 0:
         if default_mode is None:
@@ -292,7 +292,7 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     broadcast ``default_mode`` or, without it, the first broadcast's mode (see
     :func:`mode_assumed`, which reports that stretch)."""
     modes = (
-        frame.filter(pl.col("mode_ref").is_not_null())
+        frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
         .group_by("t_ns")
         .agg(pl.col("mode_ref").first())
         .sort("t_ns")
