@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from forensic.app.audit import AuditRow, Limits, make_jobs, run_cluster, run_local
+from forensic.app.audit import AuditRow, Limits, make_jobs, run_cluster, run_local, stop_on_signals
 from forensic.app.discover import OUT_REASON, Candidate, Skipped, discover, output_names
 from forensic.app.guard import OutputGuard, OutputRefused
 from forensic.app.options import ReplayOptions
@@ -85,6 +85,14 @@ def run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generate
         Interrupted: SIGINT/SIGTERM (workers stopped, the temporary folder removed).
         ConfigError: the Dask scheduler cannot be reached.
     """
+    with stop_on_signals():  # from the first step to the last: an interrupt leaves nothing behind
+        return _run_audit(paths, out, options, generated_at, workers, scheduler, limits, on_start, on_done)
+
+
+def _run_audit(paths: Sequence[Path], out: Path, options: ReplayOptions, generated_at: str,
+               workers: int, scheduler: str | None, limits: Limits,
+               on_start: Callable[[int], None] | None,
+               on_done: Callable[[AuditRow], None] | None) -> AuditOutcome:
     from reports.audit_index import summary_document, write_index
 
     candidates, skipped = discover(paths, out, limits.max_entries)

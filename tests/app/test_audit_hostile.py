@@ -96,30 +96,44 @@ def _workers_in(folder: Path) -> list[int]:
     return out
 
 
+#: Loaded by every Python process of the audit under test (the CLI, the fork server and so its
+#: workers): a log named ``slow*`` takes two minutes, so that a signal finds its worker busy.
+SLOW_HOOK = """
+import time
+import forensic.app.pipeline as pipeline
+_run_log = pipeline.run_log
+def run_log(path, *args, **kwargs):
+    if path.name.startswith("slow"):
+        time.sleep(120)
+    return _run_log(path, *args, **kwargs)
+pipeline.run_log = run_log
+"""
+
+
 @pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_stops_every_worker_and_leaves_nothing(tmp_path: Path, inputs: Inputs, signum: int) -> None:
     folder = tmp_path / "in"
     folder.mkdir()
-    for k in range(2):  # two logs that never finish: both workers busy
-        bag = folder / f"hang{k}.ros2"
-        shutil.copytree(SAMPLES / "logs" / "paper-v2i-fdi.ros2", bag)
-        for f in bag.glob("*.db3*"):
-            f.unlink()
-            os.mkfifo(f)
+    for k in range(2):  # two logs that take minutes: both workers busy
+        shutil.copy(inputs.trace, folder / f"slow{k}.parquet")
     shutil.copy(inputs.trace, folder / "good.parquet")
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(SLOW_HOOK, encoding="utf-8")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), *filter(None, [os.environ.get("PYTHONPATH")])])}
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-c", "from forensic.cli import main; main()", "audit", str(folder),
-                             "--out", str(out), "--workers", "2", "--log-timeout", "120"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                             "--out", str(out), "--workers", "2", "--log-timeout", "300"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path, env=env)
     work = tmp_path / ".out.audit-"  # the audit's own folder; its workers run inside it
     deadline = time.monotonic() + 60
     while len(_workers_in(work)) < 2 and time.monotonic() < deadline:
         time.sleep(0.2)
     assert len(_workers_in(work)) >= 2, "the workers did not start"
-    time.sleep(1.0)  # the good log is done by now; both workers are blocked in the FIFOs
+    time.sleep(1.0)
     proc.send_signal(signum)
     _, stderr = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + signum
+    assert proc.returncode == 128 + signum, stderr
     lines = [line for line in stderr.splitlines() if line.startswith("error")]
     assert lines == [f"error: interrupted by {signal.Signals(signum).name}: every worker stopped; nothing "
                      f"written to {out}"]
@@ -127,7 +141,7 @@ def test_a_signal_stops_every_worker_and_leaves_nothing(tmp_path: Path, inputs: 
     time.sleep(1.0)
     assert _workers_in(work) == []
     assert not out.exists()
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["in"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hook", "in"]
 
 
 def test_an_earlier_audit_and_its_neighbours_are_never_touched(tmp_path: Path, inputs: Inputs) -> None:
@@ -176,3 +190,26 @@ def test_a_log_over_the_memory_limit_is_an_error_row(tmp_path: Path, inputs: Inp
     assert "Traceback" not in stderr
     code, _, _ = cli("audit", folder, "--out", tmp_path / "o2", "--log-memory", "100")
     assert code == 2  # below the smallest limit: a usage error
+
+
+def test_a_log_over_its_time_limit_is_stopped_and_the_others_finish(tmp_path: Path, inputs: Inputs) -> None:
+    folder = tmp_path / "in"
+    folder.mkdir()
+    shutil.copy(inputs.trace, folder / "slow.parquet")
+    shutil.copy(inputs.trace, folder / "good.parquet")
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(SLOW_HOOK, encoding="utf-8")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(hook), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    t0 = time.perf_counter()
+    run = subprocess.run([sys.executable, "-c", "from forensic.cli import main; main()", "audit", str(folder),
+                          "--out", str(tmp_path / "out"), "--workers", "2", "--log-timeout", "5"],
+                         capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+    assert time.perf_counter() - t0 < 60
+    assert run.returncode == 0, run.stderr
+    rows = {Path(r["source"]).name: r for r in json.loads((tmp_path / "out" / "summary.json").read_text())["logs"]}
+    assert rows["good.parquet"]["status"] == "ok"
+    assert rows["slow.parquet"]["status"] == "error"
+    assert "exceeded the per-log time limit of 5 s" in rows["slow.parquet"]["error"]
+    assert not (tmp_path / "out" / "logs" / rows["slow.parquet"]["name"]).exists()  # no partial outputs
+    assert (tmp_path / "out" / "index.html").is_file()
