@@ -10,6 +10,7 @@ from forensic.errors import ConfigError
 from forensic.kinds import IsolatorStart, LossPolicy, Variant, parse
 from forensic.model import PlatoonModel
 from forensic.observer import DEFAULT_VARIANT, BankConfig
+from forensic.self_calibration import SelfCalibrationOptions
 
 #: Longest step between samples that is not a data gap, s (the ``--gap`` default).
 DEFAULT_GAP_S = 1.0
@@ -29,6 +30,10 @@ class ReplayOptions:
         gap_s: longest step between samples that is not a data gap, s.
         isolator_start: the isolator's state at the V2X flag (None: the variant's default).
         v2v_loss: what a vehicle does while V2V messages are lost (None: the variant's default).
+        threshold_policy: ``auto`` (thresholds derived for a noisy log, the variant's on a
+            clean one), ``calibrated`` (always derived) or ``fixed`` (never);
+            docs/observer-bank.md, "Thresholds derived for each log".
+        false_alarms_per_hour: the derived thresholds' target, false alarms per vehicle-hour.
     """
 
     variant: Variant = Variant(DEFAULT_VARIANT)
@@ -40,12 +45,15 @@ class ReplayOptions:
     gap_s: float = DEFAULT_GAP_S
     isolator_start: IsolatorStart | None = None
     v2v_loss: LossPolicy | None = None
+    threshold_policy: str = "auto"
+    false_alarms_per_hour: float = 0.3
 
     @classmethod
     def parse(cls, variant: str = DEFAULT_VARIANT, gains: Path | None = None, thresholds: Path | None = None,
               j_ds: float | None = None, j_is: float | None = None, mode: str | None = None,
               gap_s: float = DEFAULT_GAP_S, isolator_start: str | None = None,
-              v2v_loss: str | None = None) -> ReplayOptions:
+              v2v_loss: str | None = None, threshold_policy: str = "auto",
+              false_alarms_per_hour: float = 0.3) -> ReplayOptions:
         """Options from plain values (as typed on a command line).
 
         Raises:
@@ -54,12 +62,19 @@ class ReplayOptions:
         """
         if not gap_s > 0:
             raise ConfigError(f"gap {gap_s!r} s: expected a positive step length")
+        from forensic.self_calibration import POLICIES
+
+        if threshold_policy not in POLICIES:
+            raise ConfigError(f"threshold policy {threshold_policy!r}: expected one of {', '.join(POLICIES)}")
+        if not (false_alarms_per_hour > 0 and false_alarms_per_hour < float("inf")):
+            raise ConfigError(f"false alarms per hour {false_alarms_per_hour!r}: expected a number > 0")
         return cls(variant=parse(Variant, variant, "variant"), gains=gains, thresholds=thresholds,
                    j_ds=j_ds, j_is=j_is, mode=mode, gap_s=float(gap_s),
                    isolator_start=None if isolator_start is None else parse(IsolatorStart, isolator_start,
                                                                             "isolator start"),
                    v2v_loss=None if v2v_loss is None else parse(LossPolicy, v2v_loss, "V2V loss policy",
-                                                                         "V2V loss policies"))
+                                                                         "V2V loss policies"),
+                   threshold_policy=threshold_policy, false_alarms_per_hour=float(false_alarms_per_hour))
 
     def input_files(self) -> list[tuple[str, Path]]:
         """``(role, path)`` of the files these options read (gains, thresholds)."""
@@ -92,6 +107,11 @@ class ReplayOptions:
             kwargs["J_IS"] = self.j_is
         return BankConfig(**kwargs)
 
+    def calibration(self) -> SelfCalibrationOptions:
+        """The per-log threshold policy and its target (:mod:`forensic.self_calibration`)."""
+        return SelfCalibrationOptions(policy=self.threshold_policy,
+                                      false_alarms_per_vehicle_hour=self.false_alarms_per_hour)
+
     def default_mode(self, model: PlatoonModel) -> int | None:
         """The mode index given by :attr:`mode` (None when not given).
 
@@ -106,4 +126,5 @@ class ReplayOptions:
                 "thresholds": None if self.thresholds is None else str(self.thresholds),
                 "j_ds": self.j_ds, "j_is": self.j_is, "mode": self.mode, "gap_s": self.gap_s,
                 "isolator_start": None if self.isolator_start is None else str(self.isolator_start),
-                "v2v_loss": None if self.v2v_loss is None else str(self.v2v_loss)}
+                "v2v_loss": None if self.v2v_loss is None else str(self.v2v_loss),
+                "threshold_policy": self.threshold_policy, "false_alarms_per_hour": self.false_alarms_per_hour}

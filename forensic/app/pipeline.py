@@ -88,7 +88,7 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
         raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
                           "recorded) and no default mode given")
     config = options.bank_config(model)
-    result = replay(trace, config, options.default_mode(model))
+    result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
     doc = write_findings(result, trace, trace_path, findings_out,
                          extra_inputs=[(role, p) for role, p in options.input_files()])
     return Replayed(doc, config, findings_out)

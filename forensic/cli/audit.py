@@ -17,12 +17,14 @@ from forensic.app.discover import MAX_ENTRIES
 from forensic.app.options import DEFAULT_GAP_S
 from forensic.cli.app import EXIT_INTERRUPTED, app, console_err, fail, handle_errors, one_line
 from forensic.cli.replay_options import (
+    FalseAlarmsOpt,
     GainsOpt,
     GapOpt,
     IsolatorStartOpt,
     JdsOpt,
     JisOpt,
     ModeOpt,
+    ThresholdPolicyOpt,
     ThresholdsOpt,
     V2vLossOpt,
     VariantOpt,
@@ -57,6 +59,8 @@ def audit_command(
     gap_s: GapOpt = DEFAULT_GAP_S,
     isolator_start: IsolatorStartOpt = None,
     v2v_loss: V2vLossOpt = None,
+    threshold_policy: ThresholdPolicyOpt = "auto",
+    false_alarms_per_hour: FalseAlarmsOpt = 0.3,
 ) -> None:
     """Audit many logs: per log findings, residuals, incidents and an HTML report, plus an index.
 
@@ -69,7 +73,8 @@ def audit_command(
     from reports.errors import ReportError
     from reports.incidents import utc_now
 
-    options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
+    options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss,
+                             threshold_policy, false_alarms_per_hour)
     if workers is not None and workers < 1:
         raise typer.BadParameter(f"must be >= 1, got {workers}", param_hint="--workers")
     if workers is not None and scheduler is not None:

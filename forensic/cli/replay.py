@@ -12,12 +12,14 @@ from rich.table import Table
 from forensic.app.options import DEFAULT_GAP_S
 from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.cli.replay_options import (
+    FalseAlarmsOpt,
     GainsOpt,
     GapOpt,
     IsolatorStartOpt,
     JdsOpt,
     JisOpt,
     ModeOpt,
+    ThresholdPolicyOpt,
     ThresholdsOpt,
     V2vLossOpt,
     VariantOpt,
@@ -43,12 +45,15 @@ def replay_command(
     gap_s: GapOpt = DEFAULT_GAP_S,
     isolator_start: IsolatorStartOpt = None,
     v2v_loss: V2vLossOpt = None,
+    threshold_policy: ThresholdPolicyOpt = "auto",
+    false_alarms_per_hour: FalseAlarmsOpt = 0.3,
 ) -> None:
     """Run the V2X detectors and V2I isolators over a trace; write findings and residuals."""
     from forensic.app.pipeline import replay_trace
     from forensic.findings import residuals_path_for
 
-    options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
+    options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss,
+                             threshold_policy, false_alarms_per_hour)
     output_guard([trace_path, gains, thresholds]).check_all(
         [("--out", out), ("--out (residual series)", residuals_path_for(out))])
     replayed = replay_trace(trace_path, options, out)

@@ -26,24 +26,34 @@ V2vLossOpt = Annotated[str | None, typer.Option(
     "--v2v-loss", help=f"What a vehicle does while V2V messages are lost: {', '.join(LossPolicy)} (hold the last "
     "one, drop the feed-forward, or either; default: hold for the paper variants, either otherwise).")]
 
+ThresholdPolicyOpt = Annotated[str, typer.Option(
+    "--threshold-policy", help="auto: thresholds derived for a noisy log from its own estimated noise "
+    "(nominal drives of its platoon simulated with it), the variant's on a clean one; calibrated: always "
+    "derived; fixed: never. Thresholds given with --j-ds, --j-is or --thresholds are always kept.")]
+FalseAlarmsOpt = Annotated[float, typer.Option(
+    "--false-alarms-per-hour", help="Target of the derived thresholds: false alarms per vehicle-hour.")]
+
 #: Option names, in the order the commands declare them (the audit test walks these).
 REPLAY_OPTION_NAMES = ("--variant", "--gains", "--thresholds", "--j-ds", "--j-is", "--mode", "--gap",
-                       "--isolator-start", "--v2v-loss")
+                       "--isolator-start", "--v2v-loss", "--threshold-policy", "--false-alarms-per-hour")
 
 
 def replay_options(variant: str = DEFAULT_VARIANT, gains: Path | None = None, thresholds: Path | None = None,
                    j_ds: float | None = None, j_is: float | None = None, mode: str | None = None,
                    gap_s: float = DEFAULT_GAP_S, isolator_start: str | None = None,
-                   v2v_loss: str | None = None) -> ReplayOptions:
+                   v2v_loss: str | None = None, threshold_policy: str = "auto",
+                   false_alarms_per_hour: float = 0.3) -> ReplayOptions:
     """Typed options from the command line; an unknown value is a usage error (exit 2).
 
     Raises:
         typer.BadParameter: an unknown variant, isolator start or loss policy, or a bad gap.
     """
     try:
-        return ReplayOptions.parse(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
+        return ReplayOptions.parse(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss,
+                                   threshold_policy, false_alarms_per_hour)
     except ConfigError as err:
         text = str(err)
         hint = ("--variant" if text.startswith("variant") else "--isolator-start" if text.startswith("isolator")
-                else "--v2v-loss" if text.startswith("V2V") else "--gap")
+                else "--v2v-loss" if text.startswith("V2V") else "--threshold-policy" if text.startswith("threshold")
+                else "--false-alarms-per-hour" if text.startswith("false alarms") else "--gap")
         raise typer.BadParameter(text, param_hint=hint) from None
