@@ -43,7 +43,7 @@ from forensic.impairments import CLEAN, GRADES, Impairments, with_fields
 from forensic.observer import VARIANTS, BankConfig, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
-from forensic.self_calibration import thresholds_from_maxima
+from forensic.self_calibration import thresholds_for_impairments
 
 #: Single impairments of issue 9's table (each alone on a clean drive) and its "mid" combination.
 SINGLES: dict[str, dict[str, Any]] = {
@@ -141,22 +141,10 @@ def _chunk(scenarios: list[Scenario], profiles: list[LeaderProfile], variants: t
 def calibrated_config(variant: str, imp: Impairments, runs: int, seed: int, duration_s: float, rate_hz: float,
                       pfa: float) -> tuple[BankConfig, dict[str, float]]:
     """The variant with thresholds calibrated for a condition, as ``forensic replay`` does per
-    log (:mod:`forensic.self_calibration`): nominal drives (another seed than the campaign's)
-    with the condition's impairments, isolators started at once, Gumbel quantile of the
-    per-vehicle maxima at ``1 - pfa``."""
-    scenarios, profiles, _ = campaign(runs, seed + 7919, duration_s, rate_hz, imp)
-    scenarios, profiles = scenarios[:runs], profiles[:runs]  # the nominal family only
+    log and ``forensic evaluate --threshold-policy calibrated`` per grade
+    (:func:`forensic.self_calibration.thresholds_for_impairments`)."""
     base = replace(BankConfig(), variant=variant)
-    opened = replace(base, J_DS=float(np.nextafter(0.0, 1.0)), J_IS=float(np.finfo(float).max))
-    rc, psi = [], []
-    for a in range(0, runs, 20):
-        sim = simulate_batch(scenarios[a:a + 20], profiles[a:a + 20])
-        o = run_bank(sim.inputs, opened, series=False)
-        rc.append(o.peak_r_c.ravel())
-        psi.append(o.peak_psi.ravel())
-    r, p = np.concatenate(rc), np.concatenate(psi)
-    j_ds, j_is = thresholds_from_maxima(r, p, pfa)
-    j = {"J_DS": j_ds, "J_IS": j_is}
+    j = thresholds_for_impairments(base, imp, duration_s=duration_s, rate_hz=rate_hz, runs=runs, seed=seed, pfa=pfa)
     return replace(base, **j), j
 
 

@@ -294,25 +294,24 @@ def thresholds_for_impairments(config: Any, impairments: Impairments, *, n_vehic
                                pfa: float = 0.005, profiles: tuple[str, ...] = ("highway", "urban"),
                                noise_std: float = 0.1) -> dict[str, float]:
     """``{"J_DS", "J_IS"}`` for a campaign whose logs all carry ``impairments``: what the
-    per-log calibration derives for such a log, on nominal drives of built-in leader windows
-    (the campaign's leaders, other seeds).
+    per-log calibration derives for such a log, on the nominal drives of ``forensic
+    calibrate`` (built-in leader windows, some with a mode switch; other seeds).
 
     Raises:
         ConfigError: invalid settings.
     """
     from forensic.batch import simulate_batch
-    from forensic.calibration import base_scenario, random_window
+    from forensic.calibration import CalibrationSetup, nominal_runs
     from forensic.observer import run_bank
 
     if runs < 5:
         raise ConfigError(f"calibration runs must be >= 5, got {runs}")
-    rng = np.random.default_rng([seed, 7919])
-    scenarios, leaders = [], []
-    for k in range(runs):
-        prof = profiles[k % len(profiles)]
-        scenarios.append(base_scenario(f"calibration-{k}", prof, duration_s, rate_hz, noise_std, n_vehicles,
-                                       int(rng.integers(0, 2**31 - 1)), impairments))
-        leaders.append(random_window(rng, prof, duration_s))
+    # The nominal runs of `forensic calibrate` (built-in leader windows, a third of them with
+    # an infrastructure mode switch), on another seed than the campaign's.
+    setup = CalibrationSetup(runs=runs, profiles=profiles, duration_s=duration_s, rate_hz=rate_hz,
+                             seed=seed + 7919, noise_std=noise_std, n_vehicles=n_vehicles, impairments=impairments,
+                             is_null="nominal")
+    scenarios, leaders = nominal_runs(setup, np.random.default_rng(setup.seed))
     opened = replace(config, J_DS=float(np.nextafter(0.0, 1.0)), J_IS=float(np.finfo(float).max))
     rc, psi = [], []
     for a in range(0, runs, 20):

@@ -66,6 +66,10 @@ def evaluate_command(
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
     impairments: Annotated[str | None, typer.Option("--impairments", help="Impairment grades, comma-separated (clean, low, mid, high): the same campaign under each, metrics per grade (docs/trace-format.md).")] = None,
     impair: Annotated[str | None, typer.Option("--impair", help=IMPAIR_HELP)] = None,
+    threshold_policy: Annotated[str, typer.Option(
+        "--threshold-policy", help="fixed: each variant's thresholds (or --thresholds); calibrated: thresholds "
+        "derived for each impairment grade as `forensic replay` derives them per log (40 nominal drives of other "
+        "seeds; --thresholds files are kept).")] = "fixed",
 ) -> None:
     """Run a seeded attack campaign; compare the bank's variants and a CUSUM baseline."""
     from reports.evaluation import render_html
@@ -81,7 +85,11 @@ def evaluate_command(
     setup = EvaluationSetup(runs=runs, duration_s=duration, rate_hz=rate, seed=seed, noise_std=noise_std,
                             chunk_runs=chunk, workers=workers)
     setup.validate()
+    if threshold_policy not in ("fixed", "calibrated"):
+        raise typer.BadParameter(f"{threshold_policy!r}: expected fixed or calibrated", param_hint="--threshold-policy")
     grades = resolve(impairments, impair) if impairments is not None or impair is not None else None
+    if grades is None and threshold_policy == "calibrated":
+        grades = resolve("clean", None)
     by_variant = thresholds_by_variant(list(thresholds or []))
     base = replay_options(names[0], gains).bank_config(PlatoonModel())
     overrides = {}
@@ -99,7 +107,8 @@ def evaluate_command(
     if grades is None:
         doc = evaluate(setup, base, names, cusum, thresholds_source=source, thresholds=overrides)
     else:
-        doc = evaluate_grades(setup, base, grades, names, cusum, thresholds_source=source, thresholds=overrides)
+        doc = evaluate_grades(setup, base, grades, names, cusum, thresholds_source=source, thresholds=overrides,
+                              calibrate_per_grade=threshold_policy == "calibrated")
     console_err.print(f"evaluated {setup.runs * len(grades or [1])} runs in {time.perf_counter() - t0:.1f} s "
                       f"({len(names)} variant(s) + cusum, {workers} worker(s))")
     text = dumps_deterministic(doc)

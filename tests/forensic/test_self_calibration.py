@@ -146,3 +146,21 @@ def test_evaluate_per_grade_with_calibrated_thresholds() -> None:
     p_fixed = fixed["impairment_grades"][0]["detectors"]["recovered-control"]["false_alarm_probability_vehicles"]["p"]
     assert p_fixed > 0.5  # the paper's thresholds on mid-grade logs
     assert d["false_alarm_probability_vehicles"]["p"] < 0.2  # small campaign: a loose bound
+
+
+def test_evaluate_cli_threshold_policy(tmp_path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from forensic.cli import app
+
+    out = tmp_path / "e.json"
+    res = CliRunner().invoke(app, ["evaluate", "--runs", "12", "--rate", "10", "--duration", "30", "--variants",
+                                   "recovered-control", "--impairments", "mid", "--threshold-policy", "calibrated",
+                                   "--workers", "1", "--out", str(out)])
+    assert res.exit_code == 0, res.output
+    grade = json.loads(out.read_text())["impairment_grades"][0]
+    assert grade["thresholds"]["recovered-control"]["J_DS"] > 1.0
+    bad = CliRunner().invoke(app, ["evaluate", "--threshold-policy", "sometimes"])
+    assert bad.exit_code == 2
