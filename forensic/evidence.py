@@ -166,9 +166,9 @@ def forward_fill(x: np.ndarray) -> np.ndarray:
 
 
 def _vehicles(trace: Trace) -> list[_Vehicle]:
-    frame = trace.frame.with_row_index("row")
     names = ["v2v_u_rx_mps2", "v2i_mode_rx", "mode_ref", "v2v_seq", "v2v_sender"]
-    present = [c for c in names if c in frame.columns]
+    present = [c for c in names if c in trace.frame.columns]
+    frame = trace.frame.select("vehicle", "t_ns", *present).with_row_index("row")  # only what is read
     out = []
     for rows in frame.partition_by("vehicle", maintain_order=True):
         cols = {c: rows[c].cast(pl.Float64).fill_null(np.nan).to_numpy() for c in present}

@@ -25,7 +25,7 @@ from forensic.self_calibration import (
     needs_calibration,
     self_calibrate,
 )
-from forensic.trace import PAYLOAD_COLUMNS, SPEED_COMMAND_TIME_S, Trace, payload_of
+from forensic.trace import PAYLOAD_COLUMNS, SPEED_COMMAND_TIME_S, Trace, payload_of, vehicle_rows
 
 
 @dataclass
@@ -161,21 +161,6 @@ def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
     if kind == "speed_command":
         return (col(PAYLOAD_COLUMNS["speed_command"]) - col("v2v_speed_rx_mps")) / SPEED_COMMAND_TIME_S
     return col(PAYLOAD_COLUMNS["control"])
-
-
-def vehicle_rows(frame: pl.DataFrame):
-    """``(vehicle index, rows)`` per vehicle in the frame's order of first appearance; rows
-    are zero-copy slices when the frame is grouped by vehicle (a trace read from a file
-    always is), else partitions."""
-    veh = frame["vehicle"].to_numpy()
-    if veh.size and bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
-        starts = np.flatnonzero(np.concatenate([[True], veh[1:] != veh[:-1]]))
-        ends = np.concatenate([starts[1:], [veh.size]])
-        for a, b in zip(starts, ends, strict=True):
-            yield int(veh[a]), frame.slice(int(a), int(b - a))
-        return
-    for key, rows in frame.partition_by("vehicle", as_dict=True, maintain_order=True).items():
-        yield int(key[0]) if isinstance(key, tuple) else int(key), rows
 
 
 #: Stamps jittered by up to this fraction of the nominal period are put on a regular grid.

@@ -104,7 +104,12 @@ class SelfCalibrationOptions:
 
 
 def _vehicle_rows(trace: Any) -> list[pl.DataFrame]:
-    return [rows.sort("t_ns") for rows in trace.frame.partition_by("vehicle", maintain_order=True)]
+    """Each vehicle's rows in time order, of the columns read here only (no copy of the log)."""
+    from forensic.trace import vehicle_rows
+
+    frame = trace.frame
+    cols = [c for c in ("vehicle", "t_ns", "gap_m", "speed_mps", "accel_mps2", "v2v_u_rx_mps2") if c in frame.columns]
+    return [rows.sort("t_ns") for _, rows in vehicle_rows(frame.select(cols))]
 
 
 def estimate_impairments(trace: Any, options: SelfCalibrationOptions | None = None) -> tuple[Impairments, dict[str, Any]]:

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import polars as pl
 import pyarrow.parquet as pq
 
@@ -297,6 +298,21 @@ def _indexed(frame: pl.DataFrame, row_col: str | None) -> pl.DataFrame:
     if row_col is None:
         return frame.with_row_index()
     return frame.with_columns(pl.col(row_col).alias("index"))
+
+
+def vehicle_rows(frame: pl.DataFrame):
+    """``(vehicle index, rows)`` per vehicle in the frame's order of first appearance; rows
+    are zero-copy slices when the frame is grouped by vehicle (a trace read from a file
+    always is), else partitions."""
+    veh = frame["vehicle"].to_numpy()
+    if veh.size and bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
+        starts = np.flatnonzero(np.concatenate([[True], veh[1:] != veh[:-1]]))
+        ends = np.concatenate([starts[1:], [veh.size]])
+        for a, b in zip(starts, ends, strict=True):
+            yield int(veh[a]), frame.slice(int(a), int(b - a))
+        return
+    for key, rows in frame.partition_by("vehicle", as_dict=True, maintain_order=True).items():
+        yield int(key[0]) if isinstance(key, tuple) else int(key), rows
 
 
 def validate_frame(frame: pl.DataFrame, where: str, row_col: str | None = None) -> None:
