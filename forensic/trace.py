@@ -391,23 +391,21 @@ def validate_frame(frame: pl.DataFrame, where: str, row_col: str | None = None) 
 def summarize(trace: Trace) -> dict[str, Any]:
     """A JSON-ready summary of a trace (what ``forensic inspect`` prints)."""
     frame = trace.frame
-    per_vehicle = (
-        frame.select("vehicle", "vehicle_id", "t_ns", "speed_mps", "gap_m", "v2v_u_rx_mps2")
-        .lazy()
-        .group_by("vehicle")
-        .agg(
-            pl.col("vehicle_id").first(),
-            pl.len().alias("samples"),
-            pl.col("t_ns").min().alias("t_first_ns"),
-            pl.col("t_ns").max().alias("t_last_ns"),
-            pl.col("t_ns").diff().median().alias("dt_median_ns"),
-            pl.col("speed_mps").max().alias("speed_max_mps"),
-            pl.col("gap_m").min().alias("gap_min_m"),
-            pl.col("v2v_u_rx_mps2").is_not_null().sum().alias("v2v_messages"),
-        )
-        .sort("vehicle")
-        .collect()
-    )
+    aggs = [
+        pl.col("vehicle").first(),
+        pl.col("vehicle_id").first(),
+        pl.len().alias("samples"),
+        pl.col("t_ns").min().alias("t_first_ns"),
+        pl.col("t_ns").max().alias("t_last_ns"),
+        pl.col("t_ns").diff().median().alias("dt_median_ns"),
+        pl.col("speed_mps").max().alias("speed_max_mps"),
+        pl.col("gap_m").min().alias("gap_min_m"),
+        pl.col("v2v_u_rx_mps2").is_not_null().sum().alias("v2v_messages"),
+    ]
+    # One vehicle at a time over zero-copy slices: the temporaries are one vehicle's, not
+    # the log's (a grouped aggregation of a day-long log took 600 MB).
+    cols = frame.select("vehicle", "vehicle_id", "t_ns", "speed_mps", "gap_m", "v2v_u_rx_mps2")
+    per_vehicle = pl.concat([rows.select(aggs) for _, rows in vehicle_rows(cols)]).sort("vehicle")
     dt_med = per_vehicle["dt_median_ns"].drop_nulls()
     dt = scalar_float(dt_med.median()) if len(dt_med) else 0.0
     rate = NS_PER_S / dt if dt > 0 else None
