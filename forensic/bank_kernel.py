@@ -19,7 +19,9 @@ processed in chunks of time with exactly the result of one call over the whole l
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -54,20 +56,19 @@ class KernelState:
                    np.zeros((B, n)), np.zeros((B, n)))
 
 
-_KERNEL = None
+_KERNEL: Any = None
 _prange = range  # numba.prange once compiled
 
 
-def _compiled():
+def _compiled() -> Callable[..., None]:
     """The numba kernel, compiled (or loaded from the cache) on first use."""
     global _KERNEL, _one_run, _prange
     if _KERNEL is None:
         import numba
 
-        flags = {"cache": True, "nogil": True, "fastmath": {"contract"}}
-        _one_run = numba.njit(**flags)(_one_run)
+        _one_run = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_one_run)
         _prange = numba.prange
-        _KERNEL = numba.njit(parallel=True, **flags)(_bank_kernel)
+        _KERNEL = numba.njit(cache=True, nogil=True, fastmath={"contract"}, parallel=True)(_bank_kernel)
     return _KERNEL
 
 
@@ -300,7 +301,8 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
     alt = arrays.get("u_alt")
     truth = arrays.get("truth")
     K_eval = K if last_chunk else K - 1
-    out = tuple(np.empty((B, K_eval, n)) for _ in range(3)) if series else tuple(np.empty((0, 0, 0)) for _ in range(3))
+    shape = (B, K_eval, n) if series else (0, 0, 0)
+    out: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.empty(shape), np.empty(shape), np.empty(shape))
     _compiled()(h, arrays["v"], arrays["a"], arrays["u_own"], arrays["present"], arrays["restart"],
                 arrays["v_prev"], arrays["a_prev"], arrays["u_rec"], arrays["u_iso"],
                 alt if alt is not None else arrays["u_iso"],
@@ -312,7 +314,7 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
     return out if series else None
 
 
-_SVF = None
+_SVF: Any = None
 
 
 def _svf_kernel(w, dt_index, Phi, g0, g1, restart, out):  # pragma: no cover - compiled

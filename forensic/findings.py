@@ -364,7 +364,9 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
     """The residual series (docs/findings-format.md), one row per (follower, sample)."""
     import pyarrow as pa
 
-    return pl.from_arrow(pa.concat_tables(list(_residual_pieces(result))))
+    frame = pl.from_arrow(pa.concat_tables(list(_residual_pieces(result))))
+    assert isinstance(frame, pl.DataFrame)  # a table gives a frame
+    return frame
 
 
 def write_residuals(result: ReplayResult, path: Path, meta: dict[str, Any]) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -300,7 +301,7 @@ def _indexed(frame: pl.DataFrame, row_col: str | None) -> pl.DataFrame:
     return frame.with_columns(pl.col(row_col).alias("index"))
 
 
-def vehicle_rows(frame: pl.DataFrame):
+def vehicle_rows(frame: pl.DataFrame) -> Iterator[tuple[int, pl.DataFrame]]:
     """``(vehicle index, rows)`` per vehicle in the frame's order of first appearance; rows
     are zero-copy slices when the frame is grouped by vehicle (a trace read from a file
     always is), else partitions."""
