@@ -27,7 +27,6 @@ import argparse
 import hashlib
 import io
 import json
-import math
 import os
 import random
 import resource
@@ -74,26 +73,6 @@ class Result:
 # --- inputs ------------------------------------------------------------------------------
 
 
-def _openacc_csv(path: Path, vehicles: int = 3, seconds: float = 20.0) -> None:
-    """A synthetic OpenACC CSV: ``vehicles`` cars eastwards at 10 Hz, 4 m per car length."""
-    rng = random.Random(11)
-    head = ["Time"] + [f"{c}{k}" for k in range(1, vehicles + 1) for c in ("Speed", "E", "N", "Lon", "Lat", "Alt")]
-    head += [f"IVS{k}" for k in range(1, vehicles)]
-    lines = ["Date,8,10,2019", "Vehicle_order," + ",".join(f"CAR_{k}" for k in range(vehicles)) + ",",
-             f"Number_of_vehicles,{vehicles}", "ACC,1", "Distance_setting,S", ",".join(head)]
-    pos = [100.0 - 25.0 * k for k in range(vehicles)]
-    for step in range(int(seconds * 10)):
-        t = 400.0 + step / 10
-        speeds = [10.0 + 0.5 * math.sin(step / 30 + k) + rng.uniform(-0.01, 0.01) for k in range(vehicles)]
-        row = [f"{t:.1f}"]
-        for k in range(vehicles):
-            pos[k] += speeds[k] * 0.1
-            row += [repr(speeds[k]), repr(pos[k]), "-140.0", repr(16.84 + pos[k] * 1e-5), "46.89", "243.1"]
-        row += [repr(pos[k - 1] - pos[k] - 4.0) for k in range(1, vehicles)]
-        lines.append(",".join(row))
-    path.write_text("\n".join(lines) + "\n")
-
-
 def build_inputs(root: Path) -> dict[str, tuple[Path, list[str], int | None]]:
     """Good inputs: format -> (path, extra ingest args, messages in the file or None)."""
     from tests.ingest import _hostile as h
@@ -105,7 +84,7 @@ def build_inputs(root: Path) -> dict[str, tuple[Path, list[str], int | None]]:
     h.write_folder(logs["ros2"], root / "good.ros2")  # type: ignore[arg-type]
     shutil.copyfile(ROOT / "samples" / "ngsim" / "trajectories-excerpt.csv", root / "good-ngsim.csv")
     shutil.copyfile(ROOT / "samples" / "epa" / "synurb.txt", root / "good-epa.txt")
-    _openacc_csv(root / "good-openacc.csv")
+    h.openacc_csv(root / "good-openacc.csv")
     n = message_count(tiny_trace())
     return {
         "mcap": (root / "good.mcap", ["--format", "mcap"], n),

@@ -25,7 +25,6 @@ time going back as ``non_monotonic``. E/N are only used for the checks.
 from __future__ import annotations
 
 import csv
-import io
 import math
 import re
 from collections.abc import Sequence
@@ -90,6 +89,25 @@ def _read(path: Path, max_line_bytes: int) -> bytes:
     return data
 
 
+def _csv_rows(text: str) -> list[list[str]]:
+    """The CSV rows of ``text``, one per line (row ``i`` is line ``i + 1``).
+
+    A line the csv module refuses (a stray carriage return or quote inside a field) becomes
+    a one-field row, which the row checks count as a ``bad_cell``, never an exception.
+    """
+    lines = text.split("\n")
+    if lines and lines[-1] == "":
+        lines.pop()
+    rows: list[list[str]] = []
+    for line in lines:
+        line = line[:-1] if line.endswith("\r") else line
+        try:
+            rows.append(next(csv.reader([line]), []))
+        except csv.Error:
+            rows.append([line])
+    return rows
+
+
 class _Columns:
     """Column indices of an OpenACC header with ``k`` vehicles.
 
@@ -148,7 +166,7 @@ class OpenAccIngester(Ingester):
             raise IngestError("openacc: the file is one platoon; --vehicle/--platoon/--length do not apply")
         path = Path(paths[0])
         text = _read(path, options.limits.max_line_bytes).decode("utf-8", errors="replace")
-        rows = list(csv.reader(io.StringIO(text)))
+        rows = _csv_rows(text)
         head_at = next((i for i, r in enumerate(rows[:MAX_PREAMBLE_LINES])
                         if is_header([f.strip().lstrip("\ufeff") for f in r])), None)
         if head_at is None:

@@ -281,6 +281,17 @@ def test_a_long_line_is_a_located_error_before_any_parser(tmp_path: Path) -> Non
         assert isinstance(err, IngestError) and "line 1 (byte offset 0)" in str(err)
 
 
+def test_a_stray_carriage_return_in_an_openacc_row_is_a_bad_cell(tmp_path: Path) -> None:
+    path = tmp_path / "acc.csv"
+    h.openacc_csv(path)
+    lines = path.read_bytes().split(b"\n")
+    lines[20] = lines[20][:15] + b"\r" + lines[20][15:]
+    path.write_bytes(b"\n".join(lines))
+    prov = _prov(_outcome([path], "openacc"))
+    assert prov["rows"]["rejected"] == {"bad_cell": 1}
+    _accounted(prov)
+
+
 def test_ngsim_vehicle_ids_are_integers_or_bad_cells(tmp_path: Path) -> None:
     lines = NGSIM.read_text().splitlines()
     rows = [k for k, line in enumerate(lines) if line.startswith("130,")]
