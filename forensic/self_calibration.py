@@ -16,8 +16,10 @@ right for its clean simulation and flags almost every vehicle of a real log (iss
    ``mode_ref`` schedule, its duration and rate) behind the log's own leader drive with
    those impairments, runs the bank on them (isolators started at once, as in
    ``forensic calibrate``), and fits a Gumbel law to the per-vehicle maxima of ``r_c`` and
-   ``|psi|``: the thresholds are its quantiles at ``1 - pfa_per_vehicle`` (never below the
-   largest maximum seen in the runs times ``margin``).
+   ``|psi|``: the thresholds are its quantiles at ``1 - p``, ``p`` the false-alarm
+   probability per follower that the target rate per vehicle-hour gives over the log's
+   duration (optionally never
+   below ``margin`` times the largest maximum seen in the runs).
 
 :func:`needs_calibration` is the ``auto`` policy: a log whose estimated noise is above the
 clean limits gets calibrated thresholds; a clean simulation keeps the variant's fixed ones.
@@ -48,8 +50,12 @@ class SelfCalibrationOptions:
     Attributes:
         policy: one of :data:`POLICIES`.
         runs: nominal drives simulated.
-        pfa_per_vehicle: target false-alarm probability per follower over the log.
-        margin: the thresholds are at least the largest maximum of the runs times this.
+        false_alarms_per_vehicle_hour: target false-alarm rate; a log of duration ``D``
+            gets the probability ``1 - exp(-rate D / 1 h)`` per follower (0.005 for a
+            one-minute log at the default), kept within [1e-4, 0.2].
+        margin: the thresholds are at least the largest maximum of the runs times this
+            (0, the default: the Gumbel quantile alone; 1 holds the false alarms further
+            down at a large cost in detection, docs/observer-bank.md).
         disturbance_mps2: assumed std of a slowly varying acceleration disturbance (road
             grade, wind), m/s^2: indistinguishable from a slow attack in one log.
         disturbance_tau_s: its correlation time, s.
@@ -61,8 +67,8 @@ class SelfCalibrationOptions:
 
     policy: str = "auto"
     runs: int = 40
-    pfa_per_vehicle: float = 0.005
-    margin: float = 1.0
+    false_alarms_per_vehicle_hour: float = 0.3
+    margin: float = 0.0
     disturbance_mps2: float = 0.01
     disturbance_tau_s: float = 20.0
     v2v_latency_s: float = 0.05
@@ -79,13 +85,19 @@ class SelfCalibrationOptions:
             raise ConfigError(f"threshold policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
         if not 5 <= self.runs <= 10000:
             raise ConfigError(f"self-calibration runs must be in 5..10000, got {self.runs}")
-        if not 0 < self.pfa_per_vehicle < 0.5:
-            raise ConfigError(f"pfa_per_vehicle must be in (0, 0.5), got {self.pfa_per_vehicle}")
+        rate = self.false_alarms_per_vehicle_hour
+        if not (np.isfinite(rate) and rate > 0):
+            raise ConfigError(f"false alarms per vehicle-hour must be a number > 0, got {rate}")
         for name in ("margin", "disturbance_mps2", "disturbance_tau_s", "v2v_latency_s", "clean_gap_m",
                      "clean_speed_mps", "clean_accel_mps2"):
             x = getattr(self, name)
             if not (np.isfinite(x) and x >= 0):
                 raise ConfigError(f"{name} must be a finite number >= 0, got {x}")
+
+    def pfa_for(self, duration_s: float) -> float:
+        """False-alarm probability per follower over a log of ``duration_s``."""
+        p = 1.0 - float(np.exp(-self.false_alarms_per_vehicle_hour * duration_s / 3600.0))
+        return float(np.clip(p, 1e-4, 0.2))
 
     def to_json(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -186,6 +198,16 @@ def gumbel_quantile(maxima: np.ndarray, q: float) -> float:
     return mu - beta * np.log(-np.log(q))
 
 
+def thresholds_from_maxima(r_c: np.ndarray, psi: np.ndarray, pfa: float, margin: float = 0.0) -> tuple[float, float]:
+    """``(J_DS, J_IS)`` from per-vehicle maxima of nominal drives: the Gumbel quantile at
+    ``1 - pfa``, and at least ``margin`` times the largest maximum (0: no such floor)."""
+    q = 1.0 - pfa
+    tiny = float(np.nextafter(0.0, 1.0))
+    j_ds = max(gumbel_quantile(r_c, q), margin * float(np.max(r_c)), tiny)
+    j_is = max(gumbel_quantile(psi, q), margin * float(np.max(psi)), tiny)
+    return j_ds, j_is
+
+
 def _mode_plan(trace: Any) -> tuple[int, tuple[tuple[float, int], ...]]:
     """The first ``mode_ref`` and its later changes ``(time s, mode)`` (leader's rows)."""
     rows = trace.frame.filter(pl.col("mode_ref").is_not_null()).sort("t_ns")
@@ -253,15 +275,50 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
         peaks_psi.append(out.peak_psi)
     rc = np.concatenate(peaks_rc).ravel()
     psi = np.concatenate(peaks_psi).ravel()
-    q = 1.0 - opts.pfa_per_vehicle
-    j_ds = max(gumbel_quantile(rc, q), opts.margin * float(rc.max()), float(np.nextafter(0.0, 1.0)))
-    j_is = max(gumbel_quantile(psi, q), opts.margin * float(psi.max()), float(np.nextafter(0.0, 1.0)))
+    pfa = opts.pfa_for(duration)
+    j_ds, j_is = thresholds_from_maxima(rc, psi, pfa, opts.margin)
     return {
         "J_DS": float(f"{j_ds:.6g}"), "J_IS": float(f"{j_is:.6g}"), "runs": opts.runs,
-        "vehicle_maxima": int(rc.size), "pfa_per_vehicle": opts.pfa_per_vehicle,
+        "vehicle_maxima": int(rc.size), "pfa_per_vehicle": float(f"{pfa:.6g}"),
+        "false_alarms_per_vehicle_hour": opts.false_alarms_per_vehicle_hour,
         "method": "Gumbel fit of the per-vehicle maxima of nominal drives of this platoon behind this log's "
-                  "leader with this log's impairments (isolators started at once); at least the largest maximum",
+                  "leader with this log's impairments (isolators started at once)",
         "maxima": {"r_c": {"median": float(f"{np.median(rc):.6g}"), "max": float(f"{rc.max():.6g}")},
                    "psi": {"median": float(f"{np.median(psi):.6g}"), "max": float(f"{psi.max():.6g}")}},
         "impairments": report, "options": opts.to_json(),
     }
+
+
+def thresholds_for_impairments(config: Any, impairments: Impairments, *, n_vehicles: int = 12,
+                               duration_s: float = 60.0, rate_hz: float = 10.0, runs: int = 40, seed: int = 0,
+                               pfa: float = 0.005, profiles: tuple[str, ...] = ("highway", "urban"),
+                               noise_std: float = 0.1) -> dict[str, float]:
+    """``{"J_DS", "J_IS"}`` for a campaign whose logs all carry ``impairments``: what the
+    per-log calibration derives for such a log, on nominal drives of built-in leader windows
+    (the campaign's leaders, other seeds).
+
+    Raises:
+        ConfigError: invalid settings.
+    """
+    from forensic.batch import simulate_batch
+    from forensic.calibration import base_scenario, random_window
+    from forensic.observer import run_bank
+
+    if runs < 5:
+        raise ConfigError(f"calibration runs must be >= 5, got {runs}")
+    rng = np.random.default_rng([seed, 7919])
+    scenarios, leaders = [], []
+    for k in range(runs):
+        prof = profiles[k % len(profiles)]
+        scenarios.append(base_scenario(f"calibration-{k}", prof, duration_s, rate_hz, noise_std, n_vehicles,
+                                       int(rng.integers(0, 2**31 - 1)), impairments))
+        leaders.append(random_window(rng, prof, duration_s))
+    opened = replace(config, J_DS=float(np.nextafter(0.0, 1.0)), J_IS=float(np.finfo(float).max))
+    rc, psi = [], []
+    for a in range(0, runs, 20):
+        sim = simulate_batch(scenarios[a:a + 20], leaders[a:a + 20])
+        out = run_bank(sim.inputs, opened, series=False)
+        rc.append(out.peak_r_c.ravel())
+        psi.append(out.peak_psi.ravel())
+    j_ds, j_is = thresholds_from_maxima(np.concatenate(rc), np.concatenate(psi), pfa)
+    return {"J_DS": float(f"{j_ds:.6g}"), "J_IS": float(f"{j_is:.6g}")}

@@ -1,7 +1,7 @@
 """Per-vehicle incident timelines (``forensic.incidents/1``, docs/reports.md).
 
 Built from what the replay wrote (findings and residual series) and from the trace's
-recorded columns (corroborating evidence, :mod:`reports.evidence`). Nothing here reruns the
+recorded columns (corroborating evidence, :mod:`forensic.evidence`). Nothing here reruns the
 observer bank: detections and isolations are the findings' excursions, annotated with the
 residual values at those times.
 """
@@ -17,9 +17,12 @@ import numpy as np
 import polars as pl
 
 from forensic import __version__
+from forensic.events import fmt_s, fmt_v, make_event, residual_units, round_s, sort_key, source
+from forensic.evidence import EvidenceOptions, forward_fill, log_evidence
+from forensic.findings import thresholds_of
 from forensic.provenance import dumps_deterministic
-from reports.events import fmt_s, fmt_v, make_event, residual_units, round_s, sort_key, source
-from reports.evidence import EvidenceOptions, forward_fill, log_evidence
+from forensic.trace_values import s_to_ns, warning_records
+from forensic.verdict import Verdict, findings_verdict
 from reports.sent_received import sent_received
 from reports.sources import Bundle
 
@@ -65,11 +68,11 @@ def _series_by_vehicle(residuals: pl.DataFrame | None) -> dict[int, _Series]:
 def _t_ns(t0: int, t_s: float | None, series: _Series | None, k: int | None) -> int:
     if series is not None and k is not None:
         return int(series.t_ns[k])
-    return t0 + int(round((t_s or 0.0) * 1e9))
+    return t0 + s_to_ns(t_s or 0.0)
 
 
 def _end_ns(t0: int, end_s: float | None) -> int | None:
-    return None if end_s is None else t0 + int(round(end_s * 1e9))
+    return None if end_s is None else t0 + s_to_ns(end_s)
 
 
 def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | None) -> list[dict[str, Any]]:
@@ -89,8 +92,8 @@ def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | Non
             seen[typ] += 1
             k = series.at(start) if series is not None and start is not None else None
             if ev.get("threshold") is None:
-                thr = (bundle.findings.get("config") or {}).get("thresholds") or {}
-                ev = dict(ev, threshold=thr.get("J_DS" if typ == "v2x_excursion" else "J_IS"))
+                j_ds, j_is = thresholds_of(bundle.findings)
+                ev = dict(ev, threshold=j_ds if typ == "v2x_excursion" else j_is)
             out.append(_excursion_event(t0, i, typ, first, ev, series, k, res_file,
                                         residual_units(bundle.findings)))
         elif typ in ("data_gap", "left_platoon"):
@@ -100,7 +103,7 @@ def _residual_events(bundle: Bundle, vrec: dict[str, Any], series: _Series | Non
                        f"{(end or 0) - (start or 0):.2f} s; the observer restarts after it (not an attack)")
             else:
                 msg = f"samples end at {fmt_s(start)}, before the end of the log (left the platoon or stopped recording)"
-            out.append(make_event(typ, t0 + int(round((start or 0.0) * 1e9)), t0, i, msg,
+            out.append(make_event(typ, t0 + s_to_ns(start or 0.0), t0, i, msg,
                                   source("findings", fnd_file, [col]),
                                   {"start_s": start, "end_s": end}, _end_ns(t0, end)))
     return out
@@ -110,7 +113,7 @@ def _excursion_event(t0: int, i: int, typ: str, first: bool, ev: dict[str, Any],
                      k: int | None, res_file: str | None,
                      units: tuple[str, str] = (" m^2", " m")) -> dict[str, Any]:
     start, end = ev.get("start_s"), ev.get("end_s")
-    thr = float(ev.get("threshold"))
+    thr = float(ev["threshold"])
     v2x = typ == "v2x_excursion"
     evidence: dict[str, Any] = {"residual": "r_c" if v2x else "|psi|", "threshold": thr,
                                 "peak": ev.get("peak"), "peak_s": ev.get("peak_s"), "end_s": end,
@@ -160,7 +163,8 @@ def _platoon_modes(bundle: Bundle, names: dict[int, str]) -> tuple[int | None, l
         role, file = "trace", str(bundle.trace.path) if bundle.trace.path else None
     elif bundle.residuals is not None:
         frame = bundle.residuals.filter(pl.col("vehicle") == pl.col("vehicle").min())
-        role, file = "residuals", (bundle.source("residuals").path if bundle.source("residuals") else None)
+        res_src = bundle.source("residuals")
+        role, file = "residuals", (res_src.path if res_src is not None else None)
     else:
         return None, []
     grid = frame.group_by("t_ns").agg(pl.col("mode_ref").first()).sort("t_ns")
@@ -236,11 +240,8 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
         "vehicles": vehicles,
         "truth": fnd.get("truth"),
         "notes": notes,
-        "warnings": list(bundle.warnings) + [
-            {"source": str(w.get("source", "findings")), "location": str(w.get("location", "")),
-             "message": str(w.get("message", ""))}
-            for w in (fnd.get("warnings") or []) if isinstance(w, dict)
-        ],
+        "warnings": list(bundle.warnings) + warning_records(
+            [w for w in (fnd.get("warnings") or []) if isinstance(w, dict)], "findings"),
     }
 
 
@@ -259,7 +260,12 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
     evid = [e["t_s"] for v in vehicles if v["index"] in attacked for e in v["events"]
             if e["category"] == "corroboration"]
     monitored = sum(1 for v in vehicles if v["monitored"])
-    if attacked:
+    verdict = findings_verdict(fnd)
+    if verdict is Verdict.MODEL_DEPARTURE:
+        headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
+                    "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
+                    "attack by itself.")
+    elif verdict is Verdict.ATTACK:
         parts = []
         if v2i:
             iso = min(v["isolated_s"] for v in vehicles if v["index"] in v2i)
@@ -267,18 +273,16 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         if v2v:
             parts.append(f"V2V attack on {_list(v2v)}")
         headline = f"The platoon was attacked: {'; '.join(parts)}; first detection at {fmt_s(first)}."
+    elif verdict is Verdict.NOT_EVALUATED:
+        headline = (f"Not evaluated: none of the {monitored} monitored vehicles had a sample the observers "
+                    "could evaluate.")
     else:
         headline = f"No attack detected on the {monitored} monitored vehicles."
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
-    no_v2x = any(str(w.get("location", "")) == "column v2v_u_rx_mps2"
-                 for w in (fnd.get("warnings") or []) if isinstance(w, dict))
-    if attacked and no_v2x:
-        headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
-                    "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
-                    "attack by itself.")
     return {
-        "attacked": bool(attacked),
+        "attacked": verdict.attacked,
+        "verdict": str(verdict),
         "headline": headline,
         "attacked_vehicles": attacked,
         "v2i": v2i,

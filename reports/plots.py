@@ -11,7 +11,9 @@ import numpy as np
 import polars as pl
 from markupsafe import Markup
 
-from reports.events import residual_units
+from forensic.events import residual_units
+from forensic.findings import thresholds_of
+from forensic.trace_values import NS_PER_S
 from reports.sources import Bundle
 from reports.svg import PALETTE, Chart, Marker, Series, legend, render
 
@@ -37,7 +39,7 @@ def color(i: int) -> str:
 def _series(frame: pl.DataFrame, value: pl.Expr, t0: int, attacked: set[int],
             ids: list[str]) -> list[Series]:
     out = []
-    data = frame.select("vehicle", ((pl.col("t_ns") - t0) / 1e9).alias("t"), value.alias("y"))
+    data = frame.select("vehicle", ((pl.col("t_ns") - t0) / NS_PER_S).alias("t"), value.alias("y"))
     for part in data.partition_by("vehicle", maintain_order=True):
         i = int(part["vehicle"][0])
         strong = i in attacked
@@ -55,8 +57,7 @@ def figures(bundle: Bundle, incidents: dict[str, Any]) -> tuple[list[Figure], Ma
     summary = incidents["summary"]
     attacked = set(summary["attacked_vehicles"])
     x_range = (0.0, float(fnd["trace"].get("duration_s") or 1.0))
-    thr = (fnd.get("config") or {}).get("thresholds") or {}
-    j_ds, j_is = float(thr.get("J_DS", 0.25)), float(thr.get("J_IS", 0.75))
+    j_ds, j_is = thresholds_of(fnd)
     rc_unit, psi_unit = residual_units(fnd)
     rc_axis = f"r_c,{rc_unit}" if rc_unit else "r_c / threshold"
     psi_axis = f"|psi|,{psi_unit}" if psi_unit else "|psi| / threshold"

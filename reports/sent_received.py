@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
+from forensic.events import make_event, source
 from forensic.sent_received import sent_received_events
 from forensic.trace import PAYLOAD_COLUMNS, Trace, payload_of
-from reports.events import make_event, source
 
 
 def sent_received(trace: Trace) -> dict[int, list[dict[str, Any]]]:
