@@ -25,7 +25,7 @@ import numpy as np
 import polars as pl
 
 from forensic.events import fmt_s, fmt_v, make_event, round_s, source
-from forensic.trace import Trace
+from forensic.trace import Trace, payload_of
 
 #: Trace column -> message kind of the V2X log convention (for citing the original topic).
 COLUMN_TOPIC_KIND = {
@@ -110,6 +110,10 @@ class _Context:
         self.options = options
         #: rule -> runs below its tolerance (latency, the log's own loss, chance repeats).
         self.tolerated: dict[str, int] = {}
+        payload = payload_of(trace.meta)
+        #: The received V2V value the rules read: the control ``v2v_u_rx_mps2``, or the column of
+        #: the payload the log carries (acceleration, speed command).
+        self.v2v = payload["column"] if payload["column"] in trace.frame.columns else "v2v_u_rx_mps2"
         self.topics: dict[str, str] = {}
         for rec in trace.meta.get("provenance") or []:
             tm = rec.get("topic_map") if isinstance(rec, dict) else None
@@ -118,7 +122,7 @@ class _Context:
                 break
 
     def src(self, columns: list[str], row: int | None, vehicle: int | None) -> dict[str, Any]:
-        kind = COLUMN_TOPIC_KIND.get(columns[0])
+        kind = COLUMN_TOPIC_KIND.get(columns[0], "v2v_rx" if columns[0] == self.v2v else None)
         topic = self.topics.get(kind or "") or None
         if topic and "{index}" in topic:
             topic = topic.replace("{index}", str(vehicle)) if vehicle is not None else None
@@ -165,9 +169,9 @@ def forward_fill(x: np.ndarray) -> np.ndarray:
     return out
 
 
-def _vehicles(trace: Trace) -> list[_Vehicle]:
+def _vehicles(trace: Trace, v2v_column: str = "v2v_u_rx_mps2") -> list[_Vehicle]:
     frame = trace.frame.with_row_index("row")
-    names = ["v2v_u_rx_mps2", "v2i_mode_rx", "mode_ref", "v2v_seq", "v2v_sender"]
+    names = [v2v_column, "v2i_mode_rx", "mode_ref", "v2v_seq", "v2v_sender"]
     present = [c for c in names if c in frame.columns]
     out = []
     for rows in frame.partition_by("vehicle", maintain_order=True):
@@ -190,13 +194,13 @@ def log_evidence(trace: Trace, file: str | None, mode_names: dict[int, str],
         ``({vehicle index: [event, ...]}, [note, ...])``; events are not yet sorted.
     """
     ctx = _Context(trace, file, mode_names, options or EvidenceOptions())
-    vehicles = _vehicles(trace)
+    vehicles = _vehicles(trace, ctx.v2v)
     notes = []
     has_seq = "v2v_seq" in trace.frame.columns
     has_sender = "v2v_sender" in trace.frame.columns
     followers = [v for v in vehicles if v.index > 0]
-    if not any((~np.isnan(v.cols["v2v_u_rx_mps2"])).any() for v in followers):
-        notes.append("no V2V messages (v2v_u_rx_mps2) recorded: V2V checks not run")
+    if not any((~np.isnan(v.cols[ctx.v2v])).any() for v in followers):
+        notes.append(f"no V2V messages ({ctx.v2v}) recorded: V2V checks not run")
     elif not has_seq:
         notes.append("no v2v_seq column in the trace: V2V sequence checks not run; "
                      "stale messages judged on values alone")
@@ -207,7 +211,7 @@ def log_evidence(trace: Trace, file: str | None, mode_names: dict[int, str],
     for veh in vehicles:
         events = mode_changes(ctx, veh) + mode_mismatch(ctx, veh) + stopped(ctx, veh, "v2i_mode_rx", "v2i_stopped")
         if veh.index > 0:
-            events += stopped(ctx, veh, "v2v_u_rx_mps2", "v2v_stopped")
+            events += stopped(ctx, veh, ctx.v2v, "v2v_stopped")
             events += stale(ctx, veh, has_seq)
             found, fresh = repeats(ctx, veh)
             events += found
@@ -358,7 +362,7 @@ def stale(ctx: _Context, veh: _Vehicle, has_seq: bool) -> list[dict[str, Any]]:
     Without a sequence number, an unchanged value counts only when it is not exactly 0
     (a predecessor at standstill keeps sending 0).
     """
-    x = veh.cols["v2v_u_rx_mps2"]
+    x = veh.cols[ctx.v2v]
     p = np.nonzero(~np.isnan(x))[0]
     if p.size < 2:
         return []
@@ -382,7 +386,7 @@ def stale(ctx: _Context, veh: _Vehicle, has_seq: bool) -> list[dict[str, Any]]:
             f"V2V messages stopped updating: the message of {fmt_s((t[since] - ctx.t0) / 1e9)} "
             f"(value {fmt_v(float(vals[a]))}) received again {b - a} times until "
             f"{fmt_s((t[last] - ctx.t0) / 1e9)}",
-            ctx.src(["v2v_u_rx_mps2", "v2v_seq"] if has_seq else ["v2v_u_rx_mps2"], int(veh.row[first_rep]),
+            ctx.src([ctx.v2v, "v2v_seq"] if has_seq else [ctx.v2v], int(veh.row[first_rep]),
                     veh.index),
             {"value": round_s(float(vals[a])), "since_s": round_s((t[since] - ctx.t0) / 1e9),
              "repeats": b - a}, t[last]))
@@ -402,7 +406,7 @@ def repeats(ctx: _Context, veh: _Vehicle) -> tuple[list[dict[str, Any]], int]:
     Returns:
         ``(events, skipped)``.
     """
-    x = veh.cols["v2v_u_rx_mps2"]
+    x = veh.cols[ctx.v2v]
     p = np.nonzero(~np.isnan(x))[0]
     t = veh.t_ns
     if p.size < 6:
@@ -448,7 +452,7 @@ def repeats(ctx: _Context, veh: _Vehicle) -> tuple[list[dict[str, Any]], int]:
             f"V2V messages repeat an earlier window: the {b - a + w - 1} values received "
             f"{fmt_s(s_s)} to {fmt_s((t[last] - ctx.t0) / 1e9)} repeat those first received from "
             f"{fmt_s((t[src0] - ctx.t0) / 1e9)} (lag {lag_ns / 1e9:.2f} s)",
-            ctx.src(["v2v_u_rx_mps2"], int(veh.row[start]), veh.index),
+            ctx.src([ctx.v2v], int(veh.row[start]), veh.index),
             {"repeated_messages": b - a + w - 1, "window_messages": w, "lag_s": round_s(lag_ns / 1e9),
              "earlier_start_s": round_s((t[src0] - ctx.t0) / 1e9),
              "earlier_end_s": round_s((earlier_end - ctx.t0) / 1e9),
@@ -460,7 +464,7 @@ def repeats(ctx: _Context, veh: _Vehicle) -> tuple[list[dict[str, Any]], int]:
 def sequence(ctx: _Context, veh: _Vehicle) -> list[dict[str, Any]]:
     """``v2v_seq_back`` where ``v2v_seq`` decreases; ``v2v_seq_jump`` where it leaps ahead."""
     seq = veh.cols["v2v_seq"]
-    q = np.nonzero(~np.isnan(seq) & ~np.isnan(veh.cols["v2v_u_rx_mps2"]))[0]
+    q = np.nonzero(~np.isnan(seq) & ~np.isnan(veh.cols[ctx.v2v]))[0]
     if q.size < 2:
         return []
     s = seq[q].astype(np.int64)
