@@ -126,6 +126,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "n_vehicles": len(result.vehicle_ids),
             "vehicle_ids": result.vehicle_ids,
             "warnings": len(trace.meta.get("warnings") or []),
+            "ingest_warnings": list(trace.meta.get("warnings") or []),
             "source_provenance": trace.meta.get("provenance", []),
             "attacks_recorded": trace.meta.get("attacks"),
         },
@@ -271,8 +272,17 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
     return events
 
 
+#: Residual columns that are never null (declared non-nullable in the Parquet schema).
+NON_NULL_COLUMNS = ("t_ns", "t_s", "vehicle", "vehicle_id", "v2x_flag", "v2i_flag", "mode_ref", "valid")
+#: The residual series' declared sort order.
+SORTED_BY = ("vehicle", "t_ns")
+
+
 def residual_frame(result: ReplayResult) -> pl.DataFrame:
-    """The residual series (docs/findings-format.md), one row per (follower, sample)."""
+    """The residual series (docs/findings-format.md), one row per (follower, sample).
+
+    Sorted by ``(vehicle, t_ns)``; ``vehicle_id`` is the follower's id as in the trace.
+    """
     out = result.outputs
     cfg = result.config
     K, n = out.r_c.shape[1], out.r_c.shape[2]
@@ -289,17 +299,44 @@ def residual_frame(result: ReplayResult) -> pl.DataFrame:
         "v2i_flag": (np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is).T.ravel(),
         "mode_ref": np.tile(result.inputs.mode[0], n).astype(np.int8),
         "valid": out.valid[0].T.ravel(),
-    })
+        "vehicle_id": np.repeat(np.asarray([str(v) for v in result.vehicle_ids[1:n + 1]], dtype=object), K),
+    }, schema_overrides={"vehicle_id": pl.String})
     if out.deviation_mps2 is not None:
         frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0].T.ravel()).fill_nan(None))
     return frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
                               pl.col("psi_m").fill_nan(None))
 
 
+def write_residuals(frame: pl.DataFrame, path: str | os.PathLike[str], meta: dict[str, Any]) -> Path:
+    """Write the residual series as Parquet (zstd): non-null columns declared non-nullable,
+    the sort order ``(vehicle, t_ns)`` declared, ``meta`` under ``forensic.residuals``.
+
+    Raises:
+        ValueError: a column declared non-null holds a null (a bug, never input).
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = frame.to_arrow()
+    fields = [f.with_nullable(f.name not in NON_NULL_COLUMNS) for f in table.schema]
+    schema = pa.schema(fields, metadata={RESIDUALS_KEY.encode(): json.dumps(meta, sort_keys=True).encode()})
+    for name in NON_NULL_COLUMNS:
+        if table.column(name).null_count:
+            raise ValueError(f"residual column {name} holds nulls")
+    table = pa.Table.from_arrays(table.columns, schema=schema)
+    sorting = [pq.SortingColumn(table.schema.get_field_index(c)) for c in SORTED_BY]
+    out = Path(path)
+    pq.write_table(table, out, compression="zstd", sorting_columns=sorting)
+    return out
+
+
 def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
                    out_path: str | os.PathLike[str],
                    extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None) -> dict[str, Any]:
     """Write ``FINDINGS.json`` and the residual series beside it; return the findings.
+
+    The residual series' metadata records ``inputs`` (the trace's path as given, sha256 and
+    size), so the series can be tied to its trace without the findings.
 
     Args:
         extra_inputs: ``(role, path)`` of other files the replay read (gains, thresholds);
@@ -308,11 +345,14 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     res_path = residuals_path_for(out)
+    inputs = []
+    if trace_path is not None:
+        tp = Path(trace_path)
+        inputs.append({"path": str(tp), "role": "trace", "sha256": sha256_file(tp), "size_bytes": tp.stat().st_size})
     meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.j_ds, "J_IS": result.config.j_is},
-            "variant": result.config.variant, "tool_version": __version__}
-    residual_frame(result).write_parquet(
-        res_path, compression="zstd", metadata={RESIDUALS_KEY: json.dumps(meta, sort_keys=True)}
-    )
+            "variant": result.config.variant, "tool_version": __version__, "inputs": inputs,
+            "sorted_by": list(SORTED_BY), "vehicle_ids": [str(v) for v in result.vehicle_ids]}
+    write_residuals(residual_frame(result), res_path, meta)
     doc = build_findings(result, trace, trace_path, res_path)
     for role, path in extra_inputs or []:
         if path is not None:

@@ -19,7 +19,8 @@ from typing import Any
 import jinja2
 from markupsafe import Markup
 
-from reports.plots import figures
+from reports.incidents import evidence_identity
+from reports.plots import attack_window, figures
 from reports.sources import Bundle
 
 HERE = Path(__file__).parent
@@ -42,11 +43,53 @@ def css() -> str:
     return (HERE / "report.css").read_text(encoding="utf-8").strip()
 
 
-def csp(style: str) -> str:
-    """The Content-Security-Policy: nothing is allowed except this one style block."""
-    digest = base64.b64encode(hashlib.sha256(style.encode("utf-8")).digest()).decode("ascii")
-    return (f"default-src 'none'; style-src 'sha256-{digest}'; base-uri 'none'; "
+def csp(style: str, *more: str) -> str:
+    """The Content-Security-Policy: nothing is allowed except these style blocks."""
+    digests = " ".join(f"'sha256-{base64.b64encode(hashlib.sha256(x.encode('utf-8')).digest()).decode('ascii')}'"
+                       for x in (style, *more))
+    return (f"default-src 'none'; style-src {digests}; base-uri 'none'; "
             "form-action 'none'")
+
+
+def css_string(text: str) -> str:
+    """``text`` as a CSS string literal: every character but letters, digits, space and
+    ``.,:;_-()/`` as a hex escape, so a string from a log cannot end the string or the rule."""
+    safe = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 .,:;_-()/")
+    return '"' + "".join(ch if ch in safe else f"\\{ord(ch):06x}" for ch in text) + '"'
+
+
+def print_css(identity: dict[str, Any]) -> str:
+    """The page header of the printed report: the log's identity on every page, page numbers."""
+    logs = identity.get("logs") or []
+    sha = next((lg["sha256"] for lg in logs if lg.get("sha256")), None)
+    more = f" (+{len(logs) - 1} more)" if len(logs) > 1 else ""
+    head = f"{identity['label']}{more} / sha256 {sha or '-'}"
+    tool = f"forensic {identity['tool_version']} incident report"
+    return ("@page{size:A4;margin:16mm 12mm 14mm 12mm;"
+            f"@top-left{{content:{css_string(head)};font-size:7pt;color:#333}}"
+            f"@bottom-left{{content:{css_string(tool)};font-size:7pt;color:#333}}"
+            '@bottom-right{content:"page " counter(page) " of " counter(pages);font-size:7pt;color:#333}}')
+
+
+def _size(n: int | None) -> str:
+    if n is None:
+        return "-"
+    if n < 1024:
+        return f"{n} B"
+    return f"{n / 1024:.1f} KiB ({n} B)" if n < 1024 * 1024 else f"{n / 1048576:.1f} MiB ({n} B)"
+
+
+def _span(identity: dict[str, Any]) -> str:
+    dur = f"{identity['duration_s']:.2f} s"
+    if identity.get("start_utc"):
+        return f"{identity['start_utc']} to {identity['end_utc']} ({dur})"
+    return (f"{identity['t0_ns'] / 1e9:.3f} s to {identity['t_end_ns'] / 1e9:.3f} s on the log's relative clock "
+            f"({dur}; t0_ns = {identity['t0_ns']})")
+
+
+#: The figure an event refers to, by category (infrastructure and data: the kinematics).
+PLOT_OF_CATEGORY = {"detection": "r_c", "isolation": "psi", "corroboration": "velocity", "data": "velocity",
+                    "infrastructure": "velocity"}
 
 
 @lru_cache(maxsize=1)
@@ -101,18 +144,47 @@ def render_report(bundle: Bundle, incidents: dict[str, Any], index_href: str | N
              ((incidents.get("config") or {}).get("model") or {}).get("modes") or [])}
     figs, leg = figures(bundle, incidents)
     style = css()
-    trace_src = bundle.source("trace")
-    title_path = (trace_src.path if trace_src and trace_src.path else None) or str(bundle.findings_path)
+    ident = incidents.get("identity") or evidence_identity(bundle)
+    integ = incidents.get("integrity") or {"status": "unknown", "inputs": [], "warnings": []}
+    printed = print_css(ident)
     quiet = [v["index"] for v in incidents["vehicles"]
              if not [e for e in v["events"] if e["kind"] != "mode_change"]]
+    keys = {f.key for f in figs}
+    window = attack_window(incidents, float(bundle.findings["trace"].get("duration_s") or 1.0)) \
+        if any(f.zoom for f in figs) else None
+
+    def plot_links(e: dict[str, Any]) -> list[str]:
+        key = PLOT_OF_CATEGORY.get(e["category"], "velocity")
+        if key not in keys:
+            key = next((k for k in ("r_c", "velocity") if k in keys), "")
+        if not key:
+            return []
+        out = [f"fig-{key}"]
+        if window is not None and window[0] <= e["t_s"] <= window[1] and f"{key}-zoom" in keys:
+            out.append(f"fig-{key}-zoom")
+        return out
+
+    pct = integ.get("readable_percent")
     tmpl = environment().get_template("report.html.j2")
     return tmpl.render(
         doc=incidents,
         s=incidents["summary"],
-        title=os.path.basename(title_path),
+        title=ident["label"],
+        ident=ident,
+        integ=integ,
+        readable=(f"{pct:.1f} % of the recording could be read" if pct is not None
+                  else "the share that could be read is unknown"),
+        span=_span(ident),
+        size=_size,
+        print_css=Markup(printed),
+        timeline_vehicles={v["index"] for v in incidents["vehicles"] if v["index"] not in quiet},
+        plot_links=plot_links,
+        event_id=lambda i, k: f"ev-{i}-{k}",
+        zoom_keys=[f.key for f in figs if f.zoom],
+        window=window,
         thresholds=(incidents.get("config") or {}).get("thresholds") or {"J_DS": None, "J_IS": None},
         css=Markup(style),
-        csp=Markup(csp(style)),
+        csp=Markup(csp(style, printed)),
         figures=figs,
         legend=leg,
         quiet_vehicles=quiet,

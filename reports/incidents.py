@@ -17,6 +17,7 @@ import numpy as np
 import polars as pl
 
 from forensic import __version__
+from forensic.integrity import trace_integrity, verdict_phrase
 from forensic.provenance import dumps_deterministic
 from reports.events import fmt_s, fmt_v, make_event, residual_units, round_s, sort_key, source
 from reports.evidence import EvidenceOptions, forward_fill, log_evidence
@@ -218,6 +219,7 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
             "events": events,
         })
     initial, platoon_events = _platoon_modes(bundle, names)
+    integrity = _integrity(bundle)
     return {
         "format": INCIDENTS_FORMAT,
         "tool_version": __version__,
@@ -230,7 +232,9 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
                                                    "vehicle_ids", "warnings")},
         "config": fnd.get("config"),
         "evidence_options": options.to_json(),
-        "summary": _summary(fnd, vehicles, counts, names, initial),
+        "identity": evidence_identity(bundle),
+        "integrity": integrity,
+        "summary": _summary(fnd, vehicles, counts, names, initial, integrity),
         "platoon": {"initial_mode": initial, "initial_mode_name": names.get(initial) if initial else None,
                     "events": platoon_events},
         "vehicles": vehicles,
@@ -244,12 +248,75 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
     }
 
 
+def _integrity(bundle: Bundle) -> dict[str, Any]:
+    """The evidence's integrity from the findings' copy of the trace metadata (or the trace's)."""
+    tr = bundle.findings["trace"]
+    warnings = tr.get("ingest_warnings")
+    if warnings is None:  # findings written before ingest_warnings was recorded
+        warnings = (bundle.trace.meta.get("warnings") or []) if bundle.trace is not None else []
+    return trace_integrity(tr.get("source_provenance") or [], [w for w in warnings if isinstance(w, dict)])
+
+
+def _utc(t_ns: int) -> str:
+    return _dt.datetime.fromtimestamp(t_ns // 1_000_000_000, _dt.UTC).strftime("%Y-%m-%dT%H:%M:%S") + \
+        f".{(t_ns % 1_000_000_000) // 1_000_000:03d}Z"
+
+
+#: A trace whose t0 is after this (1980-01-01 in ns since 1970) has an absolute clock.
+EPOCH_FLOOR_NS = 315_532_800 * 1_000_000_000
+
+
+def evidence_identity(bundle: Bundle) -> dict[str, Any]:
+    """What the report is about: the original log(s) (path as given at ingest, sha256, size,
+    format), the time span of the trace and the tool version.
+
+    ``logs`` come from the trace's provenance; a trace without recorded inputs (a simulation)
+    names its scenario, or the trace file itself.
+    """
+    tr = bundle.findings["trace"]
+    recs = [p for p in tr.get("source_provenance") or [] if isinstance(p, dict)]
+    logs = [{"path": str(p["path"]), "sha256": p.get("sha256"), "size_bytes": p.get("size_bytes"),
+             "format": p.get("producer")} for p in recs if p.get("path")]
+    sim = next((p for p in recs if p.get("producer") == "forensic.simulator"), None)
+    if sim is not None:
+        name = ((sim.get("options") or {}).get("scenario") or {}).get("name") or "?"
+        logs.insert(0, {"path": f"scenario {name} (simulated)", "sha256": None, "size_bytes": None,
+                        "format": "forensic.simulator"})
+    src = bundle.source("trace")
+    if not logs and src is not None and src.path:
+        logs = [{"path": os.path.basename(src.path), "sha256": src.sha256, "size_bytes": None,
+                 "format": "forensic.trace"}]
+    t0 = int(tr["t0_ns"])
+    dur = float(tr.get("duration_s") or 0.0)
+    absolute = t0 >= EPOCH_FLOOR_NS
+    names = [os.path.basename(lg["path"].rstrip("/")) or lg["path"] for lg in logs]
+    if sim is not None:
+        label = logs[0]["path"]
+    elif len(names) > 1:
+        parent = os.path.basename(os.path.commonpath([lg["path"] for lg in logs]).rstrip("/"))
+        label = f"{parent or names[0]} ({len(names)} logs)"
+    else:
+        label = names[0] if names else "trace"
+    return {
+        "label": label,
+        "logs": logs,
+        "t0_ns": t0,
+        "t_end_ns": t0 + int(round(dur * 1e9)),
+        "duration_s": dur,
+        "clock": "absolute" if absolute else "relative",
+        "start_utc": _utc(t0) if absolute else None,
+        "end_utc": _utc(t0 + int(round(dur * 1e9))) if absolute else None,
+        "tool_version": __version__,
+        "findings_tool_version": bundle.findings.get("tool_version"),
+    }
+
+
 def _list(ix: list[int]) -> str:
     return ("vehicle " if len(ix) == 1 else "vehicles ") + ", ".join(str(i) for i in ix)
 
 
 def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[str, int],
-             names: dict[int, str], initial: int | None) -> dict[str, Any]:
+             names: dict[int, str], initial: int | None, integrity: dict[str, Any]) -> dict[str, Any]:
     v2i = [v["index"] for v in vehicles if v["verdict"] == "v2i"]
     v2v = [v["index"] for v in vehicles if v["verdict"] == "v2v"]
     attacked = sorted(v2i + v2v)
@@ -267,6 +334,9 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         if v2v:
             parts.append(f"V2V attack on {_list(v2v)}")
         headline = f"The platoon was attacked: {'; '.join(parts)}; first detection at {fmt_s(first)}."
+    elif integrity["status"] == "damaged":
+        phrase = verdict_phrase(integrity)
+        headline = f"{phrase[0].upper()}{phrase[1:]} on the {monitored} monitored vehicles."
     else:
         headline = f"No attack detected on the {monitored} monitored vehicles."
     if unexplained:
@@ -277,9 +347,17 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
                     "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
                     "attack by itself.")
+    damaged = integrity["status"] == "damaged"
+    if attacked and damaged:
+        pct = integrity["readable_percent"]
+        headline += (f" The log is damaged: only {pct:.1f} % of the recording could be read." if pct is not None
+                     else " The log is damaged.")
     return {
         "attacked": bool(attacked),
         "headline": headline,
+        "verdict": ("attacked" if attacked else verdict_phrase(integrity)),
+        "integrity": integrity["status"],
+        "readable_percent": integrity["readable_percent"],
         "attacked_vehicles": attacked,
         "v2i": v2i,
         "v2v": v2v,

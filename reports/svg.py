@@ -15,9 +15,20 @@ from dataclasses import dataclass, field
 import numpy as np
 from markupsafe import Markup, escape
 
-#: Line colours, cycled (colour-blind-safe Okabe-Ito first, then Tableau).
-PALETTE = ("#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "#56b4e9", "#000000",
-           "#8c564b", "#7f7f7f", "#bcbd22", "#17becf", "#9467bd")
+#: Line colours: Okabe-Ito's first five and black, then colours chosen greedily for the
+#: largest smallest CIELAB distance (L* 25..72, readable on white); every pair differs by
+#: at least 33 (CIE76 delta E; about 2.3 is a just noticeable difference).
+PALETTE = ("#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "#000000", "#0000ff", "#00cc00",
+           "#ff00dd", "#552299", "#ff0066", "#555500", "#771122", "#ccaa88", "#99bb33", "#cc88ff",
+           "#66bbcc", "#005555", "#aa44ff", "#553366", "#ff0022", "#0077ff", "#bb1188", "#ff8877")
+#: Dash patterns, one per round of the palette (vehicle ``i`` gets colour ``i % 24`` and
+#: dash ``i // 24``): no two of the first 24 * 4 vehicles share a line style.
+DASHES = ("", "7 3", "2 2", "9 3 2 3")
+
+
+def line_style(i: int) -> tuple[str, str]:
+    """``(colour, dash pattern)`` of vehicle ``i``; unique for ``i < 96``."""
+    return PALETTE[i % len(PALETTE)], DASHES[(i // len(PALETTE)) % len(DASHES)]
 
 
 @dataclass
@@ -39,15 +50,25 @@ class Series:
     color: str
     width: float = 1.2
     opacity: float = 1.0
+    dash: str = ""
 
 
 @dataclass
 class Marker:
-    """A vertical marker at ``x`` (a flag time), with a short label."""
+    """A vertical marker at ``x`` (a flag time), with a short label (empty: no label).
+
+    Attributes:
+        end: with ``style`` ``excursion``, where the excursion ended (None: still going at
+            the end of the chart); drawn as a band along the top of the plot.
+        style: ``flag`` (dotted), ``excursion`` (dotted, with a band to ``end``) or
+            ``evidence`` (dash-dot: the earliest log evidence).
+    """
 
     x: float
     label: str
     color: str
+    end: float | None = None
+    style: str = "flag"
 
 
 @dataclass
@@ -221,18 +242,14 @@ def render(chart: Chart) -> Markup:
         d = path_data(sc.fx(s.x), sc.fy(s.y))
         if d:
             op = "" if s.opacity >= 1 else f' stroke-opacity="{s.opacity:.2f}"'
+            dash = f' stroke-dasharray="{escape(s.dash)}"' if s.dash else ""
             out.append(f'<path d="{d}" fill="none" stroke="{escape(s.color)}" stroke-width="{s.width:.1f}"'
-                       f'{op} stroke-linejoin="round"><title>{escape(s.label)}</title></path>')
+                       f'{op}{dash} stroke-linejoin="round"><title>{escape(s.label)}</title></path>')
     for yv, _label in chart.hlines:
         py = float(sc.fy(yv))
         out.append(f'<line x1="{LEFT}" x2="{LEFT + sc.pw}" y1="{py:.1f}" y2="{py:.1f}" stroke="#c00000" '
                    f'stroke-width="1.2" stroke-dasharray="6 4"/>')
-    for k, m in enumerate(sorted(chart.markers, key=lambda m: (m.x, m.label))):
-        px = float(sc.fx(m.x))
-        out.append(f'<line x1="{px:.1f}" x2="{px:.1f}" y1="{TOP}" y2="{TOP + sc.ph}" stroke="{escape(m.color)}" '
-                   f'stroke-width="1" stroke-dasharray="2 3"/>')
-        out.append(f'<text x="{px + 2:.1f}" y="{TOP + 11 + 11 * (k % 4)}" font-size="10" '
-                   f'fill="{escape(m.color)}">{escape(m.label)}</text>')
+    out += _markers(chart, sc)
     out.append("</g>")
     for yv, label in chart.hlines:
         py = float(sc.fy(yv))
@@ -246,6 +263,35 @@ def render(chart: Chart) -> Markup:
                f'text-anchor="middle" fill="#444444">{escape(chart.y_label)}</text>')
     out.append("</svg>")
     return Markup("".join(out))
+
+
+#: Stroke dash of each marker style.
+_MARKER_DASH = {"flag": "2 3", "excursion": "2 3", "evidence": "8 3 2 3"}
+
+
+def _markers(chart: Chart, sc: _Scale) -> list[str]:
+    """Vertical markers, excursion bands along the top, and the labels (8 rows, staggered)."""
+    out = []
+    k = 0
+    for m in sorted(chart.markers, key=lambda m: (m.x, m.style, m.label, m.color)):
+        last = (m.end if m.end is not None else math.inf) if m.style == "excursion" else m.x
+        if m.x > sc.x1 or last < sc.x0:
+            continue  # outside the chart's window
+        px = float(sc.fx(min(max(m.x, sc.x0), sc.x1)))
+        col = escape(m.color)
+        if m.style == "excursion":
+            ex = float(sc.fx(min(m.end if m.end is not None else sc.x1, sc.x1)))
+            out.append(f'<rect x="{px:.1f}" y="{TOP}" width="{max(ex - px, 1.0):.1f}" height="5" fill="{col}" '
+                       f'fill-opacity="0.55"><title>{escape(m.label or "excursion")}</title></rect>')
+        if sc.x0 <= m.x <= sc.x1:
+            width = "1.4" if m.style == "evidence" else "1"
+            out.append(f'<line x1="{px:.1f}" x2="{px:.1f}" y1="{TOP}" y2="{TOP + sc.ph}" stroke="{col}" '
+                       f'stroke-width="{width}" stroke-dasharray="{_MARKER_DASH.get(m.style, "2 3")}"/>')
+        if m.label:
+            out.append(f'<text x="{px + 2:.1f}" y="{TOP + 16 + 11 * (k % 8)}" font-size="10" '
+                       f'fill="{col}">{escape(m.label)}</text>')
+            k += 1
+    return out
 
 
 def _clip_id(chart: Chart) -> str:
@@ -273,21 +319,23 @@ def _grid(chart: Chart, sc: _Scale) -> list[str]:
     return out
 
 
-def legend(items: list[tuple[str, str, bool]], width: int = 960) -> Markup:
-    """A legend strip: ``(label, colour, emphasised)`` per entry, wrapped in rows."""
+def legend(items: list[tuple[str, str, bool]] | list[tuple[str, str, bool, str]], width: int = 960) -> Markup:
+    """A legend strip: ``(label, colour, emphasised[, dash])`` per entry, wrapped in rows."""
     col_w, row_h = 150, 18
     per_row = max(1, (width - LEFT) // col_w)
     rows = max(1, math.ceil(len(items) / per_row))
     h = rows * row_h + 6
     out = [f'<svg viewBox="0 0 {width} {h}" width="{width}" height="{h}" '
            f'role="img" aria-label="legend" class="legend">']
-    for k, (label, color, strong) in enumerate(items):
+    for k, item in enumerate(items):
+        label, color, strong = item[0], item[1], item[2]
+        dash = f' stroke-dasharray="{escape(item[3])}"' if len(item) > 3 and item[3] else ""
         x = LEFT + (k % per_row) * col_w
         y = 4 + (k // per_row) * row_h
         sw = 3 if strong else 1.5
         text = label if len(label) <= 20 else label[:19] + "\u2026"
         out.append(f'<line x1="{x}" x2="{x + 22}" y1="{y + 8}" y2="{y + 8}" stroke="{escape(color)}" '
-                   f'stroke-width="{sw}"/>')
+                   f'stroke-width="{sw}"{dash}/>')
         weight = ' font-weight="bold"' if strong else ""
         out.append(f'<text x="{x + 27}" y="{y + 12}" font-size="11"{weight} fill="#222222">'
                    f"{escape(text)}<title>{escape(label)}</title></text>")

@@ -53,9 +53,48 @@ def print_warnings(doc: dict[str, Any], console: Console) -> None:
         console.print(f"[yellow]warning[/]: {escape(w['source'])}: {escape(w['location'])}: {escape(w['message'])}")
 
 
+def identity_lines(doc: dict[str, Any]) -> list[str]:
+    """The evidence the report is about: each log with its sha256 and size, the time span and
+    the tool version (plain text)."""
+    ident = doc.get("identity")
+    if not ident:
+        return []
+    out = []
+    for lg in ident["logs"]:
+        size = f"{lg['size_bytes']} B" if lg.get("size_bytes") is not None else "size -"
+        out.append(f"evidence: {lg['path']} ({lg.get('format') or '-'}, {size}, sha256 {lg.get('sha256') or '-'})")
+    if ident.get("start_utc"):
+        span = f"{ident['start_utc']} to {ident['end_utc']}"
+    else:
+        span = f"{ident['t0_ns'] / 1e9:.3f} s to {ident['t_end_ns'] / 1e9:.3f} s (relative clock)"
+    out.append(f"time span: {span}, {ident['duration_s']:.2f} s; forensic {ident['tool_version']}")
+    return out
+
+
+def integrity_lines(doc: dict[str, Any]) -> list[str]:
+    """For damaged evidence: what could be read, and each warning with its place and the
+    messages it lost (plain text); nothing for intact evidence."""
+    integ = doc.get("integrity") or {}
+    if integ.get("status") != "damaged":
+        return []
+    pct = integ.get("readable_percent")
+    share = f"{pct:.1f} % of the recording could be read" if pct is not None else "share read unknown"
+    out = [f"DAMAGED EVIDENCE: {share}; {integ['messages_lost']} message(s) lost, {integ['rows_damaged']} "
+           f"row(s) rejected as damaged, {integ['unread_bytes']} byte(s) unread"
+           + ("; the file is truncated" if integ.get("truncated") else "")]
+    for w in integ["warnings"]:
+        out.append(f"  {w['source']}: {w['location']}: {w['message']} (messages lost: {w['messages_lost']})")
+    return out
+
+
 def print_report(doc: dict[str, Any], console: Console) -> None:
-    """Print the headline, notes, the verdict table and the timelines of vehicles with events."""
+    """Print the evidence's identity, the integrity banner of damaged evidence, the headline,
+    notes, the verdict table and the timelines of vehicles with events."""
     s = doc["summary"]
+    for line in identity_lines(doc):
+        console.print(escape(line), highlight=False)
+    for k, line in enumerate(integrity_lines(doc)):
+        console.print(f"[bold yellow]{escape(line)}[/]" if k == 0 else f"[yellow]{escape(line)}[/]", highlight=False)
     console.print(f"[bold {'red' if s['attacked'] else 'green'}]{escape(s['headline'])}[/]")
     for n in doc["notes"]:
         console.print(f"note: {escape(n)}")

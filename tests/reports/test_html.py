@@ -28,13 +28,16 @@ def test_self_contained_and_small(paper_runs: dict[str, Path]) -> None:
         assert not re.search(r"url\((?!#)", html) and "@import" not in html  # url(#clip) is local
         m = re.search(r'<meta http-equiv="Content-Security-Policy" content="([^"]+)">', html)
         assert m and m.group(1).startswith("default-src 'none'; style-src 'sha256-")
-        (css,) = re.findall(r"<style>(.*?)</style>", html, re.S)
-        digest = base64.b64encode(hashlib.sha256(css.encode()).digest()).decode()
-        assert f"'sha256-{digest}'" in m.group(1)
-        assert len(html.encode()) < 300_000
-        assert html.count("<svg") == 5  # legend + velocity, position, r_c, |psi|
+        styles = re.findall(r"<style>(.*?)</style>", html, re.S)
+        assert len(styles) == 2  # the style sheet and the printed page header
+        for css in styles:
+            digest = base64.b64encode(hashlib.sha256(css.encode()).digest()).decode()
+            assert f"'sha256-{digest}'" in m.group(1)
+        assert len(html.encode()) < 400_000
+        # legend + velocity, position, r_c, |psi|, and the same over the attack window
+        assert html.count("<svg") == 9
         for fig in ("fig-velocity", "fig-position", "fig-r_c", "fig-psi"):
-            assert f'id="{fig}"' in html
+            assert f'id="{fig}"' in html and f'id="{fig}-zoom"' in html
 
 
 def test_summary_and_provenance(paper_runs: dict[str, Path]) -> None:
