@@ -53,9 +53,9 @@ def csp(style: str, *more: str) -> str:
 
 def css_string(text: str) -> str:
     """``text`` as a CSS string literal: every character but letters, digits, space and
-    ``.,:;_-()/`` as a hex escape, so a string from a log cannot end the string or the rule."""
-    safe = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 .,:;_-()/")
-    return '"' + "".join(ch if ch in safe else f"\\{ord(ch):06x}" for ch in text) + '"'
+    ``.,_-()`` as a hex escape (six digits and the space that ends it), so a string from a log cannot end the string or the rule."""
+    safe = set("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789 .,_-()")
+    return '"' + "".join(ch if ch in safe else f"\\{ord(ch):06x} " for ch in text) + '"'
 
 
 def print_css(identity: dict[str, Any]) -> str:
