@@ -17,6 +17,9 @@ from pathlib import Path
 from typing import Any
 
 from forensic.errors import IngestError
+from forensic.trace_values import NS_PER_S, s_to_ns
+from forensic.trace_values import Warning as TraceWarning
+from ingest.files import open_regular
 
 #: Message kinds of the convention.
 KINDS = ("state", "v2v_rx", "v2i_rx", "mode", "meta")
@@ -86,6 +89,8 @@ TOPIC_INDEX = "@topic"
 _INDEX_FIELDS = {"state": "vehicle", "v2v_rx": "receiver", "v2i_rx": "receiver"}
 _MISSING = object()
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+#: A topic map is a few lines of TOML.
+_MAX_TOPIC_MAP_BYTES = 1 << 20
 
 
 def _short(value: Any) -> str:
@@ -157,9 +162,13 @@ def load_topic_map(path: Path | None) -> TopicMap:
         return base
     where = f"--topic-map {path}"
     try:
-        data = tomllib.loads(Path(path).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise IngestError(f"{where}: no such file") from None
+        with open_regular(Path(path), "a topic-map TOML") as handle:
+            raw = handle.read(_MAX_TOPIC_MAP_BYTES + 1)
+        if len(raw) > _MAX_TOPIC_MAP_BYTES:
+            raise IngestError(f"{where}: larger than {_MAX_TOPIC_MAP_BYTES} bytes; not a topic map")
+        data = tomllib.loads(raw.decode("utf-8"))
+    except IngestError as err:
+        raise IngestError(f"--topic-map {err}") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise IngestError(f"{where}: not a readable TOML file ({err})") from None
     unknown = sorted(set(data) - {"topics", "fields"})
@@ -238,8 +247,8 @@ def stamp_ns(value: Any) -> int:
     """
     if type(value) is dict and "sec" in value:
         sec, nsec = value["sec"], value.get("nsec", value.get("nanosec", _MISSING))
-        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < 1_000_000_000:
-            return sec * 1_000_000_000 + nsec
+        if type(sec) is int and type(nsec) is int and 0 <= sec < 9_000_000_000 and 0 <= nsec < NS_PER_S:
+            return sec * NS_PER_S + nsec
     if isinstance(value, bool):
         raise Malformed(f"a time, got {value!r}")
     if isinstance(value, int):
@@ -247,14 +256,14 @@ def stamp_ns(value: Any) -> int:
     if isinstance(value, float):
         if not math.isfinite(value) or abs(value) > 9.2e9:
             raise Malformed(f"a finite time in s, got {value!r}")
-        return round(value * 1e9)
+        return s_to_ns(value)
     if isinstance(value, dict):
         sec, nsec = value.get("sec", _MISSING), value.get("nsec", value.get("nanosec", _MISSING))
     else:
         sec, nsec = getattr(value, "sec", _MISSING), getattr(value, "nanosec", getattr(value, "nsec", _MISSING))
     if sec is _MISSING or nsec is _MISSING:
         raise Malformed(f"a time {{sec, nsec}}, got {type(value).__name__}")
-    total = as_int(sec) * 1_000_000_000 + as_int(nsec)
+    total = as_int(sec) * NS_PER_S + as_int(nsec)
     if not _INT64_MIN <= total <= _INT64_MAX:
         raise Malformed(f"a time in the int64 ns range, got sec={_short(sec)}")
     return total
@@ -341,6 +350,8 @@ class FileRecord:
     read: int = 0
     other_topics: Counter[str] = field(default_factory=Counter)
     lost: int = 0
+    unread: list[dict[str, Any]] = field(default_factory=list)
+    lost_exact: bool = True
 
 
 @dataclass
@@ -354,8 +365,9 @@ class WarningLog:
             count: int = 1, code: str | None = None) -> None:
         """Add a warning; with ``key``, one record per ``(source, key)`` carries the count.
 
-        ``code`` is a short machine-readable kind (``unavailable``, ``clock_offset``...);
-        records without one keep the original four fields.
+        ``code`` is a short machine-readable kind (``unavailable``, ``clock_offset``...); it
+        defaults to the reason after the last ``|`` of ``key`` (``TOPIC|malformed`` ->
+        ``malformed``), else ``damage`` (container damage).
         """
         if key is not None:
             k = (source, key, "")
@@ -363,10 +375,9 @@ class WarningLog:
                 self.items[self._index[k]]["count"] += count
                 return
             self._index[k] = len(self.items)
-        item: dict[str, Any] = {"source": source, "location": location, "message": message, "count": count}
-        if code is not None:
-            item["code"] = code
-        self.items.append(item)
+        if code is None:
+            code = key.rsplit("|", 1)[-1] if key and "|" in key else "damage"
+        self.items.append(TraceWarning(code, source, location, message, count).to_json())
 
 
 class Collector:
@@ -425,6 +436,38 @@ class Collector:
         """Count messages known to exist (from indexes) but lost to damage."""
         self.files[file].lost += count
 
+    def unread(self, file: int, byte_range: tuple[int, int], time_span_ns: tuple[int | None, int | None],
+               messages: int | None, message: str, warn: bool = True) -> None:
+        """A byte range of a file that could not be read, with what it held as far as known.
+
+        Args:
+            file: the file index.
+            byte_range: ``(first byte, byte after the last)`` not read.
+            time_span_ns: log times the range covers (from the container's own fields, or
+                the messages read just before and after it); None where unknown.
+            messages: messages lost in the range, when an index or statistics tell; None
+                when the count cannot be known (then ``messages_lost_to_damage`` is a lower
+                bound, and the provenance says so).
+            message: what happened, for the warning.
+            warn: add the located warning (False when the reader already warned).
+
+        Raises:
+            IngestError: in strict mode.
+        """
+        rec = self.files[file]
+        t0, t1 = time_span_ns
+        rec.unread.append({"bytes": [byte_range[0], byte_range[1]], "t_ns": [t0, t1], "messages": messages,
+                           "reason": message})
+        if messages:
+            rec.lost += messages
+        if not warn:
+            return
+        span = (f"; log times {'?' if t0 is None else t0}..{'?' if t1 is None else t1} ns"
+                if (t0, t1) != (None, None) else "")
+        count = f"{messages} messages lost" if messages is not None else "message count unknown"
+        self.damage(file, f"bytes {byte_range[0]}..{byte_range[1]}",
+                    f"{message}; {byte_range[1] - byte_range[0]} bytes not read ({count}{span})")
+
     def _location(self, topic: str, n: int, where: str) -> str:
         return f"topic {topic}, message {n}" + (f", {where}" if where else "")
 
@@ -447,7 +490,7 @@ class Collector:
 
     def _compile(self, kind: str) -> list[_Getter]:
         """Per value of a kind: how to get it (log time, topic index, absent, key or path)."""
-        spec = []
+        spec: list[tuple[str, int, tuple[str, ...], bool, Any]] = []
         for name, (_default, required) in FIELDS[kind].items():
             path = self.topic_map.fields[kind][name]
             if path == LOG_TIME:

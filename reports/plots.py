@@ -16,7 +16,9 @@ import numpy as np
 import polars as pl
 from markupsafe import Markup
 
-from reports.events import residual_units
+from forensic.events import residual_units
+from forensic.findings import thresholds_of
+from forensic.trace_values import NS_PER_S
 from reports.sources import Bundle
 from reports.svg import Chart, Marker, Series, legend, line_style, render
 
@@ -108,7 +110,7 @@ def _series(frame: pl.DataFrame, value: pl.Expr, t0: int, attacked: set[int],
     """One line per vehicle; with ``x_range``, only the samples in it (and 2 % around it), so a
     zoomed chart keeps its full resolution."""
     out = []
-    data = frame.select("vehicle", ((pl.col("t_ns") - t0) / 1e9).alias("t"), value.alias("y"))
+    data = frame.select("vehicle", ((pl.col("t_ns") - t0) / NS_PER_S).alias("t"), value.alias("y"))
     if x_range is not None:
         pad = 0.02 * (x_range[1] - x_range[0])
         data = data.filter(pl.col("t").is_between(x_range[0] - pad, x_range[1] + pad))
@@ -142,8 +144,7 @@ def _figure_set(bundle: Bundle, incidents: dict[str, Any], x_range: tuple[float,
     t0 = int(fnd["trace"]["t0_ns"])
     ids = [str(v) for v in fnd["trace"].get("vehicle_ids") or []]
     attacked = set(incidents["summary"]["attacked_vehicles"])
-    thr = (fnd.get("config") or {}).get("thresholds") or {}
-    j_ds, j_is = float(thr.get("J_DS", 0.25)), float(thr.get("J_IS", 0.75))
+    j_ds, j_is = thresholds_of(fnd)
     rc_unit, psi_unit = residual_units(fnd)
     rc_axis = f"r_c,{rc_unit}" if rc_unit else "r_c / threshold"
     psi_axis = f"|psi|,{psi_unit}" if psi_unit else "|psi| / threshold"

@@ -6,28 +6,16 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, write_stdout
+from forensic.app.guard import refuse_irregular_inputs
+from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import IngestError
 from forensic.provenance import dumps_deterministic
 from forensic.trace import Trace, write_trace
+from ingest.limits import HELP, Limits, limits_from
 from ingest.registry import IngestOptions, detect_format, ingest_sources
-
-
-def _check_out(out: Path, sources: list[Path]) -> None:
-    """Refuse an output that would overwrite an input (evidence is never written to).
-
-    Raises:
-        IngestError: ``out`` is one of the sources or a folder.
-    """
-    if out.is_dir():
-        raise IngestError(f"--out {out}: is a folder, expected a trace file path (.parquet)")
-    target = out.resolve()
-    for src in sources:
-        if src.exists() and src.resolve() == target:
-            raise IngestError(f"--out {out}: is an input; inputs are never written to")
+from reports.terminal import SafeConsole
 
 
 def _summary(trace: Trace, out: Path, fmt: str) -> dict[str, Any]:
@@ -52,20 +40,20 @@ def _summary(trace: Trace, out: Path, fmt: str) -> dict[str, Any]:
     }
 
 
-def _list_platoons(sources: list[Path], fmt: str, as_json: bool) -> None:
+def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits) -> None:
     """Print the longest chains of NGSIM sources."""
     from ingest.ngsim import list_platoons
 
-    listing = []
+    listing: list[dict[str, Any]] = []
     for src in sources:
         found = fmt if fmt != "auto" else detect_format(src)
         if found != "ngsim":
             raise IngestError(f"{src}: --list-platoons reads NGSIM trajectories; this input is {found!r}")
-        listing.append({"path": str(src), "chains": [c.to_json() for c in list_platoons(src)]})
+        listing.append({"path": str(src), "chains": [c.to_json() for c in list_platoons(src, max_line_bytes=limits.max_line_bytes)]})
     if as_json:
         write_stdout(dumps_deterministic(listing))
         return
-    out = Console()
+    out = SafeConsole()
     for item in listing:
         table = Table(title=f"longest platoon chains in {item['path']}")
         for col in ("--platoon", "vehicles", "ids (leader first)", "lane", "about s"):
@@ -105,14 +93,31 @@ def ingest_command(
     strict: Annotated[bool, typer.Option(
         "--strict", help="Damaged input is an error instead of salvage with warnings.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+    max_line_bytes: Annotated[int | None, typer.Option(
+        "--max-line-bytes", help=f"{HELP['max_line_bytes']} Default {Limits.max_line_bytes}.")] = None,
+    max_chunk_bytes: Annotated[int | None, typer.Option(
+        "--max-chunk-bytes", help=f"{HELP['max_chunk_bytes']} Default {Limits.max_chunk_bytes}.")] = None,
+    max_inflation: Annotated[int | None, typer.Option(
+        "--max-inflation", help=f"{HELP['max_inflation']} Default {Limits.max_inflation}.")] = None,
+    max_decompressed_bytes: Annotated[int | None, typer.Option(
+        "--max-decompressed-bytes",
+        help=f"{HELP['max_decompressed_bytes']} Default {Limits.max_decompressed_bytes}.")] = None,
+    max_schema_bytes: Annotated[int | None, typer.Option(
+        "--max-schema-bytes", help=f"{HELP['max_schema_bytes']} Default {Limits.max_schema_bytes}.")] = None,
+    max_schema_fields: Annotated[int | None, typer.Option(
+        "--max-schema-fields", help=f"{HELP['max_schema_fields']} Default {Limits.max_schema_fields}.")] = None,
 ) -> None:
     """Read sources into one trace (SI units, provenance, row accounting, warnings)."""
+    refuse_irregular_inputs([*sources, topic_map, mode_map])
+    limits = limits_from({"max_line_bytes": max_line_bytes, "max_chunk_bytes": max_chunk_bytes,
+                          "max_inflation": max_inflation, "max_decompressed_bytes": max_decompressed_bytes,
+                          "max_schema_bytes": max_schema_bytes, "max_schema_fields": max_schema_fields})
     if list_platoons:
-        _list_platoons(sources, fmt, as_json)
+        _list_platoons(sources, fmt, as_json, limits)
         return
     if out is None:
         raise typer.BadParameter("--out TRACE.parquet is required (unless --list-platoons)", param_hint="--out")
-    _check_out(out, sources)
+    output_guard([*sources, topic_map, msg_dir, mode_map]).check("--out", out)
     extra: dict[str, Any] = {}
     if mode_map is not None:
         extra["mode_map"] = str(mode_map)
@@ -123,7 +128,7 @@ def ingest_command(
     if payload is not None:
         extra["payload"] = payload
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
-                            msg_dir=msg_dir, strict=strict, extra=extra)
+                            msg_dir=msg_dir, strict=strict, extra=extra, limits=limits)
     trace = ingest_sources(sources, fmt, options)
     write_trace(trace, out)
     summary = _summary(trace, out, fmt if fmt != "auto" else detect_format(sources[0]))

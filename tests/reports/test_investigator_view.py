@@ -56,14 +56,14 @@ def test_damaged_logs_are_worded_for_the_part_that_could_be_read(damaged: dict[s
     integ = cc["integrity"]
     # 234 messages read, 15 lost to the bad chunk: 234 / 249 = 93.98 %, floored to 93.9 %
     assert (integ["status"], integ["messages_lost"], integ["readable_percent"]) == ("damaged", 15, 93.9)
-    assert cc["summary"]["verdict"] == "no attack detected in the part that could be read (93.9 % of the recording)"
+    assert cc["summary"]["verdict_text"] == "no attack detected in the part that could be read (93.9 % of the recording)"
     assert cc["summary"]["headline"].startswith("No attack detected in the part that could be read (93.9 %")
     assert [w["messages_lost"] for w in integ["warnings"]] == [15, 0]
     tr, _ = _doc(damaged["truncated.mcap"])
     # the file ends inside a record at byte 9595 of 9642: 47 bytes unread
     assert (tr["integrity"]["unread_bytes"], tr["integrity"]["truncated"]) == (47, True)
     assert tr["integrity"]["readable_percent"] == 99.5
-    assert "(99.5 % of the recording)" in tr["summary"]["verdict"]
+    assert "(99.5 % of the recording)" in tr["summary"]["verdict_text"]
 
 
 def test_banner_lists_every_warning_with_place_and_losses(damaged: dict[str, Path]) -> None:
