@@ -25,12 +25,13 @@ from __future__ import annotations
 import json
 import multiprocessing
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import TypeVar
 
 import numpy as np
 
+from forensic import progress
 from forensic.errors import ConfigError
 from forensic.impairments import (
     ImpairmentDraws,
@@ -494,9 +495,17 @@ def map_chunks(
         cfg.validate()
     bounds = [(s, min(s + chunk_runs, len(scenarios))) for s in range(0, len(scenarios), chunk_runs)]
     jobs = [(list(scenarios[a:b]), list(profiles[a:b])) for a, b in bounds]
+    progress.start(len(scenarios))
     if workers == 1 or len(jobs) == 1:
-        return [_run_chunk(sc, pr, configs, reducer) for sc, pr in jobs]
+        out = []
+        for sc, pr in jobs:
+            out.append(_run_chunk(sc, pr, configs, reducer))
+            progress.advance(len(sc))
+        return out
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
         futures = [pool.submit(_run_chunk, sc, pr, configs, reducer) for sc, pr in jobs]
+        sizes = {f: len(sc) for f, (sc, _) in zip(futures, jobs, strict=True)}
+        for f in as_completed(futures):
+            progress.advance(sizes[f])
         return [f.result() for f in futures]

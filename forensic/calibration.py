@@ -46,7 +46,7 @@ from forensic import __version__, paper
 from forensic.attacks import Attack
 from forensic.baselines import CusumConfig, cusum_statistic
 from forensic.batch import BatchSimulation, map_chunks
-from forensic.errors import ConfigError
+from forensic.errors import ConfigError, UsageError
 from forensic.impairments import CLEAN, Impairments
 from forensic.observer import BankConfig, BankOutputs
 from forensic.profiles import BUILTIN_PROFILES, LeaderProfile
@@ -106,25 +106,25 @@ class CalibrationSetup:
             ConfigError: naming the option that is out of range.
         """
         if self.runs < 1:
-            raise ConfigError(f"--runs must be >= 1, got {self.runs}")
+            raise UsageError(f"--runs must be >= 1, got {self.runs}")
         if not self.profiles:
-            raise ConfigError("--profiles: at least one profile")
+            raise UsageError("--profiles: at least one profile")
         for p in self.profiles:
             name, mode = profile_spec(p)
             if name not in BUILTIN_PROFILES and not Path(name).is_file():
-                raise ConfigError(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
+                raise UsageError(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
                                   "or a trace file TRACE.parquet[:MODE] (its vehicle 0 is the leader)")
             drive = _source_drive(name).duration_s
             if not 0 < self.duration_s <= drive / 2:
-                raise ConfigError(f"--duration must be in (0, {drive / 2:g}] s (half the drive {p!r}), got {self.duration_s}")
+                raise UsageError(f"--duration must be in (0, {drive / 2:g}] s (half the drive {p!r}), got {self.duration_s}")
         if not 0 < self.rate_hz <= 1000:
-            raise ConfigError(f"--rate must be in (0, 1000] Hz, got {self.rate_hz}")
+            raise UsageError(f"--rate must be in (0, 1000] Hz, got {self.rate_hz}")
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise ConfigError(f"--noise-std must be a finite number >= 0, got {self.noise_std}")
+            raise UsageError(f"--noise-std must be a finite number >= 0, got {self.noise_std}")
         if not 0 < self.pfa < 1:
-            raise ConfigError(f"--pfa must be in (0, 1), got {self.pfa}")
+            raise UsageError(f"--pfa must be in (0, 1), got {self.pfa}")
         if self.unit not in UNITS:
-            raise ConfigError(f"--unit must be one of {', '.join(UNITS)}, got {self.unit!r}")
+            raise UsageError(f"--unit must be one of {', '.join(UNITS)}, got {self.unit!r}")
         if not 0 < self.confidence < 1:
             raise ConfigError(f"confidence must be in (0, 1), got {self.confidence}")
         if not 0 <= self.switch_fraction <= 1:
@@ -132,9 +132,9 @@ class CalibrationSetup:
         if not 2 <= self.n_vehicles <= 200:
             raise ConfigError(f"n_vehicles must be in 2..200, got {self.n_vehicles}")
         if self.is_null not in IS_NULLS:
-            raise ConfigError(f"--is-null must be one of {', '.join(IS_NULLS)}, got {self.is_null!r}")
+            raise UsageError(f"--is-null must be one of {', '.join(IS_NULLS)}, got {self.is_null!r}")
         if self.is_null == "v2v" and (self.n_vehicles < 5 or self.duration_s < 10):
-            raise ConfigError("--is-null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)")
+            raise UsageError("--is-null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)")
         self.impairments.validate("--impairments")
 
     def to_json(self) -> dict[str, Any]:

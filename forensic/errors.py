@@ -16,6 +16,11 @@ class ConfigError(ForensicError, ValueError):
     """A configuration, scenario or option is invalid (names the field)."""
 
 
+class UsageError(ConfigError):
+    """An option value given on the command line is invalid (names the option): the CLI
+    exits 2 (usage), not 3 (input)."""
+
+
 class ModelError(ForensicError, ValueError):
     """A model or observer configuration is invalid (for example unstable)."""
 

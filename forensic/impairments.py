@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import lfilter
 
-from forensic.errors import ConfigError
+from forensic.errors import ConfigError, UsageError
 
 #: Entropy word separating the impairment streams from the uncertainty's.
 STREAM = 0x1A9E
@@ -270,7 +270,7 @@ def one_impairment(base: Impairments, grade_name: str | None, overrides: str | N
         ConfigError: a list of grades, an unknown grade or a bad override.
     """
     if grade_name is not None and "," in grade_name:
-        raise ConfigError(f"--impairments: one grade here, got {grade_name!r}")
+        raise UsageError(f"--impairments: one grade here, got {grade_name!r}")
     start = base if grade_name is None else grade(grade_name.strip())
     return with_fields(start, parse_overrides(overrides) if overrides else {}, "--impair")
 

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from forensic.attacks import Attack, parse_attack
-from forensic.errors import ConfigError
+from forensic.errors import ConfigError, UsageError
 from forensic.impairments import Impairments, from_table
 from forensic.model import PlatoonModel
 
@@ -99,14 +99,14 @@ class Scenario:
             ConfigError: a non-positive duration or rate.
         """
         if duration_s is not None and not 0 < duration_s <= MAX_DURATION_S:
-            raise ConfigError(f"--duration must be > 0 and at most {MAX_DURATION_S:g} s, got {duration_s}")
+            raise UsageError(f"--duration must be > 0 and at most {MAX_DURATION_S:g} s, got {duration_s}")
         if rate_hz is not None and not 0 < rate_hz <= MAX_RATE_HZ:
-            raise ConfigError(f"--rate must be > 0 and at most {MAX_RATE_HZ:g} Hz, got {rate_hz}")
+            raise UsageError(f"--rate must be > 0 and at most {MAX_RATE_HZ:g} Hz, got {rate_hz}")
         if seed is not None and seed < 0:
-            raise ConfigError(f"--seed must be >= 0, got {seed}")
+            raise UsageError(f"--seed must be >= 0, got {seed}")
         steps = (self.duration_s if duration_s is None else duration_s) * (self.rate_hz if rate_hz is None else rate_hz)
         if steps > MAX_STEPS:
-            raise ConfigError(f"--duration x --rate gives {steps:.3g} samples per vehicle; at most {MAX_STEPS:g}")
+            raise UsageError(f"--duration x --rate gives {steps:.3g} samples per vehicle; at most {MAX_STEPS:g}")
         if impairments is not None:
             impairments.validate()
         return replace(

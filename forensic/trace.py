@@ -225,6 +225,9 @@ def read_metadata(path: str | os.PathLike[str]) -> dict[str, Any]:
     if not p.is_file():
         if os.path.lexists(p) and not p.is_dir():
             raise TraceFormatError(f"{p}: not a regular file (a FIFO, device or socket); never read")
+        if p.is_dir():
+            raise TraceFormatError(f"{p}: is a folder, expected a trace file (TRACE.parquet; `forensic ingest` "
+                                   "makes one from a log or a folder of logs)")
         raise TraceFormatError(f"{p}: no such trace file")
     try:
         kv = pq.read_metadata(p).metadata or {}

@@ -16,7 +16,7 @@ AUDIT_FORMAT = "forensic.audit/1"
 #: Columns of summary.csv, in order.
 CSV_COLUMNS = ("name", "source", "kind", "format", "status", "attacked", "v2x_detected", "v2i_isolated",
                "v2v_only", "first_detection_s", "n_vehicles", "duration_s", "warnings", "report", "error",
-               "verdict")
+               "verdict", "integrity", "readable_percent", "messages_lost", "rows_damaged", "unread_bytes")
 
 #: First characters that make a spreadsheet read a cell as a formula (or shift it).
 FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
@@ -42,6 +42,7 @@ def summary_document(rows: list[dict[str, Any]], skipped: list[dict[str, str]], 
         "counts": {"found": len(logs), "audited": len(ok), "errors": len(logs) - len(ok),
                    "attacked": sum(1 for r in ok if r.get("attacked")),
                    "model_departure": sum(1 for r in ok if r.get("verdict") == "model_departure"),
+                   "damaged": sum(1 for r in ok if r.get("integrity") == "damaged"),
                    "skipped": len(skipped)},
         "logs": logs,
         "skipped": skipped,

@@ -113,6 +113,11 @@ class AuditRow:
     warnings: int | None = None
     source_sha256: str | None = None
     outputs: dict[str, str] = field(default_factory=dict)
+    integrity: str | None = None
+    readable_percent: float | None = None
+    messages_lost: int | None = None
+    rows_damaged: int | None = None
+    unread_bytes: int | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -154,6 +159,7 @@ def audit_one(job: AuditJob) -> AuditRow:
         result = run_log(Path(job.path), job.kind, job.options, out, job.generated_at)
         s = result.incidents["summary"]
         t = result.incidents["trace"]
+        integ = result.incidents.get("integrity") or {}
         return replace(
             base, status="ok", format=result.format, verdict=str(result.verdict), attacked=result.verdict.attacked,
             headline=s["headline"], v2x_detected=result.findings["summary"]["v2x_detected"],
@@ -161,7 +167,10 @@ def audit_one(job: AuditJob) -> AuditRow:
             corroborated=s["corroborated"], evidence_without_detection=s["evidence_without_detection"],
             n_vehicles=t["n_vehicles"], duration_s=t["duration_s"], warnings=t["warnings"],
             source_sha256=result.source_sha256, outputs=relative_outputs(result, root if out.is_absolute()
-                                                                         else Path(".")))
+                                                                         else Path(".")),
+            integrity=integ.get("status"), readable_percent=integ.get("readable_percent"),
+            messages_lost=integ.get("messages_lost"), rows_damaged=integ.get("rows_damaged"),
+            unread_bytes=integ.get("unread_bytes"))
     except ForensicError as err:
         error = str(err)
     except MemoryError:

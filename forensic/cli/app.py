@@ -12,7 +12,7 @@ import typer
 
 from forensic import __version__
 from forensic.app.guard import OutputGuard, refuse_irregular_inputs
-from forensic.errors import ForensicError
+from forensic.errors import ForensicError, UsageError
 from reports.terminal import SafeConsole, strip_controls
 
 #: Exit codes: 0 done, 1 findings (where asked), 2 usage, 3 input errors, 130 interrupted.
@@ -23,12 +23,34 @@ EXIT_INTERRUPTED = 130
 
 console_err = SafeConsole(stderr=True, highlight=False, soft_wrap=True)
 
+
+def _flags_without_metavar() -> None:
+    """Typer 0.26+ shows a ``<bool>`` type beside every flag, Typer's own ``--help`` and
+    ``--install-completion`` included, which reads as if the flag took a value
+    (``--fail-on-findings true`` then takes ``true`` as a path). Our flags say
+    ``metavar=""``; this hides the type of Typer's own flags too."""
+    core = getattr(typer, "core", None)
+    option = getattr(core, "TyperOption", None)
+    shown = getattr(option, "display_type_rich", None)
+    if option is None or shown is None or getattr(shown, "_flag_free", False):
+        return
+
+    def display_type_rich(self: Any, ctx: Any) -> str | None:
+        return "" if getattr(self, "is_flag", False) else shown(self, ctx)
+
+    display_type_rich._flag_free = True  # type: ignore[attr-defined]
+    option.display_type_rich = display_type_rich
+
+
+_flags_without_metavar()
+
 app = typer.Typer(
     name="forensic",
     help="Offline log forensics for CAV platoons: was the platoon attacked, which vehicles, "
     "over which channel, since when, and how sure are we?",
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
+    rich_markup_mode="markdown",
     pretty_exceptions_enable=False,
 )
 
@@ -45,7 +67,7 @@ def _version(value: bool) -> None:
 def _root(
     version: Annotated[
         bool,
-        typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit."),
+        typer.Option("--version", callback=_version, is_eager=True, help="Print the version and exit.", metavar=""),
     ] = False,
 ) -> None:
     """Offline log forensics for CAV platoons."""
@@ -62,13 +84,18 @@ def fail(message: str) -> None:
 
 
 def handle_errors(func: F) -> F:
-    """Turn every error into one line on stderr: project and OS errors exit 3, an interrupt
-    130, anything else (a bug) 3 with its type named; never a traceback."""
+    """Turn every error into one line on stderr: a bad option value (:class:`UsageError`)
+    exits 2, project and OS errors 3, an interrupt 130, anything else (a bug) 3 with its type
+    named; never a traceback. Typer's own usage errors (unknown option, bad type, a value
+    out of an option's range) exit 2 before the command runs."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
             return func(*args, **kwargs)
+        except UsageError as err:
+            fail(str(err))
+            raise typer.Exit(EXIT_USAGE) from None
         except ForensicError as err:
             fail(str(err))
             raise typer.Exit(EXIT_INPUT) from None

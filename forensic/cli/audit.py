@@ -44,7 +44,7 @@ def audit_command(
     out: Annotated[Path, typer.Option("--out", help="Output folder (new, or one holding no earlier audit): index.html, summary.json, summary.csv, logs/NAME-HASH/.")],
     workers: Annotated[int | None, typer.Option("--workers", help="Local worker processes (default min(2, CPUs)).")] = None,
     scheduler: Annotated[str | None, typer.Option("--scheduler", help="Run on a Dask cluster: tcp://HOST:PORT.")] = None,
-    fail_on_findings: Annotated[bool, typer.Option("--fail-on-findings", help="Exit 1 when any log's verdict is an attack.")] = False,
+    fail_on_findings: Annotated[bool, typer.Option("--fail-on-findings", help="Exit 1 when any log's verdict is an attack.", metavar="")] = False,
     log_timeout: Annotated[float, typer.Option("--log-timeout", help="Seconds one log may take in a local worker; then it is stopped and listed as an error.")] = DEFAULT_LOG_TIMEOUT_S,
     log_memory: Annotated[int, typer.Option("--log-memory", help="Address-space limit of a local worker, MiB; a log over it is listed as an error.")] = DEFAULT_LOG_MEMORY_MB,
     max_entries: Annotated[int, typer.Option("--max-entries", help="Folder entries the search looks at, at most; the rest is listed as not searched.")] = MAX_ENTRIES,
@@ -112,7 +112,7 @@ def audit_command(
                           f"({c['skipped']} entries skipped; {outcome.written['json']} lists them)")
     console_err.print(f"wrote {outcome.written['html']}: {c['audited']} audited, {c['errors']} error(s), "
                       f"{c['attacked']} with an attack, {c['model_departure']} with model departures only, "
-                      f"{c['skipped']} skipped", markup=False, highlight=False)
+                      f"{c.get('damaged', 0)} damaged (read in part), {c['skipped']} skipped", markup=False, highlight=False)
     code = exit_code(outcome.rows, fail_on_findings)
     if code == 3:
         raise ReportError(f"none of the {len(outcome.rows)} input(s) could be audited")
@@ -125,18 +125,23 @@ def print_summary(doc: dict[str, Any], console: Console | None = None) -> None:
 
     console = console or SafeConsole()
     table = Table(title=f"audit ({doc['variant']})", title_justify="left", expand=True)
-    for col, ratio in (("log", 3), ("status", 1), ("verdict", 1), ("V2X detected", 1), ("V2I isolated", 1),
-                       ("first detection", 1), ("report / error", 4)):
+    for col, ratio in (("log", 3), ("status", 1), ("integrity", 2), ("verdict", 1), ("V2X detected", 1),
+                       ("V2I isolated", 1), ("first detection", 1), ("report / error", 4)):
         table.add_column(col, overflow="fold", ratio=ratio)
     for r in doc["logs"]:
         if r["status"] == "ok":
             verdict = Verdict(r.get("verdict") or ("attack" if r.get("attacked") else "none"))
             fd = "-" if r["first_detection_s"] is None else f"{r['first_detection_s']:.2f} s"
-            table.add_row(escape(r["source"]), "ok", str(verdict), " ".join(map(str, r["v2x_detected"])) or "-",
-                          " ".join(map(str, r["v2i_isolated"])) or "-", fd, escape(r["outputs"].get("html", "-")),
-                          style=f"bold {verdict.colour}" if verdict.flagged else None)
+            damaged = r.get("integrity") == "damaged"
+            pct = r.get("readable_percent")
+            integ = (f"damaged: {'-' if pct is None else f'{pct:.1f} %'} read, {r.get('warnings') or 0} warning(s), "
+                     f"{r.get('messages_lost') or 0} lost" if damaged else f"{r.get('warnings') or 0} warning(s)")
+            style = f"bold {verdict.colour}" if verdict.flagged else ("dark_orange" if damaged else None)
+            table.add_row(escape(r["source"]), "damaged" if damaged else "ok", integ, str(verdict),
+                          " ".join(map(str, r["v2x_detected"])) or "-", " ".join(map(str, r["v2i_isolated"])) or "-",
+                          fd, escape(r["outputs"].get("html", "-")), style=style)
         else:
             err = one_line(r["error"] or "")
             err = err if len(err) <= 90 else err[:87] + "..."
-            table.add_row(escape(r["source"]), "error", "-", "-", "-", "-", escape(err), style="yellow")
+            table.add_row(escape(r["source"]), "error", "-", "-", "-", "-", "-", escape(err), style="yellow")
     console.print(table)

@@ -53,7 +53,7 @@ def calibrate_command(
     variant: Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")] = DEFAULT_VARIANT,
     gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Thresholds file to write (THRESHOLDS.json).")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the thresholds document on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the thresholds document on stdout.", metavar="")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
     impairments: Annotated[str | None, typer.Option("--impairments", help="Impairment grade of the simulated recordings: clean (default), low, mid, high (docs/trace-format.md).")] = None,
@@ -70,7 +70,10 @@ def calibrate_command(
                              impairments=one_impairment(CLEAN, impairments, impair))
     setup.validate()
     config = replay_options(variant, gains).bank_config(PlatoonModel())
-    doc = calibrate(setup, config, gains_source=str(gains) if gains else None)
+    from forensic.cli.progress import progress
+
+    with progress(f"calibrating on {setup.runs} nominal runs", quiet=as_json):
+        doc = calibrate(setup, config, gains_source=str(gains) if gains else None)
     text = dumps_deterministic(doc)
     if out is not None:
         write_text_atomic(out, text)

@@ -23,10 +23,10 @@ def design_command(
     ] = None,
     mu: Annotated[
         float | None,
-        typer.Option("--mu", help="Weight between 0 and 1: 1 = all on robustness, 0 = all on sensitivity (default 0.5)."),
+        typer.Option("--mu", min=0.0, max=1.0, help="Weight between 0 and 1: 1 = all on robustness, 0 = all on sensitivity (default 0.5)."),
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Gains file to write (forensic.gains/1 JSON).")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the gains and the verdict as JSON on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the gains and the verdict as JSON on stdout.", metavar="")] = False,
 ) -> None:
     """Design certified observer gains per driving mode and check Theorem 1 as printed."""
     output_guard([config]).check("--out", out)

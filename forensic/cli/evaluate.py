@@ -17,7 +17,7 @@ from forensic.calibration import load_cusum, load_thresholds
 from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.cli.calibrate import parse_list
 from forensic.cli.replay_options import replay_options
-from forensic.errors import ConfigError
+from forensic.errors import UsageError
 from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, evaluate, evaluate_grades
 from forensic.impairments import IMPAIR_HELP, resolve
 from forensic.model import PlatoonModel
@@ -39,7 +39,7 @@ def thresholds_by_variant(paths: list[Path]) -> dict[str | None, Path]:
         doc = json.loads(p.read_text(encoding="utf-8"))
         variant = ((doc.get("config") or {}).get("bank") or {}).get("variant")
         if variant in out:
-            raise ConfigError(f"--thresholds {p}: a second thresholds file for variant {variant!r}")
+            raise UsageError(f"--thresholds {p}: a second thresholds file for variant {variant!r}")
         out[variant] = p
     return out
 
@@ -61,7 +61,7 @@ def evaluate_command(
     gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Result file to write (RESULT.json).")] = None,
     html: Annotated[Path | None, typer.Option("--html", help="Self-contained HTML page to write.")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the result JSON on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the result JSON on stdout.", metavar="")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
     chunk: Annotated[int, typer.Option("--chunk", help="Runs per chunk of the batched bank.")] = 120,
     impairments: Annotated[str | None, typer.Option("--impairments", help="Impairment grades, comma-separated (clean, low, mid, high): the same campaign under each, metrics per grade (docs/trace-format.md).")] = None,
@@ -73,11 +73,11 @@ def evaluate_command(
     guard = output_guard([gains, *(thresholds or [])])
     guard.check_all([("--out", out), ("--html", html)])
     if out is not None and html is not None and os.path.abspath(out) == os.path.abspath(html):
-        raise ConfigError(f"--out and --html name the same file {out}")
+        raise UsageError(f"--out and --html name the same file {out}")
     names = parse_list(variants, "--variants")
     for v in names:
         if v not in VARIANTS:
-            raise ConfigError(f"--variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}")
+            raise UsageError(f"--variants: unknown variant {v!r}; known: {', '.join(VARIANTS)}")
     setup = EvaluationSetup(runs=runs, duration_s=duration, rate_hz=rate, seed=seed, noise_std=noise_std,
                             chunk_runs=chunk, workers=workers)
     setup.validate()
@@ -96,10 +96,14 @@ def evaluate_command(
             cusum = c
     source = ", ".join(f"{v or 'all variants'}: {p}" for v, p in sorted(by_variant.items(), key=lambda kv: str(kv[0]))) or None
     t0 = time.perf_counter()
-    if grades is None:
-        doc = evaluate(setup, base, names, cusum, thresholds_source=source, thresholds=overrides)
-    else:
-        doc = evaluate_grades(setup, base, grades, names, cusum, thresholds_source=source, thresholds=overrides)
+    from forensic.cli.progress import progress
+
+    with progress(f"evaluating {setup.runs} runs x {len(grades or [1])} grade(s)", quiet=as_json):
+        if grades is None:
+            doc = evaluate(setup, base, names, cusum, thresholds_source=source, thresholds=overrides)
+        else:
+            doc = evaluate_grades(setup, base, grades, names, cusum, thresholds_source=source,
+                                  thresholds=overrides)
     console_err.print(f"evaluated {setup.runs * len(grades or [1])} runs in {time.perf_counter() - t0:.1f} s "
                       f"({len(names)} variant(s) + cusum, {workers} worker(s))")
     text = dumps_deterministic(doc)

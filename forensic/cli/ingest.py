@@ -70,7 +70,7 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits)
 @handle_errors
 def ingest_command(
     sources: Annotated[list[Path], typer.Argument(metavar="SOURCE...", help="Input files (or ROS 2 bag folders).")],
-    out: Annotated[Path | None, typer.Option("--out", help="Trace file to write (.parquet).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", help="Trace file to write (.parquet). [required] (except with --list-platoons)")] = None,
     fmt: Annotated[str, typer.Option("--format", help="Input format: auto (sniffed by content) or a name.")] = "auto",
     vehicle: Annotated[str | None, typer.Option(
         "--vehicle", help="NGSIM: one vehicle as a leader-only trace: ID, LOCATION:ID or LOCATION:ID@T_MS.")] = None,
@@ -79,7 +79,7 @@ def ingest_command(
     length: Annotated[int | None, typer.Option(
         "--length", help="NGSIM: vehicles in the platoon, leader included (default: the longest chain).")] = None,
     list_platoons: Annotated[bool, typer.Option(
-        "--list-platoons", help="NGSIM: list the longest chains and exit.")] = False,
+        "--list-platoons", help="NGSIM: list the longest chains and exit.", metavar="")] = False,
     topic_map: Annotated[Path | None, typer.Option(
         "--topic-map", help="Recorded logs: TOML mapping your topics and fields to the convention.")] = None,
     msg_dir: Annotated[Path | None, typer.Option(
@@ -91,8 +91,8 @@ def ingest_command(
     payload: Annotated[str | None, typer.Option(
         "--payload", help="Per-vehicle V2X logs: the V2V payload followers use: acceleration or speed_command.")] = None,
     strict: Annotated[bool, typer.Option(
-        "--strict", help="Damaged input is an error instead of salvage with warnings.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+        "--strict", help="Damaged input is an error instead of salvage with warnings.", metavar="")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.", metavar="")] = False,
     max_line_bytes: Annotated[int | None, typer.Option(
         "--max-line-bytes", help=f"{HELP['max_line_bytes']} Default {Limits.max_line_bytes}.")] = None,
     max_chunk_bytes: Annotated[int | None, typer.Option(
@@ -112,6 +112,12 @@ def ingest_command(
     limits = limits_from({"max_line_bytes": max_line_bytes, "max_chunk_bytes": max_chunk_bytes,
                           "max_inflation": max_inflation, "max_decompressed_bytes": max_decompressed_bytes,
                           "max_schema_bytes": max_schema_bytes, "max_schema_fields": max_schema_fields})
+    if fmt != "auto":
+        from ingest.registry import load_all
+
+        known = sorted(load_all())
+        if fmt not in known:
+            raise typer.BadParameter(f"unknown format {fmt!r}; known: auto, {', '.join(known)}", param_hint="--format")
     if list_platoons:
         _list_platoons(sources, fmt, as_json, limits)
         return
@@ -129,8 +135,12 @@ def ingest_command(
         extra["payload"] = payload
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
                             msg_dir=msg_dir, strict=strict, extra=extra, limits=limits)
-    trace = ingest_sources(sources, fmt, options)
-    write_trace(trace, out)
+    from forensic.cli.progress import progress
+
+    with progress(f"ingesting {len(sources)} input(s)", quiet=as_json) as steps:
+        trace = ingest_sources(sources, fmt, options)
+        steps.step(f"writing {out.name}")
+        write_trace(trace, out)
     summary = _summary(trace, out, fmt if fmt != "auto" else detect_format(sources[0]))
     if as_json:
         write_stdout(dumps_deterministic(summary))

@@ -19,7 +19,7 @@ from reports.terminal import SafeConsole
 @handle_errors
 def inspect_command(
     trace_path: Annotated[Path, typer.Argument(metavar="TRACE", help="A trace file (.parquet).")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.", metavar="")] = False,
 ) -> None:
     """Show vehicles, duration, sample rate, provenance and warnings of a trace."""
     summary = summarize(read_trace(trace_path))

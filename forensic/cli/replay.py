@@ -33,7 +33,7 @@ from reports.terminal import SafeConsole
 def replay_command(
     trace_path: Annotated[Path, typer.Argument(metavar="TRACE", help="A trace file (.parquet).")],
     out: Annotated[Path, typer.Option("--out", help="Findings file to write (FINDINGS.json); the residual series goes beside it.")],
-    as_json: Annotated[bool, typer.Option("--json", help="Print the findings JSON on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the findings JSON on stdout.", metavar="")] = False,
     variant: VariantOpt = DEFAULT_VARIANT,
     gains: GainsOpt = None,
     thresholds: ThresholdsOpt = None,
@@ -51,7 +51,10 @@ def replay_command(
     options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss)
     output_guard([trace_path, gains, thresholds]).check_all(
         [("--out", out), ("--out (residual series)", residuals_path_for(out))])
-    replayed = replay_trace(trace_path, options, out)
+    from forensic.cli.progress import progress
+
+    with progress(f"replaying {trace_path.name}", quiet=as_json):
+        replayed = replay_trace(trace_path, options, out)
     doc = replayed.findings
     if as_json:
         write_stdout(dumps_deterministic(doc))

@@ -12,13 +12,21 @@ from forensic.errors import ConfigError
 from forensic.kinds import IsolatorStart, LossPolicy
 from forensic.observer import DEFAULT_VARIANT, VARIANTS
 
+
+def _positive(value: float | None) -> float | None:
+    """An option value that must be a finite number > 0 (a usage error, exit 2, otherwise)."""
+    if value is not None and not (value > 0 and value < float("inf")):
+        raise typer.BadParameter(f"expected a finite number > 0, got {value}")
+    return value
+
+
 VariantOpt = Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")]
 GainsOpt = Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")]
 ThresholdsOpt = Annotated[Path | None, typer.Option("--thresholds", help="Thresholds file from `forensic calibrate`.")]
-JdsOpt = Annotated[float | None, typer.Option("--j-ds", help="V2X detection threshold on r_c, m^2 (default 0.25).")]
-JisOpt = Annotated[float | None, typer.Option("--j-is", help="V2I isolation threshold on |psi|, m (default 0.75).")]
+JdsOpt = Annotated[float | None, typer.Option("--j-ds", callback=_positive, help="V2X detection threshold on r_c, m^2 (default 0.25).")]
+JisOpt = Annotated[float | None, typer.Option("--j-is", callback=_positive, help="V2I isolation threshold on |psi|, m (default 0.75).")]
 ModeOpt = Annotated[str | None, typer.Option("--mode", help="Mode (name or index) where the trace has no mode_ref.")]
-GapOpt = Annotated[float, typer.Option("--gap", help="Longest step between samples that is not a data gap, s.")]
+GapOpt = Annotated[float, typer.Option("--gap", callback=_positive, help="Longest step between samples that is not a data gap, s.")]
 IsolatorStartOpt = Annotated[str | None, typer.Option(
     "--isolator-start", help=f"Isolator state at the V2X flag: {' or '.join(IsolatorStart)} (detector: as printed; "
     "default: detector for the paper variants, measured otherwise).")]

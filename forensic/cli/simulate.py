@@ -25,7 +25,7 @@ from reports.terminal import SafeConsole
 @app.command("scenarios")
 @handle_errors
 def scenarios_command(
-    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print JSON on stdout.", metavar="")] = False,
 ) -> None:
     """List the built-in attack scenarios."""
     if as_json:
@@ -55,7 +55,7 @@ def simulate_command(
     seed: Annotated[int | None, typer.Option("--seed", help="Seed of the uncertainty.")] = None,
     duration: Annotated[float | None, typer.Option("--duration", help="Simulated time in s.")] = None,
     rate: Annotated[float | None, typer.Option("--rate", help="Sample rate in Hz (default 10).")] = None,
-    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print a JSON summary on stdout.", metavar="")] = False,
     record: Annotated[
         Path | None,
         typer.Option("--record", help="Also write what a platoon recorder would log, no truth: LOG.mcap (MCAP, "

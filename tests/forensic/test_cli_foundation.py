@@ -41,8 +41,8 @@ def v2i_trace(tmp_path_factory: pytest.TempPathFactory, runner: CliRunner) -> tu
     return out, result
 
 
-def _one_line_error(result, *parts: str) -> None:
-    assert result.exit_code == EXIT_INPUT == 3, result.output
+def _one_line_error(result, *parts: str, code: int = EXIT_INPUT) -> None:
+    assert result.exit_code == code, result.output
     assert "Traceback" not in result.output
     lines = result.output.strip().splitlines()
     assert len(lines) == 1, result.output
@@ -140,7 +140,7 @@ def test_input_errors_are_one_line_exit_3(runner: CliRunner, tmp_path: Path) -> 
     _one_line_error(runner.invoke(app, ["simulate", str(bad), "--out", str(tmp_path / "y.parquet")]),
                     str(bad), "attacks[0].window_s: required")
     _one_line_error(runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path / "z.parquet"),
-                                        "--duration", "0"]), "--duration must be > 0")
+                                        "--duration", "0"]), "--duration must be > 0", code=2)  # usage
     _one_line_error(runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path)]), "is a folder")
     text = tmp_path / "notes.parquet"
     text.write_text("hello")

@@ -183,8 +183,8 @@ def test_not_a_trace(trace: Trace, tmp_path: Path) -> None:
     missing = tmp_path / "absent.parquet"
     with pytest.raises(TraceFormatError, match=rf"^{re.escape(str(missing))}: no such trace file"):
         read_trace(missing)
-    with pytest.raises(TraceFormatError, match="no such trace file"):
-        read_trace(tmp_path)  # a directory
+    with pytest.raises(TraceFormatError, match=rf"^{re.escape(str(tmp_path))}: is a folder, expected a trace file"):
+        read_trace(tmp_path)  # a directory is named as such, not as missing
 
 
 def test_new_metadata_and_summary(trace: Trace, tmp_path: Path) -> None:

@@ -63,7 +63,7 @@ def test_summary_lists_errors_and_logs(first_run: tuple[Path, int, str, str], in
     doc = json.loads((out / "summary.json").read_text())
     assert doc["format"] == "forensic.audit/1"
     assert doc["counts"] == {"found": 3, "audited": 2, "errors": 1, "attacked": 1, "model_departure": 0,
-                             "skipped": 3}
+                             "damaged": 0, "skipped": 3}
     rows = {Path(r["source"]).name: r for r in doc["logs"]}
     assert rows["garbage.bin"]["status"] == "error" and "garbage.bin" in rows["garbage.bin"]["error"]
     assert rows["mixed.parquet"]["attacked"] and rows["mixed.parquet"]["v2i_isolated"] == [6]
