@@ -16,7 +16,7 @@ AUDIT_FORMAT = "forensic.audit/1"
 #: Columns of summary.csv, in order.
 CSV_COLUMNS = ("name", "source", "kind", "format", "status", "attacked", "v2x_detected", "v2i_isolated",
                "v2v_only", "first_detection_s", "n_vehicles", "duration_s", "warnings", "report", "error",
-               "verdict", "integrity", "readable_percent", "messages_lost", "rows_damaged", "unread_bytes")
+               "integrity", "readable_percent", "messages_lost", "rows_damaged", "unread_bytes", "verdict")
 
 #: First characters that make a spreadsheet read a cell as a formula (or shift it).
 FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")

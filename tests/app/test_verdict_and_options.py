@@ -70,7 +70,7 @@ def test_a_log_without_v2v_is_not_an_attack_anywhere(inputs: Inputs, tmp_path: P
     doc = json.loads((out / "summary.json").read_text())
     assert doc["counts"]["attacked"] == 0 and doc["counts"]["model_departure"] == 1
     csv = (out / "summary.csv").read_text().splitlines()
-    assert csv[1].split(",")[5] == "false" and csv[1].split(",")[csv[0].split(",").index("verdict")] == "model_departure"
+    assert csv[1].split(",")[5] == "false" and csv[1].endswith(",model_departure")
     console = Console(record=True, force_terminal=True, color_system="truecolor", width=200)
     print_summary(doc, console)
     assert "\x1b[1;33m" in console.export_text(styles=True)  # bold yellow, not red
