@@ -290,11 +290,12 @@ def evidence_identity(bundle: Bundle) -> dict[str, Any]:
     t0 = int(tr["t0_ns"])
     dur = float(tr.get("duration_s") or 0.0)
     absolute = t0 >= EPOCH_FLOOR_NS
-    names = [os.path.basename(lg["path"].rstrip("/")) or lg["path"] for lg in logs]
+    paths = [str(lg["path"]) for lg in logs]
+    names = [os.path.basename(p.rstrip("/")) or p for p in paths]
     if sim is not None:
-        label = logs[0]["path"]
+        label = paths[0]
     elif len(names) > 1:
-        parent = os.path.basename(os.path.commonpath([lg["path"] for lg in logs]).rstrip("/"))
+        parent = os.path.basename(os.path.commonpath(paths).rstrip("/"))
         label = f"{parent or names[0]} ({len(names)} logs)"
     else:
         label = names[0] if names else "trace"

@@ -366,8 +366,8 @@ def legend(items: list[tuple[str, str, bool]] | list[tuple[str, str, bool, str]]
     out = [f'<svg viewBox="0 0 {width} {h}" width="{width}" height="{h}" '
            f'role="img" aria-label="legend" class="legend">']
     for k, item in enumerate(items):
-        label, color, strong = item[0], item[1], item[2]
-        dash = f' stroke-dasharray="{escape(item[3])}"' if len(item) > 3 and item[3] else ""
+        label, color, strong = str(item[0]), str(item[1]), bool(item[2])
+        dash = f' stroke-dasharray="{escape(str(item[3]))}"' if len(item) > 3 and item[3] else ""
         x = LEFT + (k % per_row) * col_w
         y = 4 + (k // per_row) * row_h
         sw = 3 if strong else 1.5
