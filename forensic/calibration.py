@@ -112,8 +112,10 @@ class CalibrationSetup:
         for p in self.profiles:
             name, mode = profile_spec(p)
             if name not in BUILTIN_PROFILES and not Path(name).is_file():
-                raise UsageError(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
-                                  "or a trace file TRACE.parquet[:MODE] (its vehicle 0 is the leader)")
+                # a path that is not there is a missing input (exit 3); any other name a usage error
+                kind = ConfigError if name.endswith(".parquet") or "/" in name else UsageError
+                raise kind(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
+                           "or a trace file TRACE.parquet[:MODE] (its vehicle 0 is the leader)")
             drive = _source_drive(name).duration_s
             if not 0 < self.duration_s <= drive / 2:
                 raise UsageError(f"--duration must be in (0, {drive / 2:g}] s (half the drive {p!r}), got {self.duration_s}")

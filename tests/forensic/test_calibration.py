@@ -145,10 +145,10 @@ def test_load_thresholds_reads_what_calibrate_writes(tmp_path) -> None:
 def test_calibrate_cli_rejects_bad_options() -> None:
     runner = CliRunner()
     result = runner.invoke(app, ["calibrate", "--runs", "4", "--pfa", "1.5"])
-    assert result.exit_code == 3
+    assert result.exit_code == 2  # an option value out of range is a usage error (README)
     assert "--pfa" in result.output
     result = runner.invoke(app, ["calibrate", "--runs", "4", "--profiles", "moon"])
-    assert result.exit_code == 3
+    assert result.exit_code == 2  # not a built-in profile nor a path: usage
     assert "moon" in result.output
     result = runner.invoke(app, ["calibrate", "--runs", "4", "--variant", "nope"])
     assert result.exit_code == 2 and "known variants" in result.output  # a usage error, as in replay and audit

@@ -123,7 +123,7 @@ def test_evaluate_cli_writes_json_and_a_safe_html_page(tmp_path) -> None:
     assert "default-src 'none'" in page and "<svg" in page and "<script" not in page
     assert "http://" not in page.replace("http://www.w3.org", "") and "https://" not in page
     bad = CliRunner().invoke(app, ["evaluate", "--runs", "24", "--variants", "bogus"])
-    assert bad.exit_code == 3 and "bogus" in bad.output
+    assert bad.exit_code == 2 and "bogus" in bad.output  # an unknown variant is a usage error
 
 
 def test_html_escapes_strings() -> None:

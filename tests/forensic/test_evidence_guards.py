@@ -132,5 +132,5 @@ def test_malformed_metadata_is_a_clear_error(trace_file: Path, tmp_path: Path, m
 @pytest.mark.parametrize("args", [["--seed", "-1"], ["--duration", "inf"], ["--rate", "1e9"]])
 def test_simulation_bounds(tmp_path: Path, args: list[str]) -> None:
     result = runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path / "s.parquet"), *args])
-    assert result.exit_code == 3 and "Traceback" not in result.output
+    assert result.exit_code == 2 and "Traceback" not in result.output  # out of range: a usage error
     assert not (tmp_path / "s.parquet").exists()

@@ -116,7 +116,7 @@ def test_cli_simulate_record_then_ingest(tmp_path: Path) -> None:
     res = runner.invoke(app, ["ingest", str(log), "--out", str(tmp_path / "i.parquet")])
     assert res.exit_code == 0, res.output
     res = runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path / "x.parquet"), "--impairments", "mid,high"])
-    assert res.exit_code == 3 and "one grade here" in res.output
+    assert res.exit_code == 2 and "one grade here" in res.output  # usage
     res = runner.invoke(app, ["simulate", "paper-v2i-fdi", "--out", str(tmp_path / "x.parquet"), "--impair", "gap=1"])
     assert res.exit_code == 3 and "--impair gap: unknown field" in res.output
 

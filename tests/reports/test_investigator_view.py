@@ -77,6 +77,7 @@ def test_banner_lists_every_warning_with_place_and_losses(damaged: dict[str, Pat
             assert w["message"] in text and f"{w['source']}: {w['location']}" in text
             assert f'<td class="num">{w["messages_lost"]}</td>' in banner.group(1)
         assert f"{doc['integrity']['readable_percent']:.1f} % of the recording could be read" in text
+        assert '<p class="headline damaged">No attack detected in the part that could be read' in page  # amber
 
 
 def test_terminal_report_has_identity_and_banner(damaged: dict[str, Path]) -> None:
