@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -154,6 +155,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "n_vehicles": len(result.vehicle_ids),
             "vehicle_ids": result.vehicle_ids,
             "warnings": len(trace.meta.get("warnings") or []),
+            "ingest_warnings": list(trace.meta.get("warnings") or []),
             "source_provenance": trace.meta.get("provenance", []),
             "attacks_recorded": trace.meta.get("attacks"),
         },
@@ -302,6 +304,12 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
     return events
 
 
+#: Residual columns that are never null (declared non-nullable in the Parquet schema).
+NON_NULL_COLUMNS = ("t_ns", "t_s", "vehicle", "vehicle_id", "v2x_flag", "v2i_flag", "mode_ref", "valid")
+#: The residual series' declared sort order.
+SORTED_BY = ("vehicle", "t_ns")
+
+
 def _series(result: ReplayResult) -> tuple[np.ndarray, np.ndarray]:
     """``(r_c, psi_m)``, each (1, K, n): a replay always keeps its series.
 
@@ -314,18 +322,13 @@ def _series(result: ReplayResult) -> tuple[np.ndarray, np.ndarray]:
     return out.r_c, out.psi_m
 
 
-#: Residual columns stored as float32 (about 7 significant digits: a residual of 1000 m^2 is
-#: kept to 1e-4 m^2; flags are computed from the float64 values before storing).
-FLOAT32_COLUMNS = ("r_m", "r_c", "psi_m", "u_dev_mps2")
-#: Rows per row group of the residual file (bounded memory while writing).
+#: Rows per row group of the residual file: the series is built and written one row group
+#: at a time, so writing it needs memory for one group, not for the whole table.
 ROW_GROUP_ROWS = 1 << 20
 
 
-def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS):
-    """The residual series as Arrow tables of at most ``rows`` rows, in file order
-    (follower, then time); NaN residuals are nulls."""
-    import pyarrow as pa
-
+def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS) -> Iterator[pl.DataFrame]:
+    """The residual series in file order (follower, then time), at most ``rows`` rows a piece."""
     out = result.outputs
     cfg = result.config
     r_c_all, psi_all = _series(result)
@@ -333,64 +336,88 @@ def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS):
     t_s = result.inputs.t_s
     mode = result.inputs.mode[0].astype(np.int8)
     step = max(1, min(K, rows))
-
-    def num(x: np.ndarray) -> pa.Array:
-        x32 = x.astype(np.float32)
-        return pa.array(x32, mask=np.isnan(x32))
-
     for j in range(n):
+        vid = str(result.vehicle_ids[j + 1])
         for k0 in range(0, K, step):
             k1 = min(k0 + step, K)
             r_c = r_c_all[0, k0:k1, j]
             psi = psi_all[0, k0:k1, j]
-            cols = {
-                "t_ns": pa.array(result.t_ns[k0:k1]),
-                "t_s": pa.array(t_s[k0:k1]),
-                "vehicle": pa.array(np.full(k1 - k0, j + 1, dtype=np.int16)),
-                "r_m": num(out.r_m[0, k0:k1, j] if out.r_m is not None else np.full(k1 - k0, np.nan)),
-                "r_c": num(r_c),
-                "psi_m": num(psi),
-                "v2x_flag": pa.array(np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds),
-                "v2i_flag": pa.array(np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is),
-                "mode_ref": pa.array(mode[k0:k1]),
-                "valid": pa.array(np.asarray(out.valid[0, k0:k1, j], dtype=bool)),
-            }
+            frame = pl.DataFrame({
+                "t_ns": result.t_ns[k0:k1],
+                "t_s": t_s[k0:k1],
+                "vehicle": np.full(k1 - k0, j + 1, dtype=np.int16),
+                "r_m": out.r_m[0, k0:k1, j] if out.r_m is not None else np.full(k1 - k0, np.nan),
+                "r_c": r_c,
+                "psi_m": psi,
+                "v2x_flag": np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds,
+                "v2i_flag": np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is,
+                "mode_ref": mode[k0:k1],
+                "valid": np.asarray(out.valid[0, k0:k1, j], dtype=bool),
+                "vehicle_id": np.full(k1 - k0, vid, dtype=object),
+            }, schema_overrides={"vehicle_id": pl.String})
             if out.deviation_mps2 is not None:
-                cols["u_dev_mps2"] = num(out.deviation_mps2[0, k0:k1, j])
-            yield pa.table(cols)
+                frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0, k0:k1, j]).fill_nan(None))
+            yield frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
+                                     pl.col("psi_m").fill_nan(None))
 
 
 def residual_frame(result: ReplayResult) -> pl.DataFrame:
-    """The residual series (docs/findings-format.md), one row per (follower, sample)."""
+    """The residual series (docs/findings-format.md), one row per (follower, sample).
+
+    Sorted by ``(vehicle, t_ns)``; ``vehicle_id`` is the follower's id as in the trace.
+    """
+    return pl.concat(list(_residual_pieces(result)))
+
+
+def write_residuals(frame: pl.DataFrame, path: str | os.PathLike[str], meta: dict[str, Any]) -> Path:
+    """Write the residual series as Parquet (zstd): non-null columns declared non-nullable,
+    the sort order ``(vehicle, t_ns)`` declared, ``meta`` under ``forensic.residuals``.
+
+    Raises:
+        ValueError: a column declared non-null holds a null (a bug, never input).
+    """
+    return write_residual_pieces([frame], path, meta)
+
+
+def write_residual_pieces(pieces: Iterable[pl.DataFrame], path: str | os.PathLike[str],
+                          meta: dict[str, Any]) -> Path:
+    """:func:`write_residuals` from pieces of the series in file order, one row group at a
+    time (pyarrow's ``ParquetWriter``): memory for one piece, not for the whole series.
+
+    Raises:
+        ValueError: a column declared non-null holds a null (a bug, never input).
+    """
     import pyarrow as pa
-
-    frame = pl.from_arrow(pa.concat_tables(list(_residual_pieces(result))))
-    assert isinstance(frame, pl.DataFrame)  # a table gives a frame
-    return frame
-
-
-def write_residuals(result: ReplayResult, path: Path, meta: dict[str, Any]) -> None:
-    """Write the residual series to ``path`` one row group at a time (memory bounded by
-    :data:`ROW_GROUP_ROWS`, not by the log), with ``meta`` as the ``forensic.residuals``
-    key-value metadata."""
     import pyarrow.parquet as pq
 
+    out = Path(path)
     writer = None
     try:
-        for piece in _residual_pieces(result):
+        for piece in pieces:
+            table = piece.to_arrow()
+            fields = [f.with_nullable(f.name not in NON_NULL_COLUMNS) for f in table.schema]
+            schema = pa.schema(fields, metadata={RESIDUALS_KEY.encode(): json.dumps(meta, sort_keys=True).encode()})
+            for name in NON_NULL_COLUMNS:
+                if table.column(name).null_count:
+                    raise ValueError(f"residual column {name} holds nulls")
+            table = pa.Table.from_arrays(table.columns, schema=schema)
             if writer is None:
-                schema = piece.schema.with_metadata({RESIDUALS_KEY: json.dumps(meta, sort_keys=True)})
-                writer = pq.ParquetWriter(path, schema, compression="zstd")
-            writer.write_table(piece.replace_schema_metadata(schema.metadata))
+                sorting = [pq.SortingColumn(table.schema.get_field_index(c)) for c in SORTED_BY]
+                writer = pq.ParquetWriter(out, table.schema, compression="zstd", sorting_columns=sorting)
+            writer.write_table(table)
     finally:
         if writer is not None:
             writer.close()
+    return out
 
 
 def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
                    out_path: str | os.PathLike[str],
                    extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None) -> dict[str, Any]:
     """Write ``FINDINGS.json`` and the residual series beside it; return the findings.
+
+    The residual series' metadata records ``inputs`` (the trace's path as given, sha256 and
+    size), so the series can be tied to its trace without the findings.
 
     Args:
         extra_inputs: ``(role, path)`` of other files the replay read (gains, thresholds);
@@ -399,9 +426,14 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     res_path = residuals_path_for(out)
+    inputs = []
+    if trace_path is not None:
+        tp = Path(trace_path)
+        inputs.append({"path": str(tp), "role": "trace", "sha256": sha256_file(tp), "size_bytes": tp.stat().st_size})
     meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.j_ds, "J_IS": result.config.j_is},
-            "variant": result.config.variant, "tool_version": __version__}
-    write_residuals(result, res_path, meta)
+            "variant": result.config.variant, "tool_version": __version__, "inputs": inputs,
+            "sorted_by": list(SORTED_BY), "vehicle_ids": [str(v) for v in result.vehicle_ids]}
+    write_residual_pieces(_residual_pieces(result), res_path, meta)
     doc = build_findings(result, trace, trace_path, res_path)
     for role, path in extra_inputs or []:
         if path is not None:
