@@ -34,25 +34,25 @@ threshold).
 
 from __future__ import annotations
 
-import functools
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy import signal as sps
-from scipy.integrate import quad
-from scipy.linalg import expm, solve_discrete_lyapunov
-from scipy.optimize import brentq
-from scipy.special import ndtr
 
 from forensic.model import PlatoonModel
+from forensic.noise_estimation import (
+    NoiseEstimate,
+    blend_weights,
+    estimate_noise,
+    kinematic_disturbance,
+    robust_sigma,
+    upcrossing_threshold,
+)
+from forensic.state_filter import StateVariableFilter
 
-#: Robust scale of a Gaussian from the median absolute deviation.
-_MAD_TO_SIGMA = 1.4826
-_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
-#: Third differences of white noise: variance 1 + 9 + 9 + 1 = 20 times the noise variance.
-_D3_GAIN = np.sqrt(20.0)
+__all__ = ["ControlResidualResult", "LawCoefficients", "NoiseEstimate", "NoiseOptions", "StateVariableFilter",
+           "blend_weights", "control_residuals", "estimate_noise", "kinematic_disturbance", "law_coefficients",
+           "robust_sigma", "upcrossing_threshold"]
 
 
 @dataclass(frozen=True)
@@ -126,245 +126,6 @@ class NoiseOptions:
                 "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
                 "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
                 "speed_acceleration_blend": "noise-optimal"}
-
-
-# --------------------------------------------------------------------------------------
-# Noise and bias estimation
-# --------------------------------------------------------------------------------------
-
-@dataclass
-class NoiseEstimate:
-    """Each vehicle's measurement noise and biases, estimated from its own samples.
-
-    Attributes:
-        gap_m, speed_mps, accel_mps2: (B, n+1) noise standard deviations (column 0, the
-            leader, has no gap: 0).
-        accel_bias_mps2: (B, n+1) accelerometer bias (mean measured acceleration minus the
-            mean rate of change of the measured speed).
-        rel_speed_bias_mps: (B, n) bias of ``v_{i-1} - v_i`` (mean measured speed difference
-            minus the mean rate of change of the measured gap), for followers 1..n.
-    """
-
-    gap_m: np.ndarray
-    speed_mps: np.ndarray
-    accel_mps2: np.ndarray
-    accel_bias_mps2: np.ndarray
-    rel_speed_bias_mps: np.ndarray
-
-
-def robust_sigma(x: np.ndarray, axis: int = 1) -> np.ndarray:
-    """White-noise standard deviation of ``x`` (NaN where absent) from its third differences.
-
-    Args:
-        x: samples with time along ``axis``.
-
-    Returns:
-        ``1.4826 MAD(Delta^3 x) / sqrt(20)`` with the time axis removed (0 with fewer than
-        8 finite differences). A smooth signal adds little: its third difference is of the
-        order of ``dt^3`` times its third derivative.
-    """
-    d3 = np.diff(x, n=3, axis=axis)
-    with warnings.catch_warnings():  # columns without data (the leader's gap): NaN, then 0
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(d3, axis=axis, keepdims=True)
-        mad = np.nanmedian(np.abs(d3 - med), axis=axis)
-    count = np.isfinite(d3).sum(axis=axis)
-    return np.where(count >= 8, np.nan_to_num(mad) * _MAD_TO_SIGMA / _D3_GAIN, 0.0)
-
-
-def _integral_slope(rate: np.ndarray, level: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-    """Mean of ``rate`` minus the mean slope of ``level`` over each column's finite span.
-
-    Arrays (B, K, m), time along axis 1; uses the trapezoidal integral over samples where
-    both are finite and consecutive. Returns (B, m) (0 where under 2 s of data).
-    """
-    ok = np.isfinite(rate) & np.isfinite(level)
-    pair = ok[:, 1:] & ok[:, :-1]
-    dt = np.diff(t_s)[None, :, None]
-    r = np.nan_to_num(rate)
-    lv = np.nan_to_num(level)
-    span = np.where(pair, dt, 0.0).sum(axis=1)
-    integral = np.where(pair, 0.5 * (r[:, 1:] + r[:, :-1]) * dt, 0.0).sum(axis=1)
-    change = np.where(pair, lv[:, 1:] - lv[:, :-1], 0.0).sum(axis=1)
-    with np.errstate(all="ignore"):
-        bias = (integral - change) / span
-    return np.where(span >= 2.0, bias, 0.0)
-
-
-def estimate_noise(t_s: np.ndarray, gap_m: np.ndarray, speed_mps: np.ndarray,
-                   accel_mps2: np.ndarray) -> NoiseEstimate:
-    """Estimate every vehicle's noise levels and biases from its own samples.
-
-    Args:
-        t_s: (K,) sample times, s.
-        gap_m, speed_mps, accel_mps2: (B, K, n+1) measurements (NaN where absent).
-
-    Returns:
-        The estimate; biases from kinematic consistency, which an attack on a controller
-        does not break (it changes what the vehicle does, not how its sensors relate).
-    """
-    gap = np.asarray(gap_m, dtype=float).copy()
-    gap[:, :, 0] = np.nan
-    accel_bias = _integral_slope(accel_mps2, speed_mps, t_s)
-    rel = speed_mps[:, :, :-1] - speed_mps[:, :, 1:]
-    rel_bias = _integral_slope(rel, gap[:, :, 1:], t_s)
-    return NoiseEstimate(robust_sigma(gap), robust_sigma(speed_mps), robust_sigma(accel_mps2),
-                         accel_bias, rel_bias)
-
-
-# --------------------------------------------------------------------------------------
-# The state-variable filter
-# --------------------------------------------------------------------------------------
-
-class StateVariableFilter:
-    """``F(s) = 1 / (tau s + 1)^3`` with states ``[x_f, x_f', x_f'']``, discretised exactly.
-
-    A measured signal is held first-order (linear between samples), a received message
-    zero-order; each step length is discretised once (matrix exponential) and cached.
-    """
-
-    def __init__(self, tau_s: float) -> None:
-        self.tau_s = float(tau_s)
-        t = self.tau_s
-        self.A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1 / t**3, -3 / t**2, -3 / t]])
-        self.B = np.array([0.0, 0.0, 1 / t**3])
-        self._cache: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-
-    def step(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(Phi (3,3), g_now (3,), g_next (3,))`` with ``x+ = Phi x + g_now w_k + g_next w_{k+1}``."""
-        key = (int(round(dt_s * 1e9)), first_order)
-        hit = self._cache.get(key)
-        if hit is None:
-            big = np.zeros((5, 5))
-            big[:3, :3] = self.A * dt_s
-            big[:3, 3] = self.B * dt_s
-            big[3, 4] = 1.0
-            E = expm(big)
-            Phi, g_const, g_ramp = E[:3, :3], E[:3, 3], E[:3, 4]
-            hit = (Phi, g_const - g_ramp, g_ramp) if first_order else (Phi, g_const, np.zeros(3))
-            self._cache[key] = hit
-        return hit
-
-    def run(self, w: np.ndarray, t_s: np.ndarray, restart: np.ndarray, first_order: bool) -> np.ndarray:
-        """Filter columns of ``w`` along time (the reference path: one step at a time).
-
-        Args:
-            w: (K, N) input signals (finite where ``restart`` or running).
-            t_s: (K,) sample times, s.
-            restart: (K, N) start from steady state at this sample (``[w_k, 0, 0]``).
-            first_order: first-order hold of the input (measurements), else zero-order.
-
-        Returns:
-            (K, 3, N) filter states: filtered signal, its first and second derivative.
-        """
-        K, N = w.shape
-        out = np.empty((K, 3, N))
-        x = np.zeros((3, N))
-        dt = np.diff(t_s)
-        for k in range(K):
-            rs = restart[k]
-            if rs.any():
-                x[:, rs] = 0.0
-                x[0, rs] = w[k, rs]
-            out[k] = x
-            if k == K - 1:
-                break
-            Phi, g0, g1 = self.step(float(dt[k]), first_order)
-            x = Phi @ x + np.outer(g0, w[k]) + np.outer(g1, w[k + 1])
-        return out
-
-    def run_compiled(self, w: np.ndarray, t_s: np.ndarray, restart: np.ndarray, first_order: bool) -> np.ndarray:
-        """:meth:`run` compiled (:func:`forensic.bank_kernel.svf_run`): any steps, restarts
-        at data gaps; the same arguments and result (to rounding)."""
-        from forensic.bank_kernel import svf_run
-
-        K = w.shape[0]
-        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * 1e9).astype(np.int64)
-        uniq, idx = np.unique(dt_ns, return_inverse=True)
-        steps = [self.step(float(d) / 1e9, first_order) for d in uniq] or [self.step(0.1, first_order)]
-        tables = tuple(np.array([s[i] for s in steps]) for i in range(3))
-        dt_index = np.zeros(K, dtype=np.int64)
-        dt_index[:K - 1] = idx
-        return svf_run(w, dt_index, tables, restart)
-
-    def run_uniform(self, w: np.ndarray, dt_s: float, first_order: bool) -> np.ndarray:
-        """The same on a uniform grid from steady state at the first sample, with
-        :func:`scipy.signal.lfilter` (compiled, no per-sample Python).
-
-        Args:
-            w: (K, N) input signals, all finite.
-
-        Returns:
-            (K, 3, N), equal to :meth:`run` with a restart at sample 0 only (to rounding).
-        """
-        Phi, g0, g1 = self.step(dt_s, first_order)
-        # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
-        Bd = (Phi @ g1 + g0)[:, None]
-        out = np.empty((w.shape[0], 3, w.shape[1]))
-        for j in range(3):
-            b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
-            b = np.atleast_1d(np.squeeze(b))
-            zi = _zi_for_constant(b, a, w[0])  # steady state at the first value: [w_0, 0, 0]
-            out[:, j, :], _ = sps.lfilter(b, a, w, axis=0, zi=zi)
-        return out
-
-    def stationary(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray]:
-        """Covariance of the states for unit-variance white samples, and the lag-one
-        covariance ``Cov(x_{k+1}, x_k)``: (3, 3) each."""
-        Phi, g0, g1 = self.step(dt_s, first_order)
-        Bd = Phi @ g1 + g0
-        P_xi = solve_discrete_lyapunov(Phi, np.outer(Bd, Bd))
-        P = P_xi + np.outer(g1, g1)
-        lag1 = Phi @ P_xi + np.outer(Bd, g1)
-        return P, lag1
-
-
-def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:
-    """Initial conditions of :func:`scipy.signal.lfilter` (transposed direct form II) for
-    the steady state of a constant input ``w0`` (N,): (len(a) - 1, N)."""
-    n = len(a) - 1
-    b = np.concatenate([b, np.zeros(n + 1 - len(b))]) if len(b) < n + 1 else b
-    # Steady state y = G w0, G = sum(b) / sum(a); z_i = sum_{j>i} (b_j w0 - a_j y).
-    gain = np.sum(b) / np.sum(a)
-    z = np.empty((n, w0.size))
-    for i in range(n):
-        z[i] = np.sum(b[i + 1:]) * w0 - np.sum(a[i + 1:]) * gain * w0
-    return z
-
-
-# --------------------------------------------------------------------------------------
-# Thresholds from a false-alarm rate
-# --------------------------------------------------------------------------------------
-
-def upcrossing_threshold(rate_per_h: float, dt_s: float, lag1_corr: float) -> float:
-    """The level ``gamma`` (in standard deviations) that a stationary Gaussian sequence
-    sampled every ``dt_s`` leaves ``|z| <= gamma`` at ``rate_per_h`` times an hour.
-
-    Per sample, ``P(|z_k| > gamma, |z_{k-1}| <= gamma) = 2 (Q(gamma) - P(z_k > gamma,
-    z_{k-1} > gamma))`` for lag-one correlation ``lag1_corr`` (the two tails are disjoint
-    for the levels of interest). Solved on [1, 12] (Brent).
-    """
-    return _upcrossing_threshold(float(rate_per_h), float(dt_s), float(np.floor(lag1_corr * 1000.0) / 1000.0))
-
-
-@functools.lru_cache(maxsize=4096)
-def _upcrossing_threshold(rate_per_h: float, dt_s: float, c: float) -> float:
-    """:func:`upcrossing_threshold` with the correlation rounded down to 1e-3 (conservative:
-    less correlation, more crossings)."""
-    per_sample = rate_per_h * dt_s / 3600.0
-    c = min(max(c, -0.999), 0.999999)
-    s = np.sqrt(1.0 - c * c)
-
-    def entries(g: float) -> float:
-        # P(z_{k-1} <= g < z_k) = int_{-inf}^{g} phi(x) Q((g - c x) / s) dx, integrated
-        # directly (the difference of two tail probabilities cancels badly when c -> 1).
-        val, _ = quad(lambda x: np.exp(-0.5 * x * x) * _INV_SQRT_2PI * ndtr((c * x - g) / s), g - 40.0, g,
-                      limit=200, points=[g - s])
-        return 2.0 * val
-
-    if entries(1.0) <= per_sample:
-        return 1.0
-    return float(brentq(lambda g: np.log(entries(g)) - np.log(per_sample), 1.0, 12.0, xtol=1e-6))
 
 
 @dataclass(frozen=True)
@@ -451,69 +212,6 @@ class ControlResidualResult:
 def _tm(x: np.ndarray) -> np.ndarray:
     """(B, K, ...) -> (K, B, ...) view."""
     return np.swapaxes(x, 0, 1)
-
-
-def blend_weights(coef: np.ndarray, P: np.ndarray, sigma_accel: np.ndarray, sigma_speed: np.ndarray,
-                  kinematic_q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Weights on a vehicle's filtered acceleration and speed states that estimate
-    ``coef . [a, a', a'']`` with the least noise.
-
-    ``a`` and ``a'`` are measured twice, as the filtered acceleration and as the derivatives
-    of the filtered speed (``a = v'``); the mix ``lambda_j a^(j) + (1 - lambda_j) v^(j+1)``
-    (``j`` = 0, 1; ``a''`` from the acceleration only) minimises the variance from the
-    accelerometer's noise, the speed's noise and the kinematic inconsistency ``v' - a``
-    (a disturbance of the speed dynamics, of white-noise variance ``kinematic_q`` per sample).
-
-    Args:
-        coef: (3,) coefficients on ``[a, a', a'']``.
-        P: (3, 3) filter-state covariance for unit white input.
-        sigma_accel, sigma_speed, kinematic_q: (M,) noise levels (m/s^2, m/s, (m/s^2)^2)
-            of M vehicles.
-
-    Returns:
-        ``(w_accel, w_speed, w_kinematic)``: (3, M) weights on the acceleration states, on
-        the speed states ``[v, v', v'']``, and the weights through which the kinematic
-        disturbance enters (for the variance).
-    """
-    c0, c1, c2 = (float(x) for x in coef)
-    a0, b0, q0 = np.array([0.0, 0.0, c2]), np.array([0.0, c0, c1]), np.array([c0, c1, 0.0])
-    Da = np.array([[c0, 0.0], [0.0, c1], [0.0, 0.0]])
-    Dv = np.array([[0.0, 0.0], [-c0, 0.0], [0.0, -c1]])
-    Dq = np.array([[-c0, 0.0], [0.0, -c1], [0.0, 0.0]])
-    sa2 = np.maximum(np.asarray(sigma_accel, dtype=float), 1e-6) ** 2
-    sv2 = np.maximum(np.asarray(sigma_speed, dtype=float), 1e-6) ** 2
-    q = np.maximum(np.asarray(kinematic_q, dtype=float), 0.0)
-    M = sa2.size
-    wa, wv, wq = np.empty((3, M)), np.empty((3, M)), np.empty((3, M))
-    for m in range(M):
-        Hm = sa2[m] * Da.T @ P @ Da + sv2[m] * Dv.T @ P @ Dv + q[m] * Dq.T @ P @ Dq
-        g = sa2[m] * Da.T @ P @ a0 + sv2[m] * Dv.T @ P @ b0 + q[m] * Dq.T @ P @ q0
-        lam = np.clip(np.linalg.lstsq(Hm, -g, rcond=None)[0], 0.0, 1.0)
-        wa[:, m], wv[:, m], wq[:, m] = a0 + Da @ lam, b0 + Dv @ lam, q0 + Dq @ lam
-    return wa, wv, wq
-
-
-def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok: np.ndarray, P: np.ndarray,
-                          sigma_speed: np.ndarray, sigma_accel: np.ndarray) -> np.ndarray:
-    """White-noise variance per sample of a disturbance of the speed dynamics (``v' = a + w``),
-    from the filtered ``v' - a`` beyond what the measurement noise explains.
-
-    Args:
-        speed_states, accel_states: (K, 3, B, m) filtered speed and acceleration.
-        ok: (K, B, m) samples to use.
-        P: (3, 3) filter-state covariance for unit white input.
-        sigma_speed, sigma_accel: (B, m) measurement noise.
-
-    Returns:
-        (B, m) variance (0 when the measurement noise explains it all).
-    """
-    k = np.where(ok, speed_states[:, 1] - accel_states[:, 0], np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(k, axis=0)
-        sd = _MAD_TO_SIGMA * np.nanmedian(np.abs(k - med), axis=0)
-    predicted = sigma_speed**2 * P[1, 1] + sigma_accel**2 * P[0, 0]
-    return np.nan_to_num(np.maximum(sd**2 - predicted, 0.0) / P[0, 0])
 
 
 @dataclass

@@ -1,0 +1,129 @@
+"""The third-order state-variable filter ``1 / (tau s + 1)^3``: a signal and its first two
+derivatives without numeric differentiation, discretised exactly per step."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal as sps
+from scipy.linalg import expm, solve_discrete_lyapunov
+
+# --------------------------------------------------------------------------------------
+# The state-variable filter
+# --------------------------------------------------------------------------------------
+
+class StateVariableFilter:
+    """``F(s) = 1 / (tau s + 1)^3`` with states ``[x_f, x_f', x_f'']``, discretised exactly.
+
+    A measured signal is held first-order (linear between samples), a received message
+    zero-order; each step length is discretised once (matrix exponential) and cached.
+    """
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = float(tau_s)
+        t = self.tau_s
+        self.A = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-1 / t**3, -3 / t**2, -3 / t]])
+        self.B = np.array([0.0, 0.0, 1 / t**3])
+        self._cache: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+
+    def step(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(Phi (3,3), g_now (3,), g_next (3,))`` with ``x+ = Phi x + g_now w_k + g_next w_{k+1}``."""
+        key = (int(round(dt_s * 1e9)), first_order)
+        hit = self._cache.get(key)
+        if hit is None:
+            big = np.zeros((5, 5))
+            big[:3, :3] = self.A * dt_s
+            big[:3, 3] = self.B * dt_s
+            big[3, 4] = 1.0
+            E = expm(big)
+            Phi, g_const, g_ramp = E[:3, :3], E[:3, 3], E[:3, 4]
+            hit = (Phi, g_const - g_ramp, g_ramp) if first_order else (Phi, g_const, np.zeros(3))
+            self._cache[key] = hit
+        return hit
+
+    def run(self, w: np.ndarray, t_s: np.ndarray, restart: np.ndarray, first_order: bool) -> np.ndarray:
+        """Filter columns of ``w`` along time (the reference path: one step at a time).
+
+        Args:
+            w: (K, N) input signals (finite where ``restart`` or running).
+            t_s: (K,) sample times, s.
+            restart: (K, N) start from steady state at this sample (``[w_k, 0, 0]``).
+            first_order: first-order hold of the input (measurements), else zero-order.
+
+        Returns:
+            (K, 3, N) filter states: filtered signal, its first and second derivative.
+        """
+        K, N = w.shape
+        out = np.empty((K, 3, N))
+        x = np.zeros((3, N))
+        dt = np.diff(t_s)
+        for k in range(K):
+            rs = restart[k]
+            if rs.any():
+                x[:, rs] = 0.0
+                x[0, rs] = w[k, rs]
+            out[k] = x
+            if k == K - 1:
+                break
+            Phi, g0, g1 = self.step(float(dt[k]), first_order)
+            x = Phi @ x + np.outer(g0, w[k]) + np.outer(g1, w[k + 1])
+        return out
+
+    def run_compiled(self, w: np.ndarray, t_s: np.ndarray, restart: np.ndarray, first_order: bool) -> np.ndarray:
+        """:meth:`run` compiled (:func:`forensic.bank_kernel.svf_run`): any steps, restarts
+        at data gaps; the same arguments and result (to rounding)."""
+        from forensic.bank_kernel import svf_run
+
+        K = w.shape[0]
+        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * 1e9).astype(np.int64)
+        uniq, idx = np.unique(dt_ns, return_inverse=True)
+        steps = [self.step(float(d) / 1e9, first_order) for d in uniq] or [self.step(0.1, first_order)]
+        tables = tuple(np.array([s[i] for s in steps]) for i in range(3))
+        dt_index = np.zeros(K, dtype=np.int64)
+        dt_index[:K - 1] = idx
+        return svf_run(w, dt_index, tables, restart)
+
+    def run_uniform(self, w: np.ndarray, dt_s: float, first_order: bool) -> np.ndarray:
+        """The same on a uniform grid from steady state at the first sample, with
+        :func:`scipy.signal.lfilter` (compiled, no per-sample Python).
+
+        Args:
+            w: (K, N) input signals, all finite.
+
+        Returns:
+            (K, 3, N), equal to :meth:`run` with a restart at sample 0 only (to rounding).
+        """
+        Phi, g0, g1 = self.step(dt_s, first_order)
+        # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
+        Bd = (Phi @ g1 + g0)[:, None]
+        out = np.empty((w.shape[0], 3, w.shape[1]))
+        for j in range(3):
+            b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
+            b = np.atleast_1d(np.squeeze(b))
+            zi = _zi_for_constant(b, a, w[0])  # steady state at the first value: [w_0, 0, 0]
+            out[:, j, :], _ = sps.lfilter(b, a, w, axis=0, zi=zi)
+        return out
+
+    def stationary(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray]:
+        """Covariance of the states for unit-variance white samples, and the lag-one
+        covariance ``Cov(x_{k+1}, x_k)``: (3, 3) each."""
+        Phi, g0, g1 = self.step(dt_s, first_order)
+        Bd = Phi @ g1 + g0
+        P_xi = solve_discrete_lyapunov(Phi, np.outer(Bd, Bd))
+        P = P_xi + np.outer(g1, g1)
+        lag1 = Phi @ P_xi + np.outer(Bd, g1)
+        return P, lag1
+
+
+def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:
+    """Initial conditions of :func:`scipy.signal.lfilter` (transposed direct form II) for
+    the steady state of a constant input ``w0`` (N,): (len(a) - 1, N)."""
+    n = len(a) - 1
+    b = np.concatenate([b, np.zeros(n + 1 - len(b))]) if len(b) < n + 1 else b
+    # Steady state y = G w0, G = sum(b) / sum(a); z_i = sum_{j>i} (b_j w0 - a_j y).
+    gain = np.sum(b) / np.sum(a)
+    z = np.empty((n, w0.size))
+    for i in range(n):
+        z[i] = np.sum(b[i + 1:]) * w0 - np.sum(a[i + 1:]) * gain * w0
+    return z
+
+
