@@ -159,6 +159,12 @@ def _regular_size(path: Path) -> int | None:
     return st.st_size if stat.S_ISREG(st.st_mode) else None
 
 
+#: A file a findings document names (trace, residual series) is hashed and read only up to this
+#: size unless the user names it: a crafted findings file cannot make a report hash a huge or
+#: sparse file (a one-day, 12-vehicle, 10 Hz trace is about 0.1 GB).
+MAX_NAMED_FILE_BYTES = 4 << 30
+
+
 def _verify(bundle: Bundle, role: str, path: Path, expected: str | None, expected_size: int | None = None,
             trusted: bool = False) -> SourceFile | None:
     """Check a file the findings name against its recorded size and sha256 *before* it is read.
@@ -176,6 +182,11 @@ def _verify(bundle: Bundle, role: str, path: Path, expected: str | None, expecte
         bundle.sources.append(SourceFile(role, str(path), None, expected, "mismatch"))
         bundle.warn(role, str(path), f"size {size} B differs from {expected_size} B recorded in the findings; "
                     "not the replayed file, not read")
+        return None
+    if size > MAX_NAMED_FILE_BYTES and not trusted:
+        bundle.sources.append(SourceFile(role, str(path), None, expected, "rejected"))
+        bundle.warn(role, str(path), f"{size} B: larger than the {MAX_NAMED_FILE_BYTES} B a report hashes for a "
+                    "file its findings name; not read (name it explicitly to use it)")
         return None
     actual = sha256_file(path)
     if expected is None:

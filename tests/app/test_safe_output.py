@@ -118,9 +118,11 @@ def test_report_checks_the_trace_before_reading_it(inputs: Inputs, tmp_path: Pat
             data = bytearray(inputs.trace.read_bytes())
             data[size // 2] ^= 0xFF
             target.write_bytes(bytes(data))
-        elif make == "sparse":  # a huge sparse file: never hashed
+        elif make in ("sparse", "sparse-claimed"):  # a huge sparse file: never hashed
             with open(target, "wb") as handle:
                 handle.truncate(50 * 2**30)
+            if make == "sparse-claimed":  # the crafted findings claim its size too
+                trace_rec["size_bytes"] = 50 * 2**30
         elif make == "fifo":
             os.mkfifo(target)
         trace_rec["path"] = str(target)
@@ -130,7 +132,7 @@ def test_report_checks_the_trace_before_reading_it(inputs: Inputs, tmp_path: Pat
         return json.loads(stdout)
 
     for make, expected in (("changed", "not read"), ("sparse", "not the replayed file"),
-                           ("fifo", "not a regular file")):
+                           ("sparse-claimed", "larger than"), ("fifo", "not a regular file")):
         incidents = report_with_trace(make)
         trace_src = next(s for s in incidents["sources"] if s["role"] == "trace")
         assert trace_src["status"] in ("mismatch", "rejected"), (make, trace_src)
