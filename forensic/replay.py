@@ -318,10 +318,10 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
         if user_set:
             source["note"] = "thresholds given by the user are kept"
         else:
-            _, report = estimate_impairments(trace, calibration)
-            source["impairments"] = report
-            if calibration.policy == "calibrated" or needs_calibration(report, calibration):
-                cal = self_calibrate(trace, config, calibration, default_mode)
+            estimate = estimate_impairments(trace, calibration)
+            source["impairments"] = estimate[1]
+            if calibration.policy == "calibrated" or needs_calibration(estimate[1], calibration):
+                cal = self_calibrate(trace, config, calibration, default_mode, estimate)
                 config = replace(config, J_DS=config.J_DS if config.J_DS is not None else cal["J_DS"],
                                  J_IS=config.J_IS if config.J_IS is not None else cal["J_IS"])
                 source.update(applied="calibrated", calibration=cal)

@@ -226,7 +226,8 @@ def _mode_plan(trace: Any) -> tuple[int, tuple[tuple[float, int], ...]]:
 
 
 def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | None = None,
-                   default_mode: int | None = None) -> dict[str, Any]:
+                   default_mode: int | None = None,
+                   estimate: tuple[Impairments, dict[str, Any]] | None = None) -> dict[str, Any]:
     """Thresholds for this log: nominal drives of its platoon with its impairments.
 
     Args:
@@ -235,6 +236,7 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
             thresholds are ignored.
         options: the calibration settings.
         default_mode: the mode to simulate when the trace has no ``mode_ref``.
+        estimate: :func:`estimate_impairments` of this trace and options, if already made.
 
     Returns:
         ``{"J_DS", "J_IS", "runs", "pfa_per_vehicle", "impairments", "maxima": {...}}``
@@ -251,7 +253,7 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
 
     opts = options or SelfCalibrationOptions()
     opts.validate()
-    imp, report = estimate_impairments(trace, opts)
+    imp, report = estimate if estimate is not None else estimate_impairments(trace, opts)
     leader = profile_from_trace(trace)
     summary = summarize(trace)
     rate = float(summary["sample_rate_hz"] or 10.0)
