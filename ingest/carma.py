@@ -46,6 +46,7 @@ from ingest.v2x_vehicle import (
     VehicleLog,
     as_float,
     as_int,
+    folder_holds_a_log,
     get,
     id_hex,
     need,
@@ -355,12 +356,8 @@ class CarmaIngester(Ingester):
     per_vehicle = True
 
     def sniff(self, path: Path, head: bytes) -> bool:
-        if path.is_dir() and not (path / "metadata.yaml").is_file():
-            try:
-                return sum(1 for q in path.iterdir() if _accept(q)) >= 1
-            except OSError:
-                return False
-        return is_carma_bag(path, head)
+        in_folder = folder_holds_a_log(path, _accept)
+        return is_carma_bag(path, head) if in_folder is None else in_folder
 
     def ingest(self, paths: Sequence[Path], options: IngestOptions) -> Trace:
         """Read per-vehicle CARMA bags (or folders of them) into one trace.

@@ -28,7 +28,17 @@ from ingest.carma import _bag_topics, expand
 from ingest.registry import Ingester, IngestOptions, read_head, register
 from ingest.rosbag_log import ROS1_MAGIC, read_bag
 from ingest.v2x_common import WarningLog
-from ingest.v2x_vehicle import MISSING, FieldError, Handler, RawCollector, V2VRecord, as_int, get, need
+from ingest.v2x_vehicle import (
+    MISSING,
+    FieldError,
+    Handler,
+    RawCollector,
+    V2VRecord,
+    as_int,
+    folder_holds_a_log,
+    get,
+    need,
+)
 
 #: Topic suffixes: sent CAMs, received CAMs.
 SENT_SUFFIXES = ("/cam/in", "/v2x/cam_tx")
@@ -165,12 +175,8 @@ class EtsiCamIngester(Ingester):
     per_vehicle = True
 
     def sniff(self, path: Path, head: bytes) -> bool:
-        if path.is_dir() and not (path / "metadata.yaml").is_file():
-            try:
-                return any(_accept(q) for q in path.iterdir())
-            except OSError:
-                return False
-        return is_cam_log(path, head)
+        in_folder = folder_holds_a_log(path, _accept)
+        return is_cam_log(path, head) if in_folder is None else in_folder
 
     def ingest(self, paths: Sequence[Path], options: IngestOptions) -> Trace:
         """Read per-vehicle CAM logs into one trace.

@@ -34,6 +34,7 @@ from ingest.v2x_vehicle import (
     V2VRecord,
     as_float,
     as_int,
+    folder_holds_a_log,
     get,
     id_hex,
     need,
@@ -200,12 +201,8 @@ class J2735JsonIngester(Ingester):
     per_vehicle = True
 
     def sniff(self, path: Path, head: bytes) -> bool:
-        if path.is_dir():
-            try:
-                return any(_accept(q) for q in path.iterdir())
-            except OSError:
-                return False
-        return is_ode_bsm(head)
+        in_folder = folder_holds_a_log(path, _accept, ros2_bag_is_one_log=False)
+        return is_ode_bsm(head) if in_folder is None else in_folder
 
     def ingest(self, paths: Sequence[Path], options: IngestOptions) -> Trace:
         """Read per-vehicle ODE BSM logs into one trace.

@@ -313,3 +313,17 @@ class RawCollector(Collector):
         self.warnings.add(str(self.log.path), f"topic {topic}, message {n}, log time {log_time_ns} ns",
                           f"{name} unavailable (sentinel value or presence bit clear): null, not 0",
                           key=f"{topic}|unavailable|{name}", code="unavailable")
+
+
+def folder_holds_a_log(path: Path, accept: Callable[[Path], bool], ros2_bag_is_one_log: bool = True) -> bool | None:
+    """Sniff a folder of per-vehicle logs: True when some entry is a log ``accept`` takes.
+
+    Returns None when ``path`` is not such a folder (a file, or a ROS 2 bag folder, which is
+    one log, when ``ros2_bag_is_one_log``), so the caller sniffs it as a single log.
+    """
+    if not path.is_dir() or (ros2_bag_is_one_log and (path / "metadata.yaml").is_file()):
+        return None
+    try:
+        return any(accept(q) for q in path.iterdir())
+    except OSError:
+        return False
