@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from forensic import paper
-from forensic.control_residual import NoiseOptions
+from forensic.control_law import NoiseOptions
 from forensic.errors import ConfigError, ModelError
 from forensic.model import PlatoonModel, matrices_for
 

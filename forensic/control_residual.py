@@ -26,10 +26,19 @@ its first two derivatives, and ``rho`` is their combination with the mode's coef
   vehicle-hour) through the rate of up-crossings of the sampled Gaussian process. A floor
   (``min_deviation_mps2``) stands for what noise does not explain (model error, unmodelled
   disturbances): below it no departure is called an attack.
+- Slow parts (issue 9): a slowly varying acceleration disturbance ``d`` (road grade, wind)
+  reaches ``rho`` as ``c d`` (``c = 1 + T k_dd / Sigma``, 11 on the highway), and so does
+  the error of the estimated accelerometer bias. The detector tests ``rho`` minus a lagged
+  baseline (:mod:`forensic.sequential_test`); the disturbance's level is estimated from the
+  platoon's own equation errors (median over the followers) and what the baseline leaves of
+  it enters the noise; a **CUSUM** on the same detrended ``rho`` adds up small persistent
+  anomalies that never cross a per-sample threshold. Each test gets an equal share of the
+  false-alarm rate. Where the residuals are noisier than the noise model says (median over
+  the followers), every threshold is raised by that factor (``noise_scale``).
 
-The statistics written as ``r_c`` and ``psi`` are the residuals divided by the vehicle's
-threshold (so ``J_DS = J_IS = 1`` by default; a user's ``J_DS`` scales the derived
-threshold).
+The statistic written as ``r_c`` is the largest ratio of a test's value to its threshold, and
+``psi`` the isolator's residual over its threshold (so ``J_DS = J_IS = 1`` by default; a
+user's ``J_DS`` scales the derived thresholds).
 """
 
 from __future__ import annotations
@@ -39,14 +48,26 @@ from typing import Any
 
 import numpy as np
 
+from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
 from forensic.model import PlatoonModel
 from forensic.noise_estimation import (
     NoiseEstimate,
     blend_weights,
     estimate_noise,
+    json_float,
     kinematic_disturbance,
+    noise_report,
+    noise_scale,
     robust_sigma,
     upcrossing_threshold,
+)
+from forensic.sequential_test import (
+    correlation_samples,
+    cusum_statistic,
+    cusum_threshold,
+    detrended_disturbance,
+    lagged_baseline,
+    slow_disturbance,
 )
 from forensic.state_filter import StateVariableFilter
 
@@ -54,130 +75,9 @@ __all__ = ["ControlResidualResult", "LawCoefficients", "NoiseEstimate", "NoiseOp
            "blend_weights", "control_residuals", "estimate_noise", "kinematic_disturbance", "law_coefficients",
            "robust_sigma", "upcrossing_threshold"]
 
-
-@dataclass(frozen=True)
-class NoiseOptions:
-    """Settings of the noise-aware detector (``control-residual`` variant).
-
-    Attributes:
-        filter_tau_s: time constant(s) of the state-variable filter, s (the residual's
-            averaging time: longer is less noisy and slower). Several make a bank of
-            filters: a short one for abrupt, large anomalies, a long one for small,
-            persistent ones; each has its own threshold at an equal share of the rate.
-        false_alarm_rate_per_h: target false alarms per vehicle-hour under the log's
-            estimated noise; the threshold follows from it.
-        min_deviation_mps2: smallest control discrepancy called an attack, m/s^2 (model
-            error and disturbances that noise does not explain; on clean simulated drives
-            the largest nominal equation error is 0.13 m/s^2, from the simulator holding the
-            leader's acceleration constant over a step, docs/observer-bank.md).
-        threshold_margin: factor on the noise-derived threshold ``gamma sigma``: the noise
-            levels are themselves estimated from one finite log (their sampling error
-            reaches 20-30 % for the slow filter on a one-minute drive).
-        settle_s: a filter's residual is not evaluated for this long after a start, a data
-            gap or a change of ``mode_ref`` (its transient), s; None: ``6 tau`` per filter
-            (a third-order filter's initial error is down to 6 % by then).
-        bias_correction: remove accelerometer and relative speed biases estimated from
-            kinematic consistency.
-        noise_in_loop: the recorded values are what the controllers acted on (a vehicle's
-            own sensors, the usual log), so measurement noise entered the dynamics and
-            cancels in the equation error except through the estimates of the true
-            accelerations; False: the noise is the recorder's alone (a separate logger).
-    """
-
-    filter_tau_s: float | tuple[float, ...] = (0.5, 2.0)
-    false_alarm_rate_per_h: float = 0.1
-    min_deviation_mps2: float = 0.15
-    threshold_margin: float = 1.25
-    settle_s: float | None = None
-    bias_correction: bool = True
-    noise_in_loop: bool = True
-
-    @property
-    def taus(self) -> tuple[float, ...]:
-        """The filter time constants, s."""
-        tau = self.filter_tau_s
-        return tuple(float(x) for x in tau) if isinstance(tau, (tuple, list)) else (float(tau),)
-
-    def settle_for(self, tau_s: float) -> float:
-        """Settling time of the filter with time constant ``tau_s``, s."""
-        return 6.0 * tau_s if self.settle_s is None else float(self.settle_s)
-
-    def validate(self) -> list[str]:
-        """Problems with the settings, as messages (empty when valid)."""
-        bad = []
-        try:
-            taus = self.taus
-        except (TypeError, ValueError):
-            taus = ()
-        if not taus or not all(np.isfinite(x) and x > 0 for x in taus):
-            bad.append(f"filter_tau_s must be one or more times > 0, got {self.filter_tau_s}")
-        if not (np.isfinite(self.false_alarm_rate_per_h) and self.false_alarm_rate_per_h > 0):
-            bad.append(f"false_alarm_rate_per_h must be > 0, got {self.false_alarm_rate_per_h}")
-        if not (np.isfinite(self.threshold_margin) and self.threshold_margin > 0):
-            bad.append(f"threshold_margin must be > 0, got {self.threshold_margin}")
-        if not (np.isfinite(self.min_deviation_mps2) and self.min_deviation_mps2 >= 0):
-            bad.append(f"min_deviation_mps2 must be >= 0, got {self.min_deviation_mps2}")
-        if self.settle_s is not None and not (np.isfinite(self.settle_s) and self.settle_s >= 0):
-            bad.append(f"settle_s must be >= 0, got {self.settle_s}")
-        return bad
-
-    def to_json(self) -> dict[str, Any]:
-        return {"filter_tau_s": list(self.taus), "false_alarm_rate_per_h": self.false_alarm_rate_per_h,
-                "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
-                "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
-                "speed_acceleration_blend": "noise-optimal"}
-
-
-@dataclass(frozen=True)
-class LawCoefficients:
-    """Coefficients of the equation error on the filtered states, one mode.
-
-    Each is the weight of ``[x_f, x_f', x_f'']`` of one signal (3,), plus the constant. The
-    law is written in the controller's own form (paper eq. single_aug, row ``u``)::
-
-        T u' + c u = k_p (h - s - T v) + k_d (v_p - v - T a) + k_dd (a_p + (T/Sigma - 1) a) + u_p,
-        c = 1 + T k_dd / Sigma
-
-    where ``h, v, a, v_p, a_p`` are what the controller **measured** (``measured_*``) and
-    ``u = a + Sigma a'`` (``u_p`` likewise) is what the engine **did** (``engine_*``: the
-    true acceleration, best estimated from both the accelerometer and the speed).
-    """
-
-    engine_own: np.ndarray  # on the own true acceleration: T u' + c u, u = a + Sigma a'
-    measured_own_accel: np.ndarray
-    gap: np.ndarray
-    own_speed: np.ndarray
-    pred_speed: np.ndarray
-    engine_pred: np.ndarray  # on the predecessor's true acceleration: - (a_p + Sigma a_p')
-    measured_pred_accel: np.ndarray
-    constant: float
-
-    @property
-    def own_accel(self) -> np.ndarray:
-        """Both own-acceleration terms on one signal (the recording is the truth)."""
-        return self.engine_own + self.measured_own_accel
-
-
-def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = False) -> LawCoefficients:
-    """``rho = T u' + c u - [the controller's right-hand side]`` on the filtered states.
-
-    Args:
-        model: the platoon model (gains and headway of ``mode``, ``Sigma``, standstill).
-        mode: the mode index.
-        leader_predecessor: the predecessor is the leader, whose control is ``u_0 = a_0``
-            (the paper's convention), not ``a_0 + Sigma a_0'``.
-    """
-    m = model.mode(mode)
-    kp, kd, kdd = m.gains
-    T, sig = m.time_headway_s, model.engine_time_constant_s
-    c = 1.0 + T * kdd / sig
-    return LawCoefficients(
-        engine_own=np.array([c, T + c * sig, T * sig]),
-        measured_own_accel=np.array([kd * T - kdd * (T / sig - 1.0), 0.0, 0.0]),
-        gap=np.array([-kp, 0.0, 0.0]), own_speed=np.array([kp * T + kd, 0.0, 0.0]),
-        pred_speed=np.array([-kd, 0.0, 0.0]),
-        engine_pred=-np.array([1.0, 0.0 if leader_predecessor else sig, 0.0]),
-        measured_pred_accel=np.array([-kdd, 0.0, 0.0]), constant=kp * model.standstill_m)
+#: The slow disturbance assumed for a log whose followers are too few or too short to show
+#: it, std m/s^2 (what :class:`forensic.self_calibration.SelfCalibrationOptions` assumes).
+FALLBACK_DISTURBANCE_MPS2 = 0.01
 
 
 # --------------------------------------------------------------------------------------
@@ -195,6 +95,10 @@ class ControlResidualResult:
         evaluated: (K, B, n) residuals evaluated (data present, filter settled).
         present: (K, B, n) own and predecessor data present.
         restart: (K, B, n) the filter (re)starts here.
+        statistic: (K, B, n) the detection statistic, in units of its threshold: the largest
+            of ``|rho - baseline| / j`` over the filters and the sequential test's ratio.
+        sequential: (K, B, n) the CUSUM over its threshold (NaN where not tested), or None
+            when the sequential test is off.
         j_det_mps2, j_iso_mps2: (K, B, n) each sample's threshold in m/s^2 (its mode's).
         noise: per run, the estimated noise and the derived thresholds (JSON-ready).
     """
@@ -204,6 +108,8 @@ class ControlResidualResult:
     evaluated: np.ndarray
     present: np.ndarray
     restart: np.ndarray
+    statistic: np.ndarray
+    sequential: np.ndarray | None
     j_det_mps2: np.ndarray
     j_iso_mps2: np.ndarray
     noise: list[dict[str, Any]]
@@ -321,7 +227,13 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     np.maximum.accumulate(last_event, axis=0, out=last_event)
     since_event = t[:, None, None] - last_event
     s_gap, s_v, s_a = est.gap_m[:, 1:], est.speed_mps, est.accel_mps2
-    rate = opts.false_alarm_rate_per_h / len(opts.taus)
+    seq_on = opts.sequential.enabled
+    rate = opts.false_alarm_rate_per_h / (len(opts.taus) + int(seq_on))
+    tau_seq = min(opts.taus)
+    seq_in: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    fixed_d = opts.sequential.disturbance_mps2
+    scales: list[np.ndarray] = []
+    sigma_d: np.ndarray | None = None if fixed_d is None else np.full(B, float(fixed_d))
 
     best_ratio = np.full((K, B, n), -np.inf)
     rho = np.full((K, B, n), np.nan)
@@ -344,6 +256,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
             getattr(X, name)[:, :, :, 0] = Z[:, :, :, 0]
         X.received = X.received[:-2]
         P, L1 = svf.stationary(dt_med, first_order=True)
+        P_hold, L_hold = svf.hold_mismatch(dt_med)
         settled = _tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
         # The kinematic disturbance of every vehicle (leader included), from its own filtered
         # speed and acceleration: the followers' columns and the leader's (predecessor of 1).
@@ -356,7 +269,11 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         ri_t = np.full((K, B, n), np.nan)
         jd_t = np.full((K, B, n), np.nan)
         ji_t = np.full((K, B, n), np.nan)
+        gd_t = np.full((K, B, n), np.nan)
+        hs_t = np.full((K, B, n), np.nan)
+        c_t = np.full((K, B, n), np.nan)
         thresholds: dict[str, dict[str, np.ndarray]] = {}
+        pending: list[tuple[int, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         for m in sorted(model.modes):
             sel = _tm(modes == m)[:, :, None] & settled  # (K, B, n)
             coef = [law_coefficients(model, m, leader_predecessor=(i == 0)) for i in range(n)]
@@ -415,14 +332,73 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                         chans.append((np.sqrt(q_kin[:, :-1]), pq))
                 v0 = sum(sd**2 * np.einsum("jbn,jk,kbn->bn", w, P, w) for sd, w in chans)
                 v1 = sum(sd**2 * np.einsum("jbn,jk,kbn->bn", w, L1, w) for sd, w in chans)
-                sd_r = np.sqrt(v0)
-                corr = np.where(v0 > 0, v1 / np.where(v0 > 0, v0, 1.0), 0.0)
-                gamma = np.vectorize(lambda c: upcrossing_threshold(rate, dt_med, c))(corr)
-                j = np.maximum(opts.threshold_margin * gamma * sd_r, opts.min_deviation_mps2)
-                out[f"sigma_{label}"], out[f"gamma_{label}"], out[f"j_{label}"] = sd_r, gamma, j
-                (jd_t if label == "det" else ji_t)[sel] = np.broadcast_to(j[None], (K, B, n))[sel]
-            thresholds[str(m)] = out
-        ratio = np.abs(r_t) / jd_t
+                if opts.noise_in_loop:
+                    # The controller held each noisy reading over its step; the filter
+                    # interpolates the recording: the difference stays in the residual.
+                    held = [(s_a[:, 1:], "measured_own_accel"), (s_v[:, 1:], "own_speed"), (s_gap, "gap"),
+                            (s_v[:, :-1], "pred_speed"), (s_a[:, :-1], "measured_pred_accel")]
+                    for sd, name in held:
+                        w_m = vec(name)
+                        v0 = v0 + sd**2 * np.einsum("jn,jk,kn->n", w_m, P_hold, w_m)[None, :]
+                        v1 = v1 + sd**2 * np.einsum("jn,jk,kn->n", w_m, L_hold, w_m)[None, :]
+                c_abs = np.array([abs(float(cf.engine_own[0])) for cf in coef])
+                pending.append((m, label, sel, c_abs, v0, v1))
+                if label == "det":
+                    c_t[sel] = np.broadcast_to(c_abs[None, None, :], (K, B, n))[sel]
+        if sigma_d is None:
+            # The slow disturbance, from the platoon's own equation errors (in units of d).
+            est_d = slow_disturbance(r_t / c_t, settled, dt_med, opts.sequential.disturbance_tau_s)
+            sigma_d = np.where(np.isfinite(est_d), est_d, FALLBACK_DISTURBANCE_MPS2)
+        if seq_on:
+            # Against the lagged baseline: the slow part (the bias estimate's error and the
+            # disturbance, both weighted by c) is not an attack. It restarts after a data gap,
+            # not at a change of mode_ref (a wrong mode would start blind); nothing is tested
+            # before it has ``warmup_s`` of data.
+            base = lagged_baseline(r_t, settled, _tm(restart), dt_med, opts.sequential)
+            r_test = r_t - base
+        else:
+            r_test = r_t
+
+        def modelled(label: str, c_abs: np.ndarray, v0: np.ndarray, v1: np.ndarray,
+                     sigma_d: np.ndarray = sigma_d) -> tuple[np.ndarray, ...]:
+            """(variance, lag-one covariance, disturbance variance, its CUSUM rate), (B, n) each."""
+            # The slow disturbance ``c d``: what the baseline leaves of it (the detector's
+            # tests with the sequential test on), all of it otherwise.
+            f_var, f_rate = detrended_disturbance(dt_med, opts.sequential) if seq_on and label == "det" else (1.0, 0.0)
+            z2 = (c_abs[None, :] * sigma_d[:, None]) ** 2  # (B, n)
+            return v0 + z2 * f_var, v1 + z2 * f_var, z2 * f_rate
+
+        # What the noise model misses (the engine's response within a step to a controller
+        # acting on noisy readings, model error): the detector's residual against its modelled
+        # standard deviation, robustly per follower, the median over the followers; never < 1.
+        sd_t = np.full((K, B, n), np.nan)
+        for _m, label, sel, c_abs, v0, v1 in pending:
+            if label == "det":
+                sd_t[sel] = np.broadcast_to(np.sqrt(modelled(label, c_abs, v0, v1)[0])[None], (K, B, n))[sel]
+        scale = noise_scale(r_test / sd_t, settled, min_samples=int(10.0 / dt_med))
+        for m, label, sel, c_abs, v0, v1 in pending:
+            out = thresholds.setdefault(str(m), {})
+            var, cov1, rate_d = modelled(label, c_abs, v0, v1)
+            sd_r = np.sqrt(var) * scale[:, None]
+            corr = np.where(var > 0, cov1 / np.where(var > 0, var, 1.0), 0.0)
+            gamma = np.vectorize(lambda c: upcrossing_threshold(rate, dt_med, c))(corr)
+            j = np.maximum(opts.threshold_margin * gamma * sd_r, opts.min_deviation_mps2)
+            out[f"sigma_{label}"], out[f"gamma_{label}"], out[f"j_{label}"] = sd_r, gamma, j
+            if seq_on and label == "det":
+                # The CUSUM's threshold: sums of the normalised error z = rho gamma / j grow
+                # with variance rate n_c (the filtered noise, at least the floor's) plus
+                # what the baseline leaves of the disturbance.
+                n_c = correlation_samples(tau_seq, dt_med)
+                s2 = (opts.threshold_margin * gamma / j) ** 2 * (v0 * n_c + rate_d) * scale[:, None] ** 2
+                h = np.vectorize(lambda v: cusum_threshold(rate, dt_med, opts.sequential.drift_sigma,
+                                                           float(f"{v:.3g}")))(np.maximum(s2, n_c))
+                out["cusum_h"] = h
+                hs_t[sel] = np.broadcast_to(h[None], (K, B, n))[sel]
+            (jd_t if label == "det" else ji_t)[sel] = np.broadcast_to(j[None], (K, B, n))[sel]
+            if label == "det":
+                gd_t[sel] = np.broadcast_to(gamma[None], (K, B, n))[sel]
+        scales.append(scale)
+        ratio = np.abs(r_test) / jd_t
         take = np.nan_to_num(ratio, nan=-np.inf) > best_ratio
         best_ratio = np.where(take, np.nan_to_num(ratio, nan=-np.inf), best_ratio)
         # The isolator's statistic: the smallest ratio over filters that are settled (a V2I
@@ -441,38 +417,27 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         j_det = np.where(take, jd_t, j_det)
         evaluated |= settled
         per_tau.append({"tau_s": tau, "thresholds": thresholds})
+        if seq_on and tau == tau_seq:
+            # The sequential test's noise scale is the threshold test's (margin and floor
+            # included): sigma = j / gamma.
+            seq_in = (r_test * gd_t / jd_t, settled & np.isfinite(base), hs_t)
 
-    noise = _noise_report(est, rel_bias, np.max(kin_report, axis=0), per_tau, dt_med, B, n)
-    return ControlResidualResult(rho, rho_iso_best, evaluated, _tm(present), _tm(restart), j_det, j_iso, noise)
+    statistic = np.where(np.isfinite(best_ratio), best_ratio, np.nan)
+    sequential = None
+    seq_report: dict[str, Any] | None = None
+    if seq_in is not None:
+        stat = cusum_statistic(seq_in[0], seq_in[1], event, opts.sequential.drift_sigma)
+        sequential = stat / seq_in[2]
+        statistic = np.fmax(statistic, sequential)
+        seq_report = {"tau_s": tau_seq, "correlation_samples": json_float(correlation_samples(tau_seq, dt_med)),
+                      "drift_sigma": opts.sequential.drift_sigma, "false_alarm_rate_per_h": json_float(rate)}
 
-
-def _noise_report(est: NoiseEstimate, rel_bias: np.ndarray, q_kin: np.ndarray, per_tau: list[dict[str, Any]],
-                  dt_s: float,
-                  B: int, n: int) -> list[dict[str, Any]]:
-    """Per run, the estimated noise of every vehicle and its derived thresholds (JSON-ready)."""
-    out = []
-    for b in range(B):
-        vehicles = []
-        for i in range(n):
-            filters = []
-            for pt in per_tau:
-                filters.append({"tau_s": pt["tau_s"], "modes": {
-                    m: {"sigma_rho_mps2": _r(o["sigma_det"][b, i]), "gamma": _r(o["gamma_det"][b, i]),
-                        "threshold_mps2": _r(o["j_det"][b, i]), "sigma_rho_iso_mps2": _r(o["sigma_iso"][b, i]),
-                        "threshold_iso_mps2": _r(o["j_iso"][b, i])}
-                    for m, o in pt["thresholds"].items()}})
-            vehicles.append({
-                "index": i + 1, "sigma_gap_m": _r(est.gap_m[b, i + 1]), "sigma_speed_mps": _r(est.speed_mps[b, i + 1]),
-                "sigma_accel_mps2": _r(est.accel_mps2[b, i + 1]), "accel_bias_mps2": _r(est.accel_bias_mps2[b, i + 1]),
-                "rel_speed_bias_mps": _r(rel_bias[b, i]),
-                "kinematic_disturbance_mps2": _r(np.sqrt(q_kin[b, i + 1])), "filters": filters})
-        out.append({"leader": {"sigma_speed_mps": _r(est.speed_mps[b, 0]), "sigma_accel_mps2": _r(est.accel_mps2[b, 0]),
-                               "accel_bias_mps2": _r(est.accel_bias_mps2[b, 0]),
-                               "kinematic_disturbance_mps2": _r(np.sqrt(q_kin[b, 0]))},
-                    "vehicles": vehicles, "sample_period_s": _r(dt_s)})
-    return out
-
-
-def _r(x: float) -> float:
-    """A JSON-stable float (6 significant digits)."""
-    return float(f"{float(x):.6g}")
+    noise = noise_report(est, rel_bias, np.max(kin_report, axis=0), per_tau, dt_med, B, n)
+    for b, run in enumerate(noise):
+        run["noise_scale"] = json_float(max(sc[b] for sc in scales))
+        run["disturbance_mps2"] = json_float(sigma_d[b]) if sigma_d is not None else None
+        run["disturbance_source"] = "estimated" if fixed_d is None else "given"
+        if seq_report is not None:
+            run["sequential"] = seq_report
+    return ControlResidualResult(rho, rho_iso_best, evaluated, _tm(present), _tm(restart), statistic, sequential,
+                                 j_det, j_iso, noise)

@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.integrate import quad
@@ -209,3 +210,69 @@ def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok
     return np.nan_to_num(np.maximum(sd**2 - predicted, 0.0) / P[0, 0])
 
 
+
+
+def noise_scale(x: np.ndarray, ok: np.ndarray, min_samples: int = 100) -> np.ndarray:
+    """How much noisier than modelled a platoon's residuals are: (B,), never below 1.
+
+    Args:
+        x: (K, B, n) residuals over their modelled standard deviation.
+        ok: (K, B, n) samples to use.
+        min_samples: a follower counts with at least this many samples.
+
+    Returns:
+        Per run, the median over the followers of each one's robust standard deviation of
+        ``x`` (median absolute deviation), or 1 where it is below 1 or no follower counts.
+        A minority of attacked followers does not move it.
+    """
+    K, B, n = x.shape
+    out = np.ones(B)
+    use = ok & np.isfinite(x)
+    for b in range(B):
+        sds = []
+        for i in range(n):
+            v = x[use[:, b, i], b, i]
+            if v.size >= min_samples:
+                sds.append(_MAD_TO_SIGMA * float(np.median(np.abs(v - np.median(v)))))
+        if sds:
+            out[b] = max(1.0, float(np.median(sds)))
+    return out
+
+
+def noise_report(est: NoiseEstimate, rel_bias: np.ndarray, q_kin: np.ndarray, per_tau: list[dict[str, Any]],
+                  dt_s: float,
+                  B: int, n: int) -> list[dict[str, Any]]:
+    """Per run, the estimated noise of every vehicle and its derived thresholds (JSON-ready).
+
+    Args:
+        est: the noise estimate; rel_bias: (B, n) relative speed biases; q_kin: (B, n+1)
+        kinematic disturbance variances; per_tau: each filter's time constant and its
+        thresholds per mode ((B, n) arrays); dt_s: the sample period, s.
+    """
+    out = []
+    for b in range(B):
+        vehicles = []
+        for i in range(n):
+            filters = []
+            for pt in per_tau:
+                filters.append({"tau_s": pt["tau_s"], "modes": {
+                    m: {"sigma_rho_mps2": json_float(o["sigma_det"][b, i]), "gamma": json_float(o["gamma_det"][b, i]),
+                        "threshold_mps2": json_float(o["j_det"][b, i]), "sigma_rho_iso_mps2": json_float(o["sigma_iso"][b, i]),
+                        "threshold_iso_mps2": json_float(o["j_iso"][b, i]),
+                        **({"cusum_threshold": json_float(o["cusum_h"][b, i])} if "cusum_h" in o else {})}
+                    for m, o in pt["thresholds"].items()}})
+            vehicles.append({
+                "index": i + 1, "sigma_gap_m": json_float(est.gap_m[b, i + 1]), "sigma_speed_mps": json_float(est.speed_mps[b, i + 1]),
+                "sigma_accel_mps2": json_float(est.accel_mps2[b, i + 1]), "accel_bias_mps2": json_float(est.accel_bias_mps2[b, i + 1]),
+                "rel_speed_bias_mps": json_float(rel_bias[b, i]),
+                "kinematic_disturbance_mps2": json_float(np.sqrt(q_kin[b, i + 1])), "filters": filters})
+        out.append({"leader": {"sigma_speed_mps": json_float(est.speed_mps[b, 0]), "sigma_accel_mps2": json_float(est.accel_mps2[b, 0]),
+                               "accel_bias_mps2": json_float(est.accel_bias_mps2[b, 0]),
+                               "kinematic_disturbance_mps2": json_float(np.sqrt(q_kin[b, 0]))},
+                    "vehicles": vehicles, "sample_period_s": json_float(dt_s)})
+    return out
+
+
+def json_float(x: float) -> float:
+    """A JSON-stable float (6 significant digits)."""
+    return float(f"{float(x):.6g}")

@@ -318,7 +318,7 @@ def _run_control_residual(inputs: BankInputs, config: BankConfig, series: bool) 
 
     res = control_residuals(inputs, config)
     K = res.present.shape[0]
-    r_c = np.abs(res.deviation_mps2) / res.j_det_mps2
+    r_c = res.statistic
     over = np.nan_to_num(r_c, nan=0.0) > config.j_ds
     detected_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
     start = np.where(detected_k < 0, K, detected_k)[None]  # (1, B, n)

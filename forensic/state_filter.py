@@ -113,6 +113,18 @@ class StateVariableFilter:
         lag1 = Phi @ P_xi + np.outer(Bd, g1)
         return P, lag1
 
+    def hold_mismatch(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Covariance of the difference between the states of a held (zero-order) and an
+        interpolated (first-order) reading of the same unit-variance white samples, and its
+        lag-one covariance: (3, 3) each. What a residual combining interpolated readings
+        misses of a controller that held its noisy readings between samples."""
+        Phi, g0f, g1f = self.step(dt_s, True)
+        _, g0z, g1z = self.step(dt_s, False)
+        d0 = g1f - g1z
+        dB = (Phi @ g1f + g0f) - (Phi @ g1z + g0z)
+        Q = solve_discrete_lyapunov(Phi, np.outer(dB, dB))
+        return np.outer(d0, d0) + Q, np.outer(dB, d0) + Phi @ Q
+
 
 def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:
     """Initial conditions of :func:`scipy.signal.lfilter` (transposed direct form II) for

@@ -9,6 +9,7 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import polars as pl
 from polars.testing import assert_frame_equal
 
@@ -44,6 +45,28 @@ def assert_contract_equal(got: Trace, want: Trace) -> None:
     assert_frame_equal(got.frame.filter(have).select("v2v_seq", "v2v_sender"),
                        want.frame.filter(have).select("v2v_seq", "v2v_sender"), check_exact=True)
     assert got.frame.filter(~have)["v2v_seq"].null_count() == got.frame.filter(~have).height
+
+
+def assert_contract_close(got: Trace, want: Trace, rtol: float = 1e-9) -> None:
+    """As :func:`assert_contract_equal`, floats to ``rtol``: for a committed recording against
+    a fresh simulation (a simulation's last bits depend on the machine's linear algebra)."""
+    assert_floats_close(got.frame.select(CONTRACT), want.frame.select(CONTRACT), rtol)
+    have = pl.col("v2v_u_rx_mps2").is_not_null()
+    assert_frame_equal(got.frame.filter(have).select("v2v_seq", "v2v_sender"),
+                       want.frame.filter(have).select("v2v_seq", "v2v_sender"), check_exact=True)
+
+
+def assert_floats_close(got: pl.DataFrame, want: pl.DataFrame, rtol: float = 1e-9) -> None:
+    """Same columns and rows; non-float columns equal, float columns to ``rtol`` (and as
+    much absolute), nulls and NaN in the same places."""
+    assert got.columns == want.columns and got.height == want.height
+    floats = [c for c, t in got.schema.items() if t in (pl.Float64, pl.Float32)]
+    assert_frame_equal(got.drop(floats), want.drop(floats))
+    for c in floats:
+        a, b = got[c].to_numpy(), want[c].to_numpy()
+        assert np.array_equal(np.isnan(a), np.isnan(b)), c
+        ok = ~np.isnan(a)
+        assert np.allclose(a[ok], b[ok], rtol=rtol, atol=rtol), c
 
 
 def message_count(trace: Trace) -> int:

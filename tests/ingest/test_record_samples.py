@@ -12,7 +12,7 @@ import pytest
 from forensic.errors import IngestError
 from ingest.registry import IngestOptions, detect_format, ingest_sources
 from tests.ingest._paths import SAMPLES
-from tests.ingest._v2x import assert_contract_equal, message_count
+from tests.ingest._v2x import assert_contract_close, assert_contract_equal, message_count
 
 LOGS = SAMPLES / "logs"
 FORMATS = {".mcap": "mcap", ".ros2": "ros2bag", ".bag": "ros1bag"}
@@ -27,10 +27,26 @@ def _tree(folder: Path) -> dict[str, bytes]:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_log_samples_regenerate_identically(tmp_path: Path) -> None:
-    written = generator()["generate_logs"](tmp_path)
-    assert sorted(p.relative_to(tmp_path / "logs").as_posix() for p in written) == sorted(_tree(LOGS))
-    assert _tree(tmp_path / "logs") == _tree(LOGS)
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The log samples generated anew on this machine (once per module)."""
+    root = tmp_path_factory.mktemp("regenerated")
+    generator()["generate_logs"](root)
+    return root / "logs"
+
+
+def test_log_samples_regenerate_identically(regenerated: Path, tmp_path: Path) -> None:
+    """The generator is deterministic (byte for byte on one machine) and gives the committed
+    recordings: the same files holding the same messages (their floats to 1e-9: a simulation's
+    last bits depend on the machine's linear algebra, and with them the compressed bytes)."""
+    assert sorted(_tree(regenerated)) == sorted(_tree(LOGS))
+    again = generator()["generate_logs"](tmp_path)
+    assert sorted(p.relative_to(tmp_path / "logs").as_posix() for p in again) == sorted(_tree(LOGS))
+    assert _tree(tmp_path / "logs") == _tree(regenerated)
+    for scenario, _duration in generator()["LOG_SAMPLES"]:
+        for suffix in FORMATS:
+            assert_contract_close(ingest_sources([regenerated / f"{scenario}{suffix}"]),
+                                  ingest_sources([LOGS / f"{scenario}{suffix}"]))
 
 
 def test_samples_are_small() -> None:
@@ -53,9 +69,17 @@ def test_each_sample_reads_back_the_simulated_trace(scenario: str, duration: flo
     assert detect_format(path) == FORMATS[suffix]
     sim = generator()["sample_trace"](scenario, duration)
     got = ingest_sources([path])
-    assert_contract_equal(got, sim)
+    assert_contract_close(got, sim)
     assert got.meta["warnings"] == []
     assert got.meta["provenance"][0]["rows"]["kept"] == message_count(sim)
+
+
+@pytest.mark.parametrize("suffix", FORMATS)
+def test_a_fresh_recording_reads_back_the_simulated_trace_exactly(regenerated: Path, suffix: str) -> None:
+    """Recorded and read back on one machine, every contract float is exact."""
+    scenario, duration = generator()["LOG_SAMPLES"][0]
+    assert_contract_equal(ingest_sources([regenerated / f"{scenario}{suffix}"]),
+                          generator()["sample_trace"](scenario, duration))
 
 
 def _small_total() -> int:

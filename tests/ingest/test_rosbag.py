@@ -83,7 +83,13 @@ def test_a_ros1_bag_is_found_by_content_whatever_its_name(tmp_path: Path) -> Non
 def test_truncated_ros1_bags_salvage_the_chunks_before_the_cut(tmp_path: Path) -> None:
     bag, _ = _good_bags()
     path = tmp_path / "cut.bag"
-    chunk_end = 8936  # the tiny bag: one chunk, then its index records, connections and chunk info
+    # The tiny bag: the file header record, one chunk, then its index records, connections and
+    # chunk info (records: header length, header, data length, data).
+    def record_end(off: int) -> int:
+        header = int.from_bytes(bag[off:off + 4], "little")
+        return off + 8 + header + int.from_bytes(bag[off + 4 + header:off + 8 + header], "little")
+
+    chunk_end = record_end(record_end(len(b"#ROSBAG V2.0\n")))
     (tmp_path / "whole.bag").write_bytes(bag)
     full = ingest_sources([tmp_path / "whole.bag"]).meta["provenance"][0]["rows"]
     assert bag[chunk_end + 4:chunk_end + 40].find(b"op=\x04") >= 0

@@ -14,6 +14,7 @@ import pytest
 from forensic.errors import IngestError
 from forensic.trace import Trace
 from ingest.registry import IngestOptions, detect_format, ingest_sources, per_vehicle_format
+from tests.ingest._v2x import assert_floats_close
 from tests.ingest._v2x_real import V2X, gen
 
 SAMPLE_FORMATS = {"carma-ros1-accel-fdi": "carma", "carma-ros2-cmdspeed-fdi": "carma",
@@ -49,8 +50,9 @@ def test_carma_trace_equals_the_simulation(name: str) -> None:
         rows = trace.frame.filter(pl.col("vehicle") == veh)
         k = _steps(rows, 0)
         assert rows.height == 201 and np.array_equal(k, np.arange(201))
-        assert np.abs(rows["speed_mps"].to_numpy() - d.v_mps[k, veh]).max() == 0.0
-        assert np.abs(rows["accel_mps2"].to_numpy() - d.a_mps2[k, veh]).max() == 0.0
+        # as written (the committed sample); to 1e-9: a simulation's last bits depend on the machine
+        assert np.abs(rows["speed_mps"].to_numpy() - d.v_mps[k, veh]).max() <= 1e-9
+        assert np.abs(rows["accel_mps2"].to_numpy() - d.a_mps2[k, veh]).max() <= 1e-9
         if veh == 0:
             continue
         gap = rows["gap_m"].cast(pl.Float64).to_numpy()
@@ -224,13 +226,20 @@ def test_ode_broken_lines_counted_and_located(tmp_path: Path) -> None:
 
 
 def test_samples_regenerate_byte_identical(tmp_path: Path) -> None:
-    gen.main(tmp_path)
+    """Deterministic byte for byte on one machine; the committed samples hold the same
+    recordings (their values to 1e-9: a simulation's last bits depend on the machine)."""
+    gen.main(tmp_path / "a")
+    gen.main(tmp_path / "b")
     for name in SAMPLE_FORMATS:
         want = sorted(p.relative_to(V2X / name) for p in (V2X / name).rglob("*") if p.is_file())
-        got = sorted(p.relative_to(tmp_path / "v2x" / name) for p in (tmp_path / "v2x" / name).rglob("*") if p.is_file())
+        first, second = tmp_path / "a" / "v2x" / name, tmp_path / "b" / "v2x" / name
+        got = sorted(p.relative_to(first) for p in first.rglob("*") if p.is_file())
         assert got == want
         for rel in want:
-            assert (tmp_path / "v2x" / name / rel).read_bytes() == (V2X / name / rel).read_bytes(), rel
+            assert (first / rel).read_bytes() == (second / rel).read_bytes(), rel
+        where = ["v2v_rx_ref", "v2v_sent_ref"]  # name the files, which are elsewhere
+        fresh, committed = ingest_sources([first]).frame, sample(name).frame
+        assert_floats_close(fresh.drop(where, strict=False), committed.drop(where, strict=False))
         assert sum((V2X / name / rel).stat().st_size for rel in want) < 300_000
 
 

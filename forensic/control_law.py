@@ -1,0 +1,147 @@
+"""The CACC law's equation error on filtered states, and the noise-aware detector's settings.
+
+:func:`law_coefficients` writes paper eq. single_aug (row ``u``) in the controller's own form
+as weights on the state-variable filter's states; :class:`NoiseOptions` holds the settings
+of :mod:`forensic.control_residual` (filters, false-alarm rate, floor, sequential test).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from forensic.model import PlatoonModel
+from forensic.sequential_test import SequentialOptions
+
+__all__ = ["LawCoefficients", "NoiseOptions", "law_coefficients"]
+
+
+@dataclass(frozen=True)
+class NoiseOptions:
+    """Settings of the noise-aware detector (``control-residual`` variant).
+
+    Attributes:
+        filter_tau_s: time constant(s) of the state-variable filter, s (the residual's
+            averaging time: longer is less noisy and slower). Several make a bank of
+            filters: a short one for abrupt, large anomalies, a long one for small,
+            persistent ones; each has its own threshold at an equal share of the rate.
+        false_alarm_rate_per_h: target false alarms per vehicle-hour under the log's
+            estimated noise; the threshold follows from it.
+        min_deviation_mps2: smallest control discrepancy called an attack, m/s^2 (model
+            error and disturbances that noise does not explain; on clean simulated drives
+            the largest nominal equation error is 0.13 m/s^2, from the simulator holding the
+            leader's acceleration constant over a step, docs/observer-bank.md).
+        threshold_margin: factor on the noise-derived threshold ``gamma sigma``: the noise
+            levels are themselves estimated from one finite log (their sampling error
+            reaches 20-30 % for the slow filter on a one-minute drive).
+        settle_s: a filter's residual is not evaluated for this long after a start, a data
+            gap or a change of ``mode_ref`` (its transient), s; None: ``6 tau`` per filter
+            (a third-order filter's initial error is down to 6 % by then).
+        bias_correction: remove accelerometer and relative speed biases estimated from
+            kinematic consistency.
+        noise_in_loop: the recorded values are what the controllers acted on (a vehicle's
+            own sensors, the usual log), so measurement noise entered the dynamics and
+            cancels in the equation error except through the estimates of the true
+            accelerations; False: the noise is the recorder's alone (a separate logger).
+        sequential: the CUSUM on the shortest filter's equation error against a lagged
+            baseline (:mod:`forensic.sequential_test`), for small persistent anomalies;
+            it takes an equal share of the false-alarm rate.
+    """
+
+    filter_tau_s: float | tuple[float, ...] = (0.5,)
+    false_alarm_rate_per_h: float = 0.1
+    min_deviation_mps2: float = 0.15
+    threshold_margin: float = 1.25
+    settle_s: float | None = None
+    bias_correction: bool = True
+    noise_in_loop: bool = True
+    sequential: SequentialOptions = SequentialOptions()
+
+    @property
+    def taus(self) -> tuple[float, ...]:
+        """The filter time constants, s."""
+        tau = self.filter_tau_s
+        return tuple(float(x) for x in tau) if isinstance(tau, (tuple, list)) else (float(tau),)
+
+    def settle_for(self, tau_s: float) -> float:
+        """Settling time of the filter with time constant ``tau_s``, s."""
+        return 6.0 * tau_s if self.settle_s is None else float(self.settle_s)
+
+    def validate(self) -> list[str]:
+        """Problems with the settings, as messages (empty when valid)."""
+        bad = []
+        try:
+            taus = self.taus
+        except (TypeError, ValueError):
+            taus = ()
+        if not taus or not all(np.isfinite(x) and x > 0 for x in taus):
+            bad.append(f"filter_tau_s must be one or more times > 0, got {self.filter_tau_s}")
+        if not (np.isfinite(self.false_alarm_rate_per_h) and self.false_alarm_rate_per_h > 0):
+            bad.append(f"false_alarm_rate_per_h must be > 0, got {self.false_alarm_rate_per_h}")
+        if not (np.isfinite(self.threshold_margin) and self.threshold_margin > 0):
+            bad.append(f"threshold_margin must be > 0, got {self.threshold_margin}")
+        if not (np.isfinite(self.min_deviation_mps2) and self.min_deviation_mps2 >= 0):
+            bad.append(f"min_deviation_mps2 must be >= 0, got {self.min_deviation_mps2}")
+        if self.settle_s is not None and not (np.isfinite(self.settle_s) and self.settle_s >= 0):
+            bad.append(f"settle_s must be >= 0, got {self.settle_s}")
+        return bad + self.sequential.validate()
+
+    def to_json(self) -> dict[str, Any]:
+        return {"filter_tau_s": list(self.taus), "false_alarm_rate_per_h": self.false_alarm_rate_per_h,
+                "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
+                "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
+                "speed_acceleration_blend": "noise-optimal", "sequential": self.sequential.to_json()}
+
+
+@dataclass(frozen=True)
+class LawCoefficients:
+    """Coefficients of the equation error on the filtered states, one mode.
+
+    Each is the weight of ``[x_f, x_f', x_f'']`` of one signal (3,), plus the constant. The
+    law is written in the controller's own form (paper eq. single_aug, row ``u``)::
+
+        T u' + c u = k_p (h - s - T v) + k_d (v_p - v - T a) + k_dd (a_p + (T/Sigma - 1) a) + u_p,
+        c = 1 + T k_dd / Sigma
+
+    where ``h, v, a, v_p, a_p`` are what the controller **measured** (``measured_*``) and
+    ``u = a + Sigma a'`` (``u_p`` likewise) is what the engine **did** (``engine_*``: the
+    true acceleration, best estimated from both the accelerometer and the speed).
+    """
+
+    engine_own: np.ndarray  # on the own true acceleration: T u' + c u, u = a + Sigma a'
+    measured_own_accel: np.ndarray
+    gap: np.ndarray
+    own_speed: np.ndarray
+    pred_speed: np.ndarray
+    engine_pred: np.ndarray  # on the predecessor's true acceleration: - (a_p + Sigma a_p')
+    measured_pred_accel: np.ndarray
+    constant: float
+
+    @property
+    def own_accel(self) -> np.ndarray:
+        """Both own-acceleration terms on one signal (the recording is the truth)."""
+        return self.engine_own + self.measured_own_accel
+
+
+def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = False) -> LawCoefficients:
+    """``rho = T u' + c u - [the controller's right-hand side]`` on the filtered states.
+
+    Args:
+        model: the platoon model (gains and headway of ``mode``, ``Sigma``, standstill).
+        mode: the mode index.
+        leader_predecessor: the predecessor is the leader, whose control is ``u_0 = a_0``
+            (the paper's convention), not ``a_0 + Sigma a_0'``.
+    """
+    m = model.mode(mode)
+    kp, kd, kdd = m.gains
+    T, sig = m.time_headway_s, model.engine_time_constant_s
+    c = 1.0 + T * kdd / sig
+    return LawCoefficients(
+        engine_own=np.array([c, T + c * sig, T * sig]),
+        measured_own_accel=np.array([kd * T - kdd * (T / sig - 1.0), 0.0, 0.0]),
+        gap=np.array([-kp, 0.0, 0.0]), own_speed=np.array([kp * T + kd, 0.0, 0.0]),
+        pred_speed=np.array([-kd, 0.0, 0.0]),
+        engine_pred=-np.array([1.0, 0.0 if leader_predecessor else sig, 0.0]),
+        measured_pred_accel=np.array([-kdd, 0.0, 0.0]), constant=kp * model.standstill_m)
