@@ -8,7 +8,8 @@ to rounding, 1e-9 in the tests). Because the kernel is sequential per run, the i
 start at the detectors' flags in the same pass.
 
 The discretisations are tabulated per configuration that actually occurs (mode, step
-length in ns): ``cfg[b, k]`` indexes the tables for the step ``k -> k+1`` of run ``b``.
+length in ns, follower model): ``cfg[b, k, j]`` indexes the tables for the step
+``k -> k+1`` of follower ``j`` of run ``b``, so each follower runs its own law.
 
 The compiled code is cached on disk (``cache=True``, beside this module or in
 ``NUMBA_CACHE_DIR``), so only the first run on a machine pays the compilation.
@@ -77,7 +78,8 @@ def _bank_kernel(h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso,
                  series, x, active, detected, isolated, peak_rc, peak_psi, offset, last_chunk,
                  r_m, r_c, psi_m):  # pragma: no cover - compiled
     """The recursion, runs in parallel. Arrays (B, K, n) unless said; ``truth`` (B, K, n+1)
-    (``paper-truth``); ``C`` (q, 4); ``cfg`` (B, K) table index of step k -> k+1; tables
+    (``paper-truth``); ``C`` (q, 4); ``cfg`` (B, K, n) table index of step k -> k+1 of
+    follower j; tables
     (T, 4, 4) and (T, 4, m) with ``m = 4 + q``; state arrays as :class:`KernelState`
     (updated in place); ``r_m``, ``r_c``, ``psi_m`` (B, K, n) outputs when ``series``.
     """
@@ -186,8 +188,8 @@ def _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, 
                     psi_m[b, k, j] = nan
         if k == K - 1:
             break
-        c = cfg[b, k]
         for j in range(n):
+            c = cfg[b, k, j]
             # Inputs of follower j: the predecessor's kinematics, the own outputs.
             if coupled:
                 if j == 0:
@@ -286,7 +288,8 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
         arrays: ``h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso`` and
             optionally ``u_alt``, ``truth``, each (B, K, n) (``truth`` (B, K, n+1)).
         C: (q, 4) output matrix.
-        cfg: (B, K) int table index of each step (the last column unused when ``last_chunk``).
+        cfg: (B, K, n) int table index of each step and follower (the last sample unused
+            when ``last_chunk``); a broadcast view is used as it is (not copied).
         tables: ``(Pd, G0d, G1d, Pi, G0i, G1i)``.
         state: carried state, updated in place; ``offset`` is advanced by the caller.
         series: return ``(r_m, r_c, psi_m)`` (B, K, n), else None.
@@ -307,7 +310,7 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
                 arrays["v_prev"], arrays["a_prev"], arrays["u_rec"], arrays["u_iso"],
                 alt if alt is not None else arrays["u_iso"],
                 truth if truth is not None else np.zeros((1, 1, 1)),
-                np.ascontiguousarray(C, dtype=float), np.ascontiguousarray(cfg, dtype=np.int64), *tables,
+                np.ascontiguousarray(C, dtype=float), np.asarray(cfg, dtype=np.int64), *tables,
                 VARIANT_CODES[variant], float(J), float(J_IS), bool(from_detector), alt is not None,
                 bool(series), state.x, state.active, state.detected, state.isolated, state.peak_rc,
                 state.peak_psi, int(state.offset), bool(last_chunk), *out)

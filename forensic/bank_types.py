@@ -142,12 +142,14 @@ class BankConfig:
                     raise ConfigError(
                         f"{label} gain of mode {mode}: shape {Lg.shape}, expected (4, {C.shape[0]})"
                     )
-                eig = np.linalg.eigvals(matrices_for(self.model, mode).A - Lg @ C)
-                if np.max(eig.real) >= 0:
-                    raise ModelError(
-                        f"{label} of mode {mode} ({self.model.mode(mode).name}) is not stable with "
-                        f"C={C.tolist()}: largest real part of eig(A - L C) is {np.max(eig.real):+.3f}"
-                    )
+                for who in (None, *sorted(self.model.followers)):
+                    eig = np.linalg.eigvals(matrices_for(self.model, mode, who).A - Lg @ C)
+                    if np.max(eig.real) >= 0:
+                        whose = "" if who is None else f" for follower {who}"
+                        raise ModelError(
+                            f"{label} of mode {mode} ({self.model.mode(mode).name}){whose} is not stable with "
+                            f"C={C.tolist()}: largest real part of eig(A - L C) is {np.max(eig.real):+.3f}"
+                        )
 
     def to_json(self) -> dict[str, Any]:
         return {

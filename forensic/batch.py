@@ -44,7 +44,7 @@ from forensic.model import PlatoonModel, discretize
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
-from forensic.simulator import _active_mask, _system, mode_plan
+from forensic.simulator import _active_mask, _system, follower_lags, mode_plan
 
 #: Codes of the V2V attack kinds in the per-step plan (0: channel intact).
 _V2V_CODE = {"dos": 1, "dos-cut": 2, "fdi": 3, "fdi-offset": 4, "replay": 5}
@@ -233,7 +233,7 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
             code[b], src[b], const[b], truth_v2v[b] = _v2v_plan(sc, t, n)
             src[b], msg_src[b] = _impaired_v2v_plan(sc, t, code[b], src[b], const[b], d, imp.v2v_loss_policy)
             m_err[b] = control_errors(d.meas_err)
-            dist[b] = d.disturbance / model.engine_time_constant_s
+            dist[b] = d.disturbance / follower_lags(model, n)
             jit[b] = d.jitter_state_ns / 1e9
             del d
         else:
@@ -254,8 +254,10 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
 
     x = np.zeros((B, 2 + 4 * n))
     x[:, 1] = v0[:, 0]
-    headway_s = np.array([[model.mode(int(m)).time_headway_s for m in row] for row in mode_rx[:, 0]])
-    x[:, 2::4] = model.standstill_m + headway_s * v0[:, :1]  # equilibrium spacing s + T v0
+    own = [model.for_follower(i + 1) for i in range(n)]  # each follower's own law
+    headway_s = np.array([[own[i].mode(int(m)).time_headway_s for i, m in enumerate(row)] for row in mode_rx[:, 0]])
+    standstill = np.array([f.standstill_m for f in own])
+    x[:, 2::4] = standstill + headway_s * v0[:, :1]  # equilibrium spacing s + T v0
     x[:, 3::4] = v0[:, :1]
     # Time-major history (contiguous per step), rearranged to (B, K, .) once at the end.
     X = np.empty((steps, B, x.shape[1]))

@@ -463,7 +463,7 @@ def control_error_matrix(model: Any, modes: tuple[int, ...]) -> np.ndarray:
     E = np.zeros((2 + 4 * n, 2 + 3 * n))
     for i in range(1, n + 1):
         o = 2 + 4 * (i - 1)
-        M = matrices_for(model, modes[i - 1])
+        M = matrices_for(model, modes[i - 1], i)
         own = 2 + 3 * (i - 1)
         E[o + 3, own:own + 3] = M.A[3, :3]
         prev = (0, 1) if i == 1 else (2 + 3 * (i - 2) + 1, 2 + 3 * (i - 2) + 2)

@@ -8,7 +8,17 @@ augmented state ``zeta_i = [z_i; u_i]`` obeys eq. (single_aug) of the paper::
 
 The leader is ``z_0 = [0, v_0, a_0]`` with ``u_0 = a_0``. Matrices follow eqs. (xi), (ui)
 exactly; :func:`cacc_control_rate` is the hand derivation (Ploeg's CACC law) that the tests
-check them against. Discretisation is exact (matrix exponential, zero-order hold), so a
+check them against.
+
+Beyond the paper, each mode may carry the V2V feed-forward coefficients of an identified
+law (``ff_u`` on the predecessor's control, ``ff_a`` on its acceleration) and its own law
+time constant ``tau``::
+
+    tau du/dt = -u + kp e + kd de/dt + kdd d2e/dt2 + ff_u u_prev + ff_a a_prev
+
+(the paper: ``ff_u = 1``, ``ff_a = 0``, ``tau = T``; an ACC without V2V: ``ff_u = ff_a = 0``),
+and a platoon may be heterogeneous: :attr:`PlatoonModel.followers` gives a follower its own
+modes, engine lag and standstill distance (:meth:`PlatoonModel.for_follower`). Discretisation is exact (matrix exponential, zero-order hold), so a
 result does not depend on the step, and any step length can be used (non-uniform samples).
 """
 
@@ -44,12 +54,20 @@ class DrivingMode:
         name: a short name (``highway``, ``urban``).
         gains: controller gains ``k_alpha = [k_p, k_d, k_dd]`` (1/s^2, 1/s, dimensionless).
         time_headway_s: desired time headway ``T_alpha`` in s.
+        ff_u: coefficient of the predecessor's control ``u_{i-1}`` (V2V) in the law (paper: 1).
+        ff_a: coefficient of the predecessor's acceleration ``a_{i-1}`` fed forward on top
+            of the ``k_dd`` term (paper: 0).
+        law_time_constant_s: the law's time constant ``tau`` in s (None: ``T_alpha``, the
+            paper's law).
     """
 
     index: int
     name: str
     gains: tuple[float, float, float]
     time_headway_s: float
+    ff_u: float = 1.0
+    ff_a: float = 0.0
+    law_time_constant_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.index < 1:
@@ -58,23 +76,96 @@ class DrivingMode:
             raise ConfigError(f"mode {self.name!r}: gains must have 3 entries [kp, kd, kdd]")
         if not self.time_headway_s > 0:
             raise ConfigError(f"mode {self.name!r}: time_headway_s must be > 0")
+        values = (*self.gains, self.time_headway_s, self.ff_u, self.ff_a)
+        if not all(np.isfinite(x) for x in values):
+            raise ConfigError(f"mode {self.name!r}: gains, time_headway_s, ff_u and ff_a must be finite")
+        tau = self.law_time_constant_s
+        if tau is not None and not (np.isfinite(tau) and tau > 0):
+            raise ConfigError(f"mode {self.name!r}: law_time_constant_s must be > 0 (or absent)")
+
+    @property
+    def law_tau_s(self) -> float:
+        """The law's time constant ``tau`` in s (``T_alpha`` unless set)."""
+        return self.time_headway_s if self.law_time_constant_s is None else self.law_time_constant_s
+
+    @property
+    def is_paper_law(self) -> bool:
+        """The paper's CACC law: ``ff_u = 1``, ``ff_a = 0``, ``tau = T_alpha``."""
+        return self.ff_u == 1.0 and self.ff_a == 0.0 and self.law_time_constant_s is None
 
     def to_json(self) -> dict:
-        return {
+        out: dict = {
             "index": self.index,
             "name": self.name,
             "gains": list(self.gains),
             "time_headway_s": self.time_headway_s,
         }
+        # The paper's law writes the JSON it always wrote; the extensions only when used.
+        if self.ff_u != 1.0:
+            out["ff_u"] = self.ff_u
+        if self.ff_a != 0.0:
+            out["ff_a"] = self.ff_a
+        if self.law_time_constant_s is not None:
+            out["law_time_constant_s"] = self.law_time_constant_s
+        return out
+
+    @classmethod
+    def from_json(cls, m: dict) -> DrivingMode:
+        """Build from :meth:`to_json` output (KeyError, TypeError, ValueError on bad fields)."""
+        tau = m.get("law_time_constant_s")
+        return cls(int(m["index"]), str(m["name"]), _three(float(g) for g in m["gains"]),
+                   float(m["time_headway_s"]), float(m.get("ff_u", 1.0)), float(m.get("ff_a", 0.0)),
+                   None if tau is None else float(tau))
 
 
 HIGHWAY = DrivingMode(1, "highway", (0.2, 1.0, 2.0), 0.5)
 URBAN = DrivingMode(2, "urban", (0.2, 2.0, -0.6), 1.2)
 
 
+def _modes_from_json(items: Iterable[dict]) -> dict[int, DrivingMode]:
+    return {int(m["index"]): DrivingMode.from_json(m) for m in items}
+
+
+def _check_modes(modes: dict[int, DrivingMode], where: str) -> None:
+    if not modes:
+        raise ConfigError(f"{where}: the mode table is empty")
+    for key, mode in modes.items():
+        if key != mode.index:
+            raise ConfigError(f"{where}: mode key {key} != mode index {mode.index}")
+
+
+@dataclass(frozen=True)
+class FollowerModel:
+    """One follower's own law in a heterogeneous platoon.
+
+    Attributes:
+        modes: its mode table (the same mode indices as the platoon's).
+        engine_time_constant_s: its engine lag ``Sigma_i`` in s.
+        standstill_m: its standstill distance ``s_i`` in m.
+    """
+
+    modes: dict[int, DrivingMode]
+    engine_time_constant_s: float
+    standstill_m: float
+
+    def __post_init__(self) -> None:
+        _check_modes(self.modes, "follower model")
+        if not (np.isfinite(self.engine_time_constant_s) and self.engine_time_constant_s > 0):
+            raise ConfigError("follower model: engine_time_constant_s must be > 0")
+        if not (np.isfinite(self.standstill_m) and self.standstill_m >= 0):
+            raise ConfigError("follower model: standstill_m must be >= 0")
+
+    def to_json(self) -> dict:
+        return {
+            "modes": [m.to_json() for m in self.modes.values()],
+            "engine_time_constant_s": self.engine_time_constant_s,
+            "standstill_m": self.standstill_m,
+        }
+
+
 @dataclass(frozen=True)
 class PlatoonModel:
-    """Parameters of a homogeneous platoon.
+    """Parameters of a platoon: homogeneous unless :attr:`followers` says otherwise.
 
     Attributes:
         modes: the mode table, keyed by mode index (defaults: the paper's highway, urban).
@@ -82,23 +173,44 @@ class PlatoonModel:
         standstill_m: standstill distance ``s_i`` in m (paper: silent; default 5 m).
         vehicle_length_m: vehicle length in m, used only to place positions
             (``gap_m`` is bumper to bumper).
+        followers: follower index (1-based) -> that follower's own law; a follower not
+            listed runs the platoon's (``modes``, ``engine_time_constant_s``, ``standstill_m``).
     """
 
     modes: dict[int, DrivingMode] = field(default_factory=lambda: {1: HIGHWAY, 2: URBAN})
     engine_time_constant_s: float = 0.1
     standstill_m: float = 5.0
     vehicle_length_m: float = 4.5
+    followers: dict[int, FollowerModel] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not self.modes:
-            raise ConfigError("platoon model: the mode table is empty")
-        for key, mode in self.modes.items():
-            if key != mode.index:
-                raise ConfigError(f"platoon model: mode key {key} != mode index {mode.index}")
+        _check_modes(self.modes, "platoon model")
         if not self.engine_time_constant_s > 0:
             raise ConfigError("platoon model: engine_time_constant_s must be > 0")
         if self.standstill_m < 0 or self.vehicle_length_m < 0:
             raise ConfigError("platoon model: standstill_m and vehicle_length_m must be >= 0")
+        for i, f in self.followers.items():
+            if not isinstance(i, int) or isinstance(i, bool) or i < 1:
+                raise ConfigError(f"platoon model: follower index {i!r} must be an integer >= 1")
+            if sorted(f.modes) != sorted(self.modes):
+                raise ConfigError(f"platoon model: follower {i} has modes {sorted(f.modes)}, "
+                                  f"the platoon {sorted(self.modes)}")
+
+    @property
+    def is_homogeneous(self) -> bool:
+        """Every follower runs the platoon's law (no entry of :attr:`followers` differs)."""
+        return all(self.for_follower(i) == self.for_follower(0) for i in self.followers)
+
+    def for_follower(self, i: int) -> PlatoonModel:
+        """The homogeneous model of follower ``i`` (1-based): its modes, engine lag and
+        standstill distance (the platoon's when it has no entry)."""
+        f = self.followers.get(int(i))
+        if f is None:
+            if not self.followers:
+                return self
+            return PlatoonModel(self.modes, self.engine_time_constant_s, self.standstill_m,
+                                self.vehicle_length_m)
+        return PlatoonModel(f.modes, f.engine_time_constant_s, f.standstill_m, self.vehicle_length_m)
 
     def mode(self, index: int) -> DrivingMode:
         """Return the mode with this index.
@@ -130,12 +242,15 @@ class PlatoonModel:
         return self.standstill_m + self.mode(mode).time_headway_s * speed_mps
 
     def to_json(self) -> dict:
-        return {
+        out: dict = {
             "modes": [m.to_json() for m in self.modes.values()],
             "engine_time_constant_s": self.engine_time_constant_s,
             "standstill_m": self.standstill_m,
             "vehicle_length_m": self.vehicle_length_m,
         }
+        if self.followers:
+            out["followers"] = {str(i): self.followers[i].to_json() for i in sorted(self.followers)}
+        return out
 
     @classmethod
     def from_json(cls, data: dict) -> PlatoonModel:
@@ -144,24 +259,32 @@ class PlatoonModel:
         Raises:
             ConfigError: a field is missing or invalid.
         """
+        where = "platoon model"
         try:
-            modes = {
-                int(m["index"]): DrivingMode(
-                    int(m["index"]), str(m["name"]), _three(float(g) for g in m["gains"]),
-                    float(m["time_headway_s"]),
-                )
-                for m in data["modes"]
-            }
+            modes = _modes_from_json(data["modes"])
+            followers = {}
+            raw = data.get("followers") or {}
+            if not isinstance(raw, dict):
+                raise ConfigError("platoon model: followers must be an object {index: follower model}")
+            for key, f in raw.items():
+                where = f"platoon model: followers.{key}"
+                if not str(key).isdigit():
+                    raise ConfigError(f"{where}: the follower index must be an integer >= 1")
+                followers[int(key)] = FollowerModel(_modes_from_json(f["modes"]),
+                                                    float(f["engine_time_constant_s"]),
+                                                    float(f["standstill_m"]))
+            where = "platoon model"
             return cls(
                 modes=modes,
                 engine_time_constant_s=float(data["engine_time_constant_s"]),
                 standstill_m=float(data["standstill_m"]),
                 vehicle_length_m=float(data.get("vehicle_length_m", 0.0)),
+                followers=followers,
             )
-        except (KeyError, TypeError, ValueError) as err:
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
             if isinstance(err, ConfigError):
                 raise
-            raise ConfigError(f"platoon model: invalid or missing field ({err})") from None
+            raise ConfigError(f"{where}: invalid or missing field ({err})") from None
 
 
 @dataclass(frozen=True)
@@ -181,17 +304,25 @@ class FollowerMatrices:
 
 
 def follower_matrices(mode: DrivingMode, engine_time_constant_s: float) -> FollowerMatrices:
-    """Build ``A_alpha``, ``D_{theta alpha}`` (theta = 1) and ``H_alpha`` of the paper."""
+    """Build ``A_alpha``, ``D_{theta alpha}`` (theta = 1) and ``H_alpha`` of the paper.
+
+    With the extensions of :class:`DrivingMode` (``ff_u``, ``ff_a``, ``tau``) the last row
+    is the law ``tau du/dt = -u + kp e + kd de + kdd dde + ff_u u_prev + ff_a a_prev``; the
+    paper's law gives exactly (bit for bit) the matrices it always gave.
+    """
     kp, kd, kdd = mode.gains
     T = mode.time_headway_s
+    tau = mode.law_tau_s
     sigma = engine_time_constant_s
     k = np.array([kp, kd, kdd])
     A3 = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [0.0, 0.0, -1.0 / sigma]])
     B3 = np.array([0.0, 0.0, 1.0 / sigma])
     D3 = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
-    Ac = (k / T) @ np.array([[1.0, -T, 0.0], [0.0, -1.0, -T], [0.0, 0.0, T / sigma - 1.0]])
-    Dc = (k / T) @ np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
-    ku = 1.0 / T + kdd / sigma
+    Ac = (k / tau) @ np.array([[1.0, -T, 0.0], [0.0, -1.0, -T], [0.0, 0.0, T / sigma - 1.0]])
+    Dc = (k / tau) @ np.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    if mode.ff_a != 0.0:
+        Dc[2] += mode.ff_a / tau
+    ku = 1.0 / tau + kdd * (T / tau) / sigma if tau != T else 1.0 / T + kdd / sigma
     A = np.zeros((4, 4))
     A[:3, :3] = A3
     A[:3, 3] = B3
@@ -200,8 +331,8 @@ def follower_matrices(mode: DrivingMode, engine_time_constant_s: float) -> Follo
     D = np.zeros((4, 4))
     D[:3, :3] = D3
     D[3, :3] = Dc
-    D[3, 3] = 1.0 / T
-    H = np.array([0.0, 0.0, 0.0, kp / T])
+    D[3, 3] = 1.0 / T if mode.is_paper_law else mode.ff_u / tau
+    H = np.array([0.0, 0.0, 0.0, kp / tau])
     return FollowerMatrices(A, D, H)
 
 
@@ -216,7 +347,8 @@ def cacc_control_rate(
 ) -> float:
     """du_i/dt of Ploeg's CACC law, written out by hand (reference for tests).
 
-    ``T du/dt = -u + kp e + kd de/dt + kdd d2e/dt2 + u_prev`` with the spacing error
+    ``tau du/dt = -u + kp e + kd de/dt + kdd d2e/dt2 + ff_u u_prev + ff_a a_prev`` (the
+    paper: ``tau = T``, ``ff_u = 1``, ``ff_a = 0``) with the spacing error
     ``e = h - s - T v``, ``de/dt = v_prev - v - T a``, ``d2e/dt2 = a_prev - a - T da/dt``
     and the engine lag ``da/dt = (u - a) / Sigma``.
     """
@@ -228,7 +360,7 @@ def cacc_control_rate(
     e = h - standstill_m - T * v
     de = v_prev - v - T * a
     dde = a_prev - a - T * da
-    return (-u + kp * e + kd * de + kdd * dde + u_prev) / T
+    return (-u + kp * e + kd * de + kdd * dde + mode.ff_u * u_prev + mode.ff_a * a_prev) / mode.law_tau_s
 
 
 def discretize(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
@@ -255,6 +387,9 @@ def _matrices_cached(mode: DrivingMode, sigma: float) -> FollowerMatrices:
     return follower_matrices(mode, sigma)
 
 
-def matrices_for(model: PlatoonModel, mode_index: int) -> FollowerMatrices:
-    """Cached :func:`follower_matrices` for a mode of ``model``."""
+def matrices_for(model: PlatoonModel, mode_index: int, follower: int | None = None) -> FollowerMatrices:
+    """Cached :func:`follower_matrices` for a mode of ``model`` (of follower ``follower``,
+    1-based, in a heterogeneous platoon; None: the platoon's own law)."""
+    if follower is not None:
+        model = model.for_follower(follower)
     return _matrices_cached(model.mode(mode_index), model.engine_time_constant_s)

@@ -39,36 +39,63 @@ _SHARED_STEPS: dict[tuple[bytes, bytes, bytes, float], tuple[np.ndarray, np.ndar
 
 
 class _Discretizer:
-    """Cached exact discretisation of one observer per (mode, gain kind, step length)."""
+    """Cached exact discretisation of one observer per (follower model, mode, gain kind,
+    step length).
+
+    Followers are grouped by their model (:meth:`PlatoonModel.for_follower`): group 0 is the
+    platoon's own law, one group per distinct law of :attr:`PlatoonModel.followers`.
+    """
 
     def __init__(self, config: BankConfig) -> None:
         self.config = config
         self.C = np.asarray(config.C, dtype=float)
         self.q = self.C.shape[0]
-        self._cache: dict[tuple[int, str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple[int, int, str, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        model = config.model
+        self.models = [model.for_follower(0)]
+        self._group: dict[int, int] = {}
+        for i in sorted(model.followers):
+            fm = model.for_follower(i)
+            if fm not in self.models:
+                self.models.append(fm)
+            self._group[i] = self.models.index(fm)
 
-    def continuous(self, mode: int, kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def groups(self, n: int) -> np.ndarray:
+        """(n,) the model group of each follower column ``j`` (follower ``j + 1``)."""
+        return np.array([self._group.get(j + 1, 0) for j in range(n)], dtype=np.int64)
+
+    def sigmas(self, n: int) -> float | np.ndarray:
+        """The engine lag of every vehicle (leader first, (n+1,)), or one float when all
+        followers share it."""
+        lags = [self.models[g].engine_time_constant_s for g in self.groups(n)]
+        base = self.config.model.engine_time_constant_s
+        if all(x == base for x in lags):
+            return base
+        return np.array([base, *lags])
+
+    def continuous(self, mode: int, kind: str, group: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(A_obs, B_foh, B_zoh)``: (4,4), (4, 2+q) for [v_p, a_p, y], (4, 2) for [u_p, 1]."""
         cfg = self.config
-        M = matrices_for(cfg.model, mode)
+        model = self.models[group]
+        M = matrices_for(model, mode)
         gains = cfg.detector_gains if kind == "detector" else cfg.isolator_gains
         Lg = np.asarray(gains[mode], dtype=float)
         A_obs = M.A - Lg @ self.C
         B_foh = np.column_stack([M.D[:, 1], M.D[:, 2], Lg])
-        B_zoh = np.column_stack([M.D[:, 3], -M.H * cfg.model.standstill_m])
+        B_zoh = np.column_stack([M.D[:, 3], -M.H * model.standstill_m])
         return A_obs, B_foh, B_zoh
 
-    def get(self, mode: int, kind: str, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def get(self, mode: int, kind: str, dt_s: float, group: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(Phi, G_now, G_next)`` with ``x+ = Phi x + G_now w_k + G_next w_{k+1}``.
 
         ``w = [v_p, a_p, y..., u_p, 1]``; FOH columns use both samples, ZOH only ``w_k``.
         Shapes (4, 4), (4, m), (4, m) with m = 4 + q.
         """
-        key = (int(mode), kind, int(round(dt_s * 1e9)))
+        key = (int(group), int(mode), kind, int(round(dt_s * 1e9)))
         hit = self._cache.get(key)
         if hit is not None:
             return hit
-        A, Bf, Bz = self.continuous(mode, kind)
+        A, Bf, Bz = self.continuous(mode, kind, group)
         # Across banks of one process (chunks of a campaign, logs of an audit), the same
         # matrices and the same step (bit for bit) give the same result: computed once.
         shared_key = (A.tobytes(), Bf.tobytes(), Bz.tobytes(), float(dt_s))
@@ -213,7 +240,7 @@ def _time_major(x: np.ndarray) -> np.ndarray:
 def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared:
     B, K, n = inputs.shape
     t = np.asarray(inputs.t_s, dtype=float)
-    sigma = config.model.engine_time_constant_s
+    sigma = _Discretizer(config).sigmas(n) if config.model.followers else config.model.engine_time_constant_s
     h = _time_major(inputs.gap_m)
     v = _time_major(inputs.speed_mps)
     a = _time_major(inputs.accel_mps2)
@@ -369,33 +396,46 @@ def _closer(h: np.ndarray, h_a: np.ndarray, h_b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _step_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, modes: np.ndarray):
-    """Discretisations of the (mode, step length) configurations that occur.
+def _step_tables(disc: _Discretizer, config: BankConfig, t_s: np.ndarray, modes: np.ndarray, n: int):
+    """Discretisations of the (follower model, mode, step length) configurations that occur.
 
     Args:
         t_s: (K,) sample times, s.
         modes: (B, K) mode index of each run and sample.
+        n: number of followers.
 
     Returns:
-        ``(cfg (B, K) int64, (Pd, G0d, G1d, Pi, G0i, G1i))``: ``cfg[b, k]`` is the table
-        row of step ``k -> k+1`` (the last column repeats its neighbour); tables (T, 4, 4)
-        and (T, 4, m).
+        ``(cfg (B, K, n) int64, (Pd, G0d, G1d, Pi, G0i, G1i))``: ``cfg[b, k, j]`` is the
+        table row of step ``k -> k+1`` of follower ``j`` (the last column repeats its
+        neighbour); tables (T, 4, 4) and (T, 4, m). With one follower model, ``cfg`` is a
+        read-only broadcast view of one (B, K) table (no copy per follower).
     """
     B, K = modes.shape
     mode_list = np.array(sorted(config.model.modes))
+    M = mode_list.size
     dt_ns = np.round(np.diff(t_s) * 1e9).astype(np.int64)
     uniq, dt_index = np.unique(dt_ns, return_inverse=True)
     D = max(uniq.size, 1)
-    combo = np.searchsorted(mode_list, modes[:, :-1]) * D + dt_index.reshape(1, -1)
-    used = np.zeros(mode_list.size * D, dtype=bool)
-    used[combo.ravel()] = True
+    group = disc.groups(n)
+    G = int(group.max()) + 1 if n else 1
+    mode_combo = np.searchsorted(mode_list, modes[:, :-1]) * D + dt_index.reshape(1, -1)  # (B, K-1)
+    used = np.zeros(G * M * D, dtype=bool)
+    for g in np.unique(group) if n else np.array([0]):
+        used[g * M * D + np.unique(mode_combo)] = True
     row = np.cumsum(used) - 1
-    cfg = np.zeros((B, K), dtype=np.int64)
-    cfg[:, :-1] = row[combo]
-    if K > 1:
-        cfg[:, -1] = cfg[:, -2]
-    mats = {kind: [disc.get(int(mode_list[c // D]), kind, uniq[c % D] / 1e9) for c in np.flatnonzero(used)]
-            for kind in ("detector", "isolator")}
+    if G == 1:  # one follower model: one (B, K) table, broadcast over the followers
+        flat = np.zeros((B, K), dtype=np.int64)
+        flat[:, :-1] = row[mode_combo]
+        if K > 1:
+            flat[:, -1] = flat[:, -2]
+        cfg = np.broadcast_to(flat[:, :, None], (B, K, n))
+    else:
+        cfg = np.zeros((B, K, n), dtype=np.int64)
+        cfg[:, :-1, :] = row[group[None, None, :] * (M * D) + mode_combo[:, :, None]]
+        if K > 1:
+            cfg[:, -1] = cfg[:, -2]
+    configs = [(c // (M * D), int(mode_list[(c // D) % M]), uniq[c % D] / 1e9) for c in np.flatnonzero(used)]
+    mats = {kind: [disc.get(m, kind, dt, int(g)) for g, m, dt in configs] for kind in ("detector", "isolator")}
     if not mats["detector"]:  # a single sample: no step, one unused configuration
         mats = {kind: [disc.get(int(mode_list[0]), kind, 0.1)] for kind in ("detector", "isolator")}
     tables = tuple(np.ascontiguousarray(np.array([x[i] for x in mats[kind]]))
@@ -421,7 +461,7 @@ def _run_compiled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pr
     from forensic.bank_kernel import KernelState, run_kernel
 
     K, B, n = prep.h.shape
-    cfg, tables = _step_tables(disc, config, np.asarray(inputs.t_s, dtype=float), np.asarray(inputs.mode))
+    cfg, tables = _step_tables(disc, config, np.asarray(inputs.t_s, dtype=float), np.asarray(inputs.mode), n)
     state = KernelState.empty(B, n)
     if K:
         state.x[:] = prep.init(0)[None]
@@ -455,6 +495,8 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
     e_prev = _time_major(np.zeros((B, K, n)))
     ones = np.ones((B, n, 1))
     groups = _mode_groups(np.asarray(inputs.mode))
+    follower_group = disc.groups(n)
+    col_groups = [(int(g), np.flatnonzero(follower_group == g)) for g in np.unique(follower_group)]
     for k in range(K):
         rs = prep.restart[k]
         if rs.any():
@@ -515,6 +557,17 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
             w_alt = np.concatenate([vp_i[..., None], ap_i[..., None], y_k, up_a[..., None], ones], axis=-1)
             w_alt1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y_k1, up_a[..., None], ones], axis=-1)
         for mode, rows in groups(k):
+            if len(col_groups) > 1:  # a heterogeneous platoon: one block per follower model
+                r_idx = np.arange(B) if rows is None else np.flatnonzero(rows)
+                for g, cols in col_groups:
+                    Pd, G0d, G1d = disc.get(mode, "detector", dt[k], g)
+                    Pi, G0i, G1i = disc.get(mode, "isolator", dt[k], g)
+                    ix = np.ix_(r_idx, cols)
+                    x_det[ix] = x_det[ix] @ Pd.T + w_det[ix] @ G0d.T + w_det1[ix] @ G1d.T
+                    x_iso[ix] = x_iso[ix] @ Pi.T + w_iso[ix] @ G0i.T + w_iso1[ix] @ G1i.T
+                    if alt:
+                        x_alt[ix] = x_alt[ix] @ Pi.T + w_alt[ix] @ G0i.T + w_alt1[ix] @ G1i.T
+                continue
             Pd, G0d, G1d = disc.get(mode, "detector", dt[k])
             Pi, G0i, G1i = disc.get(mode, "isolator", dt[k])
             if rows is None:

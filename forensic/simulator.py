@@ -47,6 +47,11 @@ def vehicle_ids(n_vehicles: int) -> list[str]:
     return [f"cav-{i:02d}" for i in range(n_vehicles)]
 
 
+def follower_lags(model: PlatoonModel, n: int) -> np.ndarray:
+    """(n,) the engine lag ``Sigma_i`` of each follower, s."""
+    return np.array([model.for_follower(i).engine_time_constant_s for i in range(1, n + 1)])
+
+
 def _system(model: PlatoonModel, modes: tuple[int, ...], links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
     """Continuous-time platoon matrices for one configuration.
 
@@ -63,10 +68,11 @@ def _system(model: PlatoonModel, modes: tuple[int, ...], links: tuple[int, ...])
     B = np.zeros((nx, nw))
     A[0, 1] = 1.0  # dx0/dt = v0
     B[1, 0] = 1.0  # dv0/dt = a0
-    s = model.standstill_m
     for i in range(1, n + 1):
         o = 2 + 4 * (i - 1)
-        M = matrices_for(model, modes[i - 1])
+        own = model.for_follower(i)  # each follower runs its own law
+        s = own.standstill_m
+        M = matrices_for(own, modes[i - 1])
         A[o:o + 4, o:o + 4] = M.A
         # Predecessor kinematics z_{i-1} = [h, v, a].
         if i == 1:
@@ -147,7 +153,7 @@ def simulate(
     x[1] = v0[0]
     for i in range(1, n + 1):
         o = 2 + 4 * (i - 1)
-        x[o:o + 4] = (model.equilibrium_gap_m(v0[0], int(mode_rx[0, i - 1])), v0[0], 0.0, 0.0)
+        x[o:o + 4] = (model.for_follower(i).equilibrium_gap_m(v0[0], int(mode_rx[0, i - 1])), v0[0], 0.0, 0.0)
     states = np.empty((steps, x.size))
     u_true = np.empty((steps, n + 1))  # column 0: leader's u0 = a0
     u_used = np.full((steps, n), np.nan)  # V2V value each follower uses
@@ -228,7 +234,7 @@ def simulate(
             x = cfg.Ad @ x + cfg.Bd @ w
         else:
             # The disturbance d enters the engine lag: da/dt = (u + d - a) / Sigma.
-            dist_a = draws.disturbance[k] / model.engine_time_constant_s
+            dist_a = draws.disturbance[k] / follower_lags(model, n)
             w = np.concatenate(([a0[k], 1.0], ext, noise_v, noise_a + dist_a))
             x = cfg.Ad @ x + cfg.Bd @ w + cfg.Ed @ m_err[k]
 
