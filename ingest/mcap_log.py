@@ -11,12 +11,11 @@ event is a located warning (byte offset, chunk, topic); ``--strict`` makes it an
 
 from __future__ import annotations
 
-import json
 import mmap
 import struct
 import zlib
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +31,6 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from forensic.errors import IngestError
@@ -41,37 +39,27 @@ from forensic.trace import Trace
 from ingest.files import check_input, open_regular
 from ingest.inflate import InflateError, inflate
 from ingest.limits import Budget, Limits, option_name
+from ingest.mcap_decode import Decoder, describe, make_decoder
 from ingest.mcap_records import (
     CHUNK_OPCODE,
     Broken,
     ChunkHead,
     chunk_records,
+    indexed_counts,
     parse_fields,
     read_chunk,
     resync,
 )
 from ingest.registry import Ingester, IngestOptions, register
-from ingest.ros_types import (
-    check_definition,
-    complete_from,
-    fallback_typestore,
-    normalize_typename,
-    typestore_for_schema,
-)
+from ingest.ros_types import fallback_typestore
 from ingest.v2x_assemble import build_trace
-from ingest.v2x_common import MSG_TYPES, Collector, load_topic_map
+from ingest.v2x_common import Collector, load_topic_map
 
 MAGIC = b"\x89MCAP0\r\n"
 #: Exceptions the mcap library and its decompressors raise on damaged bytes: McapError,
 #: CRCValidationError, struct.error, ZstdError, RuntimeError (lz4), UnicodeDecodeError,
 #: MemoryError/OverflowError on absurd lengths... (LIBRARY_NOTES); all are caught as damage.
 _DAMAGE = (Exception,)
-Decoder = Callable[[bytes], Any]
-
-
-def _describe(err: BaseException) -> str:
-    text = " ".join((str(err) or type(err).__name__).split())
-    return f"{type(err).__name__}: {text[:200]}"
 
 
 class _Scan:
@@ -221,7 +209,7 @@ class _Scan:
             if isinstance(err, InflateError):
                 why = f"limit: {err}" if err.over_limit else str(err)
             else:
-                why = err.why if isinstance(err, Broken) else _describe(err)
+                why = err.why if isinstance(err, Broken) else describe(err)
             self.lost_chunk = {"number": number, "start": start, "end": chunk.end, "by_channel": Counter(),
                                "t_ns": (chunk.message_start_time, chunk.message_end_time), "why": why,
                                "indexed": False}
@@ -314,7 +302,7 @@ class _Scan:
         try:
             value = decode(msg.data)
         except Exception as err:  # decoders raise many types on damaged payloads
-            self.col.undecodable(self.file, topic, where, _describe(err))
+            self.col.undecodable(self.file, topic, where, describe(err))
             return
         self.col.add(self.file, topic, value, msg.log_time, where)
 
@@ -329,35 +317,14 @@ class _Scan:
         return hit
 
     def _make_decoder(self, channel: Channel, kind: str) -> Decoder:
-        where = f"{self.path}: topic {channel.topic} (channel {channel.id})"
-        schema = self.schemas.get(channel.schema_id)
-        encoding = channel.message_encoding
-        if encoding == "json":
-            return json.loads
+        return make_decoder(self.path, channel, self.schemas.get(channel.schema_id), kind, self._fallback_store,
+                            self.budget.limits)
+
+    def _fallback_store(self) -> Typestore:
+        """The typestore of the bundled and ``msg_dir`` definitions, made on first use."""
         if self._fallback is None:
             self._fallback = fallback_typestore(self.msg_dir)
-        if encoding == "cdr":
-            if schema is None:
-                name, text = MSG_TYPES[kind], ""
-            elif schema.encoding == "ros2msg":
-                name, text = schema.name, _text(schema.data, where)
-            else:
-                raise IngestError(f"{where}: CDR schema encoding {schema.encoding!r} is not supported (ros2msg)")
-            store, typename = typestore_for_schema(name, text, self._fallback, where, self.budget.limits)
-            return lambda data, s=store, t=typename: s.deserialize_cdr(data, t)
-        if encoding == "ros1":
-            if schema is None or schema.encoding != "ros1msg":
-                raise IngestError(f"{where}: ROS 1 channel without a ros1msg schema")
-            typename = normalize_typename(schema.name)
-            check_definition(_text(schema.data, where), schema.name, where, self.budget.limits)
-            store = get_typestore(Stores.EMPTY)
-            try:
-                store.register(get_types_from_msg(_text(schema.data, where), typename))
-            except Exception as err:  # rosbags parser errors
-                raise IngestError(f"{where}: schema {schema.name!r} does not parse as ros1msg ({err})") from None
-            complete_from(store, typename, self._fallback, where)
-            return lambda data, s=store, t=typename: s.deserialize_ros1(data, t)
-        raise IngestError(f"{where}: message encoding {encoding!r} is not supported (json, cdr, ros1)")
+        return self._fallback
 
     # -- end ----------------------------------------------------------------------------
 
@@ -408,28 +375,6 @@ class _Scan:
 
     # -- loss accounting ----------------------------------------------------------------
 
-    def _indexed_counts(self, chunk_offset: int) -> Counter[int] | None:
-        """Messages per channel of the chunk at ``chunk_offset``, from the summary's chunk index
-        and the message index records it points to; None when they cannot be read."""
-        ci = self.chunk_index.get(chunk_offset)
-        if ci is None:
-            return None
-        counts: Counter[int] = Counter()
-        for channel_id, off in ci.message_index_offsets.items():
-            if off + 9 > self.size:
-                return None
-            opcode, length = struct.unpack_from("<BQ", self.mm, off)
-            if opcode != 0x07 or length > self.size - off - 9:
-                return None
-            try:
-                record = parse_fields(opcode, bytes(self.mm[off + 9:off + 9 + length]))
-            except Broken:
-                return None
-            if not isinstance(record, MessageIndex) or record.channel_id != channel_id:
-                return None
-            counts[channel_id] += len(record.records)
-        return counts
-
     def _account_unread(self) -> None:
         """Count what damaged chunks and broken ranges held, from the indexes and statistics.
 
@@ -443,7 +388,7 @@ class _Scan:
         located: Counter[int] = Counter()
         exact = True
         for lost in self.skipped:
-            counts = lost["by_channel"] if lost["indexed"] else self._indexed_counts(lost["start"])
+            counts = lost["by_channel"] if lost["indexed"] else indexed_counts(self.mm, self.chunk_index, lost["start"])
             if counts is None:
                 exact = False
             else:
@@ -457,7 +402,7 @@ class _Scan:
             counts = Counter[int]()
             known = bool(inside)
             for ci in inside:
-                c = self._indexed_counts(ci.chunk_start_offset)
+                c = indexed_counts(self.mm, self.chunk_index, ci.chunk_start_offset)
                 if c is None:
                     known = False
                     break
@@ -486,13 +431,6 @@ class _Scan:
             col.lost(f, total)
             self._damage("summary statistics", f"the statistics record counts {total} more messages than were read "
                                                f"or located in damaged chunks ({self._topics(missing)}): lost to damage")
-
-
-def _text(data: bytes, where: str) -> str:
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise IngestError(f"{where}: schema text is not UTF-8 ({err})") from None
 
 
 def read_mcap(path: Path, col: Collector, msg_dir: Path | None = None, budget: Budget | None = None) -> None:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import mmap
 import struct
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
@@ -218,5 +219,31 @@ def resync(mm: mmap.mmap, pos: int) -> int | None:
         return q
 
 
-__all__ = ["CHUNK_OPCODE", "Broken", "ChunkHead", "chunk_records", "parse_fields", "plausible_at",
+
+def indexed_counts(mm: mmap.mmap, chunk_index: dict[int, ChunkIndex], chunk_offset: int) -> Counter[int] | None:
+    """Messages per channel of the chunk at ``chunk_offset``, from the summary's chunk index
+    (``chunk_index``: chunk start offset -> its entry) and the message index records it points
+    to; None when they cannot be read."""
+    ci = chunk_index.get(chunk_offset)
+    if ci is None:
+        return None
+    size = len(mm)
+    counts: Counter[int] = Counter()
+    for channel_id, off in ci.message_index_offsets.items():
+        if off + 9 > size:
+            return None
+        opcode, length = struct.unpack_from("<BQ", mm, off)
+        if opcode != 0x07 or length > size - off - 9:
+            return None
+        try:
+            record = parse_fields(opcode, bytes(mm[off + 9:off + 9 + length]))
+        except Broken:
+            return None
+        if not isinstance(record, MessageIndex) or record.channel_id != channel_id:
+            return None
+        counts[channel_id] += len(record.records)
+    return counts
+
+
+__all__ = ["CHUNK_OPCODE", "Broken", "ChunkHead", "chunk_records", "indexed_counts", "parse_fields", "plausible_at",
            "read_chunk", "resync"]

@@ -34,6 +34,7 @@ from forensic.trace import Trace
 from ingest.files import bag_folder_files, check_input, open_regular
 from ingest.inflate import InflateError, inflate_zstd_file
 from ingest.limits import Budget, Limits, option_name
+from ingest.mcap_decode import describe
 from ingest.mcap_log import MAGIC as MCAP_MAGIC
 from ingest.mcap_log import read_mcap
 from ingest.registry import Ingester, IngestOptions, register
@@ -47,11 +48,6 @@ ROS1_MAGIC = b"#ROSBAG V2.0"
 _MAX_METADATA_BYTES = 16 << 20
 _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 _SQLITE_MAGIC = b"SQLite format 3\x00"
-
-
-def _describe(err: BaseException) -> str:
-    text = " ".join((str(err) or type(err).__name__).split())  # one line, whatever the library says
-    return f"{type(err).__name__}: {text[:300]}"
 
 
 def folder_record(path: Path, producer: str, options: dict[str, Any]) -> dict[str, Any]:
@@ -130,7 +126,7 @@ def _verify_ros2_storage(bag: Path, col: Collector, file: int, files: list[Path]
                     if result == ["ok"]:
                         _check_sqlite_definitions(db, original, budget.limits)
             except (sqlite3.Error, UnicodeDecodeError, ValueError) as err:  # bad bytes in sqlite's messages too
-                raise IngestError(f"{original}: damaged bag: sqlite3 cannot read the database ({_describe(err)})") from None
+                raise IngestError(f"{original}: damaged bag: sqlite3 cannot read the database ({describe(err, 300)})") from None
             if result != ["ok"]:
                 raise IngestError(f"{original}: damaged bag: sqlite3 integrity_check failed: "
                                   f"{' '.join('; '.join(result).split())[:300]}")
@@ -166,7 +162,7 @@ def _read_metadata(bag: Path) -> dict[str, Any]:
     try:
         data = yaml.safe_load(raw)
     except Exception as err:  # yaml raises several types (and tags like !!binary give bytes)
-        raise IngestError(f"{bag / 'metadata.yaml'}: not readable YAML ({_describe(err)})") from None
+        raise IngestError(f"{bag / 'metadata.yaml'}: not readable YAML ({describe(err, 300)})") from None
     info = data.get("rosbag2_bagfile_information") if isinstance(data, dict) else None
     if not isinstance(info, dict):
         raise IngestError(f"{bag / 'metadata.yaml'}: no rosbag2_bagfile_information mapping")
@@ -236,7 +232,7 @@ class _BagReader:
                 reader = AnyReader([target], default_typestore=fallback)
                 reader.open()
             except Exception as err:  # rosbags, sqlite/apsw, yaml and OS errors
-                raise IngestError(f"{path}: cannot open the bag: damaged or not a bag ({_describe(err)})") from None
+                raise IngestError(f"{path}: cannot open the bag: damaged or not a bag ({describe(err, 300)})") from None
             stack.callback(_close, reader)
             self._messages(reader, file, fallback)
 
@@ -259,13 +255,13 @@ class _BagReader:
                 try:
                     message = reader.deserialize(raw, conn.msgtype)
                 except Exception as err:  # rosbags raises several types on bad payloads
-                    col.undecodable(file, conn.topic, f"bag time {timestamp} ns", _describe(err))
+                    col.undecodable(file, conn.topic, f"bag time {timestamp} ns", describe(err, 300))
                     continue
                 col.add(file, conn.topic, message, timestamp, "")
         except IngestError:
             raise
         except Exception as err:  # storage errors while iterating
-            raise IngestError(f"{path}: damaged bag: reading stopped after {n} messages ({_describe(err)})") from None
+            raise IngestError(f"{path}: damaged bag: reading stopped after {n} messages ({describe(err, 300)})") from None
         expected = sum(max(c.msgcount, 0) for c in wanted)
         col.integrity(file, f"bag index/metadata: {expected} messages on mapped topics; {n} read")
         if expected > n:

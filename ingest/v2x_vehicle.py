@@ -23,8 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from ingest.v2x_common import Collector, FileRecord, WarningLog, convention_topic_map
-
-_MISSING = object()
+from ingest.v2x_values import MISSING, get_path
 
 #: Payload kinds a V2V message can carry (docs/trace-format.md).
 PAYLOAD_KINDS = ("control", "acceleration", "speed_command")
@@ -37,20 +36,10 @@ def get(obj: Any, *paths: str) -> Any:
     ``header.sender_id``, ``accel_set`` and ``accelSet``). Returns :data:`MISSING` if none is.
     """
     for path in paths:
-        cur = obj
-        for part in path.split("."):
-            if isinstance(cur, dict):
-                cur = cur.get(part, _MISSING)
-            else:
-                cur = getattr(cur, part, _MISSING)
-            if cur is _MISSING:
-                break
-        if cur is not _MISSING:
-            return cur
-    return _MISSING
-
-
-MISSING = _MISSING
+        value = get_path(obj, tuple(path.split(".")))
+        if value is not MISSING:
+            return value
+    return MISSING
 
 
 class FieldError(ValueError):
@@ -64,7 +53,7 @@ def need(obj: Any, *paths: str) -> Any:
         FieldError: none of the paths is present.
     """
     value = get(obj, *paths)
-    if value is _MISSING:
+    if value is MISSING:
         raise FieldError(f"field {' or '.join(repr(p) for p in paths)} is missing")
     return value
 
