@@ -15,10 +15,10 @@ from forensic.cli import app
 from forensic.errors import ConfigError
 from forensic.evaluation import (
     EvaluationSetup,
-    _stat_summary,
     attack_campaign,
     detector_metrics,
     evaluate,
+    stat_summary,
 )
 from forensic.observer import BankConfig
 from forensic.provenance import dumps_deterministic
@@ -69,7 +69,7 @@ def test_metrics_on_a_hand_made_case() -> None:
     stat[2, 8, 1] = 0.7
     onset = np.array([4, 2, -1])
     grid = np.array([0.5, 1.5])
-    s = _stat_summary(stat, onset, grid, op=0.5)
+    s = stat_summary(stat, onset, grid, op=0.5)
     np.testing.assert_array_equal(s["first_post_k"], [[6, -1], [3, -1], [-1, -1]])
     np.testing.assert_array_equal(s["cross_k"][0, 0], [6, -1])
     v2v = np.array([[True, False], [False, True], [False, False]])
