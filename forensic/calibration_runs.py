@@ -74,27 +74,28 @@ class CalibrationSetup:
             ConfigError: naming the option that is out of range.
         """
         if self.runs < 1:
-            raise UsageError(f"--runs must be >= 1, got {self.runs}")
+            raise UsageError(f"runs must be >= 1, got {self.runs}", setting="runs")
         if not self.profiles:
-            raise UsageError("--profiles: at least one profile")
+            raise UsageError("profiles: at least one profile", setting="profiles")
         for p in self.profiles:
             name, mode = profile_spec(p)
             if name not in BUILTIN_PROFILES and not Path(name).is_file():
                 # a path that is not there is a missing input (exit 3); any other name a usage error
                 kind = ConfigError if name.endswith(".parquet") or "/" in name else UsageError
-                raise kind(f"--profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
-                           "or a trace file TRACE.parquet[:MODE] (its vehicle 0 is the leader)")
+                raise kind(f"profiles: unknown profile {p!r}; built-in: {', '.join(sorted(BUILTIN_PROFILES))}, "
+                           "or a trace file TRACE.parquet[:MODE] (its vehicle 0 is the leader)", setting="profiles")
             drive = _source_drive(name).duration_s
             if not 0 < self.duration_s <= drive / 2:
-                raise UsageError(f"--duration must be in (0, {drive / 2:g}] s (half the drive {p!r}), got {self.duration_s}")
+                raise UsageError(f"duration_s must be in (0, {drive / 2:g}] s (half the drive {p!r}), got {self.duration_s}",
+                                 setting="duration_s")
         if not 0 < self.rate_hz <= 1000:
-            raise UsageError(f"--rate must be in (0, 1000] Hz, got {self.rate_hz}")
+            raise UsageError(f"rate_hz must be in (0, 1000] Hz, got {self.rate_hz}", setting="rate_hz")
         if not (math.isfinite(self.noise_std) and self.noise_std >= 0):
-            raise UsageError(f"--noise-std must be a finite number >= 0, got {self.noise_std}")
+            raise UsageError(f"noise_std must be a finite number >= 0, got {self.noise_std}", setting="noise_std")
         if not 0 < self.pfa < 1:
-            raise UsageError(f"--pfa must be in (0, 1), got {self.pfa}")
+            raise UsageError(f"pfa must be in (0, 1), got {self.pfa}", setting="pfa")
         if self.unit not in UNITS:
-            raise UsageError(f"--unit must be one of {', '.join(UNITS)}, got {self.unit!r}")
+            raise UsageError(f"unit must be one of {', '.join(UNITS)}, got {self.unit!r}", setting="unit")
         if not 0 < self.confidence < 1:
             raise ConfigError(f"confidence must be in (0, 1), got {self.confidence}")
         if not 0 <= self.switch_fraction <= 1:
@@ -102,10 +103,10 @@ class CalibrationSetup:
         if not 2 <= self.n_vehicles <= 200:
             raise ConfigError(f"n_vehicles must be in 2..200, got {self.n_vehicles}")
         if self.is_null not in IS_NULLS:
-            raise UsageError(f"--is-null must be one of {', '.join(IS_NULLS)}, got {self.is_null!r}")
+            raise UsageError(f"is_null must be one of {', '.join(IS_NULLS)}, got {self.is_null!r}", setting="is_null")
         if self.is_null == "v2v" and (self.n_vehicles < 5 or self.duration_s < 10):
-            raise UsageError("--is-null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)")
-        self.impairments.validate("--impairments")
+            raise UsageError("is_null v2v needs >= 5 vehicles and runs of >= 10 s (V2V attack runs)", setting="is_null")
+        self.impairments.validate("impairments")
 
     def to_json(self) -> dict[str, Any]:
         """The setup, less ``workers`` (which does not change results); ``impairments`` only

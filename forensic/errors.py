@@ -9,7 +9,26 @@ from __future__ import annotations
 
 
 class ForensicError(Exception):
-    """Base class of every error of the project."""
+    """Base class of every error of the project.
+
+    Attributes:
+        setting: the setting the error is about (a field of a setup or an argument, for
+            example ``duration_s``), named at the start of the message, or None. Library
+            messages name settings, never command-line flags; the CLI tells its own flag
+            instead (:func:`forensic.cli.app.flag_errors`).
+    """
+
+    def __init__(self, *args: object, setting: str | None = None) -> None:
+        super().__init__(*args)
+        self.setting = setting
+
+    def __reduce__(self) -> tuple[object, ...]:
+        return _rebuild, (type(self), self.args, self.setting)
+
+
+def _rebuild(cls: type[ForensicError], args: tuple[object, ...], setting: str | None) -> ForensicError:
+    """An error back from a worker process, with its setting."""
+    return cls(*args, setting=setting)
 
 
 class ConfigError(ForensicError, ValueError):

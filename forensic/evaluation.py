@@ -104,13 +104,13 @@ class EvaluationSetup:
             ConfigError: naming the option out of range.
         """
         if self.runs < 2:
-            raise UsageError(f"--runs must be >= 2, got {self.runs}")
+            raise UsageError(f"runs must be >= 2, got {self.runs}", setting="runs")
         if not 0 < self.nominal_fraction < 1:
             raise ConfigError(f"nominal_fraction must be in (0, 1), got {self.nominal_fraction}")
         if self.n_vehicles < 5:
             raise ConfigError(f"n_vehicles must be >= 5 for the campaign, got {self.n_vehicles}")
         if self.duration_s < 10:
-            raise UsageError(f"--duration must be >= 10 s for the campaign, got {self.duration_s}")
+            raise UsageError(f"duration_s must be >= 10 s for the campaign, got {self.duration_s}", setting="duration_s")
         self._calibration_like().validate()
 
     def _calibration_like(self) -> CalibrationSetup:
@@ -240,7 +240,7 @@ def evaluate(setup: EvaluationSetup, base: BankConfig, variants: tuple[str, ...]
     """
     setup.validate()
     if not variants:
-        raise UsageError("--variants: at least one variant")
+        raise UsageError("variants: at least one variant", setting="variants")
     cusum = cusum or CusumConfig()
     cusum.validate()
     runs = attack_campaign(setup, np.random.default_rng(setup.seed))
@@ -328,7 +328,7 @@ def evaluate_grades(setup: EvaluationSetup, base: BankConfig, grades: list[Impai
         ConfigError, ModelError: as :func:`evaluate`, or no grade.
     """
     if not grades:
-        raise UsageError("--impairments: at least one grade")
+        raise UsageError("grades: at least one impairment grade", setting="grades")
     from forensic.self_calibration import thresholds_for_impairments
 
     docs, used = [], []

@@ -140,8 +140,9 @@ class Impairments:
 
 
 def _at(where: str, key: str) -> str:
-    """``impairments.noise_gap_m`` in a file, ``--impair noise_gap_m`` on a command line."""
-    return f"{where} {key}" if where.startswith("--") else f"{where}.{key}"
+    """``impairments.noise_gap_m`` in a file (a dotted place), ``impairment overrides
+    noise_gap_m`` for a place told in words (the CLI tells its flag: ``--impair noise_gap_m``)."""
+    return f"{where} {key}" if where.startswith("--") or " " in where else f"{where}.{key}"
 
 
 _TEXT: dict[str, tuple[str, ...]] = {"grade": (), "v2v_loss_model": LOSS_MODELS, "v2v_loss_policy": LOSS_POLICIES}
@@ -150,6 +151,10 @@ _ACTIVE = ("noise_gap_m", "noise_speed_mps", "noise_accel_mps2", "noise_pos_m", 
            "v2v_latency_s", "v2i_latency_s", "jitter_s")
 
 CLEAN = Impairments()
+#: Where errors place an impairment grade and the per-field overrides when the caller names
+#: no place (a scenario file says ``impairments``; the CLI passes its flags).
+GRADE_PLACE = "impairment grade"
+OVERRIDES_PLACE = "impairment overrides"
 #: Named grades (docs/trace-format.md has the table): ``mid`` is a typical production sensor
 #: set (radar gap, IMU, GNSS, DSRC/C-V2X link); ``low`` about half of it; ``high`` about double.
 GRADES: dict[str, Impairments] = {
@@ -165,7 +170,7 @@ _TEXT["grade"] = tuple(GRADES)
 FIELD_NAMES = tuple(f.name for f in fields(Impairments) if f.name != "grade")
 
 
-def grade(name: str, where: str = "--impairments") -> Impairments:
+def grade(name: str, where: str = GRADE_PLACE) -> Impairments:
     """A named grade.
 
     Raises:
@@ -183,7 +188,8 @@ def with_fields(base: Impairments, values: dict[str, Any], where: str) -> Impair
         base: the starting impairments (a grade).
         values: field name -> value (numbers, or the text of ``v2v_loss_model`` /
             ``v2v_loss_policy``).
-        where: the place for error messages (``impairments`` in a TOML file, ``--impair``).
+        where: the place for error messages (``impairments`` in a TOML file,
+            :data:`OVERRIDES_PLACE`, or the CLI's flag).
 
     Raises:
         ConfigError: an unknown field or a bad value, naming it.
@@ -220,7 +226,7 @@ def from_table(data: Any, where: str = "impairments") -> Impairments:
     return with_fields(base, {k: v for k, v in data.items() if k != "grade"}, where)
 
 
-def parse_overrides(text: str, option: str = "--impair") -> dict[str, Any]:
+def parse_overrides(text: str, option: str = OVERRIDES_PLACE) -> dict[str, Any]:
     """``FIELD=VALUE,FIELD=VALUE`` -> a field mapping (numbers parsed, text kept).
 
     Raises:
@@ -246,33 +252,37 @@ def parse_overrides(text: str, option: str = "--impair") -> dict[str, Any]:
     return out
 
 
-def resolve(grades: str | None, overrides: str | None, option: str = "--impairments") -> list[Impairments]:
+def resolve(grades: str | None, overrides: str | None, option: str = GRADE_PLACE,
+            overrides_option: str = OVERRIDES_PLACE) -> list[Impairments]:
     """The impairments asked for on a command line: a comma-separated list of grades (default
-    ``clean``), each with the ``--impair`` overrides.
+    ``clean``), each with the overrides (``FIELD=VALUE,...``); ``option`` and
+    ``overrides_option`` name the two in errors (the CLI passes its flags).
 
     Raises:
         ConfigError: an unknown grade or override.
     """
     names = [s.strip() for s in (grades or "clean").split(",") if s.strip()] or ["clean"]
-    values = parse_overrides(overrides) if overrides else {}
-    out = [with_fields(grade(g, option), values, "--impair") for g in names]
+    values = parse_overrides(overrides, overrides_option) if overrides else {}
+    out = [with_fields(grade(g, option), values, overrides_option) for g in names]
     labels = [imp.label for imp in out]
     if len(set(labels)) != len(labels):
         raise ConfigError(f"{option}: a grade is listed twice ({','.join(names)})")
     return out
 
 
-def one_impairment(base: Impairments, grade_name: str | None, overrides: str | None) -> Impairments:
+def one_impairment(base: Impairments, grade_name: str | None, overrides: str | None,
+                   option: str = GRADE_PLACE, overrides_option: str = OVERRIDES_PLACE) -> Impairments:
     """One run's impairments from command-line options: ``grade_name`` replaces ``base``
-    (a scenario's own), then the ``--impair`` overrides apply.
+    (a scenario's own), then the overrides apply; ``option`` and ``overrides_option`` name
+    the two in errors (the CLI passes its flags).
 
     Raises:
         ConfigError: a list of grades, an unknown grade or a bad override.
     """
     if grade_name is not None and "," in grade_name:
-        raise UsageError(f"--impairments: one grade here, got {grade_name!r}")
-    start = base if grade_name is None else grade(grade_name.strip())
-    return with_fields(start, parse_overrides(overrides) if overrides else {}, "--impair")
+        raise UsageError(f"{option}: one grade here, got {grade_name!r}")
+    start = base if grade_name is None else grade(grade_name.strip(), option)
+    return with_fields(start, parse_overrides(overrides, overrides_option) if overrides else {}, overrides_option)
 
 
 #: Help text of the ``--impair`` option.

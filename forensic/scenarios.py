@@ -99,14 +99,16 @@ class Scenario:
             ConfigError: a non-positive duration or rate.
         """
         if duration_s is not None and not 0 < duration_s <= MAX_DURATION_S:
-            raise UsageError(f"--duration must be > 0 and at most {MAX_DURATION_S:g} s, got {duration_s}")
+            raise UsageError(f"duration_s must be > 0 and at most {MAX_DURATION_S:g} s, got {duration_s}",
+                             setting="duration_s")
         if rate_hz is not None and not 0 < rate_hz <= MAX_RATE_HZ:
-            raise UsageError(f"--rate must be > 0 and at most {MAX_RATE_HZ:g} Hz, got {rate_hz}")
+            raise UsageError(f"rate_hz must be > 0 and at most {MAX_RATE_HZ:g} Hz, got {rate_hz}", setting="rate_hz")
         if seed is not None and seed < 0:
-            raise UsageError(f"--seed must be >= 0, got {seed}")
+            raise UsageError(f"seed must be >= 0, got {seed}", setting="seed")
         steps = (self.duration_s if duration_s is None else duration_s) * (self.rate_hz if rate_hz is None else rate_hz)
         if steps > MAX_STEPS:
-            raise UsageError(f"--duration x --rate gives {steps:.3g} samples per vehicle; at most {MAX_STEPS:g}")
+            raise UsageError(f"duration_s x rate_hz gives {steps:.3g} samples per vehicle; at most {MAX_STEPS:g}",
+                             setting="duration_s x rate_hz")
         if impairments is not None:
             impairments.validate()
         return replace(
@@ -249,7 +251,7 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
         raise ConfigError(f"vehicles: expected an integer in 2..200 (leader included), got {n!r}")
     profile = data.get("profile", "highway")
     if profile not in ("highway", "urban"):
-        raise ConfigError(f"profile: expected 'highway' or 'urban' (or use --profile), got {profile!r}")
+        raise ConfigError(f"profile: expected 'highway' or 'urban' (or a trace's leader drive instead), got {profile!r}")
     try:
         mode = mode_lookup(data.get("mode", "highway" if profile == "highway" else "urban"))
     except ConfigError as err:

@@ -10,6 +10,7 @@ imports inside functions count as much as those at the top.
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -98,3 +99,72 @@ def test_the_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
     assert layer_of("forensic.app.pipeline") == "app" and layer_of(module_name(fake)) == "core"
     assert "app" not in ALLOWED["core"] and "reports" not in ALLOWED["ingest"]
     assert "forensic.cli.app" in imports(ROOT / "forensic" / "cli" / "audit.py")
+
+
+# ----------------------------------------------------------------------------- messages
+
+#: A command-line flag in a message: ``--duration``, not a ``---`` rule or ``x--y``.
+FLAG = re.compile(r"(?<![\w-])--[a-z]")
+
+#: Library modules whose messages still name flags, each to be given neutral messages and a
+#: translation in the CLI (forensic/cli/): the replay's mode and profile hints, and the
+#: ingesters' selection, format, topic-map, msg-dir, strict and payload options.
+FLAGS_PENDING = {
+    "forensic/profiles.py", "forensic/replay.py",
+    "ingest/accounting.py", "ingest/epa.py", "ingest/j2735_json.py", "ingest/mcap_log.py", "ingest/mode_map.py",
+    "ingest/ngsim.py", "ingest/ngsim_chains.py", "ingest/ngsim_mat.py", "ingest/openacc.py", "ingest/record.py",
+    "ingest/registry.py", "ingest/ros_types.py", "ingest/rosbag_log.py", "ingest/v2x_assemble.py",
+    "ingest/v2x_common.py", "ingest/v2x_platoon.py", "ingest/v2x_rows.py", "ingest/v2x_topic_map.py",
+    "ingest/v2x_vehicle.py", "reports/sources.py",
+}
+
+LIBRARY = [p for p in MODULES if layer_of(module_name(p)) != "app"]
+
+
+def message_strings(path: Path) -> list[tuple[int, str]]:
+    """The string literals of a module that can end up in a message (f-string parts included):
+    every one but docstrings and bare string statements."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    bare = {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant)}
+    return [(n.lineno, n.value) for n in ast.walk(tree)
+            if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in bare]
+
+
+@pytest.mark.parametrize("path", LIBRARY, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_library_messages_name_no_flags(path: Path) -> None:
+    """Library errors name the setting, the file or the place, never a CLI flag: the CLI
+    tells its own flag (``forensic.cli.app.flag_errors``, or the place it passes)."""
+    rel = path.relative_to(ROOT).as_posix()
+    found = [f"{rel}:{line}: {text[:80]!r}" for line, text in message_strings(path) if FLAG.search(text)]
+    if rel in FLAGS_PENDING:
+        assert found, f"{rel} names no flag any more: remove it from FLAGS_PENDING"
+    else:
+        assert found == []
+
+
+def test_the_flag_scan_sees_flags_and_skips_docstrings(tmp_path: Path) -> None:
+    mod = tmp_path / "m.py"
+    mod.write_text('"""Run with --fast."""\n\ndef f():\n    """--doc too."""\n    raise ValueError(f"--runs must be >= {1}")\n'
+                   'X = "a --- rule, x--y"\n', encoding="utf-8")
+    hits = [text for _, text in message_strings(mod) if FLAG.search(text)]
+    assert hits == ["--runs must be >= "]
+
+
+def test_the_cli_tells_its_flag_for_a_setting() -> None:
+    """The library names the setting; a command's ``flag_errors`` table turns it into the flag,
+    keeping the type (and so the exit code)."""
+    from forensic.calibration import CalibrationSetup
+    from forensic.cli.app import flag_errors
+    from forensic.cli.calibrate import CALIBRATE_FLAGS
+    from forensic.errors import UsageError
+
+    with pytest.raises(UsageError, match=r"^noise_std must be a finite number >= 0") as lib:
+        CalibrationSetup(noise_std=-1.0).validate()
+    assert lib.value.setting == "noise_std"
+
+    @flag_errors(CALIBRATE_FLAGS)
+    def command() -> None:
+        CalibrationSetup(noise_std=-1.0).validate()
+
+    with pytest.raises(UsageError, match=r"^--noise-std must be a finite number >= 0, got -1.0$"):
+        command()

@@ -118,6 +118,33 @@ def handle_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def flag_errors(flags: dict[str, str]) -> Callable[[F], F]:
+    """A command's flags in the library's errors: an error about a setting the command takes
+    as a flag (``ForensicError.setting``, named at the start of its message) is told with the
+    flag (``duration_s must be > 0`` -> ``--duration must be > 0``), same type, same exit code.
+
+    Args:
+        flags: setting -> the command's flag (``{"duration_s": "--duration"}``).
+    """
+
+    def decorate(func: F) -> F:
+        @functools.wraps(func)
+        def wrapper(*args: Any, **kwargs: Any) -> Any:
+            try:
+                return func(*args, **kwargs)
+            except ForensicError as err:
+                flag = flags.get(err.setting or "")
+                if flag is None or err.setting is None:
+                    raise
+                text = str(err)
+                told = flag + text[len(err.setting):] if text.startswith(err.setting) else f"{flag}: {text}"
+                raise type(err)(told, setting=err.setting) from None
+
+        return wrapper  # type: ignore[return-value]
+
+    return decorate
+
+
 def click_exceptions() -> type[BaseException]:
     """The base class of Typer's usage errors (Typer vendors its own Click)."""
     from typer import BadParameter

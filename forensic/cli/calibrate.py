@@ -12,7 +12,7 @@ from rich.table import Table
 
 from forensic.app.guard import write_text_atomic
 from forensic.calibration import UNITS, CalibrationSetup, calibrate
-from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.cli.replay_options import replay_options
 from forensic.errors import ConfigError
 from forensic.impairments import CLEAN, IMPAIR_HELP, one_impairment
@@ -36,10 +36,14 @@ def parse_list(text: str, option: str) -> tuple[str, ...]:
 
 #: Worker processes by default: the machine's cores, at most 2 (results do not depend on it).
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
+#: The calibration setup's settings -> this command's flags (library errors name settings).
+CALIBRATE_FLAGS = {"runs": "--runs", "profiles": "--profiles", "duration_s": "--duration", "rate_hz": "--rate",
+                   "noise_std": "--noise-std", "pfa": "--pfa", "unit": "--unit", "is_null": "--is-null"}
 
 
 @app.command("calibrate")
 @handle_errors
+@flag_errors(CALIBRATE_FLAGS)
 def calibrate_command(
     runs: Annotated[int, typer.Option("--runs", help="Nominal Monte Carlo runs.")] = 400,
     profiles: Annotated[str, typer.Option("--profiles", help="Leader drives, used in turn: highway, urban, or TRACE.parquet[:MODE] (a trace's vehicle 0, e.g. an ingested UDDS, in mode highway or urban).")] = "highway,urban",
@@ -67,7 +71,7 @@ def calibrate_command(
     setup = CalibrationSetup(runs=runs, profiles=profile_list, duration_s=duration,
                              rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
                              chunk_runs=chunk, workers=workers, is_null=is_null,
-                             impairments=one_impairment(CLEAN, impairments, impair))
+                             impairments=one_impairment(CLEAN, impairments, impair, "--impairments", "--impair"))
     setup.validate()
     config = replay_options(variant, gains).bank_config(PlatoonModel())
     from forensic.cli.progress import progress

@@ -14,7 +14,7 @@ from rich.table import Table
 
 from forensic.app.guard import write_text_atomic
 from forensic.calibration import load_cusum, load_thresholds
-from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.cli.calibrate import parse_list
 from forensic.cli.replay_options import replay_options
 from forensic.errors import UsageError
@@ -46,10 +46,14 @@ def thresholds_by_variant(paths: list[Path]) -> dict[str | None, Path]:
 
 #: Worker processes by default: the machine's cores, at most 2 (results do not depend on it).
 DEFAULT_WORKERS = min(2, os.cpu_count() or 1)
+#: The evaluation setup's settings -> this command's flags (library errors name settings).
+EVALUATE_FLAGS = {"runs": "--runs", "duration_s": "--duration", "rate_hz": "--rate", "noise_std": "--noise-std",
+                  "variants": "--variants", "grades": "--impairments"}
 
 
 @app.command("evaluate")
 @handle_errors
+@flag_errors(EVALUATE_FLAGS)
 def evaluate_command(
     runs: Annotated[int, typer.Option("--runs", help="Runs of the campaign (1/6 nominal).")] = 720,
     seed: Annotated[int, typer.Option("--seed", help="Seed of the campaign generator.")] = 0,
@@ -87,7 +91,7 @@ def evaluate_command(
     setup.validate()
     if threshold_policy not in ("fixed", "calibrated"):
         raise typer.BadParameter(f"{threshold_policy!r}: expected fixed or calibrated", param_hint="--threshold-policy")
-    grades = resolve(impairments, impair) if impairments is not None or impair is not None else None
+    grades = resolve(impairments, impair, "--impairments", "--impair") if impairments is not None or impair is not None else None
     if grades is None and threshold_policy == "calibrated":
         grades = resolve("clean", None)
     by_variant = thresholds_by_variant(list(thresholds or []))

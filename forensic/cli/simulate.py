@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.errors import ConfigError
 from forensic.impairments import IMPAIR_HELP, one_impairment
 from forensic.profiles import builtin_profile, profile_from_trace
@@ -43,8 +43,14 @@ def scenarios_command(
     SafeConsole().print(table)
 
 
+#: A scenario's settings -> this command's flags (library errors name settings).
+SIMULATE_FLAGS = {"duration_s": "--duration", "rate_hz": "--rate", "seed": "--seed",
+                  "duration_s x rate_hz": "--duration x --rate"}
+
+
 @app.command("simulate")
 @handle_errors
+@flag_errors(SIMULATE_FLAGS)
 def simulate_command(
     scenario: Annotated[str, typer.Argument(help="Built-in scenario name or a scenario .toml file.")],
     out: Annotated[Path, typer.Option("--out", help="Trace file to write (.parquet).")],
@@ -68,7 +74,7 @@ def simulate_command(
     """Simulate a scenario and write a trace with ground truth."""
     sc = get_scenario(scenario)
     if impairments is not None or impair is not None:
-        sc = sc.with_options(impairments=one_impairment(sc.impairments, impairments, impair))
+        sc = sc.with_options(impairments=one_impairment(sc.impairments, impairments, impair, "--impairments", "--impair"))
     provenance = []
     if profile is not None:
         leader_trace = read_trace(profile)

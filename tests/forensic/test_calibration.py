@@ -91,7 +91,7 @@ def test_isolation_threshold_under_v2v_attacks() -> None:
     assert achieved["units"] == 2 * setup.runs
     assert achieved["alarms"] <= int(setup.pfa * 2 * setup.runs)
     assert doc["ci"]["J_IS"]["null"] == "nominal runs and V2V-only attacked runs"
-    with pytest.raises(ConfigError, match="is-null"):
+    with pytest.raises(ConfigError, match="^is_null must be one of"):
         replace(SMALL, is_null="v2i").validate()
 
 

@@ -246,15 +246,21 @@ def test_grades_scale_and_metadata_records_the_impairments() -> None:
 
 
 def test_option_parsing_errors_name_the_field() -> None:
+    flags = ("--impairments", "--impair")  # as the CLI names the two
     with pytest.raises(ConfigError, match="--impairments: unknown impairment grade 'bad'"):
-        resolve("clean,bad", None)
+        resolve("clean,bad", None, *flags)
     with pytest.raises(ConfigError, match="--impair noise_gap: unknown field"):
-        resolve("mid", "noise_gap=0.1")
+        resolve("mid", "noise_gap=0.1", *flags)
     with pytest.raises(ConfigError, match="--impair: noise_gap_m='x' is not a number"):
-        resolve("mid", "noise_gap_m=x")
+        resolve("mid", "noise_gap_m=x", *flags)
     with pytest.raises(ConfigError, match="--impair v2v_loss: must be at most 0.9"):
-        resolve("mid", "v2v_loss=2")
+        resolve("mid", "v2v_loss=2", *flags)
     with pytest.raises(ConfigError, match="--impair noise_gap_m: expected a finite number >= 0"):
+        resolve("mid", "noise_gap_m=-1", *flags)
+    # the library alone names the settings in words, never a flag
+    with pytest.raises(ConfigError, match="^impairment grade: unknown impairment grade 'bad'"):
+        resolve("bad", None)
+    with pytest.raises(ConfigError, match="^impairment overrides noise_gap_m: expected a finite number >= 0"):
         resolve("mid", "noise_gap_m=-1")
     with pytest.raises(ConfigError, match="listed twice"):
         resolve("mid,mid", None)

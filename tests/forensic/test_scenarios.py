@@ -200,9 +200,10 @@ def test_with_options() -> None:
     other = sc.with_options(duration_s=5, seed=9, rate_hz=20)
     assert (other.duration_s, other.seed, other.rate_hz) == (5.0, 9, 20.0)
     assert other.attacks == sc.attacks and sc.duration_s == 60.0
-    with pytest.raises(ConfigError, match="--duration must be > 0"):
+    with pytest.raises(ConfigError, match="^duration_s must be > 0") as err:
         sc.with_options(duration_s=0)
-    with pytest.raises(ConfigError, match="--rate must be > 0"):
+    assert err.value.setting == "duration_s"
+    with pytest.raises(ConfigError, match="^rate_hz must be > 0"):
         sc.with_options(rate_hz=-1)
 
 
