@@ -217,8 +217,7 @@ class EpaIngester(Ingester):
         """
         if len(paths) != 1:
             raise IngestError(f"epa: ingest one drive schedule at a time (got {len(paths)})")
-        if options.vehicle or options.platoon or options.length:
-            raise IngestError("epa: a drive schedule is one leader; --vehicle/--platoon/--length do not apply")
+        options.refuse_selection("epa: a drive schedule is one leader")
         path = Path(paths[0])
         data = _read(path, options.limits.max_line_bytes)
         lines = _lines(data)

@@ -160,28 +160,28 @@ class NgsimIngester(Ingester):
         layout = read_layout(path)
         check_line_lengths(path, options.limits.max_line_bytes)
         if options.vehicle is not None and options.platoon is not None:
-            raise IngestError("ngsim: give either --vehicle or --platoon, not both")
+            raise IngestError(f"ngsim: give either {options.name('vehicle')} or {options.name('platoon')}, not both")
         if options.length is not None and options.platoon is None:
-            raise IngestError("ngsim: --length needs --platoon LEADER")
+            raise IngestError(f"ngsim: {options.name('length')} needs {options.name('platoon')} LEADER")
         if options.vehicle is not None:
             return _ingest_vehicle(path, layout, options)
         if options.platoon is not None:
             return _ingest_platoon(path, layout, options)
         chains = list_platoons(path, top=5)
-        listing = "; ".join(c.describe() for c in chains) or "none found"
+        listing = "; ".join(c.describe(options.name("platoon")) for c in chains) or "none found"
         raise IngestError(
-            f"{path}: NGSIM holds many vehicles; choose --vehicle ID (one leader drive) or "
-            f"--platoon LEADER [--length N]. Longest chains: {listing}"
+            f"{path}: NGSIM holds many vehicles; choose {options.name('vehicle')} ID (one leader drive) or "
+            f"{options.name('platoon')} LEADER [{options.name('length')} N]. Longest chains: {listing}"
         )
 
 
 def _ingest_vehicle(path: Path, layout: Layout, options: IngestOptions) -> Trace:
     """One vehicle as a leader-only trace (vehicle index 0, no gap)."""
-    ref = parse_ref(str(options.vehicle), "--vehicle")
+    ref = parse_ref(str(options.vehicle), options.name("vehicle"))
     account = RowAccount(str(path))
     raw = collect_selected(path, layout, [ref.vehicle], ref.location)
     rows = order_rows(validate_rows(raw, layout, account), account)
-    traj = _pick_trajectory(path, rows, ref, account, "--vehicle")
+    traj = _pick_trajectory(path, rows, ref, account, options.name("vehicle"))
     kept = rows.filter(_in_traj(traj))
     _reject_other_trajectories(rows, [traj], account)
     frame = kept.select(
@@ -198,11 +198,12 @@ def _ingest_vehicle(path: Path, layout: Layout, options: IngestOptions) -> Trace
 
 def _ingest_platoon(path: Path, layout: Layout, options: IngestOptions) -> Trace:
     """A leader and its chain of followers over the longest run of common frames."""
-    ref = parse_ref(str(options.platoon), "--platoon")
+    ref = parse_ref(str(options.platoon), options.name("platoon"))
     if options.length is not None and options.length < 2:
-        raise IngestError(f"--length {options.length}: a platoon has at least 2 vehicles (use --vehicle for one)")
+        raise IngestError(f"{options.name('length')} {options.length}: a platoon has at least 2 vehicles "
+                          f"(use {options.name('vehicle')} for one)")
     graph = scan_follow_graph(path, layout)
-    chain = _choose_chain(path, graph, ref, options.length)
+    chain = _choose_chain(path, graph, ref, options)
     account = RowAccount(str(path))
     raw = collect_selected(path, layout, list(chain.vehicle_ids), chain.location)
     rows = order_rows(validate_rows(raw, layout, account), account)
@@ -280,31 +281,32 @@ def _with_gaps(frames: list[pl.DataFrame], account: RowAccount) -> pl.DataFrame:
     return pl.concat(out)
 
 
-def _choose_chain(path: Path, graph: FollowGraph, ref: VehicleRef, length: int | None) -> Chain:
-    """The chain a ``--platoon`` reference names.
+def _choose_chain(path: Path, graph: FollowGraph, ref: VehicleRef, options: IngestOptions) -> Chain:
+    """The chain a ``platoon`` reference names (at least ``options.length`` vehicles).
 
     Raises:
         IngestError: unknown or ambiguous leader, no follower, or a chain shorter than ``length``.
     """
+    length, platoon = options.length, options.name("platoon")
     spans = graph.leader_spans(ref.vehicle, ref.location, ref.t_ms)
     if not spans:
-        raise IngestError(f"{path}: --platoon {format_ref(ref.location or '', ref.vehicle, ref.t_ms)}: "
+        raise IngestError(f"{path}: {platoon} {format_ref(ref.location or '', ref.vehicle, ref.t_ms)}: "
                           f"no such vehicle in the file ({graph.file_rows} rows)")
     if len(spans) > 1:
         listing = "; ".join(
             f"{format_ref(s.location, s.vehicle, s.t_first_ms)}"
             + (f" ({c.length} vehicles)" if (c := graph.best_chain(s)) else " (no followers)")
             for s in spans)
-        raise IngestError(f"{path}: --platoon {ref.vehicle} names {len(spans)} trajectories "
+        raise IngestError(f"{path}: {platoon} {ref.vehicle} names {len(spans)} trajectories "
                           f"(NGSIM reuses ids across sites and periods); qualify it: {listing}")
     chain = graph.best_chain(spans[0], length)
     if chain is None:
-        raise IngestError(f"{path}: --platoon {ref.vehicle}: no vehicle follows it in its lane for "
+        raise IngestError(f"{path}: {platoon} {ref.vehicle}: no vehicle follows it in its lane for "
                           f"{MIN_PLATOON_S:g} s or more")
     if length is not None and chain.length < length:
         longest = graph.best_chain(spans[0])
-        raise IngestError(f"{path}: --platoon {ref.vehicle} --length {length}: the longest chain is "
-                          f"{longest.length if longest else chain.length} vehicles ({chain.describe()})")
+        raise IngestError(f"{path}: {platoon} {ref.vehicle} {options.name('length')} {length}: the longest chain "
+                          f"is {longest.length if longest else chain.length} vehicles ({chain.describe(platoon)})")
     return chain
 
 

@@ -83,13 +83,14 @@ class Chain:
 
     @property
     def leader_ref(self) -> str:
-        """The qualified leader reference to pass as ``--platoon``."""
+        """The qualified leader reference to select this platoon with."""
         return format_ref(self.location, self.vehicle_ids[0], self.leader_t_first_ms)
 
-    def describe(self) -> str:
-        """One line for humans."""
+    def describe(self, platoon: str = "platoon") -> str:
+        """One line for humans, the leader reference after ``platoon`` (how the caller names
+        the platoon selection)."""
         where = f"{self.location} " if self.location else ""
-        return (f"--platoon {self.leader_ref}: {self.length} vehicles {list(self.vehicle_ids)} "
+        return (f"{platoon} {self.leader_ref}: {self.length} vehicles {list(self.vehicle_ids)} "
                 f"in {where}lane {self.lane}, about {self.duration_s:.1f} s")
 
     def to_json(self) -> dict[str, object]:

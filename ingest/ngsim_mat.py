@@ -177,8 +177,7 @@ class NgsimMatIngester(Ingester):
         """
         if len(paths) != 1:
             raise IngestError(f"ngsim-mat: ingest one platoon file at a time (got {len(paths)})")
-        if options.vehicle or options.platoon or options.length:
-            raise IngestError("ngsim-mat: the file is one platoon; --vehicle/--platoon/--length do not apply")
+        options.refuse_selection("ngsim-mat: the file is one platoon")
         path = Path(paths[0])
         length_m = float(options.extra.get("vehicle_length_m", 0.0))
         if not np.isfinite(length_m) or length_m < 0:

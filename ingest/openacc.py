@@ -162,8 +162,7 @@ class OpenAccIngester(Ingester):
         """
         if len(paths) != 1:
             raise IngestError(f"openacc: ingest one file at a time (got {len(paths)})")
-        if options.vehicle or options.platoon or options.length:
-            raise IngestError("openacc: the file is one platoon; --vehicle/--platoon/--length do not apply")
+        options.refuse_selection("openacc: the file is one platoon")
         path = Path(paths[0])
         text = _read(path, options.limits.max_line_bytes).decode("utf-8", errors="replace")
         rows = _csv_rows(text)

@@ -51,6 +51,9 @@ class IngestOptions:
         limits: resource bounds (:class:`ingest.limits.Limits`).
         budget: the decompression budget shared by every input of one ingest (made from
             ``limits`` when not given).
+        names: how messages name the selection settings (``vehicle``, ``platoon``,
+            ``length``): the settings themselves unless the caller spells them otherwise (the
+            CLI passes its flags); not part of the options' record.
     """
 
     vehicle: str | None = None
@@ -62,6 +65,7 @@ class IngestOptions:
     extra: dict[str, Any] = field(default_factory=dict)
     limits: Limits = field(default_factory=Limits)
     budget: Budget | None = field(default=None, compare=False, repr=False)
+    names: dict[str, str] = field(default_factory=dict, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         self.limits.validate()
@@ -73,6 +77,24 @@ class IngestOptions:
         """The decompression budget of this ingest."""
         assert self.budget is not None  # set in __post_init__
         return self.budget
+
+    def name(self, setting: str) -> str:
+        """How messages name a selection setting (``vehicle``, ``platoon``, ``length``)."""
+        return self.names.get(setting, setting)
+
+    def refuse_selection(self, what: str) -> None:
+        """For a format that holds one drive or one platoon: a vehicle or platoon selection
+        is an error.
+
+        Args:
+            what: ``"<format>: <what the file is>"``, the start of the message.
+
+        Raises:
+            IngestError: a selection was given.
+        """
+        if self.vehicle or self.platoon or self.length:
+            names = "/".join(self.name(s) for s in ("vehicle", "platoon", "length"))
+            raise IngestError(f"{what}; {names} do not apply")
 
     def to_json(self) -> dict[str, Any]:
         return {

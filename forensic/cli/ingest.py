@@ -66,6 +66,11 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits)
             out.print("no chain of two or more vehicles found")
 
 
+#: The ingest options' selection settings -> this command's flags (ingesters' messages name
+#: the settings the way the options say).
+SELECTION_FLAGS = {"vehicle": "--vehicle", "platoon": "--platoon", "length": "--length"}
+
+
 @app.command("ingest")
 @handle_errors
 def ingest_command(
@@ -134,7 +139,7 @@ def ingest_command(
     if payload is not None:
         extra["payload"] = payload
     options = IngestOptions(vehicle=vehicle, platoon=platoon, length=length, topic_map=topic_map,
-                            msg_dir=msg_dir, strict=strict, extra=extra, limits=limits)
+                            msg_dir=msg_dir, strict=strict, extra=extra, limits=limits, names=SELECTION_FLAGS)
     from forensic.cli.progress import progress
 
     with progress(f"ingesting {len(sources)} input(s)", quiet=as_json) as steps:

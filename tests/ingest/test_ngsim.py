@@ -154,9 +154,9 @@ def test_platoon_errors() -> None:
         ingest(NGSIM_CSV, platoon="130")
     with pytest.raises(IngestError, match="no such vehicle"):
         ingest(NGSIM_CSV, platoon="999")
-    with pytest.raises(IngestError, match="--length needs --platoon"):
+    with pytest.raises(IngestError, match="^ngsim: length needs platoon LEADER$"):
         ingest(NGSIM_CSV, vehicle="130", length=3)
-    with pytest.raises(IngestError, match="either --vehicle or --platoon"):
+    with pytest.raises(IngestError, match="either vehicle or platoon"):
         ingest(NGSIM_CSV, vehicle="130", platoon="101")
 
 
@@ -164,9 +164,15 @@ def test_no_selection_lists_the_longest_chains() -> None:
     with pytest.raises(IngestError) as err:
         ingest(NGSIM_CSV)
     msg = str(err.value)
-    assert str(NGSIM_CSV) in msg and "--vehicle" in msg
-    assert "--platoon i-80:101@1113433136100: 7 vehicles [101, 104, 107, 110, 113, 116, 120]" in msg
+    assert str(NGSIM_CSV) in msg and "choose vehicle ID" in msg and "--" not in msg
+    assert "platoon i-80:101@1113433136100: 7 vehicles [101, 104, 107, 110, 113, 116, 120]" in msg
     assert "\n" not in msg
+    # the CLI names its flags instead
+    flags = {"vehicle": "--vehicle", "platoon": "--platoon", "length": "--length"}
+    with pytest.raises(IngestError) as err:
+        ingest(NGSIM_CSV, names=flags)
+    assert "choose --vehicle ID (one leader drive) or --platoon LEADER [--length N]" in str(err.value)
+    assert "--platoon i-80:101@1113433136100: 7 vehicles" in str(err.value)
 
 
 def test_vehicle_errors(tmp_path: Path) -> None:
@@ -248,7 +254,7 @@ def test_thousands_separators_and_empty_cells(tmp_path: Path) -> None:
 def test_all_rows_rejected_is_an_error(tmp_path: Path) -> None:
     def edit(lines: list[str]) -> list[str]:
         return [ln if not ln.startswith("203,") else ln.replace(",us-101", ",") for ln in lines]
-    with pytest.raises(IngestError, match=r"--vehicle 203: no valid rows \(82 rows read"):
+    with pytest.raises(IngestError, match=r"vehicle 203: no valid rows \(82 rows read"):
         ingest(_edit_csv(tmp_path, edit), vehicle="203")
 
 
