@@ -1,6 +1,6 @@
 """One toolkit for the TOML and number fields of configuration files (design configs, attack
-tables; scenario files are to move onto it), so that every field is checked alike and every
-error names the field by its dotted path (``model.modes[1].gains[0]``).
+tables, scenario files), so that every field is checked alike and every error names the field
+by its dotted path (``model.modes[1].gains[0]``).
 
 Raises everywhere: :class:`~forensic.errors.ConfigError` naming the field and what was expected.
 """
@@ -61,6 +61,43 @@ def finite(value: Any, where: str, lo: float | None = None, hi: float | None = N
     return float(value)
 
 
+def integer(value: Any, where: str, lo: int | None = None, hi: int | None = None, note: str = "") -> int:
+    """An integer (not a bool, not a float) within ``[lo, hi]``; ``note`` follows the range in
+    the message (``(leader included)``)."""
+    if isinstance(value, bool) or not isinstance(value, int) or (lo is not None and value < lo) or (
+            hi is not None and value > hi):
+        if lo is not None and hi is not None:
+            span = f" in {lo}..{hi}"
+        elif lo is not None:
+            span = f" >= {lo}"
+        else:
+            span = "" if hi is None else f" <= {hi}"
+        raise ConfigError(f"{where}: expected an integer{span}{' ' + note if note else ''}, got {value!r}")
+    return value
+
+
+def string(value: Any, where: str) -> str:
+    """A non-empty string."""
+    if not isinstance(value, str) or not value:
+        raise ConfigError(f"{where}: expected a non-empty string, got {value!r}")
+    return value
+
+
+def table_list(value: Any, where: str, what: str) -> list[dict[str, Any]]:
+    """A list of tables (``[[where]]``), each checked; ``what`` says what was expected
+    (``a list of tables ([[attacks]])``)."""
+    if not isinstance(value, list):
+        raise ConfigError(f"{where}: expected {what}")
+    return [table(item, f"{where}[{k}]") for k, item in enumerate(value)]
+
+
+def required(data: dict[str, Any], names: tuple[str, ...], where: str) -> None:
+    """Refuse a table that lacks one of ``names`` (the first missing is named)."""
+    for name in names:
+        if name not in data:
+            raise ConfigError(f"{field(where, name)}: required")
+
+
 def number_field(data: dict[str, Any], name: str, where: str, required: bool) -> float | None:
     """The finite number ``data[name]``; None when absent and not ``required``."""
     value = data.get(name)
@@ -91,13 +128,9 @@ def model_table(data: Any, where: str = "model") -> PlatoonModel:
             at = f"{where}.modes[{k}]"
             m = table(m, at)
             no_unknown(m, MODE_FIELDS, at)
-            for key in MODE_FIELDS:
-                if key not in m:
-                    raise ConfigError(f"{at}.{key}: required")
-            if isinstance(m["index"], bool) or not isinstance(m["index"], int):
-                raise ConfigError(f"{at}.index: expected an integer, got {m['index']!r}")
-            if not isinstance(m["name"], str) or not m["name"]:
-                raise ConfigError(f"{at}.name: expected a non-empty string, got {m['name']!r}")
+            required(m, MODE_FIELDS, at)
+            integer(m["index"], f"{at}.index")
+            string(m["name"], f"{at}.name")
             if not isinstance(m["gains"], list) or len(m["gains"]) != 3:
                 raise ConfigError(f"{at}.gains: expected a list [kp, kd, kdd], got {m['gains']!r}")
             for j, g in enumerate(m["gains"]):

@@ -6,13 +6,22 @@ schedule, the uncertainty, and a list of attacks.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from forensic.attacks import Attack, parse_attack
+from forensic.config_values import (
+    finite,
+    integer,
+    model_table,
+    no_unknown,
+    required,
+    string,
+    table,
+    table_list,
+)
 from forensic.errors import ConfigError, UsageError
 from forensic.impairments import Impairments, from_table
 from forensic.model import PlatoonModel
@@ -225,30 +234,28 @@ def load_scenario_toml(path: Path) -> Scenario:
         raise ConfigError(f"{path}: {err}") from None
 
 
+#: Fields of a scenario file, of its ``[uncertainty]`` table and of a ``[[mode_schedule]]`` entry.
+SCENARIO_FIELDS = ("name", "description", "vehicles", "profile", "mode", "mode_schedule", "duration_s", "rate_hz",
+                   "attacks", "uncertainty", "model", "seed", "impairments")
+UNCERTAINTY_FIELDS = ("std", "cap_fraction", "hold_s", "measurement_std_mps")
+SCHEDULE_FIELDS = ("at_s", "mode")
+
+
 def scenario_from_dict(data: dict[str, Any]) -> Scenario:
-    """Validate a scenario mapping (the TOML schema of docs/trace-format.md).
+    """Validate a scenario mapping (the TOML schema of docs/trace-format.md) with the shared
+    toolkit (:mod:`forensic.config_values`).
 
     Raises:
         ConfigError: naming the field.
     """
-    known = {"name", "description", "vehicles", "profile", "mode", "mode_schedule",
-             "duration_s", "rate_hz", "attacks", "uncertainty", "model", "seed", "impairments"}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"{unknown[0]}: unknown field (known: {sorted(known)})")
-    model = PlatoonModel()
-    if "model" in data:
-        model = _parse_model(data["model"])
+    no_unknown(data, SCENARIO_FIELDS, "")
+    model = model_table(data["model"]) if "model" in data else PlatoonModel()
 
     def mode_lookup(value: Any) -> int:
         return model.mode_by_name(str(value)).index
 
-    name = data.get("name", "custom")
-    if not isinstance(name, str) or not name:
-        raise ConfigError("name: expected a non-empty string")
-    n = data.get("vehicles", 12)
-    if not isinstance(n, int) or isinstance(n, bool) or not 2 <= n <= 200:
-        raise ConfigError(f"vehicles: expected an integer in 2..200 (leader included), got {n!r}")
+    name = string(data.get("name", "custom"), "name")
+    n = integer(data.get("vehicles", 12), "vehicles", 2, 200, "(leader included)")
     profile = data.get("profile", "highway")
     if profile not in ("highway", "urban"):
         raise ConfigError(f"profile: expected 'highway' or 'urban' (or a trace's leader drive instead), got {profile!r}")
@@ -257,32 +264,22 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     except ConfigError as err:
         raise ConfigError(f"mode: {err}") from None
     schedule = []
-    raw_schedule = data.get("mode_schedule", [])
-    if not isinstance(raw_schedule, list):
-        raise ConfigError("mode_schedule: expected a list of tables {at_s, mode}")
-    for k, item in enumerate(raw_schedule):
-        if not isinstance(item, dict) or "at_s" not in item or "mode" not in item:
-            raise ConfigError(f"mode_schedule[{k}]: expected a table with at_s and mode")
-        extra = sorted(set(item) - {"at_s", "mode"})
-        if extra:
-            raise ConfigError(f"mode_schedule[{k}].{extra[0]}: unknown field (known: ['at_s', 'mode'])")
-        at = item["at_s"]
-        if isinstance(at, bool) or not isinstance(at, (int, float)) or not 0 <= at < math.inf:
-            raise ConfigError(f"mode_schedule[{k}].at_s: expected a number >= 0, got {at!r}")
+    for k, item in enumerate(table_list(data.get("mode_schedule", []), "mode_schedule",
+                                        "a list of tables {at_s, mode}")):
+        where = f"mode_schedule[{k}]"
+        required(item, SCHEDULE_FIELDS, where)
+        no_unknown(item, SCHEDULE_FIELDS, where)
+        at = finite(item["at_s"], f"{where}.at_s", lo=0.0)
         try:
-            schedule.append((float(at), mode_lookup(item["mode"])))
+            schedule.append((at, mode_lookup(item["mode"])))
         except ConfigError as err:
-            raise ConfigError(f"mode_schedule[{k}].mode: {err}") from None
-    duration = _positive(data, "duration_s", 60.0)
-    rate = _positive(data, "rate_hz", 10.0)
-    seed = data.get("seed", 0)
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ConfigError(f"seed: expected an integer >= 0, got {seed!r}")
-    raw_attacks = data.get("attacks", [])
-    if not isinstance(raw_attacks, list):
-        raise ConfigError("attacks: expected a list of tables ([[attacks]])")
+            raise ConfigError(f"{where}.mode: {err}") from None
+    duration = finite(data.get("duration_s", 60.0), "duration_s", lo=0.0, strict_lo=True)
+    rate = finite(data.get("rate_hz", 10.0), "rate_hz", lo=0.0, strict_lo=True)
+    seed = integer(data.get("seed", 0), "seed", lo=0)
     attacks = tuple(
-        parse_attack(a, f"attacks[{k}]", n, mode_lookup) for k, a in enumerate(raw_attacks)
+        parse_attack(a, f"attacks[{k}]", n, mode_lookup)
+        for k, a in enumerate(table_list(data.get("attacks", []), "attacks", "a list of tables ([[attacks]])"))
     )
     uncertainty = _parse_uncertainty(data.get("uncertainty", {}))
     impairments = from_table(data.get("impairments", {}), "impairments")
@@ -294,74 +291,10 @@ def scenario_from_dict(data: dict[str, Any]) -> Scenario:
     )
 
 
-def _positive(data: dict, name: str, default: float) -> float:
-    value = data.get(name, default)
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < math.inf:
-        raise ConfigError(f"{name}: expected a finite number > 0, got {value!r}")
-    return float(value)
-
-
 def _parse_uncertainty(data: Any) -> Uncertainty:
-    if not isinstance(data, dict):
-        raise ConfigError("uncertainty: expected a table")
-    known = {"std", "cap_fraction", "hold_s", "measurement_std_mps"}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"uncertainty.{unknown[0]}: unknown field (known: {sorted(known)})")
-    values = {}
-    for key in known:
-        if key in data:
-            v = data[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not 0 <= v < math.inf:
-                raise ConfigError(f"uncertainty.{key}: expected a finite number >= 0, got {v!r}")
-            values[key] = float(v)
-    if values.get("hold_s", 0.1) <= 0:
-        raise ConfigError("uncertainty.hold_s: must be > 0")
+    """The ``[uncertainty]`` table: finite numbers >= 0, ``hold_s`` > 0."""
+    data = table(data, "uncertainty")
+    no_unknown(data, UNCERTAINTY_FIELDS, "uncertainty")
+    values = {key: finite(data[key], f"uncertainty.{key}", lo=0.0, strict_lo=key == "hold_s")
+              for key in UNCERTAINTY_FIELDS if key in data}
     return Uncertainty(**values)
-
-
-def _parse_model(data: Any) -> PlatoonModel:
-    if not isinstance(data, dict):
-        raise ConfigError("model: expected a table")
-    known = {"modes", "engine_time_constant_s", "standstill_m", "vehicle_length_m"}
-    unknown = sorted(set(data) - known)
-    if unknown:
-        raise ConfigError(f"model.{unknown[0]}: unknown field (known: {sorted(known)})")
-    for key in sorted(known - {"modes"}):
-        if key in data:
-            _finite_number(data[key], f"model.{key}")
-    base = PlatoonModel().to_json()
-    merged = {**base, **data}
-    if "modes" in data:
-        if not isinstance(data["modes"], list) or not data["modes"]:
-            raise ConfigError("model.modes: expected a non-empty list of [[model.modes]] tables")
-        mode_fields = ("index", "name", "gains", "time_headway_s")
-        for k, m in enumerate(data["modes"]):
-            where = f"model.modes[{k}]"
-            if not isinstance(m, dict):
-                raise ConfigError(f"{where}: expected a table")
-            extra = sorted(set(m) - set(mode_fields))
-            if extra:
-                raise ConfigError(f"{where}.{extra[0]}: unknown field (known: {list(mode_fields)})")
-            for key in mode_fields:
-                if key not in m:
-                    raise ConfigError(f"{where}.{key}: required")
-            if isinstance(m["index"], bool) or not isinstance(m["index"], int):
-                raise ConfigError(f"{where}.index: expected an integer, got {m['index']!r}")
-            if not isinstance(m["name"], str) or not m["name"]:
-                raise ConfigError(f"{where}.name: expected a non-empty string, got {m['name']!r}")
-            if not isinstance(m["gains"], list) or len(m["gains"]) != 3:
-                raise ConfigError(f"{where}.gains: expected a list [kp, kd, kdd], got {m['gains']!r}")
-            for j, g in enumerate(m["gains"]):
-                _finite_number(g, f"{where}.gains[{j}]")
-            _finite_number(m["time_headway_s"], f"{where}.time_headway_s")
-    try:
-        return PlatoonModel.from_json(merged)
-    except ConfigError as err:
-        raise ConfigError(f"model: {err}") from None
-
-
-def _finite_number(value: Any, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}: expected a finite number, got {value!r}")
-    return float(value)

@@ -48,3 +48,24 @@ def test_toml_errors_name_the_file(tmp_path: Path) -> None:
     bad.write_text("[design]\nmu = 2.0\n")
     with pytest.raises(ConfigError, match=r"design\.mu: expected a number <= 1"):
         load_design_config(bad)
+
+
+def test_integers_strings_and_table_lists() -> None:
+    from forensic.config_values import integer, required, string, table_list
+
+    assert integer(3, "n", 2, 200) == 3
+    for bad in (1, 201, 3.0, True, "3"):
+        with pytest.raises(ConfigError, match=r"^n: expected an integer in 2\.\.200 \(leader included\), got "):
+            integer(bad, "n", 2, 200, "(leader included)")
+    with pytest.raises(ConfigError, match=r"^seed: expected an integer >= 0, got -1$"):
+        integer(-1, "seed", lo=0)
+    assert string("a", "name") == "a"
+    with pytest.raises(ConfigError, match=r"^name: expected a non-empty string, got ''$"):
+        string("", "name")
+    assert table_list([{"a": 1}], "rows", "a list of tables") == [{"a": 1}]
+    with pytest.raises(ConfigError, match=r"^rows: expected a list of tables$"):
+        table_list({"a": 1}, "rows", "a list of tables")
+    with pytest.raises(ConfigError, match=r"^rows\[1\]: expected a table$"):
+        table_list([{}, 1], "rows", "a list of tables")
+    with pytest.raises(ConfigError, match=r"^rows\[0\]\.at_s: required$"):
+        required({"mode": 1}, ("at_s", "mode"), "rows[0]")
