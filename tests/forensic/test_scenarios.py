@@ -122,21 +122,21 @@ BAD = [
     ("attack not a table", "attacks = [1]\n", "attacks[0]: expected a table"),
     ("unknown mode", 'mode = "rural"\n', "mode: unknown mode 'rural'; known modes: highway, urban"),
     ("unknown schedule mode", '[[mode_schedule]]\nat_s = 3\nmode = "rural"\n', "mode_schedule[0].mode: unknown mode"),
-    ("schedule without at_s", '[[mode_schedule]]\nmode = "urban"\n', "mode_schedule[0]: expected a table with at_s"),
+    ("schedule without at_s", '[[mode_schedule]]\nmode = "urban"\n', "mode_schedule[0].at_s: required"),
     ("negative schedule time", '[[mode_schedule]]\nat_s = -3\nmode = "urban"\n', "mode_schedule[0].at_s"),
     ("unknown schedule field", '[[mode_schedule]]\nat_s = 3\nmode = "urban"\nramp_s = 1\n',
      "mode_schedule[0].ramp_s: unknown field"),
     ("unknown uncertainty field", "[uncertainty]\nsigma = 1\n", "uncertainty.sigma: unknown field"),
-    ("negative uncertainty std", "[uncertainty]\nstd = -1\n", "uncertainty.std: expected a finite number >= 0"),
+    ("negative uncertainty std", "[uncertainty]\nstd = -1\n", "uncertainty.std: expected a number >= 0, got -1"),
     ("text uncertainty", '[uncertainty]\ncap_fraction = "5%"\n', "uncertainty.cap_fraction"),
-    ("zero hold", "[uncertainty]\nhold_s = 0\n", "uncertainty.hold_s: must be > 0"),
+    ("zero hold", "[uncertainty]\nhold_s = 0\n", "uncertainty.hold_s: expected a number > 0, got 0"),
     ("uncertainty not a table", "uncertainty = 1\n", "uncertainty: expected a table"),
     ("too few vehicles", "vehicles = 1\n", "vehicles: expected an integer in 2..200"),
     ("vehicles float", "vehicles = 12.0\n", "vehicles: expected an integer"),
     ("bad profile", 'profile = "rural"\n', "profile: expected 'highway' or 'urban'"),
-    ("zero duration", "duration_s = 0\n", "duration_s: expected a finite number > 0"),
-    ("infinite duration", "duration_s = inf\n", "duration_s: expected a finite number > 0"),
-    ("text rate", 'rate_hz = "fast"\n', "rate_hz: expected a finite number > 0"),
+    ("zero duration", "duration_s = 0\n", "duration_s: expected a number > 0, got 0"),
+    ("infinite duration", "duration_s = inf\n", "duration_s: expected a finite number, got inf"),
+    ("text rate", 'rate_hz = "fast"\n', "rate_hz: expected a finite number, got 'fast'"),
     ("negative seed", "seed = -1\n", "seed: expected an integer >= 0"),
     ("empty name", 'name = ""\n', "name: expected a non-empty string"),
     ("unknown model field", "[model]\nstandstil_m = 3\n", "model.standstil_m: unknown field"),
@@ -200,9 +200,10 @@ def test_with_options() -> None:
     other = sc.with_options(duration_s=5, seed=9, rate_hz=20)
     assert (other.duration_s, other.seed, other.rate_hz) == (5.0, 9, 20.0)
     assert other.attacks == sc.attacks and sc.duration_s == 60.0
-    with pytest.raises(ConfigError, match="--duration must be > 0"):
+    with pytest.raises(ConfigError, match="^duration_s must be > 0") as err:
         sc.with_options(duration_s=0)
-    with pytest.raises(ConfigError, match="--rate must be > 0"):
+    assert err.value.setting == "duration_s"
+    with pytest.raises(ConfigError, match="^rate_hz must be > 0"):
         sc.with_options(rate_hz=-1)
 
 
