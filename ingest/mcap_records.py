@@ -46,6 +46,9 @@ _READERS: dict[int, Any] = {
 #: Fixed part of a chunk record: start/end time, uncompressed size, CRC, compression length.
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4
 _COMPRESSIONS = (b"", b"zstd", b"lz4")
+#: A message record's fixed fields: channel id, sequence, log time, publish time.
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+_MESSAGE_FIXED = _MESSAGE_HEAD.size
 
 
 class Broken(Exception):
@@ -96,16 +99,17 @@ def parse_fields(opcode: int, body: bytes) -> McapRecord | None:
     Raises:
         Broken: a field overruns the body or does not decode (offset 0; the caller locates).
     """
-    if opcode == _MESSAGE_OPCODE:
-        cls: Any = Message
-    else:
-        cls = _READERS.get(opcode)
+    if opcode == _MESSAGE_OPCODE:  # the bulk of a log: its fixed fields unpacked at once
+        if len(body) < _MESSAGE_FIXED:
+            raise Broken(0, f"record (opcode 0x{opcode:02x}) fields overrun its declared length {len(body)}")
+        channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+        return Message(channel_id=channel_id, log_time=log_time, data=body[_MESSAGE_FIXED:],
+                       publish_time=publish_time, sequence=sequence)
+    cls: Any = _READERS.get(opcode)
     if cls is None:
         return None
     stream = _Strict(io.BytesIO(body))
     try:
-        if cls is Message:
-            return Message.read(stream, len(body))
         record: McapRecord = cls.read(stream)
         return record
     except (EndOfFile, struct.error):

@@ -5,10 +5,11 @@ in this run (a fresh temporary folder beside ``--out``) and moves its entries in
 the end, never over an existing entry; nothing it did not create is deleted or
 overwritten.
 
-Bounded resources: locally each log runs in its own worker process (forked from a
-preloaded server) under a time limit and an address-space limit (:class:`Limits`); a log
-that exceeds one, or crashes its worker, becomes an error row naming it, and the others
-finish. SIGINT and SIGTERM stop every worker before the command exits. On a Dask cluster
+Bounded resources: locally the logs run on long-lived worker processes (forked from a
+preloaded server; imports and the compiled kernel paid once per worker), one log at a time
+each, under a per-log time limit and an address-space limit (:class:`Limits`); a log that
+exceeds one, or crashes its worker, becomes an error row naming it, a fresh worker takes
+the next log, and the others finish. SIGINT and SIGTERM stop every worker before the command exits. On a Dask cluster
 (``--scheduler``) the cluster's own worker limits apply.
 """
 
@@ -191,10 +192,10 @@ def one_line(text: str) -> str:
     return re.sub(r"\s+", " ", text).strip()
 
 
-# ---- local workers: one process per log, with limits -------------------------------------
+# ---- local workers: long-lived processes, one log at a time each, with limits ------------
 
 
-#: Modules the fork server imports once, so that each per-log worker starts with them loaded.
+#: Modules the fork server imports once, so that each worker starts with them loaded.
 PRELOAD = ["forensic.app.audit", "forensic.app.pipeline", "forensic.findings", "forensic.replay", "forensic.trace",
            "ingest.registry", *INGESTER_MODULES, "reports.incidents", "reports.html", "reports.sources"]
 
@@ -209,28 +210,43 @@ def _mp_context() -> multiprocessing.context.ForkServerContext | multiprocessing
     return multiprocessing.get_context("spawn")
 
 
-def _worker(job: AuditJob, memory_mb: int, conn: multiprocessing.connection.Connection) -> None:
-    """Body of a worker process: limits, then one log; the row goes back on ``conn``."""
+def _serve(memory_mb: int, conn: multiprocessing.connection.Connection) -> None:
+    """Body of a long-lived worker process: limits once, then logs one at a time.
+
+    Receives :class:`AuditJob` values on ``conn`` and answers each with its row (JSON);
+    ``None`` ends it. The imports, the compiled kernel's load and the discretisations the
+    bank tabulates are paid once per worker, not once per log.
+    """
     import resource
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops its workers itself
     limit = int(memory_mb) * 1024 * 1024
     with suppress(ValueError, OSError):
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
-    with suppress(OSError):
-        os.chdir(job.root)
-    row = audit_one(job)
-    with suppress(OSError):  # the parent stopped (a signal): nobody to tell
-        conn.send(row.to_json())
-        conn.close()
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if job is None:
+            return
+        with suppress(OSError):
+            os.chdir(job.root)
+        row = audit_one(job)
+        try:
+            conn.send(row.to_json())
+        except OSError:  # the parent stopped (a signal): nobody to tell
+            return
 
 
 @dataclass
-class _Running:
-    job: int
+class _Worker:
+    """A worker process and the job it is running (None: idle)."""
+
     process: multiprocessing.process.BaseProcess
     conn: multiprocessing.connection.Connection
-    deadline: float
+    job: int | None = None
+    deadline: float = 0.0
 
 
 _STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM}
@@ -263,7 +279,12 @@ def stop_on_signals() -> Iterator[None]:
 
 def run_local(jobs: Sequence[AuditJob], workers: int, limits: Limits,
               on_done: Callable[[AuditRow], None] | None = None) -> list[AuditRow]:
-    """Run every job in its own worker process, at most ``workers`` at a time; rows in job order.
+    """Run the jobs on at most ``workers`` long-lived worker processes, one log at a time
+    each; rows in job order.
+
+    A log that exceeds the time limit has its worker killed, one that crashes its worker (or
+    hits the memory limit hard) loses that worker: either becomes an error row naming the
+    log, and a fresh worker takes the next log.
 
     Raises:
         Interrupted: SIGINT/SIGTERM (all workers are stopped first).
@@ -271,62 +292,93 @@ def run_local(jobs: Sequence[AuditJob], workers: int, limits: Limits,
     ctx = _mp_context()
     rows: list[AuditRow | None] = [None] * len(jobs)
     pending = list(range(len(jobs)))[::-1]
-    running: list[_Running] = []
+    pool: list[_Worker] = []
 
-    def finish(r: _Running, row: AuditRow) -> None:
-        rows[r.job] = row
-        running.remove(r)
-        r.conn.close()
+    def finish(k: int, row: AuditRow) -> None:
+        rows[k] = row
         if on_done is not None:
             on_done(row)
 
     def failed(job: AuditJob, error: str) -> AuditRow:
         return AuditRow(name=job.name, source=job.display, kind=job.kind, error=f"{job.display}: {error}")
 
+    def retire(w: _Worker, kill: bool) -> None:
+        if kill:
+            w.process.kill()
+        w.process.join()
+        w.conn.close()
+        pool.remove(w)
+
+    def start_worker() -> _Worker:
+        # A signal between start() and append() would orphan the worker: hold it until the
+        # worker is on the list (it is then delivered, and every worker stopped).
+        signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+        try:
+            here, there = ctx.Pipe(duplex=True)
+            proc = ctx.Process(target=_serve, args=(limits.memory_mb, there), daemon=True)
+            proc.start()
+            there.close()
+            w = _Worker(proc, here)
+            pool.append(w)
+            return w
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
+
     with stop_on_signals():
         try:
-            while pending or running:
-                while pending and len(running) < workers:
-                    # A signal between start() and append() would orphan the worker: hold it until
-                    # the worker is on the list (it is then delivered, and every worker stopped).
-                    signal.pthread_sigmask(signal.SIG_BLOCK, _STOP_SIGNALS)
+            while pending or any(w.job is not None for w in pool):
+                while pending:
+                    idle = [w for w in pool if w.job is None]
+                    if not idle and len(pool) >= workers:
+                        break
+                    k = pending.pop()
+                    w = idle[0] if idle else start_worker()
                     try:
-                        k = pending.pop()
-                        recv, send = ctx.Pipe(duplex=False)
-                        proc = ctx.Process(target=_worker, args=(jobs[k], limits.memory_mb, send), daemon=True)
-                        proc.start()
-                        send.close()
-                        running.append(_Running(k, proc, recv, time.monotonic() + limits.timeout_s))
-                    finally:
-                        signal.pthread_sigmask(signal.SIG_UNBLOCK, _STOP_SIGNALS)
-                wait_s = max(0.0, min(r.deadline for r in running) - time.monotonic())
-                multiprocessing.connection.wait([r.conn for r in running] + [r.process.sentinel for r in running],
+                        w.conn.send(jobs[k])
+                    except OSError:  # it died while idle: a fresh one takes the job
+                        retire(w, kill=True)
+                        pending.append(k)
+                        continue
+                    w.job, w.deadline = k, time.monotonic() + limits.timeout_s
+                busy = [w for w in pool if w.job is not None]
+                if not busy:
+                    continue
+                wait_s = max(0.0, min(w.deadline for w in busy) - time.monotonic())
+                multiprocessing.connection.wait([w.conn for w in busy] + [w.process.sentinel for w in busy],
                                                 timeout=min(wait_s, 1.0))
-                for r in list(running):
-                    job = jobs[r.job]
-                    if r.conn.poll():
+                for w in busy:
+                    assert w.job is not None
+                    k, job = w.job, jobs[w.job]
+                    if w.conn.poll():
                         try:
-                            row = AuditRow.from_json(r.conn.recv())
+                            row = AuditRow.from_json(w.conn.recv())
                         except (EOFError, OSError):
-                            row = failed(job, "the worker process died while auditing this log")
-                        r.process.join()
-                        finish(r, row)
-                    elif not r.process.is_alive():
-                        code = r.process.exitcode
-                        finish(r, failed(job, f"the worker process died while auditing this log (exit code "
+                            retire(w, kill=True)
+                            finish(k, failed(job, "the worker process died while auditing this log"))
+                            continue
+                        w.job = None
+                        finish(k, row)
+                    elif not w.process.is_alive():
+                        code = w.process.exitcode
+                        retire(w, kill=False)
+                        finish(k, failed(job, f"the worker process died while auditing this log (exit code "
                                               f"{code}; a crash in a reader library or the memory limit of "
                                               f"{limits.memory_mb} MiB)"))
-                    elif time.monotonic() > r.deadline:
-                        r.process.kill()
-                        r.process.join()
-                        finish(r, failed(job, f"exceeded the per-log time limit of {limits.timeout_s:g} s; "
+                    elif time.monotonic() > w.deadline:
+                        retire(w, kill=True)
+                        finish(k, failed(job, f"exceeded the per-log time limit of {limits.timeout_s:g} s; "
                                               "stopped"))
+            for w in pool:  # done: let each worker end by itself
+                with suppress(OSError):
+                    w.conn.send(None)
+            for w in list(pool):
+                w.process.join(timeout=5)
+                retire(w, kill=w.process.is_alive())
         finally:
-            for r in running:
-                r.process.kill()
-            for r in running:
-                r.process.join()
-                r.conn.close()
+            for w in pool:
+                w.process.kill()
+            for w in list(pool):
+                retire(w, kill=False)
     return [r for r in rows if r is not None]
 
 

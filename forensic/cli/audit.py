@@ -35,8 +35,11 @@ from forensic.verdict import Verdict
 
 
 def default_workers() -> int:
-    """min(2, number of CPUs)."""
-    return max(1, min(2, os.cpu_count() or 1))
+    """The number of cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # no affinity on this platform
+        return max(1, os.cpu_count() or 1)
 
 
 @app.command("audit")
@@ -44,7 +47,7 @@ def default_workers() -> int:
 def audit_command(
     paths: Annotated[list[Path], typer.Argument(metavar="PATH...", help="Log or trace files, or folders searched recursively.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (new, or one holding no earlier audit): index.html, summary.json, summary.csv, logs/NAME-HASH/.")],
-    workers: Annotated[int | None, typer.Option("--workers", help="Local worker processes (default min(2, CPUs)).")] = None,
+    workers: Annotated[int | None, typer.Option("--workers", help="Local worker processes, long-lived, one log at a time each (default: the cores available).")] = None,
     scheduler: Annotated[str | None, typer.Option("--scheduler", help="Run on a Dask cluster: tcp://HOST:PORT.")] = None,
     fail_on_findings: Annotated[bool, typer.Option("--fail-on-findings", help="Exit 1 when any log's verdict is an attack.", metavar="")] = False,
     log_timeout: Annotated[float, typer.Option("--log-timeout", help="Seconds one log may take in a local worker; then it is stopped and listed as an error.")] = DEFAULT_LOG_TIMEOUT_S,
