@@ -17,12 +17,15 @@ import os
 import resource
 import time
 
-import numpy as np
+# One BLAS thread per process, before numpy loads, as the command line does (forensic/cli/__init__.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from forensic.batch import simulate_batch
-from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, attack_campaign, evaluate
-from forensic.observer import BankConfig, run_bank
-from forensic.provenance import dumps_deterministic
+import numpy as np  # noqa: E402
+
+from forensic.batch import simulate_batch  # noqa: E402
+from forensic.evaluation import DEFAULT_VARIANTS, EvaluationSetup, attack_campaign, evaluate  # noqa: E402
+from forensic.observer import BankConfig, run_bank  # noqa: E402
+from forensic.provenance import dumps_deterministic  # noqa: E402
 
 
 def main() -> None:

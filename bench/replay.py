@@ -33,15 +33,18 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+# One BLAS thread per process, before numpy loads, as the command line does (forensic/cli/__init__.py).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from forensic import observer as ob
-from forensic.memory import reuse_freed_memory
-from forensic.profiles import builtin_profile
-from forensic.replay import replay, trace_to_inputs
-from forensic.scenarios import BUILTIN_SCENARIOS
-from forensic.simulator import simulate
-from forensic.trace import read_trace
+import numpy as np  # noqa: E402
+
+from forensic import observer as ob  # noqa: E402
+from forensic.memory import reuse_freed_memory  # noqa: E402
+from forensic.profiles import builtin_profile  # noqa: E402
+from forensic.replay import replay, trace_to_inputs  # noqa: E402
+from forensic.scenarios import BUILTIN_SCENARIOS  # noqa: E402
+from forensic.simulator import simulate  # noqa: E402
+from forensic.trace import read_trace  # noqa: E402
 
 FORENSIC = [str(Path(sys.executable).with_name("forensic"))]  # the installed command
 

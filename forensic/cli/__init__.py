@@ -7,7 +7,16 @@ line on stderr and exit code 3 (input errors) in :func:`main`; usage errors exit
 
 from __future__ import annotations
 
+import os
 import sys
+
+# One BLAS thread per process, set before numpy loads OpenBLAS (a user's setting is kept).
+# The commands parallelise over processes (audit, evaluate and calibrate workers); on a
+# loaded machine OpenBLAS's own threads wait for cores and made each small matrix function
+# slow: `scipy.linalg.expm` of an 81x81 platoon system took 20-180 ms instead of 0.3 ms,
+# 2.6 s of a 120-run batch simulation (forensic/memory.py has the other process tuning).
+# The results are the same bits (gemm splits over threads by output blocks).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from forensic.cli import audit as _audit  # noqa: F401,E402
 from forensic.cli import calibrate as _calibrate  # noqa: F401,E402
