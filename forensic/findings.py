@@ -6,6 +6,7 @@ import datetime as _dt
 import json
 import os
 from collections.abc import Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -73,7 +74,7 @@ def truth_onsets(trace: Trace) -> list[dict[str, Any]] | None:
 
 
 def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
-                   residuals_file: Path | None = None) -> dict[str, Any]:
+                   residuals_file: Path | None = None, trace_sha256: str | None = None) -> dict[str, Any]:
     """The findings document of one replay (B = 1).
 
     Args:
@@ -81,6 +82,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         trace: the replayed trace.
         trace_path: where the trace was read from (hashed into ``inputs``).
         residuals_file: the residual series written beside the findings, if any.
+        trace_sha256: the sha256 of ``trace_path`` when already computed (else it is).
     """
     out = result.outputs
     cfg = result.config
@@ -141,7 +143,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     inputs = []
     if trace_path is not None:
         p = Path(trace_path)
-        inputs.append({"path": str(p), "sha256": sha256_file(p), "size_bytes": p.stat().st_size,
+        inputs.append({"path": str(p), "sha256": trace_sha256 or sha256_file(p), "size_bytes": p.stat().st_size,
                        "role": "trace"})
     doc: dict[str, Any] = {
         "format": FINDINGS_FORMAT,
@@ -353,8 +355,7 @@ def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS) -> Iterat
                 "v2i_flag": np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is,
                 "mode_ref": mode[k0:k1],
                 "valid": np.asarray(out.valid[0, k0:k1, j], dtype=bool),
-                "vehicle_id": np.full(k1 - k0, vid, dtype=object),
-            }, schema_overrides={"vehicle_id": pl.String})
+            }).with_columns(pl.repeat(vid, k1 - k0, dtype=pl.String).alias("vehicle_id"))
             if out.deviation_mps2 is not None:
                 frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0, k0:k1, j]).fill_nan(None))
             yield frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
@@ -413,7 +414,8 @@ def write_residual_pieces(pieces: Iterable[pl.DataFrame], path: str | os.PathLik
 
 def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
                    out_path: str | os.PathLike[str],
-                   extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None) -> dict[str, Any]:
+                   extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None,
+                   trace_sha256: str | None = None) -> dict[str, Any]:
     """Write ``FINDINGS.json`` and the residual series beside it; return the findings.
 
     The residual series' metadata records ``inputs`` (the trace's path as given, sha256 and
@@ -422,6 +424,8 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     Args:
         extra_inputs: ``(role, path)`` of other files the replay read (gains, thresholds);
             each is hashed into ``inputs``. None paths are skipped.
+        trace_sha256: the sha256 of ``trace_path`` when already computed (the trace is
+            then hashed not at all here, else once).
     """
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -429,12 +433,18 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     inputs = []
     if trace_path is not None:
         tp = Path(trace_path)
-        inputs.append({"path": str(tp), "role": "trace", "sha256": sha256_file(tp), "size_bytes": tp.stat().st_size})
+        trace_sha256 = trace_sha256 or sha256_file(tp)
+        inputs.append({"path": str(tp), "role": "trace", "sha256": trace_sha256, "size_bytes": tp.stat().st_size})
     meta = {"format": RESIDUALS_FORMAT, "thresholds": {"J_DS": result.config.j_ds, "J_IS": result.config.j_is},
             "variant": result.config.variant, "tool_version": __version__, "inputs": inputs,
             "sorted_by": list(SORTED_BY), "vehicle_ids": [str(v) for v in result.vehicle_ids]}
-    write_residual_pieces(_residual_pieces(result), res_path, meta)
-    doc = build_findings(result, trace, trace_path, res_path)
+    # The residual file is written (pyarrow, outside the interpreter lock) while the findings
+    # are built from the same arrays; its hash is taken once it is complete.
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        written = writer.submit(write_residual_pieces, _residual_pieces(result), res_path, meta)
+        doc = build_findings(result, trace, trace_path, None, trace_sha256=trace_sha256)
+        written.result()
+    doc["residuals"] = {"path": res_path.name, "sha256": sha256_file(res_path)}
     for role, path in extra_inputs or []:
         if path is not None:
             p = Path(path)

@@ -177,7 +177,7 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
     message is taken at the grid point nearest its stamp (within ``P / 2``).
     """
     frame = trace.frame
-    union = frame["t_ns"].unique().sort().to_numpy()  # multi-threaded, no hashing in numpy
+    union = _union_of_times(frame)
     periods, worst = [], 0.0
     for _, rows in vehicle_rows(frame.select("vehicle", "t_ns")):
         tv = np.sort(rows["t_ns"].to_numpy())
@@ -205,6 +205,72 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
         return grid, choice
     choice["largest_stamp_deviation_periods"] = round(worst, 4)
     return union, choice
+
+
+def _vehicle_blocks(frame: pl.DataFrame, columns: list[str]) -> list[pl.DataFrame] | None:
+    """Each vehicle's rows of ``columns`` as zero-copy slices, in frame order, when the frame
+    holds each vehicle's rows together with strictly increasing ``t_ns`` (every trace read
+    from a file); None otherwise."""
+    veh = frame["vehicle"].to_numpy()
+    if veh.size == 0 or not bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
+        return None
+    blocks = [rows for _, rows in vehicle_rows(frame.select(["vehicle", *columns]))]
+    for rows in blocks:
+        t = rows["t_ns"].to_numpy()
+        if t.size > 1 and not bool(np.all(np.diff(t) > 0)):
+            return None
+    return blocks
+
+
+def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
+    """All sample times of the frame, sorted, each once: (K,) int64.
+
+    Vehicles sampled at the same times (the usual log) cost one comparison each; the
+    others are merged in (each vehicle's times are already sorted)."""
+    blocks = _vehicle_blocks(frame, ["t_ns"])
+    if blocks is None:
+        return frame["t_ns"].unique().sort().to_numpy()
+    union: np.ndarray | None = None
+    for rows in blocks:
+        t = rows["t_ns"].to_numpy()
+        if union is None:
+            union = t.copy()
+        elif not np.array_equal(t, union):
+            union = np.union1d(union, t)
+    return union if union is not None else np.zeros(0, dtype=np.int64)
+
+
+def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The times with a recorded ``mode_ref`` (sorted, each once) and, at each, the first
+    row's mode in frame order: ``(t_ns (M,), mode (M,) int64)``."""
+    blocks = _vehicle_blocks(frame, ["t_ns", "mode_ref"])
+    if blocks is None:
+        modes = (
+            frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
+            .group_by("t_ns")
+            .agg(pl.col("mode_ref").first())
+            .sort("t_ns")
+        )
+        return modes["t_ns"].to_numpy(), modes["mode_ref"].to_numpy().astype(np.int64)
+    mt = np.zeros(0, dtype=np.int64)
+    mv = np.zeros(0, dtype=np.int64)
+    for rows in blocks:
+        known = rows.filter(pl.col("mode_ref").is_not_null())
+        t = known["t_ns"].to_numpy()
+        m = known["mode_ref"].to_numpy().astype(np.int64)
+        if t.size == 0:
+            continue
+        if mt.size == 0:
+            mt, mv = t.copy(), m
+            continue
+        pos = np.minimum(np.searchsorted(mt, t), mt.size - 1)
+        new = mt[pos] != t  # times no earlier vehicle recorded a mode at: this vehicle's row is the first
+        if new.any():
+            mt = np.concatenate([mt, t[new]])
+            mv = np.concatenate([mv, m[new]])
+            order = np.argsort(mt, kind="stable")
+            mt, mv = mt[order], mv[order]
+    return mt, mv
 
 
 def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,21 +342,14 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     """The mode per grid time: the latest ``mode_ref`` at or before it; before the first
     broadcast ``default_mode`` or, without it, the first broadcast's mode (see
     :func:`mode_assumed`, which reports that stretch)."""
-    modes = (
-        frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
-        .group_by("t_ns")
-        .agg(pl.col("mode_ref").first())
-        .sort("t_ns")
-    )
-    if modes.height == 0:
+    mt, mv = _first_modes(frame)
+    if mt.size == 0:
         if default_mode is None:
             raise ConfigError(
                 f"{trace.path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
                 "pass --mode to say which mode the platoon ran"
             )
         return np.full(t_ns.size, default_mode, dtype=np.int64)
-    mt = modes["t_ns"].to_numpy()
-    mv = modes["mode_ref"].to_numpy().astype(np.int64)
     idx = np.searchsorted(mt, t_ns, side="right") - 1
     first = mv[0] if default_mode is None else default_mode
     return np.where(idx >= 0, mv[np.maximum(idx, 0)], first)

@@ -79,18 +79,27 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
         ConfigError: bad options, or no mode recorded nor given under ``require_mode``.
         TraceFormatError: not a valid trace.
     """
+    from concurrent.futures import ThreadPoolExecutor
+
     from forensic.findings import write_findings
+    from forensic.provenance import sha256_file
     from forensic.replay import model_of, replay
 
     trace = trace if trace is not None else read_trace(trace_path)
-    model = model_of(trace)
-    if require_mode and options.mode is None and trace.frame["mode_ref"].null_count() == trace.frame.height:
-        raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
-                          "recorded) and no default mode given")
-    config = options.bank_config(model)
-    result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
-    doc = write_findings(result, trace, trace_path, findings_out,
-                         extra_inputs=[(role, p) for role, p in options.input_files()])
+    # The trace's hash (for the findings) is computed beside the replay, once the file has
+    # read as a trace: hashlib releases the interpreter while it hashes, so the hash of a
+    # long trace costs little wall time of its own.
+    with ThreadPoolExecutor(max_workers=1) as hasher:
+        digest = hasher.submit(sha256_file, trace_path)
+        model = model_of(trace)
+        if require_mode and options.mode is None and trace.frame["mode_ref"].null_count() == trace.frame.height:
+            raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
+                              "recorded) and no default mode given")
+        config = options.bank_config(model)
+        result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
+        doc = write_findings(result, trace, trace_path, findings_out,
+                             extra_inputs=[(role, p) for role, p in options.input_files()],
+                             trace_sha256=digest.result())
     return Replayed(doc, config, findings_out)
 
 
