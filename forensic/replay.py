@@ -109,10 +109,11 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     t_grid_f: np.ndarray | None = None
     for i, rows in vehicle_rows(cols):
         tv = rows["t_ns"].to_numpy()
-        pos, exact = _sample_at(tv, t_ns)
         # A vehicle sampled at every grid point (the usual simulated or resampled log): its
-        # values are the samples themselves (interpolation at a node returns the node).
+        # values are the samples themselves (interpolation at a node returns the node), its
+        # k-th sample is at the k-th grid point.
         every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
+        pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
         valid[0, :, i] = True if every_point else _supported(tv, t_ns, gap_ns)
         for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
             col = rows[name].to_numpy().astype(float)
@@ -130,10 +131,16 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
             vals = np.interp(t_grid_f, tg.astype(float), col[good])
             target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
         rx = feedforward_mps2(rows, kind)
-        u_rx[0, exact, i] = rx[pos[exact]]
+        if pos is None or exact is None:
+            u_rx[0, :, i] = rx
+        else:
+            u_rx[0, exact, i] = rx[pos[exact]]
         if truth_u is not None:
             tu = rows["truth_u_mps2"].to_numpy().astype(float)
-            truth_u[0, exact, i] = tu[pos[exact]]
+            if pos is None or exact is None:
+                truth_u[0, :, i] = tu
+            else:
+                truth_u[0, exact, i] = tu[pos[exact]]
     mode = _mode_on_grid(frame, t_ns, default_mode, trace)
     # `valid` is about a vehicle's kinematics (it feeds its follower); a follower whose own
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
