@@ -109,7 +109,8 @@ def _vehicle_rows(trace: Any) -> list[pl.DataFrame]:
 
     frame = trace.frame
     cols = [c for c in ("vehicle", "t_ns", "gap_m", "speed_mps", "accel_mps2", "v2v_u_rx_mps2") if c in frame.columns]
-    return [rows.sort("t_ns") for _, rows in vehicle_rows(frame.select(cols))]
+    # A vehicle's rows already in time order (every trace read from a file) stay zero-copy slices.
+    return [rows if rows["t_ns"].is_sorted() else rows.sort("t_ns") for _, rows in vehicle_rows(frame.select(cols))]
 
 
 def estimate_impairments(trace: Any, options: SelfCalibrationOptions | None = None) -> tuple[Impairments, dict[str, Any]]:

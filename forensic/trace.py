@@ -304,6 +304,44 @@ def _indexed(frame: pl.DataFrame, row_col: str | None) -> pl.DataFrame:
     return frame.with_columns(pl.col(row_col).alias("index"))
 
 
+def _grouped_by_vehicle(frame: pl.DataFrame) -> bool:
+    """Each vehicle's rows are together, vehicles in increasing order (a trace read from a
+    file or written by this tool)."""
+    veh = frame["vehicle"].to_numpy()
+    return bool(np.all(np.diff(veh.astype(np.int64)) >= 0))
+
+
+def _first_row(rows: pl.DataFrame) -> dict[str, Any] | None:
+    return rows.row(0, named=True) if rows.height else None
+
+
+def _first_other_id(frame: pl.DataFrame) -> dict[str, Any] | None:
+    """The first row (frame order) whose ``vehicle_id`` differs from its vehicle's first,
+    as ``{"vehicle", "vehicle_id", "index"}``, over a frame grouped by vehicle: one vehicle's
+    rows at a time (zero-copy slices), so the check holds no column of the log's length."""
+    start = 0
+    for _, rows in vehicle_rows(frame.select("vehicle", "vehicle_id")):
+        ids = rows["vehicle_id"]
+        other = (ids != ids[0]).arg_true()
+        if other.len():
+            k = int(other[0])
+            return {"vehicle": int(rows["vehicle"][k]), "vehicle_id": ids[k], "index": start + k}
+        start += rows.height
+    return None
+
+
+def _first_unordered(frame: pl.DataFrame) -> dict[str, Any] | None:
+    """The first row (frame order) whose ``t_ns`` is not after the previous row of the same
+    vehicle, as ``{"vehicle", "t_ns", "index"}``, over a frame grouped by vehicle."""
+    veh = frame["vehicle"].to_numpy()
+    t = frame["t_ns"].to_numpy()
+    bad = np.flatnonzero((veh[1:] == veh[:-1]) & (t[1:] <= t[:-1]))
+    if bad.size == 0:
+        return None
+    k = int(bad[0]) + 1
+    return {"vehicle": int(veh[k]), "t_ns": int(t[k]), "index": k}
+
+
 def vehicle_rows(frame: pl.DataFrame) -> Iterator[tuple[int, pl.DataFrame]]:
     """``(vehicle index, rows)`` per vehicle in the frame's order of first appearance; rows
     are zero-copy slices when the frame is grouped by vehicle (a trace read from a file
@@ -362,20 +400,18 @@ def validate_frame(frame: pl.DataFrame, where: str, row_col: str | None = None) 
             f"{where}: column 'vehicle': indices must be 0..n without holes (0 = leader), "
             f"got {vehicles}"
         )
-    other_id = _indexed(frame, row_col).filter(
-        pl.col("vehicle_id") != pl.col("vehicle_id").first().over("vehicle")
-    )
-    if other_id.height:
-        r = other_id.row(0, named=True)
+    grouped = row_col is None and _grouped_by_vehicle(frame)
+    r = _first_other_id(frame) if grouped else _first_row(_indexed(frame, row_col).filter(
+        pl.col("vehicle_id") != pl.col("vehicle_id").first().over("vehicle")))
+    if r is not None:
         raise TraceFormatError(
             f"{where}: column 'vehicle_id': vehicle {r['vehicle']} has more than one vehicle_id "
             f"({r['vehicle_id']!r} at row {r['index']})"
         )
-    order = _indexed(frame, row_col).with_columns(
+    r = _first_unordered(frame) if grouped else _first_row(_indexed(frame, row_col).with_columns(
         (pl.col("t_ns").diff().over("vehicle")).alias("dt")
-    ).filter(pl.col("dt") <= 0)
-    if order.height:
-        r = order.row(0, named=True)
+    ).filter(pl.col("dt") <= 0))
+    if r is not None:
         raise TraceFormatError(
             f"{where}: t_ns not strictly increasing for vehicle {r['vehicle']} at row {r['index']} "
             f"(t_ns={r['t_ns']}); sort and de-duplicate first"

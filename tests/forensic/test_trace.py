@@ -204,3 +204,22 @@ def test_new_metadata_and_summary(trace: Trace, tmp_path: Path) -> None:
     assert by_index[2]["v2v_messages"] == 10  # DoS from 1 s: samples 0..9 only
     assert by_index[0]["v2v_messages"] == 0
     json.dumps(summary)
+
+
+def test_grouped_frames_get_the_messages_of_the_whole_frame_checks(trace: Trace) -> None:
+    """A frame grouped by vehicle is checked one vehicle at a time (no column of the log's
+    length): the same first row and message as the whole-frame window checks."""
+    frame = trace.frame
+    for name, broken, _ in _cases(frame):
+        if name not in ("two ids", "repeated time", "backwards time"):
+            continue
+        with pytest.raises(TraceFormatError) as fast:
+            validate_frame(broken, "w.parquet")
+        with pytest.raises(TraceFormatError) as whole:
+            validate_frame(broken.with_row_index("__row"), "w.parquet", row_col="__row")
+        assert str(fast.value) == str(whole.value), name
+    # Two faults of one kind in different vehicles: the first in frame order is named.
+    r1, r2 = int(_rows_of(frame, 1)[7]), int(_rows_of(frame, 3)[2])
+    twice = _set(_set(frame, "vehicle_id", r2, "x"), "vehicle_id", r1, "y")
+    with pytest.raises(TraceFormatError, match=f"vehicle 1 .*'y' at row {r1}"):
+        validate_frame(twice, "w.parquet")
