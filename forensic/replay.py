@@ -72,7 +72,7 @@ def model_of(trace: Trace) -> PlatoonModel:
 
 
 def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
-                    grid: np.ndarray | None = None) -> tuple[np.ndarray, BankInputs]:
+                    grid: np.ndarray | None = None, truth: bool = True) -> tuple[np.ndarray, BankInputs]:
     """Put the trace on a common grid.
 
     Args:
@@ -82,6 +82,8 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
             broadcast's mode before it, :func:`mode_assumed`; a trace with no ``mode_ref``
             at all is then an error).
         grid: (K,) the grid in ns (default: :func:`data_grid`).
+        truth: also put the true control (``truth_u_mps2``, when the trace has it) on the
+            grid; only the ``paper-truth`` variant reads it.
 
     Returns:
         ``(t_ns, inputs)`` with inputs of batch size 1.
@@ -100,10 +102,11 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     speed = np.full(shape, np.nan)
     accel = np.full(shape, np.nan)
     u_rx = np.full(shape, np.nan)
-    truth_u = np.full(shape, np.nan) if "truth_u_mps2" in frame.columns else None
+    truth_u = np.full(shape, np.nan) if truth and "truth_u_mps2" in frame.columns else None
     valid = np.zeros(shape, dtype=bool)
     gap_ns = int(gap_s * 1e9)
-    wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", "truth_u_mps2", *PAYLOAD_COLUMNS.values(),
+    wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", *(["truth_u_mps2"] if truth else []),
+              *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
     cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
     t_grid_f: np.ndarray | None = None
@@ -401,7 +404,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
         )
     grid, grid_choice = data_grid(trace)
     source["grid"] = grid_choice
-    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid)
+    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid, truth=config.variant == "paper-truth")
     unknown = sorted(set(np.unique(inputs.mode).tolist()) - set(config.model.modes))
     if unknown:
         raise ConfigError(f"{where}: column 'mode_ref' holds modes {unknown} that are not in the mode "
