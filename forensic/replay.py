@@ -232,22 +232,46 @@ def _vehicle_blocks(frame: pl.DataFrame, columns: list[str]) -> list[pl.DataFram
     return blocks
 
 
-def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
-    """All sample times of the frame, sorted, each once: (K,) int64.
+def _merge_first(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted times, each once, with the value of the first part (in order) holding each.
 
-    Vehicles sampled at the same times (the usual log) cost one comparison each; the
-    others are merged in (each vehicle's times are already sorted)."""
+    Args:
+        parts: ``(t (m,), value (m,))`` in frame order, each part's times strictly
+            increasing.
+
+    The first part is the base; of the others only the times the base lacks are kept, and
+    one stable sort orders them (vehicles on one clock, the usual log: no sort at all).
+    """
+    parts = [(t, v) for t, v in parts if t.size]
+    if not parts:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    base_t, base_v = parts[0]
+    ts, vs = [base_t], [base_v]
+    for t, v in parts[1:]:
+        if np.array_equal(t, base_t):
+            continue
+        pos = np.minimum(np.searchsorted(base_t, t), base_t.size - 1)
+        new = base_t[pos] != t
+        if new.any():
+            ts.append(t[new])
+            vs.append(v[new])
+    if len(ts) == 1:
+        return base_t.copy(), base_v.copy()
+    t_all, v_all = np.concatenate(ts), np.concatenate(vs)
+    order = np.argsort(t_all, kind="stable")  # ties keep the earlier part first
+    t_all, v_all = t_all[order], v_all[order]
+    first = np.concatenate([[True], t_all[1:] != t_all[:-1]])
+    return t_all[first], v_all[first]
+
+
+def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
+    """All sample times of the frame, sorted, each once: (K,) int64 (vehicle by vehicle
+    over a frame grouped by vehicle)."""
     blocks = _vehicle_blocks(frame, ["t_ns"])
     if blocks is None:
         return frame["t_ns"].unique().sort().to_numpy()
-    union: np.ndarray | None = None
-    for rows in blocks:
-        t = rows["t_ns"].to_numpy()
-        if union is None:
-            union = t.copy()
-        elif not np.array_equal(t, union):
-            union = np.union1d(union, t)
-    return union if union is not None else np.zeros(0, dtype=np.int64)
+    parts = [(t, t) for t in (rows["t_ns"].to_numpy() for rows in blocks)]
+    return _merge_first(parts)[0]
 
 
 def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
@@ -262,25 +286,11 @@ def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
             .sort("t_ns")
         )
         return modes["t_ns"].to_numpy(), modes["mode_ref"].to_numpy().astype(np.int64)
-    mt = np.zeros(0, dtype=np.int64)
-    mv = np.zeros(0, dtype=np.int64)
+    parts = []
     for rows in blocks:
         known = rows.filter(pl.col("mode_ref").is_not_null())
-        t = known["t_ns"].to_numpy()
-        m = known["mode_ref"].to_numpy().astype(np.int64)
-        if t.size == 0:
-            continue
-        if mt.size == 0:
-            mt, mv = t.copy(), m
-            continue
-        pos = np.minimum(np.searchsorted(mt, t), mt.size - 1)
-        new = mt[pos] != t  # times no earlier vehicle recorded a mode at: this vehicle's row is the first
-        if new.any():
-            mt = np.concatenate([mt, t[new]])
-            mv = np.concatenate([mv, m[new]])
-            order = np.argsort(mt, kind="stable")
-            mt, mv = mt[order], mv[order]
-    return mt, mv
+        parts.append((known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64)))
+    return _merge_first(parts)
 
 
 def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
