@@ -213,3 +213,40 @@ def test_a_log_over_its_time_limit_is_stopped_and_the_others_finish(tmp_path: Pa
     assert "exceeded the per-log time limit of 5 s" in rows["slow.parquet"]["error"]
     assert not (tmp_path / "out" / "logs" / rows["slow.parquet"]["name"]).exists()  # no partial outputs
     assert (tmp_path / "out" / "index.html").is_file()
+
+
+#: Like SLOW_HOOK, and each log notes the worker process that audited it.
+PID_HOOK = SLOW_HOOK + """
+import os
+_slow_run_log = pipeline.run_log
+def run_log(path, *args, **kwargs):
+    with open(os.environ["PID_NOTES"], "a", encoding="utf-8") as notes:
+        notes.write(f"{path.name} {os.getpid()}\\n")
+    return _slow_run_log(path, *args, **kwargs)
+pipeline.run_log = run_log
+"""
+
+
+def test_one_worker_audits_log_after_log_and_a_fresh_one_follows_a_stopped_log(tmp_path: Path,
+                                                                                inputs: Inputs) -> None:
+    folder = tmp_path / "in"
+    folder.mkdir()
+    for name in ("a.parquet", "b.parquet", "slow.parquet", "t.parquet"):  # audited in this order
+        shutil.copy(inputs.trace, folder / name)
+    hook = tmp_path / "hook"
+    hook.mkdir()
+    (hook / "sitecustomize.py").write_text(PID_HOOK, encoding="utf-8")
+    notes = tmp_path / "pids.txt"
+    env = {**os.environ, "PID_NOTES": str(notes),
+           "PYTHONPATH": os.pathsep.join([str(hook), *filter(None, [os.environ.get("PYTHONPATH")])])}
+    run = subprocess.run([sys.executable, "-c", "from forensic.cli import main; main()", "audit", str(folder),
+                          "--out", str(tmp_path / "out"), "--workers", "1", "--log-timeout", "8"],
+                         capture_output=True, text=True, cwd=tmp_path, env=env, timeout=180)
+    assert run.returncode == 0, run.stderr
+    rows = {Path(r["source"]).name: r for r in json.loads((tmp_path / "out" / "summary.json").read_text())["logs"]}
+    assert [rows[n]["status"] for n in ("a.parquet", "b.parquet", "slow.parquet", "t.parquet")] == [
+        "ok", "ok", "error", "ok"]
+    assert "exceeded the per-log time limit of 8 s" in rows["slow.parquet"]["error"]
+    pid = dict(line.split() for line in notes.read_text().splitlines())
+    assert pid["a.parquet"] == pid["b.parquet"] == pid["slow.parquet"]  # one process, log after log
+    assert pid["t.parquet"] != pid["slow.parquet"]  # the stopped worker was replaced
