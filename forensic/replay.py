@@ -72,7 +72,7 @@ def model_of(trace: Trace) -> PlatoonModel:
 
 
 def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
-                    grid: np.ndarray | None = None) -> tuple[np.ndarray, BankInputs]:
+                    grid: np.ndarray | None = None, truth: bool = True) -> tuple[np.ndarray, BankInputs]:
     """Put the trace on a common grid.
 
     Args:
@@ -82,6 +82,8 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
             broadcast's mode before it, :func:`mode_assumed`; a trace with no ``mode_ref``
             at all is then an error).
         grid: (K,) the grid in ns (default: :func:`data_grid`).
+        truth: also put the true control (``truth_u_mps2``, when the trace has it) on the
+            grid; only the ``paper-truth`` variant reads it.
 
     Returns:
         ``(t_ns, inputs)`` with inputs of batch size 1.
@@ -100,19 +102,21 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     speed = np.full(shape, np.nan)
     accel = np.full(shape, np.nan)
     u_rx = np.full(shape, np.nan)
-    truth_u = np.full(shape, np.nan) if "truth_u_mps2" in frame.columns else None
+    truth_u = np.full(shape, np.nan) if truth and "truth_u_mps2" in frame.columns else None
     valid = np.zeros(shape, dtype=bool)
     gap_ns = int(gap_s * 1e9)
-    wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", "truth_u_mps2", *PAYLOAD_COLUMNS.values(),
+    wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", *(["truth_u_mps2"] if truth else []),
+              *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
     cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
     t_grid_f: np.ndarray | None = None
     for i, rows in vehicle_rows(cols):
         tv = rows["t_ns"].to_numpy()
-        pos, exact = _sample_at(tv, t_ns)
         # A vehicle sampled at every grid point (the usual simulated or resampled log): its
-        # values are the samples themselves (interpolation at a node returns the node).
+        # values are the samples themselves (interpolation at a node returns the node), its
+        # k-th sample is at the k-th grid point.
         every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
+        pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
         valid[0, :, i] = True if every_point else _supported(tv, t_ns, gap_ns)
         for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
             col = rows[name].to_numpy().astype(float)
@@ -130,10 +134,16 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
             vals = np.interp(t_grid_f, tg.astype(float), col[good])
             target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
         rx = feedforward_mps2(rows, kind)
-        u_rx[0, exact, i] = rx[pos[exact]]
+        if pos is None or exact is None:
+            u_rx[0, :, i] = rx
+        else:
+            u_rx[0, exact, i] = rx[pos[exact]]
         if truth_u is not None:
             tu = rows["truth_u_mps2"].to_numpy().astype(float)
-            truth_u[0, exact, i] = tu[pos[exact]]
+            if pos is None or exact is None:
+                truth_u[0, :, i] = tu
+            else:
+                truth_u[0, exact, i] = tu[pos[exact]]
     mode = _mode_on_grid(frame, t_ns, default_mode, trace)
     # `valid` is about a vehicle's kinematics (it feeds its follower); a follower whose own
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
@@ -177,7 +187,7 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
     message is taken at the grid point nearest its stamp (within ``P / 2``).
     """
     frame = trace.frame
-    union = frame["t_ns"].unique().sort().to_numpy()  # multi-threaded, no hashing in numpy
+    union = _union_of_times(frame)
     periods, worst = [], 0.0
     for _, rows in vehicle_rows(frame.select("vehicle", "t_ns")):
         tv = np.sort(rows["t_ns"].to_numpy())
@@ -205,6 +215,82 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
         return grid, choice
     choice["largest_stamp_deviation_periods"] = round(worst, 4)
     return union, choice
+
+
+def _vehicle_blocks(frame: pl.DataFrame, columns: list[str]) -> list[pl.DataFrame] | None:
+    """Each vehicle's rows of ``columns`` as zero-copy slices, in frame order, when the frame
+    holds each vehicle's rows together with strictly increasing ``t_ns`` (every trace read
+    from a file); None otherwise."""
+    veh = frame["vehicle"].to_numpy()
+    if veh.size == 0 or not bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
+        return None
+    blocks = [rows for _, rows in vehicle_rows(frame.select(["vehicle", *columns]))]
+    for rows in blocks:
+        t = rows["t_ns"].to_numpy()
+        if t.size > 1 and not bool(np.all(np.diff(t) > 0)):
+            return None
+    return blocks
+
+
+def _merge_first(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+    """Sorted times, each once, with the value of the first part (in order) holding each.
+
+    Args:
+        parts: ``(t (m,), value (m,))`` in frame order, each part's times strictly
+            increasing.
+
+    The first part is the base; of the others only the times the base lacks are kept, and
+    one stable sort orders them (vehicles on one clock, the usual log: no sort at all).
+    """
+    parts = [(t, v) for t, v in parts if t.size]
+    if not parts:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    base_t, base_v = parts[0]
+    ts, vs = [base_t], [base_v]
+    for t, v in parts[1:]:
+        if np.array_equal(t, base_t):
+            continue
+        pos = np.minimum(np.searchsorted(base_t, t), base_t.size - 1)
+        new = base_t[pos] != t
+        if new.any():
+            ts.append(t[new])
+            vs.append(v[new])
+    if len(ts) == 1:
+        return base_t.copy(), base_v.copy()
+    t_all, v_all = np.concatenate(ts), np.concatenate(vs)
+    order = np.argsort(t_all, kind="stable")  # ties keep the earlier part first
+    t_all, v_all = t_all[order], v_all[order]
+    first = np.concatenate([[True], t_all[1:] != t_all[:-1]])
+    return t_all[first], v_all[first]
+
+
+def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
+    """All sample times of the frame, sorted, each once: (K,) int64 (vehicle by vehicle
+    over a frame grouped by vehicle)."""
+    blocks = _vehicle_blocks(frame, ["t_ns"])
+    if blocks is None:
+        return frame["t_ns"].unique().sort().to_numpy()
+    parts = [(t, t) for t in (rows["t_ns"].to_numpy() for rows in blocks)]
+    return _merge_first(parts)[0]
+
+
+def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
+    """The times with a recorded ``mode_ref`` (sorted, each once) and, at each, the first
+    row's mode in frame order: ``(t_ns (M,), mode (M,) int64)``."""
+    blocks = _vehicle_blocks(frame, ["t_ns", "mode_ref"])
+    if blocks is None:
+        modes = (
+            frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
+            .group_by("t_ns")
+            .agg(pl.col("mode_ref").first())
+            .sort("t_ns")
+        )
+        return modes["t_ns"].to_numpy(), modes["mode_ref"].to_numpy().astype(np.int64)
+    parts = []
+    for rows in blocks:
+        known = rows.filter(pl.col("mode_ref").is_not_null())
+        parts.append((known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64)))
+    return _merge_first(parts)
 
 
 def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -276,21 +362,14 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     """The mode per grid time: the latest ``mode_ref`` at or before it; before the first
     broadcast ``default_mode`` or, without it, the first broadcast's mode (see
     :func:`mode_assumed`, which reports that stretch)."""
-    modes = (
-        frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
-        .group_by("t_ns")
-        .agg(pl.col("mode_ref").first())
-        .sort("t_ns")
-    )
-    if modes.height == 0:
+    mt, mv = _first_modes(frame)
+    if mt.size == 0:
         if default_mode is None:
             raise ConfigError(
                 f"{trace.path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
                 "pass --mode to say which mode the platoon ran"
             )
         return np.full(t_ns.size, default_mode, dtype=np.int64)
-    mt = modes["t_ns"].to_numpy()
-    mv = modes["mode_ref"].to_numpy().astype(np.int64)
     idx = np.searchsorted(mt, t_ns, side="right") - 1
     first = mv[0] if default_mode is None else default_mode
     return np.where(idx >= 0, mv[np.maximum(idx, 0)], first)
@@ -335,7 +414,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
         )
     grid, grid_choice = data_grid(trace)
     source["grid"] = grid_choice
-    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid)
+    t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid, truth=config.variant == "paper-truth")
     unknown = sorted(set(np.unique(inputs.mode).tolist()) - set(config.model.modes))
     if unknown:
         raise ConfigError(f"{where}: column 'mode_ref' holds modes {unknown} that are not in the mode "
