@@ -45,6 +45,11 @@ class NoiseOptions:
             own sensors, the usual log), so measurement noise entered the dynamics and
             cancels in the equation error except through the estimates of the true
             accelerations; False: the noise is the recorder's alone (a separate logger).
+        scale_to_residuals: raise every threshold by how much noisier than modelled the
+            followers' residuals are (the median over the followers of each one's robust
+            standard deviation of ``rho / sigma``, never below 1). Off by default: measured,
+            it costs 3-6 points of detection at ``mid`` for a small gain in false alarms
+            where the noise model is short (docs/observer-bank.md).
         sequential: the CUSUM on the shortest filter's equation error against a lagged
             baseline (:mod:`forensic.sequential_test`), for small persistent anomalies;
             it takes an equal share of the false-alarm rate.
@@ -58,6 +63,7 @@ class NoiseOptions:
     bias_correction: bool = True
     noise_in_loop: bool = True
     sequential: SequentialOptions = SequentialOptions()
+    scale_to_residuals: bool = False
 
     @property
     def taus(self) -> tuple[float, ...]:
@@ -92,7 +98,8 @@ class NoiseOptions:
         return {"filter_tau_s": list(self.taus), "false_alarm_rate_per_h": self.false_alarm_rate_per_h,
                 "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
                 "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
-                "speed_acceleration_blend": "noise-optimal", "sequential": self.sequential.to_json()}
+                "speed_acceleration_blend": "noise-optimal", "sequential": self.sequential.to_json(),
+                "scale_to_residuals": self.scale_to_residuals}
 
 
 @dataclass(frozen=True)

@@ -33,8 +33,8 @@ its first two derivatives, and ``rho`` is their combination with the mode's coef
   platoon's own equation errors (median over the followers) and what the baseline leaves of
   it enters the noise; a **CUSUM** on the same detrended ``rho`` adds up small persistent
   anomalies that never cross a per-sample threshold. Each test gets an equal share of the
-  false-alarm rate. Where the residuals are noisier than the noise model says (median over
-  the followers), every threshold is raised by that factor (``noise_scale``).
+  false-alarm rate. With ``scale_to_residuals``, where the residuals are noisier than the
+  noise model says (median over the followers), every threshold is raised by that factor.
 
 The statistic written as ``r_c`` is the largest ratio of a test's value to its threshold, and
 ``psi`` the isolator's residual over its threshold (so ``J_DS = J_IS = 1`` by default; a
@@ -375,7 +375,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         for _m, label, sel, c_abs, v0, v1 in pending:
             if label == "det":
                 sd_t[sel] = np.broadcast_to(np.sqrt(modelled(label, c_abs, v0, v1)[0])[None], (K, B, n))[sel]
-        scale = noise_scale(r_test / sd_t, settled, min_samples=int(10.0 / dt_med))
+        scale = (noise_scale(r_test / sd_t, settled, min_samples=int(10.0 / dt_med)) if opts.scale_to_residuals
+                 else np.ones(B))
         for m, label, sel, c_abs, v0, v1 in pending:
             out = thresholds.setdefault(str(m), {})
             var, cov1, rate_d = modelled(label, c_abs, v0, v1)

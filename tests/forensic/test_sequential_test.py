@@ -166,3 +166,28 @@ def test_sequential_options_are_validated_and_recorded() -> None:
     assert NoiseOptions(sequential=SequentialOptions(drift_sigma=0)).validate()
     js = NoiseOptions().to_json()["sequential"]
     assert js["baseline_s"] == 20.0 and js["disturbance_mps2"] == "estimated"
+
+
+def test_noise_scale_is_the_followers_median_and_never_below_one() -> None:
+    from forensic.noise_estimation import noise_scale
+
+    rng = np.random.default_rng(7)
+    x = rng.normal(0.0, 1.0, (2000, 2, 5))
+    x[:, 0] *= 2.0  # run 0: twice as noisy as modelled
+    x[:, 0, 4] *= 50.0  # one follower far off (attacked): the median does not follow it
+    ok = np.ones_like(x, dtype=bool)
+    scale = noise_scale(x, ok)
+    assert scale[0] == pytest.approx(2.0, rel=0.08)
+    assert scale[1] == pytest.approx(1.0, rel=0.08) and scale[1] >= 1.0
+    assert noise_scale(0.5 * x[:, 1:], ok[:, 1:])[0] == 1.0
+
+
+def test_scale_to_residuals_raises_the_thresholds_of_a_noisier_log() -> None:
+    tr = _sim("nominal-highway", duration_s=40.0)
+    _, inp = trace_to_inputs(tr, 1.0)
+    plain = control_residuals(inp, BankConfig(variant="control-residual"))
+    scaled = control_residuals(inp, BankConfig(variant="control-residual", noise=NoiseOptions(scale_to_residuals=True)))
+    factor = scaled.noise[0]["noise_scale"]
+    assert plain.noise[0]["noise_scale"] == 1.0 and factor >= 1.0
+    ok = np.isfinite(plain.j_det_mps2) & (plain.j_det_mps2 > 0.150001)  # above the floor
+    assert np.all(scaled.j_det_mps2[ok] >= plain.j_det_mps2[ok] - 1e-12)
