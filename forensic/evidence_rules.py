@@ -10,6 +10,7 @@ import numpy as np
 
 from forensic.events import fmt_s, fmt_v, make_event, round_s
 from forensic.evidence_context import RuleContext, VehicleRows, forward_fill, keyed_runs, runs
+from forensic.trace_values import NS_PER_S
 
 
 def mode_changes(ctx: RuleContext, veh: VehicleRows) -> list[dict[str, Any]]:
@@ -46,20 +47,20 @@ def mode_mismatch(ctx: RuleContext, veh: VehicleRows) -> list[dict[str, Any]]:
         msgs = int((~np.isnan(rx[s:e])).sum())
         end_ns = ctx.end(veh, e)
         duration_ns = (end_ns if end_ns is not None else t[-1] + step_ns) - t[s]
-        if duration_ns < ctx.options.mismatch_min_s * 1e9:
+        if duration_ns < ctx.options.mismatch_min_s * NS_PER_S:
             ctx.tolerate("mode_rx_mismatch")
             continue
         last = int(np.nonzero(~np.isnan(rx[: s + 1]))[0][-1])
-        until = f"to {fmt_s((end_ns - ctx.t0) / 1e9)}" if end_ns is not None else "to the end of the log"
-        held_note = "" if last == s else f" (held from the message at {fmt_s((veh.t_ns[last] - ctx.t0) / 1e9)})"
+        until = f"to {fmt_s((end_ns - ctx.t0) / NS_PER_S)}" if end_ns is not None else "to the end of the log"
+        held_note = "" if last == s else f" (held from the message at {fmt_s((veh.t_ns[last] - ctx.t0) / NS_PER_S)})"
         out.append(make_event(
             "mode_rx_mismatch", veh.t_ns[s], ctx.t0, veh.index,
             f"mode received differs from mode_ref: received {ctx.mode(held[s])}{held_note}, authoritative "
-            f"{ctx.mode(ref[s])}, from {fmt_s((veh.t_ns[s] - ctx.t0) / 1e9)} {until} ({msgs} messages)",
+            f"{ctx.mode(ref[s])}, from {fmt_s((veh.t_ns[s] - ctx.t0) / NS_PER_S)} {until} ({msgs} messages)",
             ctx.src(["v2i_mode_rx", "mode_ref"], int(veh.row[s]), veh.index),
             {"received_mode": int(held[s]), "mode_ref": int(ref[s]), "samples": e - s, "messages": msgs,
-             "held_from_s": round_s((veh.t_ns[last] - ctx.t0) / 1e9), "ongoing": end_ns is None,
-             "duration_s": round_s(duration_ns / 1e9)},
+             "held_from_s": round_s((veh.t_ns[last] - ctx.t0) / NS_PER_S), "ongoing": end_ns is None,
+             "duration_s": round_s(duration_ns / NS_PER_S)},
             end_ns))
     return out
 
@@ -74,7 +75,7 @@ def stopped(ctx: RuleContext, veh: VehicleRows, column: str, kind: str) -> list[
     first = int(np.argmax(present))
     intervals = np.diff(t[present])
     median_ns = float(np.median(intervals)) if intervals.size else 0.0
-    min_ns = max(ctx.options.stop_min_s * 1e9, ctx.options.stop_interval_factor * median_ns)
+    min_ns = max(ctx.options.stop_min_s * NS_PER_S, ctx.options.stop_interval_factor * median_ns)
     what = "V2V" if kind == "v2v_stopped" else "V2I"
     silences = [(s, e, (t[e] if e < t.size else t[-1]) - t[s - 1]) for s, e in runs(~present) if s > first]
     # Messages missed in each silence, in the sender's usual interval.
@@ -95,13 +96,13 @@ def stopped(ctx: RuleContext, veh: VehicleRows, column: str, kind: str) -> list[
             ctx.tolerate(kind)
             continue
         resumed = e < t.size
-        t_s = (t[s] - ctx.t0) / 1e9
-        until = f"until {fmt_s((t[e] - ctx.t0) / 1e9)}" if resumed else "to the end of the log"
+        t_s = (t[s] - ctx.t0) / NS_PER_S
+        until = f"until {fmt_s((t[e] - ctx.t0) / NS_PER_S)}" if resumed else "to the end of the log"
         ev: dict[str, Any] = {
-            "last_message_s": round_s((t[s - 1] - ctx.t0) / 1e9),
+            "last_message_s": round_s((t[s - 1] - ctx.t0) / NS_PER_S),
             "last_value": round_s(float(x[s - 1])),
-            "missing_samples": e - s, "silence_s": round_s(silence / 1e9), "ongoing": not resumed,
-            "median_interval_s": round_s(median_ns / 1e9), "missed_messages": m,
+            "missing_samples": e - s, "silence_s": round_s(silence / NS_PER_S), "ongoing": not resumed,
+            "median_interval_s": round_s(median_ns / NS_PER_S), "missed_messages": m,
             "loss_runs_elsewhere": len(others), "burst_continuation": round_s(continuation),
             "expected_silences_this_long": float(f"{expected:.3g}"),
         }
@@ -110,7 +111,7 @@ def stopped(ctx: RuleContext, veh: VehicleRows, column: str, kind: str) -> list[
         out.append(make_event(
             kind, t[s], ctx.t0, veh.index,
             f"{what} messages stopped: no {column} from {fmt_s(t_s)} {until} ({e - s} samples, "
-            f"{silence / 1e9:.2f} s of silence); last message at {fmt_s(ev['last_message_s'])} "
+            f"{silence / NS_PER_S:.2f} s of silence); last message at {fmt_s(ev['last_message_s'])} "
             f"with {fmt_v(ev['last_value'])}",
             ctx.src([column], int(veh.row[s]), veh.index), ev, t[e] if resumed else None))
     return out
@@ -138,17 +139,17 @@ def stale(ctx: RuleContext, veh: VehicleRows, has_seq: bool) -> list[dict[str, A
     out = []
     for a, b in runs(same):
         since, last = p[a], p[b]
-        if t[last] - t[since] < ctx.options.stale_min_s * 1e9:
+        if t[last] - t[since] < ctx.options.stale_min_s * NS_PER_S:
             continue
         first_rep = p[a + 1]
         out.append(make_event(
             "v2v_stale", t[first_rep], ctx.t0, veh.index,
-            f"V2V messages stopped updating: the message of {fmt_s((t[since] - ctx.t0) / 1e9)} "
+            f"V2V messages stopped updating: the message of {fmt_s((t[since] - ctx.t0) / NS_PER_S)} "
             f"(value {fmt_v(float(vals[a]))}) received again {b - a} times until "
-            f"{fmt_s((t[last] - ctx.t0) / 1e9)}",
+            f"{fmt_s((t[last] - ctx.t0) / NS_PER_S)}",
             ctx.src([ctx.v2v, "v2v_seq"] if has_seq else [ctx.v2v], int(veh.row[first_rep]),
                     veh.index),
-            {"value": round_s(float(vals[a])), "since_s": round_s((t[since] - ctx.t0) / 1e9),
+            {"value": round_s(float(vals[a])), "since_s": round_s((t[since] - ctx.t0) / NS_PER_S),
              "repeats": b - a}, t[last]))
     return out
 
@@ -172,7 +173,7 @@ def repeats(ctx: RuleContext, veh: VehicleRows) -> tuple[list[dict[str, Any]], i
     if p.size < 6:
         return [], 0
     dt = float(np.median(np.diff(t[p])))
-    w = max(5, int(round(ctx.options.repeat_min_s * 1e9 / dt))) if dt > 0 else 5
+    w = max(5, int(round(ctx.options.repeat_min_s * NS_PER_S / dt))) if dt > 0 else 5
     vals = np.ascontiguousarray(x[p])
     if vals.size <= w:
         return [], 0
@@ -206,16 +207,16 @@ def repeats(ctx: RuleContext, veh: VehicleRows) -> tuple[list[dict[str, Any]], i
         lag_ns = int(t[start] - t[src0])
         run_ns = int(t[last] - t[start])
         earlier_end = min(int(t[start]), int(t[src0]) + run_ns)
-        s_s = (t[start] - ctx.t0) / 1e9
+        s_s = (t[start] - ctx.t0) / NS_PER_S
         out.append(make_event(
             "v2v_repeat", t[start], ctx.t0, veh.index,
             f"V2V messages repeat an earlier window: the {b - a + w - 1} values received "
-            f"{fmt_s(s_s)} to {fmt_s((t[last] - ctx.t0) / 1e9)} repeat those first received from "
-            f"{fmt_s((t[src0] - ctx.t0) / 1e9)} (lag {lag_ns / 1e9:.2f} s)",
+            f"{fmt_s(s_s)} to {fmt_s((t[last] - ctx.t0) / NS_PER_S)} repeat those first received from "
+            f"{fmt_s((t[src0] - ctx.t0) / NS_PER_S)} (lag {lag_ns / NS_PER_S:.2f} s)",
             ctx.src([ctx.v2v], int(veh.row[start]), veh.index),
-            {"repeated_messages": b - a + w - 1, "window_messages": w, "lag_s": round_s(lag_ns / 1e9),
-             "earlier_start_s": round_s((t[src0] - ctx.t0) / 1e9),
-             "earlier_end_s": round_s((earlier_end - ctx.t0) / 1e9),
+            {"repeated_messages": b - a + w - 1, "window_messages": w, "lag_s": round_s(lag_ns / NS_PER_S),
+             "earlier_start_s": round_s((t[src0] - ctx.t0) / NS_PER_S),
+             "earlier_end_s": round_s((earlier_end - ctx.t0) / NS_PER_S),
              "earlier_row": int(veh.row[src0]), "resolution": float(f"{resolution:.6g}"),
              "information_bits": round(bits, 1)}, t[last]))
     return out, skipped
@@ -230,21 +231,21 @@ def sequence(ctx: RuleContext, veh: VehicleRows) -> list[dict[str, Any]]:
     s = seq[q].astype(np.int64)
     t = veh.t_ns[q]
     d = np.diff(s)
-    dt_s = np.diff(t) / 1e9
+    dt_s = np.diff(t) / NS_PER_S
     fwd = (d > 0) & (dt_s > 0)
     rate = float(np.median(d[fwd] / dt_s[fwd])) if fwd.any() else 0.0
     out = []
     for j in np.nonzero(d < 0)[0].tolist():
         k = q[j + 1]
         seen = np.nonzero(s[: j + 1] == s[j + 1])[0]
-        when = (f"first received at {fmt_s((t[seen[0]] - ctx.t0) / 1e9)}: the message repeats an earlier window"
+        when = (f"first received at {fmt_s((t[seen[0]] - ctx.t0) / NS_PER_S)}: the message repeats an earlier window"
                 if seen.size else "not received before")
         out.append(make_event(
             "v2v_seq_back", veh.t_ns[k], ctx.t0, veh.index,
             f"V2V sequence number went back from {s[j]} to {s[j + 1]} ({when})",
             ctx.src(["v2v_seq"], int(veh.row[k]), veh.index),
             {"from_seq": int(s[j]), "to_seq": int(s[j + 1]),
-             "first_received_s": round_s((t[seen[0]] - ctx.t0) / 1e9) if seen.size else None}))
+             "first_received_s": round_s((t[seen[0]] - ctx.t0) / NS_PER_S) if seen.size else None}))
     tol = ctx.options.seq_jump_tolerance
     for j in np.nonzero(d > 0)[0].tolist():
         expected = rate * dt_s[j]
@@ -271,7 +272,7 @@ def sender_mismatch(ctx: RuleContext, veh: VehicleRows) -> list[dict[str, Any]]:
         out.append(make_event(
             "v2v_sender_mismatch", veh.t_ns[s], ctx.t0, veh.index,
             f"V2V messages from vehicle {int(snd[s])}, not the predecessor {veh.index - 1}, "
-            f"{e - s} samples from {fmt_s((veh.t_ns[s] - ctx.t0) / 1e9)}",
+            f"{e - s} samples from {fmt_s((veh.t_ns[s] - ctx.t0) / NS_PER_S)}",
             ctx.src(["v2v_sender"], int(veh.row[s]), veh.index),
             {"sender": int(snd[s]), "expected_sender": veh.index - 1, "samples": e - s}, end_ns))
     return out

@@ -41,6 +41,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from forensic.errors import ConfigError, UsageError
+from forensic.trace_values import NS_PER_S
 
 #: Entropy word separating the impairment streams from the uncertainty's.
 STREAM = 0x1A9E
@@ -427,7 +428,7 @@ def draw_impairments(imp: Impairments, seed: int, steps: int, n: int, dt_s: floa
     jit = []
     for name, shape in (("jitter_state", (K, n + 1)), ("jitter_v2v", (K, n)), ("jitter_v2i", (K, n))):
         if imp.jitter_s > 0:
-            jit.append(np.round(_rng(seed, name).uniform(-imp.jitter_s, imp.jitter_s, shape) * 1e9).astype(np.int64))
+            jit.append(np.round(_rng(seed, name).uniform(-imp.jitter_s, imp.jitter_s, shape) * NS_PER_S).astype(np.int64))
         else:
             jit.append(np.zeros(shape, dtype=np.int64))
     return ImpairmentDraws(err, dist, sent, held, lag, lag_steps(imp.v2i_latency_s, dt_s), *jit)

@@ -28,6 +28,7 @@ import numpy as np
 import polars as pl
 
 from forensic.trace import PAYLOAD_COLUMNS, Trace, payload_of
+from forensic.trace_values import NS_PER_S
 
 #: Rules and their one-line titles.
 RULES: dict[str, str] = {
@@ -138,7 +139,7 @@ def _vehicle_events(rx: pl.DataFrame, pred: pl.DataFrame, kind: str, col: str, o
     for i, key in enumerate(keys):
         repeat[i] = key in seen
         seen.add(key)
-    age = (t - sent_t) / 1e9
+    age = (t - sent_t) / NS_PER_S
     replay = (is_found & (age > opt.max_age_s)) | repeat
     # Claims against the sender's own state at the send time (the receive time when unknown).
     when = np.where(is_found & ~replay, sent_t, t.astype(float))
@@ -159,7 +160,7 @@ def _vehicle_events(rx: pl.DataFrame, pred: pl.DataFrame, kind: str, col: str, o
              "v2v_claim_contradicts": claim}
     events = []
     for rule, mask in masks.items():
-        for a, b in _runs(mask, t, int(opt.gap_s * 1e9)):
+        for a, b in _runs(mask, t, int(opt.gap_s * NS_PER_S)):
             n = int(mask[a:b + 1].sum())
             first = rx.row(a, named=True)
             ev: dict[str, Any] = {"count": n, "payload": kind, "message_key": keys[a]}
@@ -183,7 +184,7 @@ def _vehicle_events(rx: pl.DataFrame, pred: pl.DataFrame, kind: str, col: str, o
                         f"{tol_speed:.3g})" + ("" if tol_accel is None else
                                                f", acceleration by {_fmt(d_accel[a])} m/s^2 (tolerance {tol_accel:.3g})"))
             rx_ref, sent_ref = first["v2v_rx_ref"], first["v2v_sent_ref"]
-            message = (f"{RULES[rule]}: {n} message(s) from {(t[a] - t0_ns) / 1e9:.2f} s; first: {text}. "
+            message = (f"{RULES[rule]}: {n} message(s) from {(t[a] - t0_ns) / NS_PER_S:.2f} s; first: {text}. "
                        f"Received: {rx_ref}." + (f" Sent: {sent_ref}." if sent_ref else ""))
             events.append({"rule": rule, "t_ns": int(t[a]), "end_ns": int(t[b]), "row": int(first["row"]),
                            "count": n, "message": message, "received": rx_ref, "sent": sent_ref, "evidence": ev})

@@ -33,6 +33,7 @@ from forensic.model import PlatoonModel, discretize, matrices_for
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import MAX_STEPS, Scenario
 from forensic.trace import Trace, new_metadata
+from forensic.trace_values import NS_PER_S, s_to_ns
 
 
 @dataclass
@@ -235,7 +236,7 @@ def simulate(
     trace = _to_trace(scenario, profile, t, states, u_true, u_used, u_rx, seq_rx, mode_ref,
                       mode_rx, mode_msg, truth_v2v, truth_v2i, a0, rng, provenance or [], draws)
     if draws is not None:
-        t_nom = profile.t0_ns + np.round(t * 1e9).astype(np.int64)
+        t_nom = profile.t0_ns + np.round(t * NS_PER_S).astype(np.int64)
         trace = _stamp_receptions(trace, scenario, draws, rx_from, truth_v2i, mode_msg, t_nom)
     return trace
 
@@ -331,7 +332,7 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
     model = scenario.model
     n = scenario.n_vehicles - 1
     steps = t.size
-    t_ns = profile.t0_ns + np.round(t * 1e9).astype(np.int64)
+    t_ns = profile.t0_ns + np.round(t * NS_PER_S).astype(np.int64)
     gaps = states[:, 2::4]  # (steps, n)
     pos = np.empty((steps, n + 1))
     pos[:, 0] = states[:, 0]
@@ -450,7 +451,7 @@ def _stamp_receptions(trace: Trace, scenario: Scenario, draws: ImpairmentDraws, 
     prev = np.vstack([np.full((1, n1 - 1), t_nom[0] - 1), t_state[:-1]])
 
     def stamps(sent: np.ndarray, latency_s: float, own: np.ndarray, jitter: np.ndarray, present: np.ndarray) -> np.ndarray:
-        base = np.where(own, t_nom[np.maximum(sent, 0)] + int(round(latency_s * 1e9)), t_nom[:, None])
+        base = np.where(own, t_nom[np.maximum(sent, 0)] + s_to_ns(latency_s), t_nom[:, None])
         st = np.clip(base + jitter, prev + 1, t_state)
         return np.where(present, st, -1)
 

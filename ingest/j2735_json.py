@@ -24,6 +24,7 @@ from typing import Any
 
 from forensic.errors import IngestError
 from forensic.trace import Trace
+from forensic.trace_values import NS_PER_S
 from ingest.carma import expand
 from ingest.registry import Ingester, IngestOptions, read_head, register
 from ingest.v2x_common import WarningLog
@@ -60,7 +61,7 @@ def iso_ns(text: Any) -> int:
         frac = int(m.group(1).ljust(9, "0"))
         s = s[:m.start()] + s[m.end():]
     dt = datetime.fromisoformat(s.replace("Z", "+00:00"))
-    return int(dt.timestamp()) * 1_000_000_000 + frac
+    return int(dt.timestamp()) * NS_PER_S + frac
 
 
 def _opt(obj: Any, path: str, what: str) -> float | None:

@@ -36,6 +36,7 @@ import polars as pl
 from forensic.errors import IngestError
 from forensic.provenance import input_record
 from forensic.trace import Trace, conform, new_metadata
+from forensic.trace_values import NS_PER_S
 from ingest.accounting import RowAccount
 from ingest.epa import derive
 from ingest.registry import Ingester, IngestOptions, register
@@ -206,7 +207,7 @@ class NgsimMatIngester(Ingester):
         for j in range(n):
             arr = cells[n - 1 - j][keep]
             if j == 0:
-                _, pos = derive(t_ns / 1e9, arr[:, 0])
+                _, pos = derive(t_ns / NS_PER_S, arr[:, 0])
                 gap = np.full(keep.size, np.nan)
             else:
                 pos = pos - arr[:, 2]

@@ -36,6 +36,7 @@ from rosbags.rosbag2 import Writer as Ros2Writer
 from forensic import __version__
 from forensic.errors import ConfigError
 from forensic.trace import Trace
+from forensic.trace_values import NS_PER_S
 from ingest.ros_types import fallback_typestore
 from ingest.v2x_common import DEFAULT_TOPICS, KINDS, MSG_TYPES
 
@@ -156,7 +157,7 @@ def _json_bytes(fields: dict[str, Any]) -> bytes:
     out = {}
     for key, value in fields.items():
         if key == "stamp":
-            sec, nsec = divmod(int(value), 1_000_000_000)
+            sec, nsec = divmod(int(value), NS_PER_S)
             value = {"sec": sec, "nsec": nsec}
         elif isinstance(value, float) and value != value:
             value = None
@@ -174,7 +175,7 @@ class _RosEncoder:
 
     def message(self, kind: str, fields: dict[str, Any]) -> object:
         values = dict(fields)
-        sec, nsec = divmod(int(values["stamp"]), 1_000_000_000)
+        sec, nsec = divmod(int(values["stamp"]), NS_PER_S)
         values["stamp"] = self.time(sec=sec, nanosec=nsec)
         if kind == "meta":
             values["mode_index"] = np.array(values["mode_index"], dtype=np.int8)

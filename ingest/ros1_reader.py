@@ -25,6 +25,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from forensic.errors import IngestError
+from forensic.trace_values import NS_PER_S
 from ingest.files import open_regular
 from ingest.inflate import InflateError, inflate
 from ingest.limits import Budget
@@ -78,7 +79,7 @@ def _time(f: dict[str, bytes], name: str, where: int) -> int:
     if v is None or len(v) != 8:
         raise _Broken(where, f"header field {name!r} missing or not 8 bytes")
     sec, nsec = struct.unpack("<II", v)
-    return sec * 1_000_000_000 + nsec
+    return sec * NS_PER_S + nsec
 
 
 def _records(buf: bytes | mmap.mmap, start: int, end: int) -> Any:

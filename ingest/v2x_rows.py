@@ -15,6 +15,7 @@ import numpy as np
 import polars as pl
 
 from forensic.errors import IngestError
+from forensic.trace_values import NS_PER_S
 from ingest.mode_map import ModeMap
 from ingest.v2x_clock import ClockSolution
 from ingest.v2x_common import WarningLog
@@ -153,7 +154,7 @@ def _v2v(cols: dict[str, Any], logs: list[VehicleLog], li: int, pj: int, t_local
                 out["v2v_sent_value"][i] = _payload_value(match, k)
                 out["v2v_sent_speed_mps"][i] = match.speed_mps
                 out["v2v_sent_ref"][i] = match.where(str(pred.path))
-            elif lo is not None and hi is not None and lo <= t_rx <= hi + 1_000_000_000:
+            elif lo is not None and hi is not None and lo <= t_rx <= hi + NS_PER_S:
                 out["v2v_sent_found"][i] = False
         cols.update(out)
 

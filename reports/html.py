@@ -19,6 +19,7 @@ from typing import Any
 import jinja2
 from markupsafe import Markup
 
+from forensic.trace_values import ns_to_s
 from reports.incidents import evidence_identity
 from reports.plots import attack_window, figures
 from reports.sources import Bundle
@@ -83,7 +84,7 @@ def _span(identity: dict[str, Any]) -> str:
     dur = f"{identity['duration_s']:.2f} s"
     if identity.get("start_utc"):
         return f"{identity['start_utc']} to {identity['end_utc']} ({dur})"
-    return (f"{identity['t0_ns'] / 1e9:.3f} s to {identity['t_end_ns'] / 1e9:.3f} s on the log's relative clock "
+    return (f"{ns_to_s(identity['t0_ns']):.3f} s to {ns_to_s(identity['t_end_ns']):.3f} s on the log's relative clock "
             f"({dur}; t0_ns = {identity['t0_ns']})")
 
 

@@ -22,7 +22,7 @@ from forensic.evidence import EvidenceOptions, forward_fill, log_evidence
 from forensic.findings import thresholds_of
 from forensic.integrity import trace_integrity, verdict_phrase
 from forensic.provenance import dumps_deterministic
-from forensic.trace_values import s_to_ns, warning_records
+from forensic.trace_values import NS_PER_S, s_to_ns, warning_records
 from forensic.verdict import Verdict, findings_verdict
 from reports.sent_received import sent_received
 from reports.sources import Bundle
@@ -259,12 +259,12 @@ def _integrity(bundle: Bundle) -> dict[str, Any]:
 
 
 def _utc(t_ns: int) -> str:
-    return _dt.datetime.fromtimestamp(t_ns // 1_000_000_000, _dt.UTC).strftime("%Y-%m-%dT%H:%M:%S") + \
-        f".{(t_ns % 1_000_000_000) // 1_000_000:03d}Z"
+    return _dt.datetime.fromtimestamp(t_ns // NS_PER_S, _dt.UTC).strftime("%Y-%m-%dT%H:%M:%S") + \
+        f".{(t_ns % NS_PER_S) // 1_000_000:03d}Z"
 
 
 #: A trace whose t0 is after this (1980-01-01 in ns since 1970) has an absolute clock.
-EPOCH_FLOOR_NS = 315_532_800 * 1_000_000_000
+EPOCH_FLOOR_NS = 315_532_800 * NS_PER_S
 
 
 def evidence_identity(bundle: Bundle) -> dict[str, Any]:
@@ -303,11 +303,11 @@ def evidence_identity(bundle: Bundle) -> dict[str, Any]:
         "label": label,
         "logs": logs,
         "t0_ns": t0,
-        "t_end_ns": t0 + int(round(dur * 1e9)),
+        "t_end_ns": t0 + s_to_ns(dur),
         "duration_s": dur,
         "clock": "absolute" if absolute else "relative",
         "start_utc": _utc(t0) if absolute else None,
-        "end_utc": _utc(t0 + int(round(dur * 1e9))) if absolute else None,
+        "end_utc": _utc(t0 + s_to_ns(dur)) if absolute else None,
         "tool_version": __version__,
         "findings_tool_version": bundle.findings.get("tool_version"),
     }

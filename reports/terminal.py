@@ -10,6 +10,7 @@ from rich.markup import escape
 from rich.table import Table
 
 from forensic.events import fmt_s
+from forensic.trace_values import ns_to_s
 from forensic.verdict import Verdict
 
 _LEVEL_STYLE = {"error": "bold red", "warning": "yellow", "info": "cyan"}
@@ -86,7 +87,7 @@ def identity_lines(doc: dict[str, Any]) -> list[str]:
     if ident.get("start_utc"):
         span = f"{ident['start_utc']} to {ident['end_utc']}"
     else:
-        span = f"{ident['t0_ns'] / 1e9:.3f} s to {ident['t_end_ns'] / 1e9:.3f} s (relative clock)"
+        span = f"{ns_to_s(ident['t0_ns']):.3f} s to {ns_to_s(ident['t_end_ns']):.3f} s (relative clock)"
     out.append(f"time span: {span}, {ident['duration_s']:.2f} s; forensic {ident['tool_version']}")
     return out
 

@@ -167,3 +167,46 @@ def test_the_cli_tells_its_flag_for_a_setting() -> None:
 
     with pytest.raises(UsageError, match=r"^--noise-std must be a finite number >= 0, got -1.0$"):
         command()
+
+
+# ----------------------------------------------------------------------------- time units
+
+#: Modules that still convert ns <-> s with their own literal, each being rewritten by its
+#: owner on another branch (observer bank; batch campaign; replay; self-calibration and
+#: state filter); their conversions move onto forensic.trace_values when those land.
+NS_LITERAL_PENDING = {"forensic/observer.py", "forensic/batch.py", "forensic/replay.py",
+                      "forensic/self_calibration.py", "forensic/state_filter.py"}
+
+
+def ns_per_s_literals(path: Path) -> list[int]:
+    """Lines where a module writes the number of ns in a second itself (``1e9``,
+    ``1_000_000_000``, ``10**9``): literals only, not comments or text."""
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    def is_ns_per_s(n: ast.AST) -> bool:
+        if isinstance(n, ast.Constant):
+            return not isinstance(n.value, bool | str | bytes) and n.value == 1e9
+        return (isinstance(n, ast.BinOp) and isinstance(n.op, ast.Pow) and isinstance(n.left, ast.Constant)
+                and n.left.value == 10 and isinstance(n.right, ast.Constant) and n.right.value == 9)
+
+    return sorted(n.lineno for n in ast.walk(tree) if is_ns_per_s(n))
+
+
+@pytest.mark.parametrize("path", MODULES, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_ns_per_s_is_written_once(path: Path) -> None:
+    """ns <-> s goes through ``forensic.trace_values`` (``NS_PER_S``, ``ns_to_s``, ``s_to_ns``,
+    ``ns_array_to_s``), the one module that writes the number."""
+    rel = path.relative_to(ROOT).as_posix()
+    lines = ns_per_s_literals(path)
+    if rel == "forensic/trace_values.py":
+        assert len(lines) == 1
+    elif rel in NS_LITERAL_PENDING:
+        assert lines, f"{rel} has no ns literal any more: remove it from NS_LITERAL_PENDING"
+    else:
+        assert lines == [], f"{rel}: lines {lines}"
+
+
+def test_the_ns_scan_sees_literals_not_text(tmp_path: Path) -> None:
+    mod = tmp_path / "m.py"
+    mod.write_text('"""t_ns / 1e9."""\n# 1_000_000_000\na = x / 1e9\nb = 1_000_000_000\nc = 10**9\nd = 1e-9\n',
+                   encoding="utf-8")
+    assert ns_per_s_literals(mod) == [3, 4, 5]
