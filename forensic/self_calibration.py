@@ -36,6 +36,7 @@ import polars as pl
 from forensic.control_residual import robust_sigma
 from forensic.errors import ConfigError
 from forensic.impairments import CLEAN, Impairments, with_fields
+from forensic.trace_values import NS_PER_S
 
 #: Threshold policies: ``auto`` (calibrate when the log is noisier than the clean limits),
 #: ``fixed`` (the variant's or the user's thresholds), ``calibrated`` (always calibrate).
@@ -131,11 +132,11 @@ def estimate_impairments(trace: Any, options: SelfCalibrationOptions | None = No
         t_ns = rows["t_ns"].to_numpy()
         if t_ns.size < 12:
             continue
-        dt = np.diff(t_ns) / 1e9
+        dt = np.diff(t_ns) / NS_PER_S
         period = float(np.median(dt))
         periods.append(period)
         k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(dt / period), 1.0))])  # missing samples skip
-        rel = (t_ns - t_ns[0]) / 1e9
+        rel = (t_ns - t_ns[0]) / NS_PER_S
         dev = rel - np.polyval(np.polyfit(k, rel, 1), k)
         jitters.append(float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev))))  # uniform half-width
         cols = {c: rows[c].cast(pl.Float64).fill_null(np.nan).to_numpy() for c in sig}
@@ -145,7 +146,7 @@ def estimate_impairments(trace: Any, options: SelfCalibrationOptions | None = No
         v, a = cols["speed_mps"], cols["accel_mps2"]
         ok = np.isfinite(v) & np.isfinite(a)
         if ok.sum() > 20:
-            t = (t_ns[ok] - t_ns[ok][0]) / 1e9
+            t = (t_ns[ok] - t_ns[ok][0]) / NS_PER_S
             span = t[-1] - t[0]
             if span > 2.0:
                 biases.append(float((np.trapezoid(a[ok], t) - (v[ok][-1] - v[ok][0])) / span))
@@ -220,7 +221,7 @@ def _mode_plan(trace: Any) -> tuple[int, tuple[tuple[float, int], ...]]:
     if rows.height == 0:
         raise ConfigError(f"{trace.path or 'trace'}: no mode_ref: self-calibration needs the infrastructure's mode")
     first = rows.group_by("t_ns", maintain_order=True).agg(pl.col("mode_ref").first())
-    t = (first["t_ns"].to_numpy() - trace.t0_ns) / 1e9
+    t = (first["t_ns"].to_numpy() - trace.t0_ns) / NS_PER_S
     m = first["mode_ref"].to_numpy().astype(int)
     change = np.nonzero(m[1:] != m[:-1])[0] + 1
     return int(m[0]), tuple((round(float(t[k]), 3), int(m[k])) for k in change)

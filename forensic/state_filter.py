@@ -7,6 +7,8 @@ import numpy as np
 from scipy import signal as sps
 from scipy.linalg import expm, solve_discrete_lyapunov
 
+from forensic.trace_values import NS_PER_S, ns_to_s, s_to_ns
+
 # --------------------------------------------------------------------------------------
 # The state-variable filter
 # --------------------------------------------------------------------------------------
@@ -27,7 +29,7 @@ class StateVariableFilter:
 
     def step(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(Phi (3,3), g_now (3,), g_next (3,))`` with ``x+ = Phi x + g_now w_k + g_next w_{k+1}``."""
-        key = (int(round(dt_s * 1e9)), first_order)
+        key = (s_to_ns(dt_s), first_order)
         hit = self._cache.get(key)
         if hit is None:
             big = np.zeros((5, 5))
@@ -74,9 +76,9 @@ class StateVariableFilter:
         from forensic.bank_kernel import svf_run
 
         K = w.shape[0]
-        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * 1e9).astype(np.int64)
+        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * NS_PER_S).astype(np.int64)
         uniq, idx = np.unique(dt_ns, return_inverse=True)
-        steps = [self.step(float(d) / 1e9, first_order) for d in uniq] or [self.step(0.1, first_order)]
+        steps = [self.step(ns_to_s(d), first_order) for d in uniq] or [self.step(0.1, first_order)]
         tables = tuple(np.array([s[i] for s in steps]) for i in range(3))
         dt_index = np.zeros(K, dtype=np.int64)
         dt_index[:K - 1] = idx

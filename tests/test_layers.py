@@ -172,10 +172,9 @@ def test_the_cli_tells_its_flag_for_a_setting() -> None:
 # ----------------------------------------------------------------------------- time units
 
 #: Modules that still convert ns <-> s with their own literal, each being rewritten by its
-#: owner on another branch (observer bank; batch campaign; replay; self-calibration and
-#: state filter); their conversions move onto forensic.trace_values when those land.
-NS_LITERAL_PENDING = {"forensic/observer.py", "forensic/batch.py", "forensic/replay.py",
-                      "forensic/self_calibration.py", "forensic/state_filter.py"}
+#: owner on another branch (observer bank; batch campaign; replay); their conversions move
+#: onto forensic.trace_values when those land.
+NS_LITERAL_PENDING = {"forensic/observer.py", "forensic/batch.py", "forensic/replay.py"}
 
 
 def ns_per_s_literals(path: Path) -> list[int]:
