@@ -32,8 +32,16 @@ VARIANTS["control-residual"] = (
     "predicts from the predecessor's measured kinematics), state-variable filtered, against a "
     "threshold derived from the log's own estimated noise and a false-alarm rate; isolator: the "
     "same with the received u (forensic/control_residual.py)")
+VARIANTS["combined"] = (
+    "both detectors on the same log, each at its own thresholds: 'recovered-control' (J_DS, J_IS, "
+    "calibrated per log like it) and 'control-residual' (its derived thresholds); a follower is "
+    "flagged at the first flag of either, isolated when either isolator fires; r_c and psi in "
+    "the units of the recovered-control part (forensic/observer.py, docs/observer-bank.md)")
 #: Variants whose thresholds are derived per log from its estimated noise.
 NOISE_AWARE_VARIANTS = ("control-residual",)
+#: The parts of the ``combined`` variant: the one whose thresholds J_DS, J_IS are (and are
+#: calibrated like), and the noise-aware one at its derived thresholds.
+COMBINED_PARTS = ("recovered-control", "control-residual")
 DEFAULT_VARIANT = "recovered-control"
 
 

@@ -21,6 +21,7 @@ class Variant(StrEnum):
     MEASURED_INPUTS = "measured-inputs"
     RECOVERED_CONTROL = "recovered-control"
     CONTROL_RESIDUAL = "control-residual"
+    COMBINED = "combined"
 
 
 class ObserverKind(StrEnum):

@@ -318,6 +318,10 @@ def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> Ban
         raise ConfigError(f"mode_ref holds modes {bad} that are not in the mode table {sorted(config.model.modes)}")
     if config.variant in NOISE_AWARE_VARIANTS:
         return _run_control_residual(inputs, config, series)
+    if config.variant == "combined":
+        from forensic.bank_combined import run_combined
+
+        return run_combined(inputs, config, series)
     disc = _Discretizer(config)
     prep = _prepare(inputs, config, disc.C)
     return _run_compiled(inputs, config, disc, prep, series)
@@ -331,7 +335,7 @@ def run_bank_reference(inputs: BankInputs, config: BankConfig) -> BankOutputs:
         ConfigError, ModelError: as :func:`run_bank`; a noise-aware variant.
     """
     config.validate()
-    if config.variant in NOISE_AWARE_VARIANTS:
+    if config.variant in (*NOISE_AWARE_VARIANTS, "combined"):
         raise ConfigError(f"variant {config.variant!r} has no observer reference path")
     disc = _Discretizer(config)
     prep = _prepare(inputs, config, disc.C)

@@ -227,6 +227,14 @@ def _mode_plan(trace: Any) -> tuple[int, tuple[tuple[float, int], ...]]:
     return int(m[0]), tuple((round(float(t[k]), 3), int(m[k])) for k in change)
 
 
+def _calibrated_part(config: Any) -> Any:
+    """The configuration whose thresholds are calibrated: for ``combined``, its
+    ``recovered-control`` part (the noise-aware part derives its own per log)."""
+    from forensic.bank_types import COMBINED_PARTS
+
+    return replace(config, variant=COMBINED_PARTS[0]) if config.variant == "combined" else config
+
+
 def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | None = None,
                    default_mode: int | None = None,
                    estimate: tuple[Impairments, dict[str, Any]] | None = None) -> dict[str, Any]:
@@ -255,6 +263,7 @@ def self_calibrate(trace: Any, config: Any, options: SelfCalibrationOptions | No
 
     opts = options or SelfCalibrationOptions()
     opts.validate()
+    config = _calibrated_part(config)
     imp, report = estimate if estimate is not None else estimate_impairments(trace, opts)
     leader = profile_from_trace(trace)
     summary = summarize(trace)
@@ -315,6 +324,7 @@ def thresholds_for_impairments(config: Any, impairments: Impairments, *, n_vehic
 
     if runs < 5:
         raise ConfigError(f"calibration runs must be >= 5, got {runs}")
+    config = _calibrated_part(config)
     # The nominal runs of `forensic calibrate` (built-in leader windows, a third of them with
     # an infrastructure mode switch), on another seed than the campaign's.
     setup = CalibrationSetup(runs=runs, profiles=profiles, duration_s=duration_s, rate_hz=rate_hz,

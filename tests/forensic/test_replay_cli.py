@@ -137,3 +137,17 @@ def test_gains_file_from_design(traces: dict[str, Path], tmp_path: Path) -> None
     doc = _replay(traces["paper-v2i-fdi"], tmp_path / "f.json", "--gains", str(gains))
     assert doc["config"]["gains"]["1"]["L"] != [[3.0, 3.0], [0.2, -0.2], [5.0, -0.5], [0.9, 0.8]]
     assert {v["index"] for v in doc["vehicles"] if v["verdict"] != "nominal"} >= {8}
+
+
+@pytest.mark.parametrize("name", sorted(EXPECTED))
+def test_combined_variant_verdicts_and_deterministic_findings(traces: dict[str, Path], tmp_path: Path,
+                                                              name: str) -> None:
+    """--variant combined: the case studies' verdicts, the noise report, the same bytes twice."""
+    first = _replay(traces[name], tmp_path / "a.json", "--variant", "combined")
+    again = _replay(traces[name], tmp_path / "b.json", "--variant", "combined")
+    assert first["config"]["variant"] == "combined"
+    got = {v["index"]: v["verdict"] for v in first["vehicles"] if v["verdict"] not in ("nominal", "leader")}
+    assert got == EXPECTED[name]
+    assert first["residuals"]["sha256"] == again["residuals"]["sha256"]
+    strip = lambda d: {k: v for k, v in d.items() if k not in ("generated_at", "residuals")}  # noqa: E731
+    assert strip(first) == strip(again)
