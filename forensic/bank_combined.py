@@ -2,8 +2,8 @@
 
 ``recovered-control`` (thresholds ``J_DS``, ``J_IS``, calibrated per log like it) and
 ``control-residual`` (its thresholds derived from the log's noise) each miss attacks the
-other sees (docs/observer-bank.md: at the ``mid`` grade 75 % and 78 % of attacked vehicles
-alone, 85 % together, no nominal follower flagged). A follower is flagged at the first
+other sees (docs/observer-bank.md: at the ``mid`` grade 75 % and 77 % of attacked vehicles
+alone, 84 % together, no nominal follower flagged). A follower is flagged at the first
 flag of either and isolated when either isolator fires. The series are in the units of the
 ``recovered-control`` part: ``r_c = max(r_c^rc, J_DS rho / j)`` and ``psi`` the isolator
 residual with the larger ratio to its threshold, so ``J_DS``, ``J_IS`` keep their meaning.

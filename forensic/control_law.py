@@ -38,7 +38,8 @@ class NoiseOptions:
             reaches 20-30 % for the slow filter on a one-minute drive).
         settle_s: a filter's residual is not evaluated for this long after a start, a data
             gap or a change of ``mode_ref`` (its transient), s; None: ``6 tau`` per filter
-            (a third-order filter's initial error is down to 6 % by then).
+            after a start or a gap (a third-order filter's initial error is down to 6 % by
+            then), ``10 tau`` after a change of mode (:meth:`settle_after_mode_change`).
         bias_correction: remove accelerometer and relative speed biases estimated from
             kinematic consistency.
         noise_in_loop: the recorded values are what the controllers acted on (a vehicle's
@@ -74,6 +75,13 @@ class NoiseOptions:
     def settle_for(self, tau_s: float) -> float:
         """Settling time of the filter with time constant ``tau_s``, s."""
         return 6.0 * tau_s if self.settle_s is None else float(self.settle_s)
+
+    def settle_after_mode_change(self, tau_s: float) -> float:
+        """Blind time after a change of ``mode_ref``, s: ``10 tau`` (or ``settle_s``). The
+        filter's memory still holds the old law, and a switch changes the law's terms by
+        metres per second squared (the time headway times the speed); after ``6 tau`` 6 %
+        of that is left, after ``10 tau`` 0.3 %."""
+        return 10.0 * tau_s if self.settle_s is None else float(self.settle_s)
 
     def validate(self) -> list[str]:
         """Problems with the settings, as messages (empty when valid)."""

@@ -226,6 +226,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     last_event = np.where(event, t[:, None, None], -np.inf)
     np.maximum.accumulate(last_event, axis=0, out=last_event)
     since_event = t[:, None, None] - last_event
+    last_change = np.where(_tm(change)[:, :, None], t[:, None, None], -np.inf)
+    np.maximum.accumulate(last_change, axis=0, out=last_change)
+    since_change = t[:, None, None] - last_change  # (K, B, 1)
     s_gap, s_v, s_a = est.gap_m[:, 1:], est.speed_mps, est.accel_mps2
     seq_on = opts.sequential.enabled
     rate = opts.false_alarm_rate_per_h / (len(opts.taus) + int(seq_on))
@@ -257,7 +260,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         X.received = X.received[:-2]
         P, L1 = svf.stationary(dt_med, first_order=True)
         P_hold, L_hold = svf.hold_mismatch(dt_med)
-        settled = _tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
+        settled = (_tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
+                   & (since_change >= opts.settle_after_mode_change(tau) - 1e-9))
         # The kinematic disturbance of every vehicle (leader included), from its own filtered
         # speed and acceleration: the followers' columns and the leader's (predecessor of 1).
         q_f = kinematic_disturbance(X.speed, X.accel, settled, P, s_v[:, 1:], s_a[:, 1:])
@@ -341,20 +345,21 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                         w_m = vec(name)
                         v0 = v0 + sd**2 * np.einsum("jn,jk,kn->n", w_m, P_hold, w_m)[None, :]
                         v1 = v1 + sd**2 * np.einsum("jn,jk,kn->n", w_m, L_hold, w_m)[None, :]
-                c_abs = np.array([abs(float(cf.engine_own[0])) for cf in coef])
-                pending.append((m, label, sel, c_abs, v0, v1))
+                c_law = np.array([float(cf.engine_own[0]) for cf in coef])  # c, signed (< 0 with k_dd < 0)
+                pending.append((m, label, sel, np.abs(c_law), v0, v1))
                 if label == "det":
-                    c_t[sel] = np.broadcast_to(c_abs[None, None, :], (K, B, n))[sel]
+                    c_t[sel] = np.broadcast_to(c_law[None, None, :], (K, B, n))[sel]
         if sigma_d is None:
             # The slow disturbance, from the platoon's own equation errors (in units of d).
             est_d = slow_disturbance(r_t / c_t, settled, dt_med, opts.sequential.disturbance_tau_s)
             sigma_d = np.where(np.isfinite(est_d), est_d, FALLBACK_DISTURBANCE_MPS2)
         if seq_on:
             # Against the lagged baseline: the slow part (the bias estimate's error and the
-            # disturbance, both weighted by c) is not an attack. It restarts after a data gap,
-            # not at a change of mode_ref (a wrong mode would start blind); nothing is tested
-            # before it has ``warmup_s`` of data.
-            base = lagged_baseline(r_t, settled, _tm(restart), dt_med, opts.sequential)
+            # disturbance, both weighted by c) is not an attack. The baseline is kept in units
+            # of the disturbance (rho / |c|), so it carries over a change of mode_ref (whose c
+            # differs) instead of restarting blind; it restarts after a data gap, and nothing
+            # is tested before it has ``warmup_s`` of data.
+            base = lagged_baseline(r_t / c_t, settled, _tm(restart), dt_med, opts.sequential) * c_t
             r_test = r_t - base
         else:
             r_test = r_t

@@ -205,7 +205,11 @@ def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         med = np.nanmedian(k, axis=0)
-        sd = _MAD_TO_SIGMA * np.nanmedian(np.abs(k - med), axis=0)
+        # The root mean square about the median, not a robust scale: the disturbance of a
+        # real drive is intermittent (large while the vehicle accelerates hard), and its tails
+        # are what a residual leaning on the speed's derivative must allow for. No attack on a
+        # controller breaks v' = a, so nothing here needs to be robust to one.
+        sd = np.sqrt(np.nanmean((k - med) ** 2, axis=0))
     predicted = sigma_speed**2 * P[1, 1] + sigma_accel**2 * P[0, 0]
     return np.nan_to_num(np.maximum(sd**2 - predicted, 0.0) / P[0, 0])
 
