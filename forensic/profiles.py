@@ -110,7 +110,7 @@ def builtin_profile(name: str, duration_s: float) -> LeaderProfile:
     except KeyError:
         raise ConfigError(
             f"unknown leader profile {name!r}; built-in: {sorted(BUILTIN_PROFILES)} "
-            "(or pass --profile TRACE.parquet)"
+            "(or a trace's leader drive: profile_from_trace)"
         ) from None
     return maker(duration_s=max(duration_s, 1.0))
 
