@@ -81,7 +81,7 @@ class RowAccount:
             "rejected": {r: self.rejected[r] for r in sorted(self.rejected) if self.rejected[r]},
         }
 
-    def check(self, strict: bool) -> None:
+    def check(self, strict: bool, strict_name: str = "strict") -> None:
         """Check ``read = kept + sum(rejected)``; under ``strict`` refuse any damage.
 
         Raises:
@@ -98,5 +98,5 @@ class RowAccount:
         if strict and first is not None:
             raise IngestError(
                 f"{self.source}: {first['location']}: {first['message']} "
-                f"({self.damaged} damaged rows; --strict refuses damaged input)"
+                f"({self.damaged} damaged rows; {strict_name} refuses damaged input)"
             )

@@ -287,7 +287,7 @@ def read_carma_bag(path: Path, warnings: WarningLog, options: IngestOptions) -> 
         IngestError: the bag is damaged or a type is known nowhere (names it).
     """
     ros1 = path.is_file()
-    col = RawCollector(classify, "ingest.carma", path, warnings, options.strict)
+    col = RawCollector(classify, "ingest.carma", path, warnings, options.strict, options.name("strict"))
     read_bag(path, ros1, col, options.msg_dir)
     prefer_raw(col.log, col)
     if not col.log.speed.t_ns:

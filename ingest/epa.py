@@ -246,7 +246,7 @@ class EpaIngester(Ingester):
             "pos_m": pos, "speed_mps": v, "accel_mps2": accel,
         }).with_columns(pl.lit(None, pl.Float64).alias("gap_m"))
         account.kept = frame.height
-        account.check(options.strict)
+        account.check(options.strict, options.name("strict"))
         record = input_record(path, PRODUCER, options.to_json())
         record["rows"] = account.rows_json()
         record["schedule"] = {

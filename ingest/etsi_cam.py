@@ -191,7 +191,7 @@ class EtsiCamIngester(Ingester):
         for p in expand(paths, _accept):
             if not p.exists():
                 raise IngestError(f"{p}: no such file or folder")
-            col = RawCollector(classify, "ingest.etsi_cam", p, warnings, options.strict)
+            col = RawCollector(classify, "ingest.etsi_cam", p, warnings, options.strict, options.name("strict"))
             if p.is_file() and _is_json(read_head(p)):
                 read_cam_json(p, col)
             else:

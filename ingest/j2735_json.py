@@ -152,7 +152,7 @@ def read_ode_lines(path: Path, col: RawCollector) -> None:
                 parse_record(col, n, rec, where)
             except (json.JSONDecodeError, UnicodeDecodeError) as err:
                 if col.strict:
-                    raise IngestError(f"{path}: {where}: not JSON ({err}) (--strict)") from None
+                    raise IngestError(f"{path}: {where}: not JSON ({err}) ({col.strict_name})") from None
                 col.log.file.rejected["undecodable"] += 1
                 col.warnings.add(str(path), where, f"not JSON ({err}); line rejected", key="undecodable",
                                  code="undecodable")
@@ -175,7 +175,7 @@ def _lines(handle: Any, path: Path) -> Any:
 def _malformed(col: RawCollector, path: Path, where: str, text: str) -> None:
     col.log.file.rejected["malformed"] += 1
     if col.strict:
-        raise IngestError(f"{path}: {where}: {text} (--strict)")
+        raise IngestError(f"{path}: {where}: {text} ({col.strict_name})")
     col.warnings.add(str(path), where, f"{text}; line rejected", key="malformed", code="malformed")
 
 
@@ -218,7 +218,7 @@ class J2735JsonIngester(Ingester):
         for p in expand(paths, _accept):
             if not p.is_file():
                 raise IngestError(f"{p}: no such file")
-            col = RawCollector(lambda _t: None, "ingest.j2735_json", p, warnings, options.strict)
+            col = RawCollector(lambda _t: None, "ingest.j2735_json", p, warnings, options.strict, options.name("strict"))
             read_ode_lines(p, col)
             if not col.log.speed.t_ns:
                 raise IngestError(f"{p}: no own BSM (recordType bsmTx / bsmSource EV) with a speed: the vehicle's "

@@ -475,7 +475,7 @@ class McapIngester(Ingester):
         Raises:
             IngestError: naming the file and the place.
         """
-        col = Collector(load_topic_map(options.topic_map), options.strict)
+        col = Collector(load_topic_map(options.topic_map), options.strict, options.name("strict"))
         records = []
         for path in paths:
             path = Path(path)

@@ -384,7 +384,7 @@ def _finish(path: Path, layout: Layout, options: IngestOptions, account: RowAcco
     """
     frame = frame.sort(["vehicle", "t_ns"])
     account.kept = frame.height
-    account.check(options.strict)
+    account.check(options.strict, options.name("strict"))
     record = input_record(path, PRODUCER, options.to_json())
     record["rows"] = account.rows_json()
     record["layout"] = layout.name

@@ -228,7 +228,7 @@ class NgsimMatIngester(Ingester):
                          f"gap_m is NGSIM Space_Headway minus an assumed uniform vehicle length of "
                          f"{length_m:g} m (the file has no vehicle lengths)")
         account.kept = frame.height
-        account.check(options.strict)
+        account.check(options.strict, options.name("strict"))
         record = input_record(path, PRODUCER, {**options.to_json(), "vehicle_length_m": length_m})
         record["rows"] = account.rows_json()
         record["platoon"] = _summary(cells, n, frames, keep, length_m)

@@ -204,7 +204,7 @@ class OpenAccIngester(Ingester):
             }).with_columns(pl.col("gap_m").fill_nan(None)))
         frame = conform(pl.concat(parts))
         account.kept = len(t_s)
-        account.check(options.strict)
+        account.check(options.strict, options.name("strict"))
         record = input_record(path, PRODUCER, options.to_json())
         record["rows"] = account.rows_json()
         record["rows_unit"] = f"CSV data rows (one row = one 0.1 s sample of all {cols.k} vehicles)"

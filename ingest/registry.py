@@ -51,8 +51,8 @@ class IngestOptions:
         limits: resource bounds (:class:`ingest.limits.Limits`).
         budget: the decompression budget shared by every input of one ingest (made from
             ``limits`` when not given).
-        names: how messages name the selection settings (``vehicle``, ``platoon``,
-            ``length``): the settings themselves unless the caller spells them otherwise (the
+        names: how messages name the settings (``vehicle``, ``platoon``, ``length``,
+            ``strict``): the settings themselves unless the caller spells them otherwise (the
             CLI passes its flags); not part of the options' record.
     """
 
@@ -79,7 +79,7 @@ class IngestOptions:
         return self.budget
 
     def name(self, setting: str) -> str:
-        """How messages name a selection setting (``vehicle``, ``platoon``, ``length``)."""
+        """How messages name a setting (``vehicle``, ``platoon``, ``length``, ``strict``)."""
         return self.names.get(setting, setting)
 
     def refuse_selection(self, what: str) -> None:

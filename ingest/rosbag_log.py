@@ -133,7 +133,7 @@ def _verify_ros2_storage(bag: Path, col: Collector, file: int, files: list[Path]
             col.integrity(file, f"{original.name}: sqlite3 integrity_check ok (b-tree structure; sqlite3 keeps no "
                                 "data checksums)")
         elif p.suffix == ".mcap":
-            check = Collector(_silent_map(), strict=True)
+            check = Collector(_silent_map(), strict=True, strict_name=col.strict_name)
             try:
                 read_mcap(p, check, budget=budget)
             except IngestError as err:
@@ -296,7 +296,7 @@ def _close(reader: AnyReader) -> None:
 
 
 def _ingest_bags(name: str, paths: Sequence[Path], options: IngestOptions, ros1: bool) -> Trace:
-    col = Collector(load_topic_map(options.topic_map), options.strict)
+    col = Collector(load_topic_map(options.topic_map), options.strict, options.name("strict"))
     records = []
     opts = {"format": name, **options.to_json()}
     for path in paths:

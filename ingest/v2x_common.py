@@ -91,9 +91,11 @@ class Collector:
     :func:`ingest.v2x_assemble.build_trace` makes the trace.
     """
 
-    def __init__(self, topic_map: TopicMap, strict: bool = False) -> None:
+    def __init__(self, topic_map: TopicMap, strict: bool = False, strict_name: str = "strict") -> None:
         self.topic_map = topic_map
         self.strict = strict
+        #: How messages name strict mode (:meth:`ingest.registry.IngestOptions.name`).
+        self.strict_name = strict_name
         self.files: list[FileRecord] = []
         self.warnings = WarningLog()
         self.rows: dict[str, dict[str, list[Any]]] = {
@@ -124,14 +126,14 @@ class Collector:
         self.files[file].other_topics[topic] += count
 
     def damage(self, file: int, location: str, message: str) -> None:
-        """Container damage: a located warning, or an IngestError under ``--strict``.
+        """Container damage: a located warning, or an IngestError in strict mode.
 
         Raises:
             IngestError: in strict mode.
         """
         path = str(self.files[file].path)
         if self.strict:
-            raise IngestError(f"{path}: {location}: {message} (--strict)")
+            raise IngestError(f"{path}: {location}: {message} ({self.strict_name})")
         self.warnings.add(path, location, message)
 
     def lost(self, file: int, count: int) -> None:
@@ -186,7 +188,7 @@ class Collector:
         rec.rejected["undecodable"] += 1
         loc = self._location(topic, n, where)
         if self.strict:
-            raise IngestError(f"{rec.path}: {loc}: message does not decode ({err}) (--strict)")
+            raise IngestError(f"{rec.path}: {loc}: message does not decode ({err}) ({self.strict_name})")
         self.warnings.add(str(rec.path), loc, f"message does not decode ({err}); rejected",
                           key=f"{topic}|undecodable")
 
@@ -257,7 +259,7 @@ class Collector:
             loc = self._location(topic, n, where)
             rec.rejected["malformed"] += 1
             if self.strict:
-                raise IngestError(f"{rec.path}: {loc}: {err} (--strict)") from None
+                raise IngestError(f"{rec.path}: {loc}: {err} ({self.strict_name})") from None
             self.warnings.add(str(rec.path), loc, f"{err}; message rejected", key=f"{topic}|malformed")
             return
         cols = self.rows[kind]

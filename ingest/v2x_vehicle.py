@@ -236,8 +236,8 @@ class RawCollector(Collector):
     """
 
     def __init__(self, classify: Callable[[str], Handler | None], producer: str, path: Path,
-                 warnings: WarningLog, strict: bool = False) -> None:
-        super().__init__(convention_topic_map(), strict)
+                 warnings: WarningLog, strict: bool = False, strict_name: str = "strict") -> None:
+        super().__init__(convention_topic_map(), strict, strict_name)
         self.warnings = warnings
         self._classify = classify
         self._handlers: dict[str, Handler | None] = {}
@@ -289,7 +289,7 @@ class RawCollector(Collector):
         rec.rejected[reason] += 1
         loc = f"topic {topic}, message {n}, log time {log_time_ns} ns"
         if self.strict and reason == "malformed":
-            raise IngestError(f"{rec.path}: {loc}: {message} (--strict)")
+            raise IngestError(f"{rec.path}: {loc}: {message} ({self.strict_name})")
         self.warnings.add(str(rec.path), loc, message, key=f"{topic}|{reason}", code=code or reason)
 
     def keep(self) -> None:

@@ -108,13 +108,12 @@ FLAG = re.compile(r"(?<![\w-])--[a-z]")
 
 #: Library modules whose messages still name flags, each to be given neutral messages and a
 #: translation in the CLI (forensic/cli/): the replay's mode hints, and the
-#: ingesters' format, topic-map, msg-dir, strict, record and payload options.
+#: ingesters' format, topic-map, mode-map, msg-dir, record, vehicle-length and payload options.
 FLAGS_PENDING = {
     "forensic/replay.py",
-    "ingest/accounting.py", "ingest/j2735_json.py", "ingest/mcap_log.py", "ingest/mode_map.py", "ingest/record.py",
-    "ingest/registry.py", "ingest/ros_types.py", "ingest/rosbag_log.py", "ingest/v2x_assemble.py",
-    "ingest/v2x_common.py", "ingest/v2x_platoon.py", "ingest/v2x_rows.py", "ingest/v2x_topic_map.py",
-    "ingest/v2x_vehicle.py", "reports/sources.py",
+    "ingest/mcap_log.py", "ingest/mode_map.py", "ingest/record.py", "ingest/registry.py", "ingest/ros_types.py",
+    "ingest/rosbag_log.py", "ingest/v2x_assemble.py", "ingest/v2x_platoon.py", "ingest/v2x_rows.py",
+    "ingest/v2x_topic_map.py", "reports/sources.py",
 }
 
 LIBRARY = [p for p in MODULES if layer_of(module_name(p)) != "app"]

@@ -66,9 +66,9 @@ def _list_platoons(sources: list[Path], fmt: str, as_json: bool, limits: Limits)
             out.print("no chain of two or more vehicles found")
 
 
-#: The ingest options' selection settings -> this command's flags (ingesters' messages name
+#: The ingest options' settings -> this command's flags (ingesters' messages name
 #: the settings the way the options say).
-SELECTION_FLAGS = {"vehicle": "--vehicle", "platoon": "--platoon", "length": "--length"}
+SELECTION_FLAGS = {"vehicle": "--vehicle", "platoon": "--platoon", "length": "--length", "strict": "--strict"}
 
 
 @app.command("ingest")

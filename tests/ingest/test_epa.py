@@ -102,7 +102,7 @@ def test_broken_sample_each_reason() -> None:
     assert raw[117:123] == b"5\tfast" and raw[258:261] == b"3\t0"
     assert "3 fields" in trace.meta["warnings"][1]["message"]
     assert trace.frame["t_ns"].diff().drop_nulls().min() > 0
-    with pytest.raises(IngestError, match=r"line 8 \(byte offset 117\): bad cell.*--strict"):
+    with pytest.raises(IngestError, match=r"line 8 \(byte offset 117\): bad cell.*; strict refuses damaged input\)$"):
         ingest(EPA_BROKEN, strict=True)
 
 

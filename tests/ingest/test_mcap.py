@@ -89,7 +89,7 @@ def test_one_corrupt_chunk_is_skipped_and_counted(tmp_path: Path, k: int) -> Non
     assert f"mcap chunk CRCs verified: {len(chunks) - 1} of {len(chunks)} chunks; 1 damaged chunks skipped" in prov["integrity"]
     assert "mcap data section CRC: mismatch" in prov["integrity"]
     assert trace.frame.height < paper_trace("paper-v2v-replay").frame.height
-    with pytest.raises(IngestError, match=rf"x\.mcap: byte {offset}, chunk {k}: chunk skipped .*--strict"):
+    with pytest.raises(IngestError, match=rf"x\.mcap: byte {offset}, chunk {k}: chunk skipped .*\(strict\)$"):
         _ingest(tmp_path, bytes(bad), STRICT)
 
 

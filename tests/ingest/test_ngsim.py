@@ -224,7 +224,7 @@ def test_broken_sample_platoon_and_each_warning() -> None:
 
 
 def test_strict_refuses_damage() -> None:
-    with pytest.raises(IngestError, match=r"line 18: bad cell: v_Vel = 'abc'.*--strict"):
+    with pytest.raises(IngestError, match=r"line 18: bad cell: v_Vel = 'abc'.*; strict refuses damaged input\)$"):
         ingest(NGSIM_BROKEN, vehicle="202", strict=True)
     assert ingest(NGSIM_CSV, vehicle="130", strict=True).frame.height == 120
 

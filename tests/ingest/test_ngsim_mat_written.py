@@ -78,7 +78,7 @@ def test_bad_rows_are_counted_and_located(tmp_path: Path) -> None:
     where = {w["reason"]: w["location"] for w in trace.meta["warnings"] if w.get("reason") in ("nan", "impossible_value")}
     assert where == {"nan": "data2save{1} row 8", "impossible_value": "data2save{3} row 13"}
     assert rows["kept"] + sum(rows["rejected"].values()) == rows["read"]
-    with pytest.raises(IngestError, match="--strict"):
+    with pytest.raises(IngestError, match="strict refuses damaged input"):
         ING.ingest([path], IngestOptions(strict=True))
 
 

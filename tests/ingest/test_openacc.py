@@ -53,7 +53,7 @@ def test_sniff_and_bad_rows(tmp_path: Path) -> None:
     damaged.write_text("\n".join(body) + "\n")
     rows = ING.ingest([damaged], IngestOptions()).meta["provenance"][0]["rows"]
     assert rows == {"read": 34, "kept": 27, "rejected": {"bad_cell": 2, "duplicate": 1, "nan": 4}}
-    with pytest.raises(IngestError, match="--strict"):
+    with pytest.raises(IngestError, match="strict refuses damaged input"):
         ING.ingest([damaged], IngestOptions(strict=True))
     truncated = tmp_path / "t.csv"
     truncated.write_text("\n".join(lines[:7]) + "\n")

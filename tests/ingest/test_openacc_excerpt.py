@@ -88,7 +88,7 @@ def test_damaged_rows_are_counted_and_located(tmp_path: Path) -> None:
     where = {w["reason"]: w["location"] for w in trace.meta["warnings"]}
     assert where == {"bad_cell": f"line {first + 4}", "duplicate": f"line {first + 9}", "nan": f"line {first + 11}"}
     assert {w["code"] for w in trace.meta["warnings"]} == {"bad_cell", "duplicate", "nan"}
-    with pytest.raises(IngestError, match="--strict"):
+    with pytest.raises(IngestError, match="strict refuses damaged input"):
         ING.ingest([damaged], IngestOptions(strict=True))
 
 

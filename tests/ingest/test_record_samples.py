@@ -121,8 +121,12 @@ def test_truncated_mcap_sample_salvages_the_first_chunks() -> None:
     assert prov["rows"] == {"read": 119, "kept": 119, "rejected": {}}
     assert "mcap chunk CRCs verified: 9 of 9 chunks" in prov["integrity"]
     assert "mcap footer and end magic: missing (file truncated)" in prov["integrity"]
-    with pytest.raises(IngestError, match=r"truncated\.mcap: byte 9595: .*--strict"):
+    with pytest.raises(IngestError, match=r"truncated\.mcap: byte 9595: .*\(strict\)$"):
         ingest_sources([LOGS / "broken" / "truncated.mcap"], options=IngestOptions(strict=True))
+    # the CLI names its flag instead
+    with pytest.raises(IngestError, match=r"truncated\.mcap: byte 9595: .*\(--strict\)$"):
+        ingest_sources([LOGS / "broken" / "truncated.mcap"],
+                       options=IngestOptions(strict=True, names={"strict": "--strict"}))
 
 
 def test_truncated_bag_sample_reads_its_chunks_and_says_what_is_unread() -> None:
@@ -133,5 +137,5 @@ def test_truncated_bag_sample_reads_its_chunks_and_says_what_is_unread() -> None
                                "reason": "index section from byte 15449 unread (see its warning); it holds no messages"}]
     assert prov["messages_lost_exact"] is True and prov["messages_lost_to_damage"] == 0
     assert trace.meta["warnings"][0]["location"] == "byte 15449"
-    with pytest.raises(IngestError, match=r"truncated\.bag: byte 15449: .*--strict"):
+    with pytest.raises(IngestError, match=r"truncated\.bag: byte 15449: .*\(strict\)$"):
         ingest_sources([LOGS / "broken" / "truncated.bag"], options=IngestOptions(strict=True))

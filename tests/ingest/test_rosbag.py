@@ -106,7 +106,7 @@ def test_truncated_ros1_bags_salvage_the_chunks_before_the_cut(tmp_path: Path) -
         prov = trace.meta["provenance"][0]
         assert prov["rows"]["read"] == full["read"]
         assert prov["messages_lost_exact"] is True and all(u["messages"] == 0 for u in prov["unread"])
-        with pytest.raises(IngestError, match="--strict"):
+        with pytest.raises(IngestError, match=r"\(strict\)$"):
             Ros1BagIngester().ingest([path], IngestOptions(strict=True))
 
 
