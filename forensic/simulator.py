@@ -33,6 +33,7 @@ from forensic.model import PlatoonModel, discretize, matrices_for
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import MAX_STEPS, Scenario
 from forensic.trace import Trace, new_metadata
+from forensic.trace_values import NS_PER_S, s_to_ns
 
 
 @dataclass
@@ -45,6 +46,11 @@ class _StepConfig:
 def vehicle_ids(n_vehicles: int) -> list[str]:
     """Default vehicle ids of simulated platoons: ``cav-00`` (leader) .. ``cav-NN``."""
     return [f"cav-{i:02d}" for i in range(n_vehicles)]
+
+
+def follower_lags(model: PlatoonModel, n: int) -> np.ndarray:
+    """(n,) the engine lag ``Sigma_i`` of each follower, s."""
+    return np.array([model.for_follower(i).engine_time_constant_s for i in range(1, n + 1)])
 
 
 def _system(model: PlatoonModel, modes: tuple[int, ...], links: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -63,10 +69,11 @@ def _system(model: PlatoonModel, modes: tuple[int, ...], links: tuple[int, ...])
     B = np.zeros((nx, nw))
     A[0, 1] = 1.0  # dx0/dt = v0
     B[1, 0] = 1.0  # dv0/dt = a0
-    s = model.standstill_m
     for i in range(1, n + 1):
         o = 2 + 4 * (i - 1)
-        M = matrices_for(model, modes[i - 1])
+        own = model.for_follower(i)  # each follower runs its own law
+        s = own.standstill_m
+        M = matrices_for(own, modes[i - 1])
         A[o:o + 4, o:o + 4] = M.A
         # Predecessor kinematics z_{i-1} = [h, v, a].
         if i == 1:
@@ -147,7 +154,7 @@ def simulate(
     x[1] = v0[0]
     for i in range(1, n + 1):
         o = 2 + 4 * (i - 1)
-        x[o:o + 4] = (model.equilibrium_gap_m(v0[0], int(mode_rx[0, i - 1])), v0[0], 0.0, 0.0)
+        x[o:o + 4] = (model.for_follower(i).equilibrium_gap_m(v0[0], int(mode_rx[0, i - 1])), v0[0], 0.0, 0.0)
     states = np.empty((steps, x.size))
     u_true = np.empty((steps, n + 1))  # column 0: leader's u0 = a0
     u_used = np.full((steps, n), np.nan)  # V2V value each follower uses
@@ -228,14 +235,14 @@ def simulate(
             x = cfg.Ad @ x + cfg.Bd @ w
         else:
             # The disturbance d enters the engine lag: da/dt = (u + d - a) / Sigma.
-            dist_a = draws.disturbance[k] / model.engine_time_constant_s
+            dist_a = draws.disturbance[k] / follower_lags(model, n)
             w = np.concatenate(([a0[k], 1.0], ext, noise_v, noise_a + dist_a))
             x = cfg.Ad @ x + cfg.Bd @ w + cfg.Ed @ m_err[k]
 
     trace = _to_trace(scenario, profile, t, states, u_true, u_used, u_rx, seq_rx, mode_ref,
                       mode_rx, mode_msg, truth_v2v, truth_v2i, a0, rng, provenance or [], draws)
     if draws is not None:
-        t_nom = profile.t0_ns + np.round(t * 1e9).astype(np.int64)
+        t_nom = profile.t0_ns + np.round(t * NS_PER_S).astype(np.int64)
         trace = _stamp_receptions(trace, scenario, draws, rx_from, truth_v2i, mode_msg, t_nom)
     return trace
 
@@ -331,7 +338,7 @@ def _to_trace(scenario: Scenario, profile: LeaderProfile, t: np.ndarray, states:
     model = scenario.model
     n = scenario.n_vehicles - 1
     steps = t.size
-    t_ns = profile.t0_ns + np.round(t * 1e9).astype(np.int64)
+    t_ns = profile.t0_ns + np.round(t * NS_PER_S).astype(np.int64)
     gaps = states[:, 2::4]  # (steps, n)
     pos = np.empty((steps, n + 1))
     pos[:, 0] = states[:, 0]
@@ -450,7 +457,7 @@ def _stamp_receptions(trace: Trace, scenario: Scenario, draws: ImpairmentDraws, 
     prev = np.vstack([np.full((1, n1 - 1), t_nom[0] - 1), t_state[:-1]])
 
     def stamps(sent: np.ndarray, latency_s: float, own: np.ndarray, jitter: np.ndarray, present: np.ndarray) -> np.ndarray:
-        base = np.where(own, t_nom[np.maximum(sent, 0)] + int(round(latency_s * 1e9)), t_nom[:, None])
+        base = np.where(own, t_nom[np.maximum(sent, 0)] + s_to_ns(latency_s), t_nom[:, None])
         st = np.clip(base + jitter, prev + 1, t_state)
         return np.where(present, st, -1)
 
