@@ -231,6 +231,11 @@ class _Prepared:
         """(B, n, 4) observer state from the measurements at sample k: [h, v, a, u]."""
         return np.stack([self.h[k], self.v[k], self.a[k], self.u_own[k]], axis=-1)
 
+    def hypotheses(self) -> list[np.ndarray]:
+        """The V2V feed-forward of each loss hypothesis the isolators run, each (K, B, n):
+        ``[u_iso]``, or ``[u_iso, u_iso_alt]`` under ``either``."""
+        return [self.u_iso] if self.u_iso_alt is None else [self.u_iso, self.u_iso_alt]
+
 
 def _time_major(x: np.ndarray) -> np.ndarray:
     """Swap the run and time axes (a view, no copy)."""
@@ -484,16 +489,17 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
     coupled = config.variant in ("paper", "paper-truth")
     truth_u = _time_major(inputs.truth_u_mps2) if config.variant == "paper-truth" else None
     x_det = prep.init(0)
-    x_iso = x_det.copy()
-    alt = prep.u_iso_alt is not None
-    x_alt = x_det.copy()
-    h_alt = _time_major(np.empty((B, K, n))) if alt else None
+    # The isolators of every loss hypothesis on a leading axis (H = 1, or 2 under "either"):
+    # one state, one input and one estimate array each, advanced by the same products.
+    u_hyp = prep.hypotheses()
+    H = len(u_hyp)
+    x_iso = np.repeat(x_det[None], H, axis=0)  # (H, B, n, 4)
     active = np.zeros((B, n), dtype=bool)
     detected_k = np.full((B, n), -1, dtype=np.int64)
     h_det = _time_major(np.empty((B, K, n)))
-    h_iso = _time_major(np.empty((B, K, n)))
+    h_iso = np.empty((H, K, B, n))
     e_prev = _time_major(np.zeros((B, K, n)))
-    ones = np.ones((B, n, 1))
+    ones = np.ones((H, B, n, 1))
     groups = _mode_groups(np.asarray(inputs.mode))
     follower_group = disc.groups(n)
     col_groups = [(int(g), np.flatnonzero(follower_group == g)) for g in np.unique(follower_group)]
@@ -502,8 +508,7 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
         if rs.any():
             init = prep.init(k)
             x_det[rs] = init[rs]
-            x_iso[rs] = init[rs]
-            x_alt[rs] = init[rs]
+            x_iso[:, rs] = init[rs]
         h_det[k] = x_det[..., 0]
         r_k = prep.h[k] - x_det[..., 0]
         if coupled:
@@ -520,11 +525,8 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
             detected_k[newly] = k
             active |= newly
             start = (x_det if config.isolator_start_resolved == "detector" else prep.init(k))[newly]
-            x_iso[newly] = start
-            x_alt[newly] = start
-        h_iso[k] = x_iso[..., 0]
-        if alt:
-            h_alt[k] = x_alt[..., 0]
+            x_iso[:, newly] = start
+        h_iso[:, k] = x_iso[..., 0]
         if k == K - 1:
             break
         lead_v, lead_a = prep.v_prev[k, :, :1], prep.a_prev[k, :, :1]
@@ -533,7 +535,7 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
             vp_d = np.concatenate([lead_v, src[:, :-1, 1]], axis=1)
             ap_d = np.concatenate([lead_a, src[:, :-1, 2]], axis=1)
             up_d = np.concatenate([lead_a, src[:, :-1, 3]], axis=1)
-            iso_src = np.where(active[..., None], x_iso, x_det)
+            iso_src = np.where(active[..., None], x_iso[0], x_det)  # the first hypothesis feeds the next
             vp_i = np.concatenate([lead_v, iso_src[:, :-1, 1]], axis=1)
             ap_i = np.concatenate([lead_a, iso_src[:, :-1, 2]], axis=1)
             vp_d1, ap_d1, vp_i1, ap_i1 = vp_d, ap_d, vp_i, ap_i  # estimates: zero-order hold
@@ -545,17 +547,19 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
                 up_d = prep.u_rec[k]
             else:
                 up_d = np.concatenate([lead_a, x_det[:, :-1, 3]], axis=1)
-        up_i = prep.u_iso[k]
+        up_i = np.stack([u[k] for u in u_hyp])  # (H, B, n)
         y_k = np.stack([yy[k] for yy in prep.y], axis=-1)
         y_k1 = np.stack([yy[k + 1] for yy in prep.y], axis=-1)
-        w_det = np.concatenate([vp_d[..., None], ap_d[..., None], y_k, up_d[..., None], ones], axis=-1)
-        w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], y_k1, up_d[..., None], ones], axis=-1)
-        w_iso = np.concatenate([vp_i[..., None], ap_i[..., None], y_k, up_i[..., None], ones], axis=-1)
-        w_iso1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y_k1, up_i[..., None], ones], axis=-1)
-        if alt:
-            up_a = prep.u_iso_alt[k]
-            w_alt = np.concatenate([vp_i[..., None], ap_i[..., None], y_k, up_a[..., None], ones], axis=-1)
-            w_alt1 = np.concatenate([vp_i1[..., None], ap_i1[..., None], y_k1, up_a[..., None], ones], axis=-1)
+        w_det = np.concatenate([vp_d[..., None], ap_d[..., None], y_k, up_d[..., None], ones[0]], axis=-1)
+        w_det1 = np.concatenate([vp_d1[..., None], ap_d1[..., None], y_k1, up_d[..., None], ones[0]], axis=-1)
+
+        def hyp(x: np.ndarray) -> np.ndarray:
+            return np.broadcast_to(x, (H, *x.shape))
+
+        w_iso = np.concatenate([hyp(vp_i[..., None]), hyp(ap_i[..., None]), hyp(y_k), up_i[..., None], ones],
+                               axis=-1)
+        w_iso1 = np.concatenate([hyp(vp_i1[..., None]), hyp(ap_i1[..., None]), hyp(y_k1), up_i[..., None], ones],
+                                axis=-1)
         for mode, rows in groups(k):
             if len(col_groups) > 1:  # a heterogeneous platoon: one block per follower model
                 r_idx = np.arange(B) if rows is None else np.flatnonzero(rows)
@@ -563,26 +567,21 @@ def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, pre
                     Pd, G0d, G1d = disc.get(mode, "detector", dt[k], g)
                     Pi, G0i, G1i = disc.get(mode, "isolator", dt[k], g)
                     ix = np.ix_(r_idx, cols)
+                    hx = (slice(None), *ix)
                     x_det[ix] = x_det[ix] @ Pd.T + w_det[ix] @ G0d.T + w_det1[ix] @ G1d.T
-                    x_iso[ix] = x_iso[ix] @ Pi.T + w_iso[ix] @ G0i.T + w_iso1[ix] @ G1i.T
-                    if alt:
-                        x_alt[ix] = x_alt[ix] @ Pi.T + w_alt[ix] @ G0i.T + w_alt1[ix] @ G1i.T
+                    x_iso[hx] = x_iso[hx] @ Pi.T + w_iso[hx] @ G0i.T + w_iso1[hx] @ G1i.T
                 continue
             Pd, G0d, G1d = disc.get(mode, "detector", dt[k])
             Pi, G0i, G1i = disc.get(mode, "isolator", dt[k])
             if rows is None:
                 x_det = x_det @ Pd.T + w_det @ G0d.T + w_det1 @ G1d.T
                 x_iso = x_iso @ Pi.T + w_iso @ G0i.T + w_iso1 @ G1i.T
-                if alt:
-                    x_alt = x_alt @ Pi.T + w_alt @ G0i.T + w_alt1 @ G1i.T
             else:
                 x_det[rows] = x_det[rows] @ Pd.T + w_det[rows] @ G0d.T + w_det1[rows] @ G1d.T
-                x_iso[rows] = x_iso[rows] @ Pi.T + w_iso[rows] @ G0i.T + w_iso1[rows] @ G1i.T
-                if alt:
-                    x_alt[rows] = x_alt[rows] @ Pi.T + w_alt[rows] @ G0i.T + w_alt1[rows] @ G1i.T
-    if alt:
-        h_iso = _closer(prep.h, h_iso, h_alt)
-    return h_det, h_iso, detected_k, (e_prev if coupled else None)
+                x_iso[:, rows] = x_iso[:, rows] @ Pi.T + w_iso[:, rows] @ G0i.T + w_iso1[:, rows] @ G1i.T
+    # Per sample, the hypothesis whose estimate is closer to the measured headway.
+    h_best = h_iso[0] if H == 1 else _closer(prep.h, h_iso[0], h_iso[1])
+    return h_det, h_best, detected_k, (e_prev if coupled else None)
 
 
 def _mode_groups(modes: np.ndarray):
