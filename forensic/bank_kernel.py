@@ -363,3 +363,33 @@ def svf_run(w: np.ndarray, dt_index: np.ndarray, tables: tuple[np.ndarray, np.nd
     _SVF(np.ascontiguousarray(w, dtype=float), np.ascontiguousarray(dt_index, dtype=np.int64),
          *(np.ascontiguousarray(x, dtype=float) for x in tables), np.ascontiguousarray(restart, dtype=np.bool_), out)
     return out
+
+
+def _hold_kernel(values, out):  # pragma: no cover - compiled
+    B, K, n = values.shape
+    last = np.empty(n)
+    for b in range(B):
+        last[:] = np.nan
+        for k in range(K):
+            for j in range(n):
+                x = values[b, k, j]
+                if not np.isnan(x):
+                    last[j] = x
+                out[b, k, j] = last[j]
+
+
+_HOLD: Callable[..., None] | None = None
+
+
+def hold_last_runs(values: np.ndarray) -> np.ndarray:
+    """Forward fill of NaN along axis 1 of a (B, K, n) float array with the last non-NaN
+    value (NaN before the first), compiled: values are copied, never computed, so the
+    result is :func:`forensic.observer.hold_last`'s bit for bit (tested)."""
+    global _HOLD
+    if _HOLD is None:
+        import numba
+
+        _HOLD = numba.njit(cache=True, nogil=True)(_hold_kernel)
+    out = np.empty(values.shape)
+    _HOLD(values, out)
+    return out

@@ -197,6 +197,10 @@ def _select(cond: np.ndarray, x: np.ndarray, fill: float) -> np.ndarray:
 
 def hold_last(values: np.ndarray, axis: int = 0) -> np.ndarray:
     """Forward-fill NaN along ``axis`` with the last non-NaN value (NaN before the first)."""
+    if values.ndim == 3 and axis == 1 and values.dtype == np.float64 and values.size:
+        from forensic.bank_kernel import hold_last_runs
+
+        return hold_last_runs(values)  # the bank's (B, K, n) messages: one compiled pass
     mask = ~np.isnan(values)
     shape = [1] * values.ndim
     shape[axis] = values.shape[axis]

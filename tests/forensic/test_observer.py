@@ -284,6 +284,17 @@ def test_recovered_control_is_exact_for_a_quadratic_acceleration() -> None:
 def test_hold_last() -> None:
     x = np.array([np.nan, 1.0, np.nan, np.nan, 3.0, np.nan])
     np.testing.assert_array_equal(ob.hold_last(x[:, None], axis=0)[:, 0], [np.nan, 1, 1, 1, 3, 3])
+    # The bank's (B, K, n) messages take the compiled pass: the numpy pass's values bit for bit,
+    # on a strided view too (the followers' column of the inputs).
+    rng = np.random.default_rng(3)
+    rx = rng.normal(size=(4, 40, 6))
+    rx[rng.random(rx.shape) < 0.6] = np.nan
+    rx[0, 5, 2] = -0.0
+    view = rx[:, :, 1:]
+    fast = ob.hold_last(view, axis=1)
+    slow = np.swapaxes(ob.hold_last(np.swapaxes(view, 0, 1), axis=0), 0, 1)  # the numpy pass
+    assert np.array_equal(np.isnan(fast), np.isnan(slow))
+    assert np.array_equal(np.nan_to_num(fast).view(np.int64), np.nan_to_num(slow).view(np.int64))
 
 
 def test_mode_switch_during_a_run_is_followed() -> None:
