@@ -45,6 +45,7 @@ from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario
 from forensic.simulator import _active_mask, _system, follower_lags, mode_plan
+from forensic.trace_values import NS_PER_S
 
 #: Codes of the V2V attack kinds in the per-step plan (0: channel intact).
 _V2V_CODE = {"dos": 1, "dos-cut": 2, "fdi": 3, "fdi-offset": 4, "replay": 5}
@@ -234,7 +235,7 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
             src[b], msg_src[b] = _impaired_v2v_plan(sc, t, code[b], src[b], const[b], d, imp.v2v_loss_policy)
             m_err[b] = control_errors(d.meas_err)
             dist[b] = d.disturbance / follower_lags(model, n)
-            jit[b] = d.jitter_state_ns / 1e9
+            jit[b] = d.jitter_state_ns / NS_PER_S
             del d
         else:
             mode_ref[b], mode_rx[b], truth_v2i[b] = _mode_plan(sc, t, n)
@@ -358,9 +359,9 @@ def simulate_batch(scenarios: Sequence[Scenario], profiles: Sequence[LeaderProfi
             speed = jitter_shift(speed, jit, dt)
             accel = jitter_shift(accel, jit, dt)
     speed = speed + meas
-    t_ns = np.round(t * 1e9).astype(np.int64)
+    t_ns = np.round(t * NS_PER_S).astype(np.int64)
     inputs = BankInputs(
-        t_s=t_ns / 1e9, gap_m=gap, speed_mps=speed, accel_mps2=accel, u_rx_mps2=u_rx,
+        t_s=t_ns / NS_PER_S, gap_m=gap, speed_mps=speed, accel_mps2=accel, u_rx_mps2=u_rx,
         mode=mode_ref, valid=np.ones((B, steps, n + 1), dtype=bool), truth_u_mps2=u_true,
     )
     return BatchSimulation(t_ns, inputs, truth_v2v, truth_v2i, mode_rx)

@@ -26,6 +26,7 @@ from forensic.self_calibration import (
     self_calibrate,
 )
 from forensic.trace import PAYLOAD_COLUMNS, SPEED_COMMAND_TIME_S, Trace, payload_of, vehicle_rows
+from forensic.trace_values import NS_PER_S
 
 
 @dataclass
@@ -96,7 +97,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     n1 = trace.n_vehicles
     t_ns = data_grid(trace)[0] if grid is None else grid
     K = t_ns.size
-    t_s = (t_ns - t_ns[0]) / 1e9
+    t_s = (t_ns - t_ns[0]) / NS_PER_S
     shape = (1, K, n1)
     gap = np.full(shape, np.nan)
     speed = np.full(shape, np.nan)
@@ -104,7 +105,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     u_rx = np.full(shape, np.nan)
     truth_u = np.full(shape, np.nan) if truth and "truth_u_mps2" in frame.columns else None
     valid = np.zeros(shape, dtype=bool)
-    gap_ns = int(gap_s * 1e9)
+    gap_ns = int(gap_s * NS_PER_S)
     wanted = ["t_ns", "vehicle", "gap_m", "speed_mps", "accel_mps2", *(["truth_u_mps2"] if truth else []),
               *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
@@ -210,7 +211,7 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
     same_rate = max(periods) <= 1.05 * min(periods)
     if union.size > 1.2 * regular and same_rate and worst <= JITTER_TOLERANCE:
         grid = union[0] + np.round(np.arange(regular) * P).astype(np.int64)
-        choice = {"kind": "regular", "period_s": round(P / 1e9, 9), "points": regular, "union_points": int(union.size),
+        choice = {"kind": "regular", "period_s": round(P / NS_PER_S, 9), "points": regular, "union_points": int(union.size),
                   "largest_stamp_deviation_periods": round(worst, 4), "tolerance_periods": JITTER_TOLERANCE}
         return grid, choice
     choice["largest_stamp_deviation_periods"] = round(worst, 4)

@@ -171,9 +171,9 @@ def test_the_cli_tells_its_flag_for_a_setting() -> None:
 # ----------------------------------------------------------------------------- time units
 
 #: Modules that still convert ns <-> s with their own literal, each being rewritten by its
-#: owner on another branch (observer bank; batch campaign; replay); their conversions move
-#: onto forensic.trace_values when those land.
-NS_LITERAL_PENDING = {"forensic/observer.py", "forensic/batch.py", "forensic/replay.py"}
+#: owner on another branch (the observer bank); its conversions move onto
+#: forensic.trace_values when that lands.
+NS_LITERAL_PENDING = {"forensic/observer.py"}
 
 
 def ns_per_s_literals(path: Path) -> list[int]:
