@@ -178,6 +178,12 @@ class BankConfig:
                 "residual_units": {"r_c": "|rho| / threshold", "psi": "rho_iso / threshold",
                                    "u_dev_mps2": "m/s^2"}}
                if self.variant in NOISE_AWARE_VARIANTS else {}),
+            **({"noise": self.noise.to_json(),
+                "combined": {"parts": list(COMBINED_PARTS), "thresholds_of": COMBINED_PARTS[0],
+                             "residual_units": {"r_c": "m^2: max(r_c of recovered-control, J_DS |rho| / threshold)",
+                                                "psi": "m: the isolator residual with the larger ratio to its "
+                                                       "threshold, in units of J_IS", "u_dev_mps2": "m/s^2"}}}
+               if self.variant == "combined" else {}),
         }
 
 

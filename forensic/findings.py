@@ -179,7 +179,9 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     if out.noise:
         doc["noise"] = {"leader": out.noise[0]["leader"], "sample_period_s": out.noise[0]["sample_period_s"],
                         "limits_detection": [v["index"] for v in out.noise[0]["vehicles"]
-                                             if smallest_detectable_mps2(v) > NOISE_LIMIT_MPS2]}
+                                             if smallest_detectable_mps2(v) > NOISE_LIMIT_MPS2],
+                        **{k: out.noise[0][k] for k in ("disturbance_mps2", "disturbance_source", "noise_scale",
+                                                        "sequential") if k in out.noise[0]}}
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
     return doc
