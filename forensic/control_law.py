@@ -46,6 +46,12 @@ class NoiseOptions:
             own sensors, the usual log), so measurement noise entered the dynamics and
             cancels in the equation error except through the estimates of the true
             accelerations; False: the noise is the recorder's alone (a separate logger).
+        min_kinematic_disturbance_mps2: the least disturbance of the speed dynamics
+            (``v' = a + w``, white per sample) assumed however clean a log's speed looks,
+            m/s^2: wheel slip, grade and unmodelled dynamics break ``v' = a``, and a
+            residual that leans on the speed's derivative must allow for it. Measured with
+            accelerometer noise alone (0.1 m/s^2, clean speed): 5.5 % of nominal followers
+            flagged without it, 0 % with 0.05 m/s^2, detection unchanged at ``mid``.
         scale_to_residuals: raise every threshold by how much noisier than modelled the
             followers' residuals are (the median over the followers of each one's robust
             standard deviation of ``rho / sigma``, never below 1). Off by default: measured,
@@ -65,6 +71,7 @@ class NoiseOptions:
     noise_in_loop: bool = True
     sequential: SequentialOptions = SequentialOptions()
     scale_to_residuals: bool = False
+    min_kinematic_disturbance_mps2: float = 0.05
 
     @property
     def taus(self) -> tuple[float, ...]:
@@ -98,6 +105,8 @@ class NoiseOptions:
             bad.append(f"threshold_margin must be > 0, got {self.threshold_margin}")
         if not (np.isfinite(self.min_deviation_mps2) and self.min_deviation_mps2 >= 0):
             bad.append(f"min_deviation_mps2 must be >= 0, got {self.min_deviation_mps2}")
+        if not (np.isfinite(self.min_kinematic_disturbance_mps2) and self.min_kinematic_disturbance_mps2 >= 0):
+            bad.append(f"min_kinematic_disturbance_mps2 must be >= 0, got {self.min_kinematic_disturbance_mps2}")
         if self.settle_s is not None and not (np.isfinite(self.settle_s) and self.settle_s >= 0):
             bad.append(f"settle_s must be >= 0, got {self.settle_s}")
         return bad + self.sequential.validate()
@@ -107,7 +116,8 @@ class NoiseOptions:
                 "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
                 "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
                 "speed_acceleration_blend": "noise-optimal", "sequential": self.sequential.to_json(),
-                "scale_to_residuals": self.scale_to_residuals}
+                "scale_to_residuals": self.scale_to_residuals,
+                "min_kinematic_disturbance_mps2": self.min_kinematic_disturbance_mps2}
 
 
 @dataclass(frozen=True)

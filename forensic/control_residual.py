@@ -267,7 +267,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         q_f = kinematic_disturbance(X.speed, X.accel, settled, P, s_v[:, 1:], s_a[:, 1:])
         q_0 = kinematic_disturbance(X.pred_speed[:, :, :, :1], X.pred_accel[:, :, :, :1], settled[:, :, :1], P,
                                     s_v[:, :1], s_a[:, :1])
-        q_kin = np.concatenate([q_0, q_f], axis=1)  # (B, n+1)
+        # Never trust a speed's derivative beyond ``min_kinematic_disturbance_mps2``.
+        q_kin = np.maximum(np.concatenate([q_0, q_f], axis=1), opts.min_kinematic_disturbance_mps2**2)  # (B, n+1)
         kin_report.append(q_kin)
         r_t = np.full((K, B, n), np.nan)
         ri_t = np.full((K, B, n), np.nan)
