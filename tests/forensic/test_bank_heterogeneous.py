@@ -149,7 +149,7 @@ def test_kernel_equals_reference_on_a_heterogeneous_platoon(variant: str) -> Non
     inputs = _het_inputs()
     cfg = ob.BankConfig(variant=variant, model=heterogeneous_model())
     disc = ob._Discretizer(cfg)
-    table, _ = ob._step_tables(disc, cfg, inputs.t_s, np.asarray(inputs.mode), inputs.shape[2] - 1)
+    table, _ = ob._step_tables(disc, cfg, inputs.t_s, np.asarray(inputs.mode), inputs.shape[2])
     assert len(np.unique(table[0, 0])) == 4  # four follower laws in the first step
     ref = ob.run_bank_reference(inputs, cfg)
     assert (ref.detected_k >= 0).any()

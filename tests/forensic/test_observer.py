@@ -414,7 +414,7 @@ def test_compiled_recursion_resumes_across_chunks_of_time() -> None:
     cfg = ob.BankConfig(variant="paper")
     disc = ob._Discretizer(cfg)
     prep = ob._prepare(inputs, cfg, disc.C)
-    cfg_idx, tables = ob._step_tables(disc, cfg, t, np.asarray(inputs.mode), inputs.shape[2] - 1)
+    cfg_idx, tables = ob._step_tables(disc, cfg, t, np.asarray(inputs.mode), inputs.shape[2])
     arrays = ob._kernel_arrays(prep, inputs, cfg)
     K, B, n = prep.h.shape
     whole = KernelState.empty(B, n)
