@@ -382,7 +382,7 @@ def unit_maxima(per_vehicle: np.ndarray, unit: str) -> np.ndarray:
 
 
 def calibrate(setup: CalibrationSetup, config: BankConfig, cusum: CusumConfig | None = None,
-              gains_source: str | None = None) -> dict[str, Any]:
+              gains_source: str | None = None, model_source: str | None = None) -> dict[str, Any]:
     """Run the nominal Monte Carlo and derive the thresholds.
 
     Args:
@@ -391,6 +391,8 @@ def calibrate(setup: CalibrationSetup, config: BankConfig, cusum: CusumConfig | 
         cusum: CUSUM baseline parameters (its ``h`` is calibrated too); default
             :class:`CusumConfig`.
         gains_source: where the gains came from (recorded in the document).
+        model_source: the platoon model file the runs simulate (``config.model``), hashed
+            into the document's inputs.
 
     Returns:
         The thresholds document (``forensic.thresholds/1``), deterministic for a setup.
@@ -404,7 +406,12 @@ def calibrate(setup: CalibrationSetup, config: BankConfig, cusum: CusumConfig | 
     if setup.is_null == "v2v":
         j_ds = max(threshold_for(unit_maxima(maxima["r_c"], setup.unit), setup.pfa), float(np.nextafter(0.0, 1.0)))
         maxima["psi_v2v"] = v2v_psi_maxima(setup, config, j_ds)
-    return thresholds_document(setup, config, cusum, maxima, gains_source)
+    doc = thresholds_document(setup, config, cusum, maxima, gains_source)
+    if model_source is not None and Path(model_source).is_file():
+        path = Path(model_source)
+        doc["inputs"].append({"path": str(path), "sha256": sha256_file(path), "size_bytes": path.stat().st_size,
+                              "role": "model"})
+    return doc
 
 
 def v2v_psi_maxima(setup: CalibrationSetup, config: BankConfig, J_DS: float) -> np.ndarray:
@@ -421,6 +428,7 @@ def v2v_psi_maxima(setup: CalibrationSetup, config: BankConfig, J_DS: float) -> 
         (runs, n) maxima in m (0 where an isolator never started).
     """
     scenarios, profiles = v2v_runs(setup, np.random.default_rng(setup.seed + 1))
+    scenarios = [replace(sc, model=config.model) for sc in scenarios]  # the platoon the bank models
     cfg = replace(config, J_DS=J_DS, J_IS=float(np.finfo(float).max))
     parts = map_chunks(scenarios, profiles, {config.variant: cfg}, _activated_psi, setup.chunk_runs, setup.workers)
     return np.concatenate([p["psi"] for p in parts])
@@ -447,6 +455,7 @@ def nominal_maxima(setup: CalibrationSetup, config: BankConfig, cusum: CusumConf
     cusum.validate()
     rng = np.random.default_rng(setup.seed)
     scenarios, profiles = nominal_runs(setup, rng)
+    scenarios = [replace(sc, model=config.model) for sc in scenarios]  # the platoon the bank models
     # J_DS at the smallest positive float: every isolator starts at the first r_c > 0.
     cfg_open = replace(config, J_DS=float(np.nextafter(0.0, 1.0)), J_IS=float(np.finfo(float).max))
     configs = {config.variant: cfg_open}

@@ -56,7 +56,7 @@ from forensic.lmi import (
     sym,
     uncertainty_input,
 )
-from forensic.model import matrices_for
+from forensic.model import PlatoonModel, matrices_for
 from forensic.paper import PAPER_GAINS
 from forensic.theorem1 import check_theorem1_literal
 
@@ -179,16 +179,21 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     Y = cp.Variable((4, q))
     gamma_w = cp.Variable()
     gamma_s = cp.Variable()
-    PAL = P @ A - Y @ C
     pmin, gmax = s.lyapunov_min_eig, s.gain_bound
     constraints = [
         P >> pmin * np.eye(4),
         cp.trace(P) <= s.trace_bound,
         sym(cp.bmat([[P, Y], [Y.T, gmax**2 * pmin * np.eye(q)]])) >> 0,
-        lyapunov_lmi(PAL, P, s.decay_rate_per_s) << -eps * np.eye(4),
-        brl_lmi(PAL, P, Bw, gamma_w, cp.bmat) << -eps * np.eye(8),
-        brl_lmi(PAL, P, e1, gamma_s, cp.bmat) << -eps * np.eye(6),
     ]
+    # One gain per mode for every follower law of a heterogeneous platoon: the
+    # specifications hold for each follower's A with a common Lyapunov matrix.
+    for A_i in follower_As(config.model, index):
+        PAL = P @ A_i - Y @ C
+        constraints += [
+            lyapunov_lmi(PAL, P, s.decay_rate_per_s) << -eps * np.eye(4),
+            brl_lmi(PAL, P, Bw, gamma_w, cp.bmat) << -eps * np.eye(8),
+            brl_lmi(PAL, P, e1, gamma_s, cp.bmat) << -eps * np.eye(6),
+        ]
     problem = cp.Problem(cp.Minimize(s.mu * gamma_w + (1.0 - s.mu) * gamma_s), constraints)
     status, seconds = solve(problem, s.solver)
     name = config.model.mode(index).name
@@ -200,7 +205,9 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     Pv = _sym_value(P)
     L = np.linalg.solve(Pv, np.asarray(Y.value, dtype=float))
     gw, gs = scalar_value(gamma_w), scalar_value(gamma_s)
-    recheck = _recheck_synthesis(config, A, L, Pv, gw, gs)
+    checks = [_recheck_synthesis(config, A_i, L, Pv, gw, gs) for A_i in follower_As(config.model, index)]
+    recheck = checks[0] if len(checks) == 1 else {**checks[0], "followers": checks[1:],
+                                                   "passed": all(c["passed"] for c in checks)}
     if not recheck["passed"]:
         raise ModelError(
             f"mode {index} ({name}): solver {s.solver} reported optimal but the numeric re-check "
@@ -227,6 +234,17 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
         "paper_gains": evaluate_paper_gains(config, index),
     }
     return ModeDesign(index, name, L, certificate, seconds)
+
+
+def follower_As(model: PlatoonModel, index: int) -> list[np.ndarray]:
+    """The distinct ``A_alpha`` of mode ``index`` over the platoon's follower laws (the
+    platoon's own first)."""
+    out: list[np.ndarray] = []
+    for who in (None, *sorted(model.followers)):
+        A_i = matrices_for(model, index, who).A
+        if not any(np.array_equal(A_i, x) for x in out):
+            out.append(A_i)
+    return out
 
 
 def _sym_value(var: cp.Variable) -> np.ndarray:

@@ -413,15 +413,18 @@ def write_residual_pieces(pieces: Iterable[pl.DataFrame], path: str | os.PathLik
 
 def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
                    out_path: str | os.PathLike[str],
-                   extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None) -> dict[str, Any]:
+                   extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None,
+                   model_info: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write ``FINDINGS.json`` and the residual series beside it; return the findings.
 
     The residual series' metadata records ``inputs`` (the trace's path as given, sha256 and
     size), so the series can be tied to its trace without the findings.
 
     Args:
-        extra_inputs: ``(role, path)`` of other files the replay read (gains, thresholds);
-            each is hashed into ``inputs``. None paths are skipped.
+        extra_inputs: ``(role, path)`` of other files the replay read (gains, thresholds,
+            model); each is hashed into ``inputs``. None paths are skipped.
+        model_info: where the platoon model comes from (``source``: ``file``, ``trace`` or
+            ``default``; a file's path and sha256): the findings' ``model``.
     """
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -440,5 +443,7 @@ def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             p = Path(path)
             doc["inputs"].append({"path": str(p), "sha256": sha256_file(p), "size_bytes": p.stat().st_size,
                                   "role": role})
+    if model_info is not None:
+        doc["model"] = model_info
     out.write_text(dumps_deterministic(doc), encoding="utf-8")
     return doc

@@ -24,9 +24,11 @@ result does not depend on the step, and any step length can be used (non-uniform
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 
 import numpy as np
 from scipy.linalg import expm
@@ -393,3 +395,44 @@ def matrices_for(model: PlatoonModel, mode_index: int, follower: int | None = No
     if follower is not None:
         model = model.for_follower(follower)
     return _matrices_cached(model.mode(mode_index), model.engine_time_constant_s)
+
+
+def load_model_file(path: str | os.PathLike[str]) -> tuple[PlatoonModel, dict]:
+    """Read a platoon model file: a :meth:`PlatoonModel.to_json` document, optionally with
+    an ``identification`` section (``forensic identify``'s output).
+
+    Returns:
+        ``(model, info)``; ``info``: ``path``, ``sha256``, ``identified`` and, for an
+        identified model, each follower's structure.
+
+    Raises:
+        ConfigError: the file is missing, not JSON, or not a valid model (the message names
+            the file and the place).
+    """
+    import hashlib
+    import json
+
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read the model file ({err.strerror or err})") from None
+    try:
+        data = json.loads(raw)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        where = f"line {err.lineno}, column {err.colno}" if isinstance(err, json.JSONDecodeError) else "encoding"
+        raise ConfigError(f"{p}: not a JSON model file ({where}: {err.msg if hasattr(err, 'msg') else err})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{p}: a model file holds a JSON object (modes, engine_time_constant_s, standstill_m, ...)")
+    if "modes" not in data and isinstance(data.get("model"), dict):
+        data = {**data["model"], **({"identification": data["identification"]} if "identification" in data else {})}
+    try:
+        model = PlatoonModel.from_json(data)
+    except ConfigError as err:
+        raise ConfigError(f"{p}: {err}") from None
+    ident = data.get("identification")
+    info: dict = {"path": str(p), "sha256": hashlib.sha256(raw).hexdigest(), "identified": isinstance(ident, dict)}
+    if isinstance(ident, dict):
+        info["structures"] = {str(k): v.get("structure") for k, v in (ident.get("followers") or {}).items()
+                              if isinstance(v, dict)}
+    return model, info

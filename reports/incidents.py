@@ -351,6 +351,8 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         headline = f"No attack detected on the {monitored} monitored vehicles."
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
+    if (fnd.get("model") or {}).get("source") == "default":
+        headline += " Model: the paper's default, not identified."
     damaged = integrity["status"] == "damaged"
     if verdict.flagged and damaged:
         pct = integrity["readable_percent"]

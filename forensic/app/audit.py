@@ -130,7 +130,8 @@ class AuditRow:
 def absolute_options(options: ReplayOptions) -> ReplayOptions:
     """The options with their files as absolute paths (workers run in the audit folder)."""
     return replace(options, gains=None if options.gains is None else Path(os.path.abspath(options.gains)),
-                   thresholds=None if options.thresholds is None else Path(os.path.abspath(options.thresholds)))
+                   thresholds=None if options.thresholds is None else Path(os.path.abspath(options.thresholds)),
+                   model=None if options.model is None else Path(os.path.abspath(options.model)))
 
 
 def make_jobs(candidates: Sequence[Candidate], names: Sequence[str], root: Path, options: ReplayOptions,

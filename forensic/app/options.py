@@ -34,6 +34,8 @@ class ReplayOptions:
             clean one), ``calibrated`` (always derived) or ``fixed`` (never);
             docs/observer-bank.md, "Thresholds derived for each log".
         false_alarms_per_hour: the derived thresholds' target, false alarms per vehicle-hour.
+        model: a platoon model file (``forensic identify``'s MODEL.json; None: the trace's
+            recorded model, else the paper's).
     """
 
     variant: Variant = Variant(DEFAULT_VARIANT)
@@ -47,13 +49,14 @@ class ReplayOptions:
     v2v_loss: LossPolicy | None = None
     threshold_policy: str = "auto"
     false_alarms_per_hour: float = 0.3
+    model: Path | None = None
 
     @classmethod
     def parse(cls, variant: str = DEFAULT_VARIANT, gains: Path | None = None, thresholds: Path | None = None,
               j_ds: float | None = None, j_is: float | None = None, mode: str | None = None,
               gap_s: float = DEFAULT_GAP_S, isolator_start: str | None = None,
               v2v_loss: str | None = None, threshold_policy: str = "auto",
-              false_alarms_per_hour: float = 0.3) -> ReplayOptions:
+              false_alarms_per_hour: float = 0.3, model: Path | None = None) -> ReplayOptions:
         """Options from plain values (as typed on a command line).
 
         Raises:
@@ -74,11 +77,31 @@ class ReplayOptions:
                                                                             "isolator start"),
                    v2v_loss=None if v2v_loss is None else parse(LossPolicy, v2v_loss, "V2V loss policy",
                                                                          "V2V loss policies"),
-                   threshold_policy=threshold_policy, false_alarms_per_hour=float(false_alarms_per_hour))
+                   threshold_policy=threshold_policy, false_alarms_per_hour=float(false_alarms_per_hour),
+                   model=model)
 
     def input_files(self) -> list[tuple[str, Path]]:
-        """``(role, path)`` of the files these options read (gains, thresholds)."""
-        return [(role, p) for role, p in (("gains", self.gains), ("thresholds", self.thresholds)) if p is not None]
+        """``(role, path)`` of the files these options read (gains, thresholds, model)."""
+        return [(role, p) for role, p in (("gains", self.gains), ("thresholds", self.thresholds),
+                                          ("model", self.model)) if p is not None]
+
+    def platoon_model(self, recorded: PlatoonModel, has_recorded: bool) -> tuple[PlatoonModel, dict[str, Any]]:
+        """The model to replay with and where it comes from: the model file, else the
+        trace's recorded model, else the paper's default (``source``: ``file``, ``trace``,
+        ``default``).
+
+        Raises:
+            ConfigError: an unreadable or invalid model file (named, with the place).
+        """
+        if self.model is not None:
+            from forensic.model import load_model_file
+
+            model, info = load_model_file(self.model)
+            return model, {"source": "file", **info}
+        if has_recorded:
+            return recorded, {"source": "trace", "identified": False}
+        return recorded, {"source": "default", "identified": False,
+                          "note": "the paper's default, not identified"}
 
     def bank_config(self, model: PlatoonModel) -> BankConfig:
         """The observer bank's configuration for a trace's model.
@@ -127,4 +150,5 @@ class ReplayOptions:
                 "j_ds": self.j_ds, "j_is": self.j_is, "mode": self.mode, "gap_s": self.gap_s,
                 "isolator_start": None if self.isolator_start is None else str(self.isolator_start),
                 "v2v_loss": None if self.v2v_loss is None else str(self.v2v_loss),
-                "threshold_policy": self.threshold_policy, "false_alarms_per_hour": self.false_alarms_per_hour}
+                "threshold_policy": self.threshold_policy, "false_alarms_per_hour": self.false_alarms_per_hour,
+                **({"model": str(self.model)} if self.model is not None else {})}

@@ -83,14 +83,15 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
     from forensic.replay import model_of, replay
 
     trace = trace if trace is not None else read_trace(trace_path)
-    model = model_of(trace)
+    model, model_info = options.platoon_model(model_of(trace),
+                                              bool((trace.meta.get("platoon") or {}).get("model")))
     if require_mode and options.mode is None and trace.frame["mode_ref"].null_count() == trace.frame.height:
         raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
                           "recorded) and no default mode given")
     config = options.bank_config(model)
     result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
     doc = write_findings(result, trace, trace_path, findings_out,
-                         extra_inputs=[(role, p) for role, p in options.input_files()])
+                         extra_inputs=[(role, p) for role, p in options.input_files()], model_info=model_info)
     return Replayed(doc, config, findings_out)
 
 

@@ -13,6 +13,7 @@ from forensic.cli import audit as _audit  # noqa: F401,E402
 from forensic.cli import calibrate as _calibrate  # noqa: F401,E402
 from forensic.cli import design as _design  # noqa: F401,E402
 from forensic.cli import evaluate as _evaluate  # noqa: F401,E402
+from forensic.cli import identify as _identify  # noqa: F401,E402
 from forensic.cli import ingest as _ingest  # noqa: F401,E402
 from forensic.cli import inspect as _inspect  # noqa: F401,E402
 from forensic.cli import replay as _replay  # noqa: F401,E402

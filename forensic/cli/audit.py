@@ -23,6 +23,7 @@ from forensic.cli.replay_options import (
     IsolatorStartOpt,
     JdsOpt,
     JisOpt,
+    ModelOpt,
     ModeOpt,
     ThresholdPolicyOpt,
     ThresholdsOpt,
@@ -61,6 +62,7 @@ def audit_command(
     v2v_loss: V2vLossOpt = None,
     threshold_policy: ThresholdPolicyOpt = "auto",
     false_alarms_per_hour: FalseAlarmsOpt = 0.3,
+    model: ModelOpt = None,
 ) -> None:
     """Audit many logs: per log findings, residuals, incidents and an HTML report, plus an index.
 
@@ -74,7 +76,7 @@ def audit_command(
     from reports.incidents import utc_now
 
     options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss,
-                             threshold_policy, false_alarms_per_hour)
+                             threshold_policy, false_alarms_per_hour, model)
     if workers is not None and workers < 1:
         raise typer.BadParameter(f"must be >= 1, got {workers}", param_hint="--workers")
     if workers is not None and scheduler is not None:

@@ -52,6 +52,7 @@ def calibrate_command(
     is_null: Annotated[str, typer.Option("--is-null", help="Runs J_IS is calibrated on: v2v (nominal and V2V-only attacked runs) or nominal.")] = "v2v",
     variant: Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")] = DEFAULT_VARIANT,
     gains: Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")] = None,
+    model: Annotated[Path | None, typer.Option("--model", help="Platoon model file (MODEL.json from `forensic identify`): the nominal runs simulate it and the bank models it. Hashed into the thresholds file.")] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Thresholds file to write (THRESHOLDS.json).")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the thresholds document on stdout.", metavar="")] = False,
     workers: Annotated[int, typer.Option("--workers", help="Worker processes. Default: 2, or 1 on a one-core machine; results do not depend on it.")] = DEFAULT_WORKERS,
@@ -63,17 +64,23 @@ def calibrate_command(
     profile_list = parse_list(profiles, "--profiles")
     trace_profiles = [Path(p.rsplit(":", 1)[0] if p.rsplit(":", 1)[-1] in ("highway", "urban") else p)
                       for p in profile_list if p.endswith(".parquet") or ".parquet:" in p]
-    output_guard([gains, *trace_profiles]).check("--out", out)
+    output_guard([gains, model, *trace_profiles]).check("--out", out)
     setup = CalibrationSetup(runs=runs, profiles=profile_list, duration_s=duration,
                              rate_hz=rate, seed=seed, noise_std=noise_std, pfa=pfa, unit=unit,
                              chunk_runs=chunk, workers=workers, is_null=is_null,
                              impairments=one_impairment(CLEAN, impairments, impair))
     setup.validate()
-    config = replay_options(variant, gains).bank_config(PlatoonModel())
+    platoon = PlatoonModel()
+    if model is not None:
+        from forensic.model import load_model_file
+
+        platoon = load_model_file(model)[0]
+    config = replay_options(variant, gains).bank_config(platoon)
     from forensic.cli.progress import progress
 
     with progress(f"calibrating on {setup.runs} nominal runs", quiet=as_json):
-        doc = calibrate(setup, config, gains_source=str(gains) if gains else None)
+        doc = calibrate(setup, config, gains_source=str(gains) if gains else None,
+                        model_source=str(model) if model else None)
     text = dumps_deterministic(doc)
     if out is not None:
         write_text_atomic(out, text)

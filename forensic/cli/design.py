@@ -26,16 +26,29 @@ def design_command(
         typer.Option("--mu", min=0.0, max=1.0, help="Weight between 0 and 1: 1 = all on robustness, 0 = all on sensitivity (default 0.5)."),
     ] = None,
     out: Annotated[Path | None, typer.Option("--out", help="Gains file to write (forensic.gains/1 JSON).")] = None,
+    model: Annotated[Path | None, typer.Option("--model", help="Platoon model file (MODEL.json from `forensic identify`): replaces the config's [model]; one gain per mode for every follower law. Hashed into the gains file.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the gains and the verdict as JSON on stdout.", metavar="")] = False,
 ) -> None:
     """Design certified observer gains per driving mode and check Theorem 1 as printed."""
-    output_guard([config]).check("--out", out)
+    output_guard([config, model]).check("--out", out)
     cfg = load_design_config(config).with_mu(mu)
+    model_info = None
+    if model is not None:
+        from dataclasses import replace
+
+        from forensic.model import load_model_file
+
+        loaded, model_info = load_model_file(model)
+        cfg = replace(cfg, model=loaded)
     result = design_gains(cfg)
+    document = result.gains_document()
+    if model_info is not None:
+        document["model_source"] = model_info
     if out is not None:
-        write_gains(out, result.gains_document())
+        write_gains(out, document)
     if as_json:
         payload = result.to_json()
+        payload["gains"] = document
         payload["out"] = str(out) if out is not None else None
         write_stdout(dumps_deterministic(payload))
         return

@@ -18,6 +18,7 @@ from forensic.cli.replay_options import (
     IsolatorStartOpt,
     JdsOpt,
     JisOpt,
+    ModelOpt,
     ModeOpt,
     ThresholdPolicyOpt,
     ThresholdsOpt,
@@ -47,14 +48,15 @@ def replay_command(
     v2v_loss: V2vLossOpt = None,
     threshold_policy: ThresholdPolicyOpt = "auto",
     false_alarms_per_hour: FalseAlarmsOpt = 0.3,
+    model: ModelOpt = None,
 ) -> None:
     """Run the V2X detectors and V2I isolators over a trace; write findings and residuals."""
     from forensic.app.pipeline import replay_trace
     from forensic.findings import residuals_path_for
 
     options = replay_options(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss,
-                             threshold_policy, false_alarms_per_hour)
-    output_guard([trace_path, gains, thresholds]).check_all(
+                             threshold_policy, false_alarms_per_hour, model)
+    output_guard([trace_path, gains, thresholds, model]).check_all(
         [("--out", out), ("--out (residual series)", residuals_path_for(out))])
     from forensic.cli.progress import progress
 

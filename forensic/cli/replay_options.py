@@ -20,6 +20,9 @@ def _positive(value: float | None) -> float | None:
     return value
 
 
+ModelOpt = Annotated[Path | None, typer.Option(
+    "--model", help="Platoon model file (MODEL.json from `forensic identify`, or any platoon model JSON); "
+    "default: the trace's recorded model, else the paper's (said so in the headline). Hashed into the findings.")]
 VariantOpt = Annotated[str, typer.Option("--variant", help=f"Scheme variant: {', '.join(VARIANTS)}.")]
 GainsOpt = Annotated[Path | None, typer.Option("--gains", help="Gains file from `forensic design`.")]
 ThresholdsOpt = Annotated[Path | None, typer.Option("--thresholds", help="Thresholds file from `forensic calibrate`.")]
@@ -50,7 +53,7 @@ def replay_options(variant: str = DEFAULT_VARIANT, gains: Path | None = None, th
                    j_ds: float | None = None, j_is: float | None = None, mode: str | None = None,
                    gap_s: float = DEFAULT_GAP_S, isolator_start: str | None = None,
                    v2v_loss: str | None = None, threshold_policy: str = "auto",
-                   false_alarms_per_hour: float = 0.3) -> ReplayOptions:
+                   false_alarms_per_hour: float = 0.3, model: Path | None = None) -> ReplayOptions:
     """Typed options from the command line; an unknown value is a usage error (exit 2).
 
     Raises:
@@ -58,7 +61,7 @@ def replay_options(variant: str = DEFAULT_VARIANT, gains: Path | None = None, th
     """
     try:
         return ReplayOptions.parse(variant, gains, thresholds, j_ds, j_is, mode, gap_s, isolator_start, v2v_loss,
-                                   threshold_policy, false_alarms_per_hour)
+                                   threshold_policy, false_alarms_per_hour, model)
     except ConfigError as err:
         text = str(err)
         hint = ("--variant" if text.startswith("variant") else "--isolator-start" if text.startswith("isolator")

@@ -1,0 +1,269 @@
+"""``forensic identify``: each follower's law from its logs, as a platoon model.
+
+For every follower: its own and its predecessor's signals on the log's grid (the replay's
+:func:`forensic.replay.trace_to_inputs`), the predecessor's control from the V2V payload
+where a message was received (else recovered from its acceleration, ``u = a + Sigma
+da/dt`` with the platoon model's ``Sigma``; the leader's ``u_0 = a_0``), filtered
+cut into short windows; outlier blocks rejected; the structure chosen by
+held-out BIC; the chosen structure fitted on every kept block with Huber loss. The result is
+a :class:`forensic.model.PlatoonModel` whose ``followers`` hold the identified laws (modes
+the log never ran keep the base model's), plus an ``identification`` section.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from forensic import identification as idf
+from forensic.errors import ConfigError, ModelError
+from forensic.model import FollowerModel, PlatoonModel
+from forensic.observer import BankInputs, recovered_control
+
+#: Format name of the identification section.
+IDENTIFICATION_FORMAT = "forensic.identification/1"
+
+
+@dataclass
+class LogSignals:
+    """One log on its grid: the bank's inputs and a name for the report."""
+
+    name: str
+    inputs: BankInputs
+
+
+def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
+                  window_s: tuple[float, float] | None = None, gap_s: float = 1.0) -> idf.FitData:
+    """The windows of follower ``follower`` (1-based) over every log.
+
+    Raises:
+        ModelError: the follower has no usable window.
+    """
+    steps = [float(np.median(np.diff(log.inputs.t_s))) for log in logs if log.inputs.t_s.size > 1]
+    if not steps:
+        raise ModelError(f"follower {follower}: the logs have fewer than two samples")
+    spans = [float(log.inputs.t_s[-1] - log.inputs.t_s[0]) for log in logs if log.inputs.t_s.size > 1]
+    window = window_length_s(sum(spans) if window_s is None else min(sum(spans), window_s[1] - window_s[0]))
+    L = max(int(round(window / min(steps))) + 1, 3)
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("y", "w", "adot0", "dt", "mode", "block", "t0", "t1", "log")}
+    for li, log in enumerate(logs):
+        x = log.inputs
+        if x.gap_m.shape[2] <= follower:
+            continue
+        t = np.asarray(x.t_s, dtype=float)
+        i = follower
+        h, v, a = x.gap_m[0, :, i], x.speed_mps[0, :, i], x.accel_mps2[0, :, i]
+        vp, ap = x.speed_mps[0, :, i - 1], x.accel_mps2[0, :, i - 1]
+        ok = x.valid[0, :, i] & x.valid[0, :, i - 1]
+        ok &= np.isfinite(h) & np.isfinite(v) & np.isfinite(a) & np.isfinite(vp) & np.isfinite(ap)
+        if window_s is not None:
+            ok &= (t >= window_s[0]) & (t <= window_s[1])
+        if i == 1:
+            up_rec = np.where(ok, ap, 0.0)
+        else:
+            up_rec = recovered_control(ap, t, base.for_follower(i - 1).engine_time_constant_s, ok)
+        rx = x.u_rx_mps2[0, :, i]
+        up = np.where(np.isfinite(rx), rx, up_rec)
+        mode = np.asarray(x.mode)[0]
+        start = ok.copy()
+        start[1:] &= ~ok[:-1] | (np.diff(t) > gap_s) | (mode[1:] != mode[:-1])
+        run = np.cumsum(start)
+        slope = np.gradient(np.where(ok, a, 0.0), t) if t.size > 1 else np.zeros_like(t)
+        span = float(t[ok][-1] - t[ok][0]) if ok.any() else 0.0
+        block_s = block_length_s(span)
+        for r in np.unique(run[ok]):
+            idx = np.flatnonzero(ok & (run == r))
+            t_run0 = t[idx[0]]
+            for k0 in range(0, idx.size - L + 1, L - 1):  # windows share their end samples
+                sel = idx[k0:k0 + L]
+                cols["y"].append(np.column_stack([h[sel], v[sel], a[sel]]))
+                cols["w"].append(np.column_stack([vp[sel], ap[sel], up[sel], np.ones(L)]))
+                cols["adot0"].append(np.array([slope[sel[0]]]))
+                cols["dt"].append(np.diff(t[sel]))
+                cols["mode"].append(np.array([mode[sel[0]]]))
+                cols["block"].append(np.array([li * 10**9 + r * 10**5 + int((t[sel[0]] - t_run0) // block_s)]))
+                cols["t0"].append(np.array([t[sel[0]]]))
+                cols["t1"].append(np.array([t[sel[-1]]]))
+                cols["log"].append(np.array([li]))
+    if not cols["y"]:
+        raise ModelError(f"follower {follower}: no window of {idf.WINDOW_S:g} s with its own and its "
+                         "predecessor's kinematics")
+    dt = np.array(cols["dt"])
+    dt_ms = np.round(dt * 1e3).astype(np.int64)  # step lengths tabulated to 1 ms
+    uniq, dt_index = np.unique(dt_ms, return_inverse=True)
+    _, block = np.unique(np.concatenate(cols["block"]), return_inverse=True)
+    return idf.FitData(np.array(cols["y"]), np.array(cols["w"]), np.concatenate(cols["adot0"]),
+                       dt_index.reshape(dt.shape), uniq / 1e3, np.concatenate(cols["mode"]).astype(np.int64),
+                       block.astype(np.int64), np.concatenate(cols["t0"]), np.concatenate(cols["t1"]),
+                       np.concatenate(cols["log"]).astype(np.int64))
+
+
+def window_length_s(span_s: float) -> float:
+    """Windows of :data:`forensic.identification.WINDOW_S`, shorter on a short log (about
+    24 windows, at least :data:`forensic.identification.MIN_WINDOW_S`)."""
+    return min(idf.WINDOW_S, max(idf.MIN_WINDOW_S, span_s / 24))
+
+
+def block_length_s(span_s: float) -> float:
+    """Blocks of :data:`forensic.identification.BLOCK_S`, shorter on a short log (at
+    least six blocks, each at least two windows long)."""
+    return min(idf.BLOCK_S, max(2 * idf.WINDOW_S, span_s / 6))
+
+
+def _blocks_report(data: idf.FitData, logs: Sequence[LogSignals], chosen: np.ndarray | None = None,
+                   rms: dict[int, float] | None = None) -> list[dict[str, Any]]:
+    out = []
+    for b in np.unique(data.block if chosen is None else chosen):
+        sel = data.block == b
+        if not sel.any():
+            continue
+        row: dict[str, Any] = {"log": logs[int(data.log[sel][0])].name, "t0_s": round(float(data.t0_s[sel].min()), 3),
+                               "t1_s": round(float(data.t1_s[sel].max()), 3), "windows": int(sel.sum())}
+        if rms is not None:
+            row["normalised_rms"] = round(rms[int(b)], 6)
+        out.append(row)
+    return out
+
+
+def _interval(v: float, se: float) -> dict[str, Any]:
+    return {"estimate": _r(v), "se": _r(se), "ci95": [_r(v - 1.96 * se), _r(v + 1.96 * se)]}
+
+
+def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
+                      structures: Sequence[str] = idf.STRUCTURES) -> tuple[idf.Fit, dict[str, Any]]:
+    """Rejection, structure choice and the final fit of one follower.
+
+    Returns:
+        ``(fit, report)``: the chosen structure's fit on the kept blocks and its JSON report.
+
+    Raises:
+        ModelError: too few windows.
+    """
+    scale = idf.channel_scales(data)
+    huber = 1.345
+    window = float(data.t1_s[0] - data.t0_s[0]) if data.n_windows else 0.0
+    if np.unique(data.block).size >= 4:
+        keep, rejected = idf.reject_blocks(data, scale, huber)
+    else:
+        keep, rejected = np.ones(data.n_windows, dtype=bool), {}
+    kept = data.subset(keep)
+    scores: dict[str, dict[str, Any]] = {}
+    fits: dict[str, idf.Fit] = {}
+    for s in structures:
+        try:
+            fits[s] = idf.fit_structure(kept, s, scale, huber, starts=2)
+        except ModelError as err:
+            scores[s] = {"bic": math.inf, "error": str(err)}
+    held = True
+    for s in fits:
+        try:
+            scores[s] = idf.heldout_bic(kept, s, scale, huber, fits[s].x)
+        except ModelError:
+            held = False  # a half too short for a structure: every structure on its own data
+            break
+    if not held:
+        scores.update({s: idf.insample_bic(kept, f) for s, f in fits.items()})
+    best = min(structures, key=lambda s: (scores[s]["bic"], structures.index(s)))
+    if not math.isfinite(scores[best]["bic"]):
+        raise ModelError(f"no structure could be fitted on the held-out blocks: {scores[best].get('error')}")
+    fit = fits[best]
+    first = next(iter(fit.params))
+    report = {
+        "structure": best,
+        "criterion": (f"BIC on held-out blocks (two-fold: even/odd blocks of up to {idf.BLOCK_S:g} s): "
+                      "N log(RSS/n) + k log N, N windows, n normalised residuals; lowest wins") if held else
+                     ("BIC in sample (the log is too short for two halves of every structure): "
+                      "N log(RSS/n) + k log N, N windows, n normalised residuals; lowest wins"),
+        "candidates": {s: {k: (_r(v) if isinstance(v, float) else v) for k, v in sc.items()}
+                       for s, sc in scores.items()},
+        "modes": {str(m): {k: _interval(v, fit.se[m][k]) for k, v in p.items() if k not in idf.SHARED}
+                  for m, p in fit.params.items()},
+        "shared": {k: _interval(fit.params[first][k], fit.se[first][k]) for k in idf.SHARED},
+        "intervals": "95 %: estimate +- 1.96 se; sandwich covariance of the Huber fit clustered by window",
+        "fit": {"residual_std": {c: _r(float(np.std(fit.residual[..., j]))) for j, c in enumerate(idf.CHANNELS)},
+                "residual_scale": {c: _r(float(fit.scale[j])) for j, c in enumerate(idf.CHANNELS)},
+                "residual_units": "simulation error over a window from its measured start (m, m/s, m/s^2)",
+                "windows": int(kept.n_windows), "window_s": round(window, 3), "parameters": int(fit.k),
+                "windows_per_mode": {str(m): int(np.sum(kept.mode == m)) for m in fit.params},
+                "whiteness": {"test": "Ljung-Box on the one-step increments of the acceleration error",
+                              **{k: _r(v) if isinstance(v, float) else v
+                                 for k, v in idf.ljung_box(fit.residual[..., 2]).items()}}},
+        "segments_used": _blocks_report(kept, logs),
+        "segments_rejected": _blocks_report(data, logs, np.array(sorted(rejected), dtype=np.int64), rejected),
+    }
+    return fit, report
+
+
+def _r(x: float) -> float | None:
+    """Rounded for a deterministic, readable JSON (None for a non-finite value)."""
+    x = float(x)
+    return round(x, 9) if math.isfinite(x) else None
+
+
+def follower_model(fit: idf.Fit, base: PlatoonModel) -> FollowerModel:
+    """The identified follower law (modes the fit did not see: the base model's)."""
+    modes = dict(base.modes)
+    for m, p in fit.params.items():
+        if m in modes:
+            modes[m] = idf.driving_mode(fit.structure, m, p, modes[m].name)
+    first = next(iter(fit.params.values()))
+    return FollowerModel(modes, float(first["engine_time_constant_s"]), float(first["standstill_m"]))
+
+
+def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence[int] | None = None,
+             window_s: tuple[float, float] | None = None,
+             structures: Sequence[str] = idf.STRUCTURES) -> tuple[PlatoonModel, dict[str, Any]]:
+    """Identify the followers of a platoon from its logs.
+
+    Args:
+        logs: one or more logs of the same platoon (vehicles in the same order).
+        base: the model whose laws are replaced (the logs' recorded model, or the paper's).
+        followers: 1-based follower indices (default: every follower).
+        window_s: only samples in ``[t0, t1]`` s from each log's first sample.
+        structures: the candidate structures.
+
+    Returns:
+        ``(model, identification section)``.
+
+    Raises:
+        ConfigError: an unknown structure or follower; ModelError: a follower cannot be fitted.
+    """
+    unknown = sorted(set(structures) - set(idf.STRUCTURES))
+    if unknown:
+        raise ConfigError(f"unknown structure(s) {unknown}; known: {', '.join(idf.STRUCTURES)}")
+    n = max(log.inputs.shape[2] for log in logs)
+    wanted = list(range(1, n + 1)) if followers is None else sorted(set(followers))
+    bad = [i for i in wanted if not 1 <= i <= n]
+    if bad:
+        raise ConfigError(f"follower(s) {bad} not in the platoon (followers 1..{n})")
+    fitted: dict[int, FollowerModel] = dict(base.followers)
+    reports: dict[str, Any] = {}
+    for i in wanted:
+        try:
+            data = follower_data(logs, i, base, window_s)
+            fit, report = identify_follower(data, logs, structures)
+        except ModelError as err:
+            raise ModelError(f"follower {i}: {err}") from None
+        fitted[i] = follower_model(fit, base)
+        reports[str(i)] = report
+    model = replace(base, followers=fitted)
+    section = {
+        "format": IDENTIFICATION_FORMAT,
+        "logs": [log.name for log in logs],
+        "window_s": list(window_s) if window_s is not None else None,
+        "method": f"output error: the law simulated over windows of {idf.WINDOW_S:g} s (shorter on a short log) from their measured "
+                  "start, driven by the measured predecessor; [h, v, a] errors over their robust scales",
+        "u_p": "V2V payload where received, else recovered from the predecessor's acceleration "
+               "(u = a + Sigma da/dt, the base model's Sigma; the leader: u_0 = a_0)",
+        "robust": f"blocks (up to {idf.BLOCK_S:g} s, shorter on a short log) rejected at a robust z-score of the residual RMS > "
+                  f"{idf.REJECT_Z:g} (and > 2x the median); Huber loss on the kept blocks",
+        "structures": {"cacc-u": "CACC, u_p feed-forward, tau = T", "cacc-a": "CACC, a_p feed-forward, tau = T",
+                       "acc": "ACC, no V2V term, kdd = 0, tau = T",
+                       "human": f"linear car-following kp e + kd de/dt through the lag Sigma (tau = {idf.HUMAN_TAU_S:g} s)"},
+        "followers": reports,
+    }
+    return model, section

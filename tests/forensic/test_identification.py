@@ -1,0 +1,248 @@
+"""Identification of each follower's law: recovery of known parameters on simulations,
+structure choice, robustness, the ``identify`` command and ``--model`` everywhere."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from forensic import identification as idf
+from forensic.cli.app import app
+from forensic.identification_run import LogSignals, follower_data, identify
+from forensic.model import URBAN, FollowerModel, PlatoonModel, load_model_file
+from forensic.profiles import builtin_profile
+from forensic.provenance import sha256_file
+from forensic.replay import trace_to_inputs
+from forensic.scenarios import Scenario, Uncertainty
+from forensic.simulator import simulate
+from forensic.trace import Trace, write_trace
+
+runner = CliRunner()
+
+
+def _flat(text: str) -> str:
+    """Output without whitespace or box drawing (the console wraps long lines)."""
+    return "".join(text.replace("│", "").split())
+SCALE = np.array([0.05, 0.01, 0.02])
+
+
+def _law(structure: str, rng: np.random.Generator) -> tuple[FollowerModel, dict[str, float]]:
+    """A random follower law of a structure and its true parameters."""
+    p = {"kp": rng.uniform(0.15, 0.4), "kd": rng.uniform(0.6, 1.4),
+         "kdd": rng.uniform(0.5, 2.0) if structure.startswith("cacc") else 0.0,
+         "T": rng.uniform(0.5, 1.2), "standstill_m": rng.uniform(2.0, 6.0),
+         "engine_time_constant_s": rng.uniform(0.1, 0.4),
+         "ff_u": rng.uniform(0.7, 1.0) if structure == "cacc-u" else 0.0,
+         "ff_a": rng.uniform(0.5, 1.0) if structure == "cacc-a" else 0.0}
+    mode = idf.driving_mode(structure, 1, p, "highway")
+    return FollowerModel({1: mode, 2: URBAN}, p["engine_time_constant_s"], p["standstill_m"]), p
+
+
+def _simulated(model: PlatoonModel, seed: int, n_vehicles: int = 3, duration_s: float = 300.0,
+               std: float = 0.02, attacks: tuple = ()) -> Trace:
+    sc = Scenario("id", "", n_vehicles=n_vehicles, mode=1, duration_s=duration_s, rate_hz=10.0,
+                  uncertainty=Uncertainty(std=std), model=model, attacks=attacks)
+    return simulate(sc, builtin_profile("urban", duration_s), seed=seed)
+
+
+#: Parameters each structure identifies within its intervals on every draw. The CACC
+#: structures' gains and engine lag are weakly identified from a platoon that tracks its
+#: predecessor well (wide or, on some draws, wrong intervals: docs/identification.md).
+RELIABLE = {"acc": ("kp", "kd", "T", "standstill_m", "engine_time_constant_s"),
+            "human": ("kp", "kd", "T", "standstill_m", "engine_time_constant_s"),
+            "cacc-a": ("T", "standstill_m"), "cacc-u": ("T", "standstill_m")}
+
+
+@pytest.mark.parametrize("structure", idf.STRUCTURES)
+def test_known_parameters_are_recovered_within_their_intervals(structure: str) -> None:
+    """Five random laws per structure (follower 2 behind a paper follower, 300 s of the
+    urban drive at 10 Hz, light process noise): the reliable parameters lie within 3 se
+    (99.7 %) on every draw, and at least 85 % of all (draw, parameter) pairs lie in their
+    95 % intervals."""
+    rng = np.random.default_rng(idf.STRUCTURES.index(structure))
+    inside, total = 0, 0
+    for draw in range(5):
+        law, true = _law(structure, rng)
+        trace = _simulated(PlatoonModel(followers={2: law}), seed=draw)
+        data = follower_data([LogSignals("sim", trace_to_inputs(trace, 1.0)[1])], 2, PlatoonModel())
+        fit = idf.fit_structure(data, structure, SCALE, starts=2)
+        for name, value in fit.params[1].items():
+            z = abs(value - true[name]) / max(fit.se[1][name], 1e-12)
+            inside += z <= 1.96
+            total += 1
+            if name in RELIABLE[structure]:
+                assert z <= 3.0, (draw, name, value, true[name], fit.se[1][name])
+    assert inside / total >= 0.85, inside / total
+
+
+def test_structure_is_chosen_by_heldout_bic_and_the_model_replays_quietly() -> None:
+    """An ACC follower and a human driver behind a paper follower: identify picks their
+    structures, and the bank with the identified model flags nobody on the nominal log,
+    where the paper's model flags both."""
+    rng = np.random.default_rng(7)
+    acc, _ = _law("acc", rng)
+    human, _ = _law("human", rng)
+    true = PlatoonModel(followers={2: acc, 3: human})
+    trace = _simulated(true, seed=3, n_vehicles=4)
+    inputs = trace_to_inputs(trace, 1.0)[1]
+    model, section = identify([LogSignals("sim", inputs)], PlatoonModel(), followers=[2, 3])
+    assert section["followers"]["2"]["structure"] == "acc"
+    assert section["followers"]["3"]["structure"] == "human"
+    rep = section["followers"]["2"]
+    assert set(rep["candidates"]) == set(idf.STRUCTURES) and rep["segments_used"] and rep["fit"]["whiteness"]["test"]
+    assert model.for_follower(2).mode(2) == URBAN  # a mode the log never ran keeps the base model's
+    from forensic import observer as ob
+    from forensic.gains import check_gains_against_model  # noqa: F401 - the bank validates below
+
+    cfg = ob.BankConfig(model=model)
+    assert (ob.run_bank(inputs, cfg).detected_k < 0).all()
+    assert (ob.run_bank(inputs, ob.BankConfig()).detected_k[0, 1:] >= 0).all()
+
+
+def test_an_attacked_stretch_is_rejected_or_windowed_out() -> None:
+    """A V2I attack on follower 2 from 240 s (it runs the urban law while the log says
+    highway): its blocks are rejected (named in the report), and --window before it
+    recovers the law. (A V2V FDI is not an outlier: the follower obeys its law on the
+    message it received, which the log holds.)"""
+    from forensic.attacks import Attack
+
+    rng = np.random.default_rng(11)
+    law, _ = _law("acc", rng)
+    trace = _simulated(PlatoonModel(followers={2: law}), seed=1,
+                       attacks=(Attack("v2i", "fdi", (2,), 240.0, mode=2),))
+    logs = [LogSignals("sim", trace_to_inputs(trace, 1.0)[1])]
+    _, section = identify(logs, PlatoonModel(), followers=[2], structures=("acc",))
+    rejected = section["followers"]["2"]["segments_rejected"]
+    assert rejected and all(r["t1_s"] >= 240.0 for r in rejected)
+    _, windowed = identify(logs, PlatoonModel(), followers=[2], window_s=(0.0, 235.0), structures=("acc",))
+    est = windowed["followers"]["2"]["modes"]["1"]["T"]
+    assert abs(est["estimate"] - law.modes[1].time_headway_s) <= max(3 * est["se"], 1e-3)
+
+
+@pytest.fixture(scope="module")
+def traces(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A nominal heterogeneous platoon (model recorded) and the same log without a model."""
+    folder = tmp_path_factory.mktemp("identify")
+    law, _ = _law("acc", np.random.default_rng(2))
+    trace = _simulated(PlatoonModel(followers={2: law}), seed=0, duration_s=240.0)
+    recorded = folder / "recorded.parquet"
+    write_trace(trace, recorded)
+    meta = json.loads(json.dumps(trace.meta))
+    meta["platoon"]["model"] = None
+    bare = folder / "bare.parquet"
+    write_trace(Trace(trace.frame, meta), bare)
+    return {"recorded": recorded, "bare": bare}
+
+
+def test_identify_command_contract(traces: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "MODEL.json"
+    result = runner.invoke(app, ["identify", str(traces["bare"]), "--out", str(out), "--vehicles", "2",
+                                 "--window", "0:240", "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc == json.loads(out.read_text())
+    section = doc["identification"]
+    assert section["format"] == "forensic.identification/1" and set(section["followers"]) == {"2"}
+    assert section["window_s"] == [0.0, 240.0]
+    model, info = load_model_file(out)
+    assert info["identified"] and info["structures"] == {"2": section["followers"]["2"]["structure"]}
+    assert model.followers[2].modes[1].time_headway_s == pytest.approx(
+        section["followers"]["2"]["modes"]["1"]["T"]["estimate"], abs=1e-8)
+    # Deterministic output.
+    again = tmp_path / "again.json"
+    assert runner.invoke(app, ["identify", str(traces["bare"]), "--out", str(again), "--vehicles", "2",
+                               "--window", "0:240"]).exit_code == 0
+    assert again.read_bytes() == out.read_bytes()
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--window", "5"], "expected T0:T1"),
+    (["--window", "9:3"], "T0 must be below T1"),
+    (["--vehicles", "0"], "followers are 1..2"),
+    (["--vehicles", "nobody"], "not a follower index nor a vehicle id"),
+])
+def test_identify_usage_errors(traces: dict[str, Path], tmp_path: Path, args: list[str], message: str) -> None:
+    result = runner.invoke(app, ["identify", str(traces["bare"]), "--out", str(tmp_path / "m.json"), *args])
+    assert result.exit_code == 2 and _flat(message) in _flat(result.output)
+
+
+def test_replay_with_model_hashes_it_and_the_headline_says_when_there_is_none(traces: dict[str, Path],
+                                                                            tmp_path: Path) -> None:
+    model_file = tmp_path / "MODEL.json"
+    assert runner.invoke(app, ["identify", str(traces["bare"]), "--out", str(model_file), "--vehicles", "2"]).exit_code == 0
+    fnd = tmp_path / "f.json"
+    result = runner.invoke(app, ["replay", str(traces["bare"]), "--out", str(fnd), "--model", str(model_file), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    entry = [i for i in doc["inputs"] if i["role"] == "model"]
+    assert entry and entry[0]["sha256"] == sha256_file(model_file)
+    assert doc["model"]["source"] == "file" and doc["model"]["identified"] and doc["summary"]["v2x_detected"] == []
+
+    def headline(findings: Path) -> str:
+        res = runner.invoke(app, ["report", str(findings), "--json", "-"])
+        assert res.exit_code == 0, res.output
+        return json.loads(res.stdout)["summary"]["headline"]
+
+    assert "Model:" not in headline(fnd)
+    bare = tmp_path / "bare.json"
+    assert runner.invoke(app, ["replay", str(traces["bare"]), "--out", str(bare)]).exit_code == 0
+    assert "Model: the paper's default, not identified." in headline(bare)
+    assert json.loads(bare.read_text())["model"] == {"source": "default", "identified": False,
+                                                     "note": "the paper's default, not identified"}
+    recorded = tmp_path / "recorded.json"
+    assert runner.invoke(app, ["replay", str(traces["recorded"]), "--out", str(recorded)]).exit_code == 0
+    assert json.loads(recorded.read_text())["model"]["source"] == "trace"
+    assert "Model:" not in headline(recorded)
+
+
+def _write(path: Path, text: str) -> Path:
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+@pytest.mark.parametrize(("content", "message"), [
+    (None, "cannot read the model file"),
+    ("{\n  \"modes\": [,\n}", "not a JSON model file (line 2, column"),
+    ("[1, 2]", "a model file holds a JSON object"),
+    ('{"modes": [{"index": 1, "name": "h", "gains": [1, 2], "time_headway_s": 0.5}], '
+     '"engine_time_constant_s": 0.1, "standstill_m": 5}', "invalid or missing field"),
+    (json.dumps({**PlatoonModel().to_json(), "followers": {"2": {"modes": [], "engine_time_constant_s": 0.1,
+                                                                 "standstill_m": 5}}}),
+     "follower model: the mode table is empty"),
+    (json.dumps({**PlatoonModel().to_json(), "followers": {"2": {"modes": PlatoonModel().to_json()["modes"],
+                                                                 "standstill_m": 5}}}),
+     "followers.2: invalid or missing field"),
+])
+def test_bad_model_files_are_named_with_the_place(traces: dict[str, Path], tmp_path: Path,
+                                                   content: str | None, message: str) -> None:
+    path = tmp_path / "MODEL.json"
+    if content is not None:
+        _write(path, content.replace("\\n", "\n"))
+    for command in (["replay", str(traces["bare"]), "--out", str(tmp_path / "f.json")],
+                    ["design"], ["calibrate", "--runs", "2", "--duration", "10", "--rate", "10"]):
+        result = runner.invoke(app, [*command, "--model", str(path)])
+        assert result.exit_code == 3, (command, result.output)
+        assert _flat(str(path)) in _flat(result.output) and _flat(message) in _flat(result.output), result.output
+
+
+def test_design_and_calibrate_take_the_model_and_hash_it(tmp_path: Path) -> None:
+    """design --model: one certified gain per mode for every follower law; calibrate
+    --model: nominal runs of the identified platoon; both record the file's sha256."""
+    law, _ = _law("acc", np.random.default_rng(4))
+    model_file = _write(tmp_path / "MODEL.json", json.dumps(PlatoonModel(followers={2: law}).to_json()))
+    gains = tmp_path / "gains.json"
+    result = runner.invoke(app, ["design", "--model", str(model_file), "--out", str(gains)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(gains.read_text())
+    assert doc["model_source"]["sha256"] == sha256_file(model_file)
+    assert doc["model"]["followers"]["2"] == law.to_json()
+    thresholds = tmp_path / "thr.json"
+    result = runner.invoke(app, ["calibrate", "--model", str(model_file), "--runs", "4", "--duration", "10",
+                                 "--rate", "10", "--out", str(thresholds), "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    tdoc = json.loads(thresholds.read_text())
+    assert [i["sha256"] for i in tdoc["inputs"] if i["role"] == "model"] == [sha256_file(model_file)]
