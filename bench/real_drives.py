@@ -14,7 +14,8 @@ drives in ../shared/data (docs/identification.md records a run).
    while the infrastructure says highway (V2I), or, for a law with a V2V term, receives
    ``u_p + 1 m/s^2`` (V2V FDI): detection, delay after the onset, isolation.
 
-Run: ``python bench/real_drives.py [--data ../shared/data] [--draws 2] [--json OUT]``.
+Run: ``python bench/real_drives.py [--data ../shared/data] [--draws 2] [--skip-known]
+[--skip-real] [--json OUT]``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -63,7 +65,7 @@ def known_laws(draws: int) -> dict:
     out: dict = {}
     for grade in ("clean", "low", "mid", "high"):
         for structure in idf.STRUCTURES:
-            rng = np.random.default_rng(hash((grade, structure)) % 2**32)
+            rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
             inside = total = chosen = 0
             for draw in range(draws):
                 law, true = random_law(structure, rng)
@@ -242,7 +244,10 @@ def real_drives(data: Path) -> dict:
             v = verdicts(spliced, model)
             det = v.get("detected_s", {}).get(str(j))
             onset = t_a - 0.6 * dur
-            attacks[kind] = {"follower": j, "onset_s": round(onset, 2), "detected": det is not None,
+            # A flag before the onset is not a detection of the attack (a false alarm).
+            attacks[kind] = {"follower": j, "onset_s": round(onset, 2),
+                             "detected": det is not None and det >= onset,
+                             "flagged_before_onset": det is not None and det < onset,
                              "delay_s": None if det is None else round(det - onset, 2),
                              "isolated": j in v.get("isolated", []), "flagged": v.get("flagged"),
                              **({"error": v["error"]} if "error" in v else {})}
@@ -262,9 +267,10 @@ def main() -> None:
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
     parser.add_argument("--draws", type=int, default=2)
     parser.add_argument("--skip-known", action="store_true")
+    parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    result = {"real": real_drives(args.data)}
+    result = {} if args.skip_real else {"real": real_drives(args.data)}
     if not args.skip_known:
         result["known_laws"] = known_laws(args.draws)
     if args.json:
