@@ -27,6 +27,7 @@ import sys
 import tempfile
 import time
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -131,16 +132,28 @@ def cut(trace: Trace, t0_s: float, t1_s: float) -> Trace:
 
 def verdicts(trace: Trace, model: PlatoonModel) -> dict:
     options = ReplayOptions()
+    config = options.bank_config(model)
+    gains = "paper"
     try:
-        config = options.bank_config(model)
         config.validate()
-    except ForensicError as err:
-        return {"error": str(err)}
+    except ForensicError:
+        # The paper's gains do not stabilise an observer of some identified law: the gains
+        # of `forensic design --model` (one certified gain per mode for every law).
+        from forensic.design import design_gains
+        from forensic.design_config import load_design_config
+
+        try:
+            designed = design_gains(replace(load_design_config(None), model=model))
+        except ForensicError as err:
+            return {"error": f"paper's gains unstable and design failed: {err}"}
+        config = replace(config, detector_gains={k: d.L for k, d in designed.modes.items()},
+                         isolator_gains={k: d.L for k, d in designed.modes.items()})
+        gains = "designed"
     result = replay(trace, config, 1, calibration=options.calibration())
     o, t = result.outputs, result.inputs.t_s
     return {"flagged": [int(j + 1) for j in np.flatnonzero(o.detected_k[0] >= 0)],
             "detected_s": {str(j + 1): round(float(t[k]), 2) for j, k in enumerate(o.detected_k[0]) if k >= 0},
-            "isolated": [int(j + 1) for j in np.flatnonzero(o.isolated_k[0] >= 0)]}
+            "isolated": [int(j + 1) for j in np.flatnonzero(o.isolated_k[0] >= 0)], "gains": gains}
 
 
 def _law_step(fm: PlatoonModel, mode: int, dt: float):
