@@ -85,7 +85,7 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
                 cols["adot0"].append(np.array([slope[sel[0]]]))
                 cols["dt"].append(np.diff(t[sel]))
                 cols["mode"].append(np.array([mode[sel[0]]]))
-                cols["block"].append(np.array([li * 10**9 + r * 10**5 + int((t[sel[0]] - t_run0) // block_s)]))
+                cols["block"].append(np.array([[li, r, int((t[sel[0]] - t_run0) // block_s)]]))
                 cols["t0"].append(np.array([t[sel[0]]]))
                 cols["t1"].append(np.array([t[sel[-1]]]))
                 cols["log"].append(np.array([li]))
@@ -95,10 +95,10 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
     dt = np.array(cols["dt"])
     dt_ms = np.round(dt * 1e3).astype(np.int64)  # step lengths tabulated to 1 ms
     uniq, dt_index = np.unique(dt_ms, return_inverse=True)
-    _, block = np.unique(np.concatenate(cols["block"]), return_inverse=True)
+    _, block = np.unique(np.concatenate(cols["block"]), axis=0, return_inverse=True)  # (log, run, block)
     return idf.FitData(np.array(cols["y"]), np.array(cols["w"]), np.concatenate(cols["adot0"]),
                        dt_index.reshape(dt.shape), uniq / 1e3, np.concatenate(cols["mode"]).astype(np.int64),
-                       block.astype(np.int64), np.concatenate(cols["t0"]), np.concatenate(cols["t1"]),
+                       block.reshape(-1).astype(np.int64), np.concatenate(cols["t0"]), np.concatenate(cols["t1"]),
                        np.concatenate(cols["log"]).astype(np.int64))
 
 

@@ -7,6 +7,8 @@ import numpy as np
 from scipy import signal as sps
 from scipy.linalg import expm, solve_discrete_lyapunov
 
+from forensic.trace_values import NS_PER_S, ns_to_s, s_to_ns
+
 # --------------------------------------------------------------------------------------
 # The state-variable filter
 # --------------------------------------------------------------------------------------
@@ -27,7 +29,7 @@ class StateVariableFilter:
 
     def step(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(Phi (3,3), g_now (3,), g_next (3,))`` with ``x+ = Phi x + g_now w_k + g_next w_{k+1}``."""
-        key = (int(round(dt_s * 1e9)), first_order)
+        key = (s_to_ns(dt_s), first_order)
         hit = self._cache.get(key)
         if hit is None:
             big = np.zeros((5, 5))
@@ -74,9 +76,9 @@ class StateVariableFilter:
         from forensic.bank_kernel import svf_run
 
         K = w.shape[0]
-        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * 1e9).astype(np.int64)
+        dt_ns = np.round(np.diff(np.asarray(t_s, dtype=float)) * NS_PER_S).astype(np.int64)
         uniq, idx = np.unique(dt_ns, return_inverse=True)
-        steps = [self.step(float(d) / 1e9, first_order) for d in uniq] or [self.step(0.1, first_order)]
+        steps = [self.step(ns_to_s(d), first_order) for d in uniq] or [self.step(0.1, first_order)]
         tables = tuple(np.array([s[i] for s in steps]) for i in range(3))
         dt_index = np.zeros(K, dtype=np.int64)
         dt_index[:K - 1] = idx
@@ -112,6 +114,18 @@ class StateVariableFilter:
         P = P_xi + np.outer(g1, g1)
         lag1 = Phi @ P_xi + np.outer(Bd, g1)
         return P, lag1
+
+    def hold_mismatch(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """Covariance of the difference between the states of a held (zero-order) and an
+        interpolated (first-order) reading of the same unit-variance white samples, and its
+        lag-one covariance: (3, 3) each. What a residual combining interpolated readings
+        misses of a controller that held its noisy readings between samples."""
+        Phi, g0f, g1f = self.step(dt_s, True)
+        _, g0z, g1z = self.step(dt_s, False)
+        d0 = g1f - g1z
+        dB = (Phi @ g1f + g0f) - (Phi @ g1z + g0z)
+        Q = solve_discrete_lyapunov(Phi, np.outer(dB, dB))
+        return np.outer(d0, d0) + Q, np.outer(dB, d0) + Phi @ Q
 
 
 def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:

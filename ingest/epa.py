@@ -217,8 +217,7 @@ class EpaIngester(Ingester):
         """
         if len(paths) != 1:
             raise IngestError(f"epa: ingest one drive schedule at a time (got {len(paths)})")
-        if options.vehicle or options.platoon or options.length:
-            raise IngestError("epa: a drive schedule is one leader; --vehicle/--platoon/--length do not apply")
+        options.refuse_selection("epa: a drive schedule is one leader")
         path = Path(paths[0])
         data = _read(path, options.limits.max_line_bytes)
         lines = _lines(data)
@@ -247,7 +246,7 @@ class EpaIngester(Ingester):
             "pos_m": pos, "speed_mps": v, "accel_mps2": accel,
         }).with_columns(pl.lit(None, pl.Float64).alias("gap_m"))
         account.kept = frame.height
-        account.check(options.strict)
+        account.check(options.strict, options.name("strict"))
         record = input_record(path, PRODUCER, options.to_json())
         record["rows"] = account.rows_json()
         record["schedule"] = {

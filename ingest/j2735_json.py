@@ -24,6 +24,7 @@ from typing import Any
 
 from forensic.errors import IngestError
 from forensic.trace import Trace
+from forensic.trace_values import NS_PER_S
 from ingest.carma import expand
 from ingest.registry import Ingester, IngestOptions, read_head, register
 from ingest.v2x_common import WarningLog
@@ -60,7 +61,7 @@ def iso_ns(text: Any) -> int:
         frac = int(m.group(1).ljust(9, "0"))
         s = s[:m.start()] + s[m.end():]
     dt = datetime.fromisoformat(s.replace("Z", "+00:00"))
-    return int(dt.timestamp()) * 1_000_000_000 + frac
+    return int(dt.timestamp()) * NS_PER_S + frac
 
 
 def _opt(obj: Any, path: str, what: str) -> float | None:
@@ -151,7 +152,7 @@ def read_ode_lines(path: Path, col: RawCollector) -> None:
                 parse_record(col, n, rec, where)
             except (json.JSONDecodeError, UnicodeDecodeError) as err:
                 if col.strict:
-                    raise IngestError(f"{path}: {where}: not JSON ({err}) (--strict)") from None
+                    raise IngestError(f"{path}: {where}: not JSON ({err}) ({col.strict_name})") from None
                 col.log.file.rejected["undecodable"] += 1
                 col.warnings.add(str(path), where, f"not JSON ({err}); line rejected", key="undecodable",
                                  code="undecodable")
@@ -174,7 +175,7 @@ def _lines(handle: Any, path: Path) -> Any:
 def _malformed(col: RawCollector, path: Path, where: str, text: str) -> None:
     col.log.file.rejected["malformed"] += 1
     if col.strict:
-        raise IngestError(f"{path}: {where}: {text} (--strict)")
+        raise IngestError(f"{path}: {where}: {text} ({col.strict_name})")
     col.warnings.add(str(path), where, f"{text}; line rejected", key="malformed", code="malformed")
 
 
@@ -217,7 +218,7 @@ class J2735JsonIngester(Ingester):
         for p in expand(paths, _accept):
             if not p.is_file():
                 raise IngestError(f"{p}: no such file")
-            col = RawCollector(lambda _t: None, "ingest.j2735_json", p, warnings, options.strict)
+            col = RawCollector(lambda _t: None, "ingest.j2735_json", p, warnings, options.strict, options.name("strict"))
             read_ode_lines(p, col)
             if not col.log.speed.t_ns:
                 raise IngestError(f"{p}: no own BSM (recordType bsmTx / bsmSource EV) with a speed: the vehicle's "

@@ -13,6 +13,7 @@ from __future__ import annotations
 import io
 import mmap
 import struct
+from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
@@ -46,6 +47,9 @@ _READERS: dict[int, Any] = {
 #: Fixed part of a chunk record: start/end time, uncompressed size, CRC, compression length.
 _CHUNK_FIXED = 8 + 8 + 8 + 4 + 4
 _COMPRESSIONS = (b"", b"zstd", b"lz4")
+#: A message record's fixed fields: channel id, sequence, log time, publish time.
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+_MESSAGE_FIXED = _MESSAGE_HEAD.size
 
 
 class Broken(Exception):
@@ -96,16 +100,17 @@ def parse_fields(opcode: int, body: bytes) -> McapRecord | None:
     Raises:
         Broken: a field overruns the body or does not decode (offset 0; the caller locates).
     """
-    if opcode == _MESSAGE_OPCODE:
-        cls: Any = Message
-    else:
-        cls = _READERS.get(opcode)
+    if opcode == _MESSAGE_OPCODE:  # the bulk of a log: its fixed fields unpacked at once
+        if len(body) < _MESSAGE_FIXED:
+            raise Broken(0, f"record (opcode 0x{opcode:02x}) fields overrun its declared length {len(body)}")
+        channel_id, sequence, log_time, publish_time = _MESSAGE_HEAD.unpack_from(body)
+        return Message(channel_id=channel_id, log_time=log_time, data=body[_MESSAGE_FIXED:],
+                       publish_time=publish_time, sequence=sequence)
+    cls: Any = _READERS.get(opcode)
     if cls is None:
         return None
     stream = _Strict(io.BytesIO(body))
     try:
-        if cls is Message:
-            return Message.read(stream, len(body))
         record: McapRecord = cls.read(stream)
         return record
     except (EndOfFile, struct.error):
@@ -218,5 +223,31 @@ def resync(mm: mmap.mmap, pos: int) -> int | None:
         return q
 
 
-__all__ = ["CHUNK_OPCODE", "Broken", "ChunkHead", "chunk_records", "parse_fields", "plausible_at",
+
+def indexed_counts(mm: mmap.mmap, chunk_index: dict[int, ChunkIndex], chunk_offset: int) -> Counter[int] | None:
+    """Messages per channel of the chunk at ``chunk_offset``, from the summary's chunk index
+    (``chunk_index``: chunk start offset -> its entry) and the message index records it points
+    to; None when they cannot be read."""
+    ci = chunk_index.get(chunk_offset)
+    if ci is None:
+        return None
+    size = len(mm)
+    counts: Counter[int] = Counter()
+    for channel_id, off in ci.message_index_offsets.items():
+        if off + 9 > size:
+            return None
+        opcode, length = struct.unpack_from("<BQ", mm, off)
+        if opcode != 0x07 or length > size - off - 9:
+            return None
+        try:
+            record = parse_fields(opcode, bytes(mm[off + 9:off + 9 + length]))
+        except Broken:
+            return None
+        if not isinstance(record, MessageIndex) or record.channel_id != channel_id:
+            return None
+        counts[channel_id] += len(record.records)
+    return counts
+
+
+__all__ = ["CHUNK_OPCODE", "Broken", "ChunkHead", "chunk_records", "indexed_counts", "parse_fields", "plausible_at",
            "read_chunk", "resync"]

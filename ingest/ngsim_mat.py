@@ -36,6 +36,7 @@ import polars as pl
 from forensic.errors import IngestError
 from forensic.provenance import input_record
 from forensic.trace import Trace, conform, new_metadata
+from forensic.trace_values import NS_PER_S
 from ingest.accounting import RowAccount
 from ingest.epa import derive
 from ingest.registry import Ingester, IngestOptions, register
@@ -177,8 +178,7 @@ class NgsimMatIngester(Ingester):
         """
         if len(paths) != 1:
             raise IngestError(f"ngsim-mat: ingest one platoon file at a time (got {len(paths)})")
-        if options.vehicle or options.platoon or options.length:
-            raise IngestError("ngsim-mat: the file is one platoon; --vehicle/--platoon/--length do not apply")
+        options.refuse_selection("ngsim-mat: the file is one platoon")
         path = Path(paths[0])
         length_m = float(options.extra.get("vehicle_length_m", 0.0))
         if not np.isfinite(length_m) or length_m < 0:
@@ -207,7 +207,7 @@ class NgsimMatIngester(Ingester):
         for j in range(n):
             arr = cells[n - 1 - j][keep]
             if j == 0:
-                _, pos = derive(t_ns / 1e9, arr[:, 0])
+                _, pos = derive(t_ns / NS_PER_S, arr[:, 0])
                 gap = np.full(keep.size, np.nan)
             else:
                 pos = pos - arr[:, 2]
@@ -228,7 +228,7 @@ class NgsimMatIngester(Ingester):
                          f"gap_m is NGSIM Space_Headway minus an assumed uniform vehicle length of "
                          f"{length_m:g} m (the file has no vehicle lengths)")
         account.kept = frame.height
-        account.check(options.strict)
+        account.check(options.strict, options.name("strict"))
         record = input_record(path, PRODUCER, {**options.to_json(), "vehicle_length_m": length_m})
         record["rows"] = account.rows_json()
         record["platoon"] = _summary(cells, n, frames, keep, length_m)

@@ -162,8 +162,7 @@ class OpenAccIngester(Ingester):
         """
         if len(paths) != 1:
             raise IngestError(f"openacc: ingest one file at a time (got {len(paths)})")
-        if options.vehicle or options.platoon or options.length:
-            raise IngestError("openacc: the file is one platoon; --vehicle/--platoon/--length do not apply")
+        options.refuse_selection("openacc: the file is one platoon")
         path = Path(paths[0])
         text = _read(path, options.limits.max_line_bytes).decode("utf-8", errors="replace")
         rows = _csv_rows(text)
@@ -205,7 +204,7 @@ class OpenAccIngester(Ingester):
             }).with_columns(pl.col("gap_m").fill_nan(None)))
         frame = conform(pl.concat(parts))
         account.kept = len(t_s)
-        account.check(options.strict)
+        account.check(options.strict, options.name("strict"))
         record = input_record(path, PRODUCER, options.to_json())
         record["rows"] = account.rows_json()
         record["rows_unit"] = f"CSV data rows (one row = one 0.1 s sample of all {cols.k} vehicles)"
