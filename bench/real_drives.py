@@ -15,7 +15,7 @@ drives in ../shared/data (docs/identification.md records a run).
    ``u_p + 1 m/s^2`` (V2V FDI): detection, delay after the onset, isolation.
 
 Run: ``python bench/real_drives.py [--data ../shared/data] [--draws 2] [--skip-known]
-[--skip-real] [--json OUT]``.
+[--skip-real] [--grades clean,low,mid,high] [--json OUT]``.
 """
 
 from __future__ import annotations
@@ -62,9 +62,9 @@ def random_law(structure: str, rng: np.random.Generator) -> tuple[FollowerModel,
                          p["engine_time_constant_s"], p["standstill_m"]), p
 
 
-def known_laws(draws: int) -> dict:
+def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "high")) -> dict:
     out: dict = {}
-    for grade in ("clean", "low", "mid", "high"):
+    for grade in grades:
         for structure in idf.STRUCTURES:
             rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
             inside = total = chosen = 0
@@ -281,11 +281,12 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=2)
     parser.add_argument("--skip-known", action="store_true")
     parser.add_argument("--skip-real", action="store_true")
+    parser.add_argument("--grades", default="clean,low,mid,high", help="impairment grades of the known-law runs")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     result = {} if args.skip_real else {"real": real_drives(args.data)}
     if not args.skip_known:
-        result["known_laws"] = known_laws(args.draws)
+        result["known_laws"] = known_laws(args.draws, tuple(args.grades.split(",")))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
 
