@@ -205,7 +205,8 @@ def _r(x: float) -> float | None:
 
 
 def follower_model(fit: idf.Fit, base: PlatoonModel) -> FollowerModel:
-    """The identified follower law (modes the fit did not see: the base model's)."""
+    """The identified follower law (modes the fit did not see: ``base``'s, the follower's
+    law before identification)."""
     modes = dict(base.modes)
     for m, p in fit.params.items():
         if m in modes:
@@ -248,7 +249,7 @@ def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence
             fit, report = identify_follower(data, logs, structures)
         except ModelError as err:
             raise ModelError(f"follower {i}: {err}") from None
-        fitted[i] = follower_model(fit, base)
+        fitted[i] = follower_model(fit, base.for_follower(i))
         reports[str(i)] = report
     model = replace(base, followers=fitted)
     section = {

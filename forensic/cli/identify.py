@@ -91,7 +91,7 @@ def identify_command(
     from forensic.cli.progress import progress
 
     with progress(f"identifying {len(followers) if followers else len(ids) - 1} followers", quiet=as_json):
-        model, section = identify(logs, base.for_follower(0) if base.followers else base, followers, window_s)
+        model, section = identify(logs, base, followers, window_s)
     section["vehicle_ids"] = ids
     doc = {**model.to_json(), "identification": section}
     text = dumps_deterministic(doc)

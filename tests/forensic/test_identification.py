@@ -246,3 +246,17 @@ def test_design_and_calibrate_take_the_model_and_hash_it(tmp_path: Path) -> None
     assert result.exit_code == 0, result.output
     tdoc = json.loads(thresholds.read_text())
     assert [i["sha256"] for i in tdoc["inputs"] if i["role"] == "model"] == [sha256_file(model_file)]
+
+
+def test_followers_not_identified_keep_the_recorded_law(traces: dict[str, Path], tmp_path: Path) -> None:
+    """The recorded trace's model has its own law for follower 2: identifying follower 1
+    only keeps it (and the platoon's own law as the base)."""
+    from forensic.replay import model_of
+    from forensic.trace import read_trace
+
+    recorded = model_of(read_trace(traces["recorded"]))
+    out = tmp_path / "MODEL.json"
+    assert runner.invoke(app, ["identify", str(traces["recorded"]), "--out", str(out), "--vehicles", "1"]).exit_code == 0
+    model, _ = load_model_file(out)
+    assert model.followers[2] == recorded.followers[2]
+    assert set(model.followers) == {1, 2} and model.modes == recorded.modes
