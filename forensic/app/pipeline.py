@@ -91,7 +91,8 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
     # long trace costs little wall time of its own.
     with ThreadPoolExecutor(max_workers=1) as hasher:
         digest = hasher.submit(sha256_file, trace_path)
-        model = model_of(trace)
+        model, model_info = options.platoon_model(model_of(trace),
+                                                  bool((trace.meta.get("platoon") or {}).get("model")))
         if require_mode and options.mode is None and trace.frame["mode_ref"].null_count() == trace.frame.height:
             raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
                               "recorded) and no default mode given")
@@ -99,7 +100,7 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
         result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
         doc = write_findings(result, trace, trace_path, findings_out,
                              extra_inputs=[(role, p) for role, p in options.input_files()],
-                             trace_sha256=digest.result())
+                             trace_sha256=digest.result(), model_info=model_info)
     return Replayed(doc, config, findings_out)
 
 
