@@ -170,10 +170,8 @@ def test_the_cli_tells_its_flag_for_a_setting() -> None:
 
 # ----------------------------------------------------------------------------- time units
 
-#: Modules that still convert ns <-> s with their own literal, each being rewritten by its
-#: owner on another branch (the observer bank); its conversions move onto
-#: forensic.trace_values when that lands.
-NS_LITERAL_PENDING = {"forensic/observer.py"}
+#: Modules that still convert ns <-> s with their own literal (none left).
+NS_LITERAL_PENDING: set[str] = set()
 
 
 def ns_per_s_literals(path: Path) -> list[int]:
