@@ -143,6 +143,7 @@ class LawCoefficients:
     engine_pred: np.ndarray  # on the predecessor's true acceleration: - (a_p + Sigma a_p')
     measured_pred_accel: np.ndarray
     constant: float
+    ff_u: float = 1.0  # weight of the V2V control received (the isolator's input)
 
     @property
     def own_accel(self) -> np.ndarray:
@@ -150,23 +151,38 @@ class LawCoefficients:
         return self.engine_own + self.measured_own_accel
 
 
-def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = False) -> LawCoefficients:
-    """``rho = T u' + c u - [the controller's right-hand side]`` on the filtered states.
+def law_coefficients(model: PlatoonModel, mode: int, leader_predecessor: bool = False, follower: int | None = None,
+                     predecessor_engine_s: float | None = None) -> LawCoefficients:
+    """``rho = tau u' + c u - [the controller's right-hand side]`` on the filtered states.
+
+    The law of follower ``follower`` (its own modes, engine lag and standstill distance,
+    :meth:`PlatoonModel.for_follower`; the platoon's when None) in the controller's form::
+
+        tau u' + c u = k_p (h - s - T v) + k_d (v_p - v - T a) + k_dd (a_p + (T/Sigma - 1) a)
+                       + ff_u u_p + ff_a a_p,      c = 1 + T k_dd / Sigma
+
+    (``tau = T`` and ``ff_u = 1``, ``ff_a = 0`` for the paper's CACC; ``ff_u = 0`` for an ACC).
 
     Args:
-        model: the platoon model (gains and headway of ``mode``, ``Sigma``, standstill).
+        model: the platoon model.
         mode: the mode index.
         leader_predecessor: the predecessor is the leader, whose control is ``u_0 = a_0``
             (the paper's convention), not ``a_0 + Sigma a_0'``.
+        follower: the follower's index (1-based), for a platoon with per-follower laws.
+        predecessor_engine_s: the predecessor's engine lag, s (its control is recovered
+            through it); None: the follower's own.
     """
-    m = model.mode(mode)
+    own = model.for_follower(follower) if follower is not None else model
+    m = own.mode(mode)
     kp, kd, kdd = m.gains
-    T, sig = m.time_headway_s, model.engine_time_constant_s
+    T, tau, sig = m.time_headway_s, m.law_tau_s, own.engine_time_constant_s
+    sig_p = sig if predecessor_engine_s is None else float(predecessor_engine_s)
     c = 1.0 + T * kdd / sig
     return LawCoefficients(
-        engine_own=np.array([c, T + c * sig, T * sig]),
+        engine_own=np.array([c, tau + c * sig, tau * sig]),
         measured_own_accel=np.array([kd * T - kdd * (T / sig - 1.0), 0.0, 0.0]),
         gap=np.array([-kp, 0.0, 0.0]), own_speed=np.array([kp * T + kd, 0.0, 0.0]),
         pred_speed=np.array([-kd, 0.0, 0.0]),
-        engine_pred=-np.array([1.0, 0.0 if leader_predecessor else sig, 0.0]),
-        measured_pred_accel=np.array([-kdd, 0.0, 0.0]), constant=kp * model.standstill_m)
+        engine_pred=-m.ff_u * np.array([1.0, 0.0 if leader_predecessor else sig_p, 0.0]),
+        measured_pred_accel=np.array([-(kdd + m.ff_a), 0.0, 0.0]), constant=kp * own.standstill_m,
+        ff_u=m.ff_u)

@@ -281,7 +281,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         pending: list[tuple[int, str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         for m in sorted(model.modes):
             sel = _tm(modes == m)[:, :, None] & settled  # (K, B, n)
-            coef = [law_coefficients(model, m, leader_predecessor=(i == 0)) for i in range(n)]
+            coef = [law_coefficients(model, m, leader_predecessor=(i == 0), follower=i + 1,
+                                     predecessor_engine_s=model.for_follower(i).engine_time_constant_s if i else None)
+                    for i in range(n)]
 
             def vec(name: str, coef: list[LawCoefficients] = coef) -> np.ndarray:
                 return np.stack([getattr(c, name) for c in coef], axis=-1)  # (3, n)
@@ -310,7 +312,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                     r = own_engine + meas + pred_engine
                     target = r_t
                 else:
-                    cands = [own_engine + meas - Xr[:, 0] for Xr in X.received]
+                    ff_u = np.array([cf.ff_u for cf in coef])  # (n,): 0 for an ACC
+                    cands = [own_engine + meas - ff_u * Xr[:, 0] for Xr in X.received]
                     r = cands[0]
                     for c in cands[1:]:
                         r = np.where(np.abs(c) < np.abs(r), c, r)

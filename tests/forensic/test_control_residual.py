@@ -229,3 +229,37 @@ def test_invalid_noise_options_are_refused() -> None:
                 NoiseOptions(min_deviation_mps2=float("nan")), NoiseOptions(threshold_margin=0.0)):
         with pytest.raises(ConfigError, match="noise-aware detector"):
             BankConfig(variant="control-residual", noise=bad).validate()
+
+
+def test_each_follower_is_judged_by_its_own_law() -> None:
+    """A nominal heterogeneous platoon (other gains and engine lag, an ACC, a CACC feeding
+    forward the acceleration): with each follower's own law the noise-aware detector flags
+    no one; with the paper's law it flags followers whose law differs."""
+    from tests.forensic.test_bank_heterogeneous import _het_scenario, heterogeneous_model
+
+    sc = replace(_het_scenario(), attacks=(), mode_schedule=(), uncertainty=Uncertainty(std=0.0))
+    tr = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=0)
+    _, inp = trace_to_inputs(tr, 1.0)
+    own = run_bank(inp, BankConfig(variant="control-residual", model=heterogeneous_model()))
+    paper = run_bank(inp, BankConfig(variant="control-residual"))
+    assert (own.detected_k < 0).all()
+    assert set(np.flatnonzero(paper.detected_k[0] >= 0) + 1) & {2, 4, 5}
+
+
+def test_law_coefficients_of_an_acc_and_a_law_time_constant() -> None:
+    from forensic.model import HIGHWAY, FollowerModel
+
+    acc = FollowerModel({1: replace(HIGHWAY, ff_u=0.0, ff_a=0.5, law_time_constant_s=0.8)}, 0.3, 4.0)
+    model = PlatoonModel(modes={1: HIGHWAY}, followers={2: acc})
+    c2 = law_coefficients(model, 1, follower=2, predecessor_engine_s=0.1)
+    kp, kd, kdd = HIGHWAY.gains
+    T, sig = HIGHWAY.time_headway_s, 0.3
+    c = 1 + T * kdd / sig
+    assert c2.engine_own == pytest.approx([c, 0.8 + c * sig, 0.8 * sig])
+    assert c2.engine_pred == pytest.approx([0.0, 0.0, 0.0]) and c2.ff_u == 0.0
+    assert c2.measured_pred_accel[0] == pytest.approx(-(kdd + 0.5))
+    assert c2.constant == pytest.approx(kp * 4.0)
+    one, plat = law_coefficients(model, 1, follower=1), law_coefficients(model, 1)  # follower 1: the platoon's law
+    for name in ("engine_own", "measured_own_accel", "gap", "own_speed", "pred_speed", "engine_pred",
+                 "measured_pred_accel"):
+        assert np.array_equal(getattr(one, name), getattr(plat, name)), name
