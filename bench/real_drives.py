@@ -39,7 +39,7 @@ from forensic.app.options import ReplayOptions
 from forensic.errors import ForensicError
 from forensic.identification_run import LogSignals, follower_data, identify
 from forensic.impairments import GRADES
-from forensic.model import URBAN, FollowerModel, PlatoonModel, follower_matrices
+from forensic.model import PlatoonModel, follower_matrices
 from forensic.observer import recovered_control
 from forensic.profiles import builtin_profile, profile_from_trace
 from forensic.replay import replay, trace_to_inputs
@@ -51,17 +51,6 @@ FORENSIC = str(Path(sys.executable).with_name("forensic"))
 SCALE = np.array([0.05, 0.01, 0.02])
 
 
-def random_law(structure: str, rng: np.random.Generator) -> tuple[FollowerModel, dict[str, float]]:
-    p = {"kp": rng.uniform(0.15, 0.4), "kd": rng.uniform(0.6, 1.4),
-         "kdd": rng.uniform(0.5, 2.0) if structure.startswith("cacc") else 0.0,
-         "T": rng.uniform(0.5, 1.2), "standstill_m": rng.uniform(2.0, 6.0),
-         "engine_time_constant_s": rng.uniform(0.1, 0.4),
-         "ff_u": rng.uniform(0.7, 1.0) if structure == "cacc-u" else 0.0,
-         "ff_a": rng.uniform(0.5, 1.0) if structure == "cacc-a" else 0.0}
-    return FollowerModel({1: idf.driving_mode(structure, 1, p, "highway"), 2: URBAN},
-                         p["engine_time_constant_s"], p["standstill_m"]), p
-
-
 def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "high")) -> dict:
     out: dict = {}
     for grade in grades:
@@ -69,7 +58,7 @@ def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "hi
             rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
             inside = total = chosen = 0
             for draw in range(draws):
-                law, true = random_law(structure, rng)
+                law, true = idf.random_follower_law(structure, rng)
                 sc = Scenario("id", "", n_vehicles=3, mode=1, duration_s=300.0, rate_hz=10.0,
                               uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers={2: law}),
                               impairments=GRADES[grade])
@@ -110,7 +99,7 @@ def ingest(data: Path, folder: Path) -> dict[str, Trace]:
         out = folder / f"{name}.parquet"
         subprocess.run([FORENSIC, "ingest", str(path), "--out", str(out)], check=True, capture_output=True)
         leader = profile_from_trace(read_trace(out))
-        followers = {i: random_law(s, rng)[0] for i, s in enumerate(("cacc-u", "acc", "cacc-u", "human"), start=1)}
+        followers = {i: idf.random_follower_law(s, rng)[0] for i, s in enumerate(("cacc-u", "acc", "cacc-u", "human"), start=1)}
         sc = Scenario(f"{name}-led", "", n_vehicles=5, mode=1, duration_s=600.0, rate_hz=10.0,
                       uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers=followers))
         logs[f"{name}-led (simulated, known laws)"] = simulate(sc, leader, seed=1)

@@ -31,7 +31,7 @@ from scipy.optimize import least_squares
 from scipy.stats import chi2
 
 from forensic.errors import ModelError
-from forensic.model import DrivingMode, follower_matrices
+from forensic.model import URBAN, DrivingMode, FollowerModel, follower_matrices
 
 STRUCTURES = ("cacc-u", "cacc-a", "acc", "human")
 #: The law time constant of the ``human`` structure (a static law, to the bank: 50 ms).
@@ -122,6 +122,19 @@ def driving_mode(structure: str, index: int, p: dict[str, float], name: str = "i
     return DrivingMode(index, name, (p["kp"], p["kd"], p.get("kdd", 0.0)), p["T"],
                        ff_u=p.get("ff_u", 0.0), ff_a=p.get("ff_a", 0.0),
                        law_time_constant_s=HUMAN_TAU_S if structure == "human" else None)
+
+
+def random_follower_law(structure: str, rng: np.random.Generator) -> tuple[FollowerModel, dict[str, float]]:
+    """A random follower law of ``structure`` (its highway mode; the paper's urban mode) and
+    its true parameters: the draws of the recovery studies (tests, bench/real_drives.py)."""
+    p = {"kp": rng.uniform(0.15, 0.4), "kd": rng.uniform(0.6, 1.4),
+         "kdd": rng.uniform(0.5, 2.0) if structure.startswith("cacc") else 0.0,
+         "T": rng.uniform(0.5, 1.2), "standstill_m": rng.uniform(2.0, 6.0),
+         "engine_time_constant_s": rng.uniform(0.1, 0.4),
+         "ff_u": rng.uniform(0.7, 1.0) if structure == "cacc-u" else 0.0,
+         "ff_a": rng.uniform(0.5, 1.0) if structure == "cacc-a" else 0.0}
+    mode = driving_mode(structure, 1, p, "highway")
+    return FollowerModel({1: mode, 2: URBAN}, p["engine_time_constant_s"], p["standstill_m"]), p
 
 
 def _tables(layout: _Layout, x: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from forensic import identification as idf
 from forensic.cli.app import app
 from forensic.identification_run import LogSignals, follower_data, identify
-from forensic.model import URBAN, FollowerModel, PlatoonModel, load_model_file
+from forensic.model import URBAN, PlatoonModel, load_model_file
 from forensic.profiles import builtin_profile
 from forensic.provenance import sha256_file
 from forensic.replay import trace_to_inputs
@@ -28,18 +28,6 @@ def _flat(text: str) -> str:
     """Output without whitespace or box drawing (the console wraps long lines)."""
     return "".join(text.replace("│", "").split())
 SCALE = np.array([0.05, 0.01, 0.02])
-
-
-def _law(structure: str, rng: np.random.Generator) -> tuple[FollowerModel, dict[str, float]]:
-    """A random follower law of a structure and its true parameters."""
-    p = {"kp": rng.uniform(0.15, 0.4), "kd": rng.uniform(0.6, 1.4),
-         "kdd": rng.uniform(0.5, 2.0) if structure.startswith("cacc") else 0.0,
-         "T": rng.uniform(0.5, 1.2), "standstill_m": rng.uniform(2.0, 6.0),
-         "engine_time_constant_s": rng.uniform(0.1, 0.4),
-         "ff_u": rng.uniform(0.7, 1.0) if structure == "cacc-u" else 0.0,
-         "ff_a": rng.uniform(0.5, 1.0) if structure == "cacc-a" else 0.0}
-    mode = idf.driving_mode(structure, 1, p, "highway")
-    return FollowerModel({1: mode, 2: URBAN}, p["engine_time_constant_s"], p["standstill_m"]), p
 
 
 def _simulated(model: PlatoonModel, seed: int, n_vehicles: int = 3, duration_s: float = 300.0,
@@ -66,7 +54,7 @@ def test_known_parameters_are_recovered_within_their_intervals(structure: str) -
     rng = np.random.default_rng(idf.STRUCTURES.index(structure))
     inside, total = 0, 0
     for draw in range(5):
-        law, true = _law(structure, rng)
+        law, true = idf.random_follower_law(structure, rng)
         trace = _simulated(PlatoonModel(followers={2: law}), seed=draw)
         data = follower_data([LogSignals("sim", trace_to_inputs(trace, 1.0)[1])], 2, PlatoonModel())
         fit = idf.fit_structure(data, structure, SCALE, starts=2)
@@ -84,8 +72,8 @@ def test_structure_is_chosen_by_heldout_bic_and_the_model_replays_quietly() -> N
     structures, and the bank with the identified model flags nobody on the nominal log,
     where the paper's model flags both."""
     rng = np.random.default_rng(7)
-    acc, _ = _law("acc", rng)
-    human, _ = _law("human", rng)
+    acc, _ = idf.random_follower_law("acc", rng)
+    human, _ = idf.random_follower_law("human", rng)
     true = PlatoonModel(followers={2: acc, 3: human})
     trace = _simulated(true, seed=3, n_vehicles=4)
     inputs = trace_to_inputs(trace, 1.0)[1]
@@ -111,7 +99,7 @@ def test_an_attacked_stretch_is_rejected_or_windowed_out() -> None:
     from forensic.attacks import Attack
 
     rng = np.random.default_rng(11)
-    law, _ = _law("acc", rng)
+    law, _ = idf.random_follower_law("acc", rng)
     trace = _simulated(PlatoonModel(followers={2: law}), seed=1,
                        attacks=(Attack("v2i", "fdi", (2,), 240.0, mode=2),))
     logs = [LogSignals("sim", trace_to_inputs(trace, 1.0)[1])]
@@ -127,7 +115,7 @@ def test_an_attacked_stretch_is_rejected_or_windowed_out() -> None:
 def traces(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     """A nominal heterogeneous platoon (model recorded) and the same log without a model."""
     folder = tmp_path_factory.mktemp("identify")
-    law, _ = _law("acc", np.random.default_rng(2))
+    law, _ = idf.random_follower_law("acc", np.random.default_rng(2))
     trace = _simulated(PlatoonModel(followers={2: law}), seed=0, duration_s=240.0)
     recorded = folder / "recorded.parquet"
     write_trace(trace, recorded)
@@ -232,7 +220,7 @@ def test_bad_model_files_are_named_with_the_place(traces: dict[str, Path], tmp_p
 def test_design_and_calibrate_take_the_model_and_hash_it(tmp_path: Path) -> None:
     """design --model: one certified gain per mode for every follower law; calibrate
     --model: nominal runs of the identified platoon; both record the file's sha256."""
-    law, _ = _law("acc", np.random.default_rng(4))
+    law, _ = idf.random_follower_law("acc", np.random.default_rng(4))
     model_file = _write(tmp_path / "MODEL.json", json.dumps(PlatoonModel(followers={2: law}).to_json()))
     gains = tmp_path / "gains.json"
     result = runner.invoke(app, ["design", "--model", str(model_file), "--out", str(gains)])
