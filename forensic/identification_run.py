@@ -174,6 +174,8 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
     first = next(iter(fit.params))
     report = {
         "structure": best,
+        "v2v_term": best in V2V_STRUCTURES,
+        "law": LAW_KIND[best],
         "criterion": (f"BIC on held-out blocks (two-fold: even/odd blocks of up to {idf.BLOCK_S:g} s): "
                       "N log(RSS/n) + k log N, N windows, n normalised residuals; lowest wins") if held else
                      ("BIC in sample (the log is too short for two halves of every structure): "
@@ -184,6 +186,7 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
                   for m, p in fit.params.items()},
         "shared": {k: _interval(fit.params[first][k], fit.se[first][k]) for k in idf.SHARED},
         "intervals": "95 %: estimate +- 1.96 se; sandwich covariance of the Huber fit clustered by window",
+        "at_bound": at_bound(fit),
         "fit": {"residual_std": {c: _r(float(np.std(fit.residual[..., j]))) for j, c in enumerate(idf.CHANNELS)},
                 "residual_scale": {c: _r(float(fit.scale[j])) for j, c in enumerate(idf.CHANNELS)},
                 "residual_units": "simulation error over a window from its measured start (m, m/s, m/s^2)",
@@ -196,6 +199,30 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
         "segments_rejected": _blocks_report(data, logs, np.array(sorted(rejected), dtype=np.int64), rejected),
     }
     return fit, report
+
+
+#: Structures whose law has a V2V term (the predecessor's control or acceleration, received).
+V2V_STRUCTURES = ("cacc-u", "cacc-a")
+#: What each structure's law is, as a report states it.
+LAW_KIND = {"cacc-u": "a CACC law (V2V feed-forward of the predecessor's control)",
+            "cacc-a": "a CACC law (V2V feed-forward of the predecessor's acceleration)",
+            "acc": "not a CACC law: an ACC law, no V2V term",
+            "human": "not a CACC law: linear car-following (a human driver), no V2V term"}
+
+
+def at_bound(fit: idf.Fit) -> list[str]:
+    """The parameters whose estimate sits at a bound of the search (``"1.T"``: mode 1's
+    ``T``; ``"standstill_m"``: a shared one): not identified by the data, only limited."""
+    out: list[str] = []
+    first = next(iter(fit.params))
+    for m, p in fit.params.items():
+        for name, value in p.items():
+            if name in idf.SHARED and m != first:
+                continue
+            lo, hi = idf.BOUNDS[name]
+            if min(abs(value - lo), abs(value - hi)) <= 1e-6 * max(1.0, abs(hi - lo)):
+                out.append(name if name in idf.SHARED else f"{m}.{name}")
+    return out
 
 
 def _r(x: float) -> float | None:

@@ -433,6 +433,23 @@ def load_model_file(path: str | os.PathLike[str]) -> tuple[PlatoonModel, dict]:
     ident = data.get("identification")
     info: dict = {"path": str(p), "sha256": hashlib.sha256(raw).hexdigest(), "identified": isinstance(ident, dict)}
     if isinstance(ident, dict):
-        info["structures"] = {str(k): v.get("structure") for k, v in (ident.get("followers") or {}).items()
-                              if isinstance(v, dict)}
+        reports = {str(k): v for k, v in (ident.get("followers") or {}).items() if isinstance(v, dict)}
+        info["structures"] = {k: v.get("structure") for k, v in reports.items()}
+        info["followers"] = {k: _fit_summary(v) for k, v in reports.items()}
     return model, info
+
+
+def _fit_summary(report: dict) -> dict:
+    """What a findings file states of one identified follower: its law (a CACC law or
+    not), the fit's error per channel and whiteness, and the parameters left at a bound."""
+    raw_fit = report.get("fit")
+    fit: dict = raw_fit if isinstance(raw_fit, dict) else {}
+    raw_white = fit.get("whiteness")
+    white: dict = raw_white if isinstance(raw_white, dict) else {}
+    structure = report.get("structure")
+    v2v = report.get("v2v_term", structure in ("cacc-u", "cacc-a"))
+    return {"structure": structure, "cacc_law": bool(v2v),
+            "law": report.get("law"), "residual_std": fit.get("residual_std"),
+            "windows": fit.get("windows"), "whiteness_p": white.get("p_value"),
+            "criterion": "in sample" if "in sample" in str(report.get("criterion", "")) else "held-out blocks",
+            "at_bound": report.get("at_bound", [])}

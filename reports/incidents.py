@@ -313,6 +313,26 @@ def evidence_identity(bundle: Bundle) -> dict[str, Any]:
     }
 
 
+def identified_model_phrase(info: dict[str, Any]) -> str:
+    """" Model: identified ..." for a findings file replayed with an identified model: which
+    followers' laws are not CACC laws, and the size of the fit's acceleration error."""
+    followers = info.get("followers") or {}
+    if not followers:
+        return " Model: identified."
+    other = sorted(int(k) for k, f in followers.items() if not f.get("cacc_law"))
+    errors = [f["residual_std"]["accel_mps2"] for f in followers.values()
+              if isinstance(f.get("residual_std"), dict) and f["residual_std"].get("accel_mps2") is not None]
+    text = " Model: identified"
+    if other:
+        kinds = sorted({str(followers[str(i)].get("structure")) for i in other})
+        text += (f"; the law of follower{'s' if len(other) > 1 else ''} {', '.join(map(str, other))} "
+                 f"({' or '.join(kinds)}) has no V2V term, not a CACC law")
+    if errors:
+        lo, hi = min(errors), max(errors)
+        text += f"; fit error in acceleration {lo:.2f}" + (f"-{hi:.2f}" if hi - lo >= 0.005 else "") + " m/s^2"
+    return text + "."
+
+
 def _list(ix: list[int]) -> str:
     return ("vehicle " if len(ix) == 1 else "vehicles ") + ", ".join(str(i) for i in ix)
 
@@ -329,8 +349,10 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
             if e["category"] == "corroboration"]
     monitored = sum(1 for v in vehicles if v["monitored"])
     verdict = findings_verdict(fnd)
+    model_info = fnd.get("model") or {}
     if verdict is Verdict.MODEL_DEPARTURE:
-        headline = (f"Departures from the CACC model on {_list(attacked)} (first at {fmt_s(first)}); "
+        which = "the identified model" if model_info.get("identified") else "the CACC model"
+        headline = (f"Departures from {which} on {_list(attacked)} (first at {fmt_s(first)}); "
                     "no V2X message was recorded, so the platoon may not run CACC: not evidence of an "
                     "attack by itself.")
     elif verdict is Verdict.ATTACK:
@@ -351,8 +373,10 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         headline = f"No attack detected on the {monitored} monitored vehicles."
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
-    if (fnd.get("model") or {}).get("source") == "default":
+    if model_info.get("source") == "default":
         headline += " Model: the paper's default, not identified."
+    elif model_info.get("identified"):
+        headline += identified_model_phrase(model_info)
     damaged = integrity["status"] == "damaged"
     if verdict.flagged and damaged:
         pct = integrity["readable_percent"]

@@ -91,6 +91,19 @@ def test_structure_is_chosen_by_heldout_bic_and_the_model_replays_quietly() -> N
     assert (ob.run_bank(inputs, ob.BankConfig()).detected_k[0, 1:] >= 0).all()
 
 
+def test_the_report_names_parameters_left_at_a_bound_and_whether_the_law_is_cacc() -> None:
+    from forensic.identification_run import LAW_KIND, at_bound
+
+    lo_kp, hi_t = idf.BOUNDS["kp"][0], idf.BOUNDS["T"][1]
+    params = {m: {"kp": lo_kp, "kd": 0.7, "T": hi_t if m == 1 else 1.0, "standstill_m": 3.0,
+                  "engine_time_constant_s": idf.BOUNDS["engine_time_constant_s"][1]} for m in (1, 2)}
+    fit = idf.Fit("acc", params, params, np.zeros((1, 2, 3)), np.ones(3), 5, np.zeros(5))
+    assert at_bound(fit) == ["1.kp", "1.T", "engine_time_constant_s", "2.kp"]
+    params[1]["T"] = 1.2
+    assert "1.T" not in at_bound(fit)
+    assert {s for s, text in LAW_KIND.items() if text.startswith("not a CACC law")} == {"acc", "human"}
+
+
 def test_an_attacked_stretch_is_rejected_or_windowed_out() -> None:
     """A V2I attack on follower 2 from 240 s (it runs the urban law while the log says
     highway): its blocks are rejected (named in the report), and --window before it
@@ -175,7 +188,15 @@ def test_replay_with_model_hashes_it_and_the_headline_says_when_there_is_none(tr
         assert res.exit_code == 0, res.output
         return json.loads(res.stdout)["summary"]["headline"]
 
-    assert "Model:" not in headline(fnd)
+    # The report states the identified model and its fit, and whether each law is a CACC law.
+    rep = json.loads(model_file.read_text())["identification"]["followers"]["2"]
+    stated = doc["model"]["followers"]["2"]
+    assert stated["structure"] == rep["structure"] and stated["residual_std"] == rep["fit"]["residual_std"]
+    assert stated["cacc_law"] == (rep["structure"] in ("cacc-u", "cacc-a")) and stated["law"] == rep["law"]
+    text = headline(fnd)
+    assert "Model: identified" in text and "the paper's default" not in text
+    assert (f"follower 2 ({rep['structure']}) has no V2V term, not a CACC law" in text) == (not stated["cacc_law"])
+    assert f"fit error in acceleration {rep['fit']['residual_std']['accel_mps2']:.2f} m/s^2" in text
     bare = tmp_path / "bare.json"
     assert runner.invoke(app, ["replay", str(traces["bare"]), "--out", str(bare)]).exit_code == 0
     assert "Model: the paper's default, not identified." in headline(bare)
