@@ -27,7 +27,6 @@ import sys
 import tempfile
 import time
 import zlib
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +41,10 @@ from forensic.impairments import GRADES
 from forensic.model import PlatoonModel, follower_matrices
 from forensic.observer import recovered_control
 from forensic.profiles import builtin_profile, profile_from_trace
-from forensic.replay import replay, trace_to_inputs
+from forensic.replay import trace_to_inputs
 from forensic.scenarios import Scenario, Uncertainty
 from forensic.simulator import simulate
-from forensic.trace import Trace, read_trace
+from forensic.trace import Trace, read_trace, write_trace
 
 FORENSIC = str(Path(sys.executable).with_name("forensic"))
 SCALE = np.array([0.05, 0.01, 0.02])
@@ -78,8 +77,9 @@ def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "hi
     return out
 
 
-def ingest(data: Path, folder: Path) -> dict[str, Trace]:
-    """The real logs (NGSIM lanes, OpenACC) and UDDS/HWFET-led heterogeneous platoons."""
+def ingest(data: Path, folder: Path, grades: tuple[str, ...] = ("clean",)) -> dict[str, Trace]:
+    """The real logs (NGSIM lanes, OpenACC) and UDDS/HWFET-led heterogeneous platoons
+    recorded at each impairment grade of ``grades``."""
     logs: dict[str, Trace] = {}
     for lane in (1, 2, 3, 4):
         src = data / "ngsim_i80_platoons" / f"lane_{lane}.mat"
@@ -100,9 +100,11 @@ def ingest(data: Path, folder: Path) -> dict[str, Trace]:
         subprocess.run([FORENSIC, "ingest", str(path), "--out", str(out)], check=True, capture_output=True)
         leader = profile_from_trace(read_trace(out))
         followers = {i: idf.random_follower_law(s, rng)[0] for i, s in enumerate(("cacc-u", "acc", "cacc-u", "human"), start=1)}
-        sc = Scenario(f"{name}-led", "", n_vehicles=5, mode=1, duration_s=600.0, rate_hz=10.0,
-                      uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers=followers))
-        logs[f"{name}-led (simulated, known laws)"] = simulate(sc, leader, seed=1)
+        for grade in grades:
+            sc = Scenario(f"{name}-led", "", n_vehicles=5, mode=1, duration_s=600.0, rate_hz=10.0,
+                          uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers=followers),
+                          impairments=GRADES[grade])
+            logs[f"{name}-led (simulated, known laws, {grade})"] = simulate(sc, leader, seed=1)
     return logs
 
 
@@ -119,30 +121,109 @@ def cut(trace: Trace, t0_s: float, t1_s: float) -> Trace:
     return Trace(f, trace.meta)
 
 
-def verdicts(trace: Trace, model: PlatoonModel) -> dict:
-    options = ReplayOptions()
-    config = options.bank_config(model)
-    gains = "paper"
+def _gains_file(model: PlatoonModel, folder: Path) -> Path | None:
+    """None when the paper's gains stabilise every observer of ``model``; else a gains file
+    of ``forensic design --model`` (one certified gain per mode for every follower law)."""
     try:
-        config.validate()
+        ReplayOptions().bank_config(model).validate()
+        return None
     except ForensicError:
-        # The paper's gains do not stabilise an observer of some identified law: the gains
-        # of `forensic design --model` (one certified gain per mode for every law).
-        from forensic.design import design_gains
-        from forensic.design_config import load_design_config
+        pass
+    model_file = folder / "unstable-model.json"
+    model_file.write_text(json.dumps(model.to_json()))
+    out = folder / "designed-gains.json"
+    p = subprocess.run([FORENSIC, "design", "--model", str(model_file), "--out", str(out)], capture_output=True, text=True)
+    if p.returncode != 0:
+        raise ForensicError(f"paper's gains unstable and design failed: {p.stderr.strip()[-300:]}")
+    return out
 
-        try:
-            designed = design_gains(replace(load_design_config(None), model=model))
-        except ForensicError as err:
-            return {"error": f"paper's gains unstable and design failed: {err}"}
-        config = replace(config, detector_gains={k: d.L for k, d in designed.modes.items()},
-                         isolator_gains={k: d.L for k, d in designed.modes.items()})
-        gains = "designed"
-    result = replay(trace, config, 1, calibration=options.calibration())
-    o, t = result.outputs, result.inputs.t_s
-    return {"flagged": [int(j + 1) for j in np.flatnonzero(o.detected_k[0] >= 0)],
-            "detected_s": {str(j + 1): round(float(t[k]), 2) for j, k in enumerate(o.detected_k[0]) if k >= 0},
-            "isolated": [int(j + 1) for j in np.flatnonzero(o.isolated_k[0] >= 0)], "gains": gains}
+
+def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, gains: Path | None = None) -> dict:
+    """``forensic replay`` of ``trace`` (the CLI, default options but the variant): per
+    follower the flag, its time, the isolation, the largest ``r_c`` over ``J_DS``, and for
+    the noise-aware variants the largest control deviation ``|rho|`` against its threshold."""
+    src, out = folder / "replayed.parquet", folder / "findings.json"
+    write_trace(trace, src)
+    cmd = [FORENSIC, "replay", str(src), "--out", str(out), "--variant", variant]
+    cmd += ["--model", str(model_file)] if model_file else []
+    cmd += ["--gains", str(gains)] if gains else []
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if not out.is_file() or p.returncode > 2:
+        return {"error": p.stderr.strip()[-300:]}
+    d = json.loads(out.read_text())
+    res = pl.read_parquet(folder / "findings.residuals.parquet")
+    jds = float(d["config"]["thresholds"]["J_DS"])
+    per: dict = {}
+    for v in d["vehicles"]:
+        i = v["index"]
+        if i == 0:
+            continue
+        r = res.filter(pl.col("vehicle") == i)
+        rc = r["r_c"].drop_nulls()
+        row = {"peak_over_threshold": round(float(rc.max()) / jds, 2) if rc.len() else None,
+               "evaluated_fraction": v.get("evaluated_fraction")}
+        if "u_dev_mps2" in r.columns and v.get("noise"):
+            u = r["u_dev_mps2"].drop_nulls().to_numpy()
+            mode1 = v["noise"]["filters"][0]["modes"]["1"]
+            row.update(max_abs_rho_mps2=round(float(np.abs(u).max()), 3) if u.size else None,
+                       rms_rho_mps2=round(float(np.sqrt(np.mean(u**2))), 3) if u.size else None,
+                       threshold_mps2=mode1["threshold_mps2"], noise_sigma_rho_mps2=mode1["sigma_rho_mps2"])
+        per[str(i)] = row
+    return {"flagged": d["summary"]["v2x_detected"], "isolated": d["summary"]["v2i_isolated"],
+            "detected_s": {str(v["index"]): v["v2x_detected_s"] for v in d["vehicles"] if v["v2x_detected_s"] is not None},
+            "verdict": d["summary"]["verdict"], "gains": "designed" if gains else "paper", "followers": per}
+
+
+def consistency(trace: Trace) -> dict:
+    """Model-free checks of a log's kinematics, per follower: RMS of ``a - v'`` (the
+    accelerometer against the speed's slope) and of ``h' - (v_p - v)`` (the gap's slope
+    against the relative speed), and the largest drift of the gap from the integrated
+    relative speed. Any law's observer reads these inconsistencies as departures."""
+    out = {}
+    frame = trace.frame.sort(["vehicle", "t_ns"])
+    parts = [frame.filter(pl.col("vehicle") == i) for i in range(trace.n_vehicles)]
+    for i in range(1, trace.n_vehicles):
+        p, q = parts[i], parts[i - 1]
+        t = p["t_ns"].to_numpy() / 1e9
+        v, a, h, vp = (p["speed_mps"].to_numpy(), p["accel_mps2"].to_numpy(), p["gap_m"].to_numpy(),
+                       q["speed_mps"].to_numpy())
+        rel = vp - v
+        drift = h - h[0] - np.concatenate([[0.0], np.cumsum(0.5 * (rel[1:] + rel[:-1]) * np.diff(t))])
+        out[str(i)] = {"rms_a_minus_dv_dt_mps2": round(float(np.sqrt(np.mean((a - np.gradient(v, t)) ** 2))), 3),
+                       "rms_dh_dt_minus_rel_speed_mps": round(float(np.sqrt(np.mean((np.gradient(h, t) - rel) ** 2))), 3),
+                       "max_gap_drift_m": round(float(np.abs(drift).max()), 2)}
+    return out
+
+
+def best_linear_law(fit: Trace, test: Trace) -> dict:
+    """The best static linear car-following law ``a(t) = c0 h + c1 v + c2 (v_p - v) + c3``
+    at a reaction delay of 0, 0.5, 1 or 1.5 s, least squares on ``fit`` (delay chosen there):
+    its acceleration error on ``fit`` and on the disjoint ``test``. No law of that family
+    does better on the fit segment; on ``test`` it says how well any such law predicts."""
+    def signals(trace: Trace, i: int) -> tuple[np.ndarray, ...]:
+        f = trace.frame.sort("t_ns")
+        p, q = f.filter(pl.col("vehicle") == i), f.filter(pl.col("vehicle") == i - 1)
+        return p["gap_m"].to_numpy(), p["speed_mps"].to_numpy(), p["accel_mps2"].to_numpy(), q["speed_mps"].to_numpy()
+
+    out = {}
+    for i in range(1, fit.n_vehicles):
+        (h, v, a, vp), (th, tv, ta, tvp) = signals(fit, i), signals(test, i)
+        best = None
+        for d in (0, 5, 10, 15):
+            X = np.column_stack([h[:h.size - d], v[:h.size - d], (vp - v)[:h.size - d], np.ones(h.size - d)])
+            beta = np.linalg.lstsq(X, a[d:], rcond=None)[0]
+            r_in = a[d:] - X @ beta
+            Xt = np.column_stack([th[:th.size - d], tv[:th.size - d], (tvp - tv)[:th.size - d], np.ones(th.size - d)])
+            r_out = ta[d:] - Xt @ beta
+            row = {"delay_s": d / 10, "rms_fit_mps2": round(float(np.sqrt(np.mean(r_in**2))), 3),
+                   "r2_fit": round(1.0 - float(np.mean(r_in**2) / np.var(a[d:])), 3),
+                   "rms_test_mps2": round(float(np.sqrt(np.mean(r_out**2))), 3),
+                   "max_abs_test_mps2": round(float(np.abs(r_out).max()), 3),
+                   "accel_std_mps2": round(float(np.std(a)), 3)}
+            if best is None or row["rms_fit_mps2"] < best["rms_fit_mps2"]:
+                best = row
+        out[str(i)] = best
+    return out
 
 
 def _law_step(fm: PlatoonModel, mode: int, dt: float):
@@ -157,20 +238,14 @@ def _law_step(fm: PlatoonModel, mode: int, dt: float):
     return E[:4, :4], E[:4, 4:6] - E[:4, 6:8], E[:4, 6:8], E[:4, 8:10]
 
 
-def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str) -> Trace:
-    """Re-simulate followers ``j..n`` from ``t_a`` (s from the log's start) through their
-    identified laws, follower ``j`` attacked (``v2i``: its urban law; ``v2v``: ``u_p + 1``)."""
-    x = trace_to_inputs(trace, 1.0, 1)[1]
-    t = x.t_s
-    K, n = t.size, x.gap_m.shape[2] - 1
-    k_a = int(np.searchsorted(t, t_a))
-    h, v, a = (np.copy(arr[0]) for arr in (x.gap_m, x.speed_mps, x.accel_mps2))
-    u_rx = np.copy(x.u_rx_mps2[0])
-    u = np.zeros((K, n + 1))
-    u[:, 0] = a[:, 0]
-    for i in range(1, n + 1):
-        fm = model.for_follower(i)
-        u[:, i] = recovered_control(a[:, i], t, fm.engine_time_constant_s)
+def _resimulate(model: PlatoonModel, j: int, k_a: int, t: np.ndarray, log: tuple[np.ndarray, ...],
+                kind: str | None) -> tuple[np.ndarray, ...]:
+    """Followers ``j..n`` re-simulated from sample ``k_a`` through their identified laws,
+    from the log's state there, driven by the log's follower ``j - 1``; follower ``j``
+    attacked by ``kind`` (None: nominal). Returns ``(h, v, a, u_rx)`` (copies of the log's
+    before ``k_a`` and for the followers ahead of ``j``)."""
+    h, v, a, u, u_rx = (np.copy(x) for x in log)
+    K, n = t.size, h.shape[1] - 1
     for i in range(j, n + 1):
         fm = model.for_follower(i)
         mode = 2 if (kind == "v2i" and i == j) else 1
@@ -185,6 +260,37 @@ def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str) -> 
             w1 = np.array([v[k + 1, i - 1], a[k + 1, i - 1]])
             state = P @ state + G0 @ w0 + G1 @ w1 + Gz @ np.array([up, 1.0])
             h[k + 1, i], v[k + 1, i], a[k + 1, i], u[k + 1, i] = state
+    return h, v, a, u_rx
+
+
+def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str, how: str = "effect") -> Trace:
+    """An attack on follower ``j`` from ``t_a`` (s from the log's start; ``v2i``: it runs its
+    urban law; ``v2v``: it receives ``u_p + 1``), through the identified laws of followers
+    ``j..n``, spliced into the log.
+
+    ``how``: ``replace`` writes the re-simulated followers over the log (after the onset
+    they are then as smooth as the model: no driver noise, no model error); ``effect`` adds
+    the attack's effect (re-simulated attacked minus re-simulated nominal, from the same
+    state and inputs) to the logged followers, which keep their own deviations from the law
+    and their sensor errors."""
+    x = trace_to_inputs(trace, 1.0, 1)[1]
+    t = x.t_s
+    K, n = t.size, x.gap_m.shape[2] - 1
+    k_a = int(np.searchsorted(t, t_a))
+    h, v, a = (np.copy(arr[0]) for arr in (x.gap_m, x.speed_mps, x.accel_mps2))
+    u_rx = np.copy(x.u_rx_mps2[0])
+    u = np.zeros((K, n + 1))
+    u[:, 0] = a[:, 0]
+    for i in range(1, n + 1):
+        u[:, i] = recovered_control(a[:, i], t, model.for_follower(i).engine_time_constant_s)
+    log = (h, v, a, u, u_rx)
+    att = _resimulate(model, j, k_a, t, log, kind)
+    if how == "replace":
+        h, v, a, u_rx = att
+    else:
+        nom = _resimulate(model, j, k_a, t, log, None)
+        h, v, a = (lg + at - nm for lg, at, nm in zip(log[:3], att[:3], nom[:3], strict=True))
+        u_rx = att[3]
     t_ns = np.asarray(trace.frame["t_ns"].unique().sort())
     rows = []
     for i in range(n + 1):
@@ -198,70 +304,138 @@ def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str) -> 
         if i >= 1:
             cols["gap_m"] = h[idx, i]
             cols["v2v_u_rx_mps2"] = u_rx[idx, i]
-        rows.append(part.with_columns([pl.Series(k, c) for k, c in cols.items()]))
+        rows.append(part.with_columns([pl.Series(k, c, nan_to_null=True) for k, c in cols.items()]))
     meta = json.loads(json.dumps(trace.meta))
     meta["platoon"]["model"] = None
     return Trace(pl.concat(rows).sort(["vehicle", "t_ns"]), meta)
 
 
-def real_drives(data: Path) -> dict:
+def _laws(section: dict) -> dict:
+    def est(block: dict, name: str) -> list:
+        return [block[name]["estimate"], block[name]["ci95"]] if name in block else []
+
+    return {i: {"structure": r["structure"], "cacc_law": r["v2v_term"], "at_bound": r["at_bound"],
+                **{k: est(r["modes"]["1"], k) for k in ("kp", "kd", "kdd", "T", "ff_u", "ff_a") if k in r["modes"]["1"]},
+                "standstill_m": est(r["shared"], "standstill_m"),
+                "sigma_s": est(r["shared"], "engine_time_constant_s"),
+                "fit_residual_std": r["fit"]["residual_std"], "windows": r["fit"]["windows"],
+                "criterion": "in sample" if "in sample" in r["criterion"] else "held-out",
+                "rejected_blocks": len(r["segments_rejected"]), "ljung_box_p": r["fit"]["whiteness"]["p_value"]}
+            for i, r in section["followers"].items()}
+
+
+def _attack(trace: Trace, model: PlatoonModel, model_file: Path, j: int, t_a: float, kind: str, how: str,
+            window: tuple[float, float], variants: tuple[str, ...], folder: Path, gains: Path | None,
+            nominal: dict) -> dict:
+    spliced = cut(splice(trace, model, j, t_a, kind, how), *window)
+    onset = t_a - window[0]
+    out: dict = {"follower": j, "onset_s": round(onset, 2)}
+    for variant in variants:
+        v = verdicts(spliced, model_file, variant, folder, gains)
+        det = v.get("detected_s", {}).get(str(j))
+        # A flag before the onset is not a detection of the attack (a false alarm); nor is a
+        # flag of a follower the nominal replay of the same segment flags too.
+        quiet = str(j) not in nominal[variant]["identified"].get("detected_s", {})
+        out[variant] = {"detected": det is not None and det >= onset and quiet,
+                        "flagged_after_onset": det is not None and det >= onset,
+                        "flagged_in_nominal_replay": not quiet,
+                        "flagged_before_onset": det is not None and det < onset,
+                        "delay_s": None if det is None else round(det - onset, 2),
+                        "isolated": j in v.get("isolated", []), "flagged": v.get("flagged"),
+                        **({"error": v["error"]} if "error" in v else {})}
+    return out
+
+
+def real_drives(data: Path, variants: tuple[str, ...], splits: tuple[str, ...], grades: tuple[str, ...],
+                only: tuple[str, ...] = ()) -> dict:
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        logs = ingest(data, Path(tmp))
-    for name, trace in logs.items():
-        trace = with_mode(trace)
-        dur = trace.duration_s
-        fit_part, test_part = cut(trace, 0.0, 0.6 * dur), cut(trace, 0.6 * dur, dur)
-        started = time.perf_counter()
-        inputs = trace_to_inputs(fit_part, 1.0, 1)[1]
-        try:
-            model, section = identify([LogSignals(name, inputs)], PlatoonModel())
-        except ForensicError as err:
-            out[name] = {"error": str(err)}
-            print(f"{name}: identification failed: {err}", flush=True)
-            continue
-        seconds = time.perf_counter() - started
-        laws = {i: {"structure": r["structure"],
-                    "T_s": r["modes"]["1"]["T"]["estimate"], "T_ci95": r["modes"]["1"]["T"]["ci95"],
-                    "kp": r["modes"]["1"]["kp"]["estimate"], "kp_ci95": r["modes"]["1"]["kp"]["ci95"],
-                    "kd": r["modes"]["1"]["kd"]["estimate"], "kd_ci95": r["modes"]["1"]["kd"]["ci95"],
-                    "standstill_m": r["shared"]["standstill_m"]["estimate"],
-                    "standstill_ci95": r["shared"]["standstill_m"]["ci95"],
-                    "sigma_s": r["shared"]["engine_time_constant_s"]["estimate"],
-                    "sigma_ci95": r["shared"]["engine_time_constant_s"]["ci95"],
-                    "windows": r["fit"]["windows"], "rejected_blocks": len(r["segments_rejected"]),
-                    "ljung_box_p": r["fit"]["whiteness"]["p_value"]}
-                for i, r in section["followers"].items()}
-        ident = verdicts(test_part, model)
-        paper = verdicts(test_part, PlatoonModel())
-        attacks = {}
-        n = trace.n_vehicles - 1
-        j = max(1, n // 2)
-        t_a = 0.6 * dur + 0.3 * (0.4 * dur)
-        for kind in ("v2i", "v2v"):
-            if kind == "v2v" and model.for_follower(j).mode(1).ff_u == 0.0:
-                attacks[kind] = {"applicable": False, "reason": f"follower {j}'s identified law has no u_p term"}
+        folder = Path(tmp)
+        logs = ingest(data, folder, grades)
+        for name, trace in logs.items():
+            if only and not any(o in name for o in only):
                 continue
-            spliced = cut(splice(trace, model, j, t_a, kind), 0.6 * dur, dur)
-            v = verdicts(spliced, model)
-            det = v.get("detected_s", {}).get(str(j))
-            onset = t_a - 0.6 * dur
-            # A flag before the onset is not a detection of the attack (a false alarm).
-            attacks[kind] = {"follower": j, "onset_s": round(onset, 2),
-                             "detected": det is not None and det >= onset,
-                             "flagged_before_onset": det is not None and det < onset,
-                             "delay_s": None if det is None else round(det - onset, 2),
-                             "isolated": j in v.get("isolated", []), "flagged": v.get("flagged"),
-                             **({"error": v["error"]} if "error" in v else {})}
-        out[name] = {"duration_s": round(dur, 1), "identify_s": round(seconds, 1), "laws": laws,
-                     "replay_identified": ident, "replay_paper": paper, "attacks": attacks}
-        print(f"{name}: {dur:.0f} s, identified in {seconds:.0f} s: "
-              + "; ".join(f"{i} {law['structure']} T {law['T_s']:.2f} s [{law['T_ci95'][0]:.2f}, {law['T_ci95'][1]:.2f}]"
-                          for i, law in laws.items())
-              + f"\n  replay of the last 40 %: identified model flags {ident.get('flagged', ident.get('error'))}; "
-              f"paper's flags {paper.get('flagged', paper.get('error'))}"
-              + "".join(f"\n  spliced {k}: {a}" for k, a in attacks.items()), flush=True)
+            trace = with_mode(trace)
+            dur = trace.duration_s
+            entry: dict = {"duration_s": round(dur, 1), "consistency": consistency(trace)}
+            print(f"{name}: {dur:.0f} s; kinematic consistency per follower (rms a - v', rms h' - (v_p - v), "
+                  "max gap drift): " + "; ".join(f"{i} {c['rms_a_minus_dv_dt_mps2']:.2f} {c['rms_dh_dt_minus_rel_speed_mps']:.2f} "
+                                                f"{c['max_gap_drift_m']:.1f}" for i, c in entry["consistency"].items()), flush=True)
+            for split in splits if "simulated" not in name else splits[:1]:
+                fit_w, test_w = ((0.0, 0.6 * dur), (0.6 * dur, dur)) if split == "first" else ((0.4 * dur, dur), (0.0, 0.4 * dur))
+                fit_part, test_part = cut(trace, *fit_w), cut(trace, *test_w)
+                started = time.perf_counter()
+                try:
+                    model, section = identify([LogSignals(name, trace_to_inputs(fit_part, 1.0, 1)[1])], PlatoonModel())
+                except ForensicError as err:
+                    entry[split] = {"error": str(err)}
+                    print(f"  {split}: identification failed: {err}", flush=True)
+                    continue
+                seconds = time.perf_counter() - started
+                model_file = folder / f"model-{split}.json"
+                model_file.write_text(json.dumps({**model.to_json(), "identification": section}))
+                try:
+                    gains = _gains_file(model, folder)
+                except ForensicError as err:
+                    entry[split] = {"error": str(err), "laws": _laws(section)}
+                    print(f"  {split}: {err}", flush=True)
+                    continue
+                res: dict = {"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
+                             "identify_s": round(seconds, 1), "laws": _laws(section),
+                             "best_linear_law": best_linear_law(fit_part, test_part), "replay": {}, "attacks": {}}
+                for variant in variants:
+                    res["replay"][variant] = {"identified": verdicts(test_part, model_file, variant, folder, gains),
+                                              "paper": verdicts(test_part, None, variant, folder)}
+                n = trace.n_vehicles - 1
+                j = max(1, n // 2)
+                t_a = test_w[0] + 0.3 * (test_w[1] - test_w[0])
+                v2v = [i for i in range(1, n + 1) if model.for_follower(i).mode(1).ff_u != 0.0]
+                for kind in ("v2i", "v2v"):
+                    target = j if kind == "v2i" else (v2v[len(v2v) // 2] if v2v else None)
+                    if target is None:
+                        res["attacks"][kind] = {"applicable": False, "reason": "no follower's identified law reads the "
+                                                "V2V control (no u_p term): an FDI on a message the law ignores changes nothing the "
+                                                "vehicle does, so its kinematics cannot show it"}
+                        continue
+                    res["attacks"][kind] = {how: _attack(trace, model, model_file, target, t_a, kind, how, test_w, variants,
+                                                         folder, gains, res["replay"]) for how in ("replace", "effect")}
+                entry[split] = res
+                _print_split(split, res, variants)
+            out[name] = entry
     return out
+
+
+def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
+    print(f"  fit on {res['fit_s']} s, replay on {res['test_s']} s (identified in {res['identify_s']:.0f} s):", flush=True)
+    for i, law in res["laws"].items():
+        bl = res["best_linear_law"][i]
+        print(f"    {i}: {law['structure']} T {law['T'][0]:.2f} [{law['T'][1][0]:.2f}, {law['T'][1][1]:.2f}] at bound "
+              f"{law['at_bound']}; fit error a {law['fit_residual_std']['accel_mps2']:.2f} m/s^2 ({law['criterion']}); "
+              f"best linear law a error fit {bl['rms_fit_mps2']:.2f} (R2 {bl['r2_fit']:.2f}) test {bl['rms_test_mps2']:.2f} "
+              f"max {bl['max_abs_test_mps2']:.2f} (a std {bl['accel_std_mps2']:.2f})", flush=True)
+    for variant in variants:
+        for which in ("identified", "paper"):
+            v = res["replay"][variant][which]
+            if "error" in v:
+                print(f"    {variant} {which}: {v['error']}", flush=True)
+                continue
+            rows = []
+            for i, f in v["followers"].items():
+                cell = f"{i}{'F' if int(i) in v['flagged'] else '-'} x{f['peak_over_threshold']}"
+                if "max_abs_rho_mps2" in f:
+                    cell += f" |rho| {f['max_abs_rho_mps2']} / thr {f['threshold_mps2']:.2f}"
+                rows.append(cell)
+            print(f"    {variant:17s} {which:10s} ({v['gains']} gains) flagged {v['flagged']}: " + "; ".join(rows), flush=True)
+    for kind, a in res["attacks"].items():
+        if not a.get("applicable", True):
+            print(f"    spliced {kind}: not applicable ({a['reason']})", flush=True)
+            continue
+        for how, r in a.items():
+            print(f"    spliced {kind} ({how}) on {r['follower']} at {r['onset_s']} s: " + "; ".join(
+                f"{var} " + ("detected" if r[var]["detected"] else "flagged before onset" if r[var]["flagged_before_onset"]
+                             else "flagged after onset, but also in the nominal replay" if r[var]["flagged_after_onset"]
+                             else "missed") + f" delay {r[var]['delay_s']} isolated {r[var]['isolated']}"
+                for var in variants), flush=True)
 
 
 def main() -> None:
@@ -271,9 +445,17 @@ def main() -> None:
     parser.add_argument("--skip-known", action="store_true")
     parser.add_argument("--skip-real", action="store_true")
     parser.add_argument("--grades", default="clean,low,mid,high", help="impairment grades of the known-law runs")
+    parser.add_argument("--variants", default="recovered-control,control-residual,combined",
+                        help="variants the real drives are replayed with")
+    parser.add_argument("--splits", default="first,last",
+                        help="first: fit on the first 60 %%, replay the last 40 %%; last: fit on the last 60 %%, replay the first 40 %%")
+    parser.add_argument("--led-grades", default="clean,mid", help="impairment grades of the UDDS/HWFET-led platoons")
+    parser.add_argument("--only", default="", help="only the logs whose name contains one of these (comma-separated)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    result = {} if args.skip_real else {"real": real_drives(args.data)}
+    result = {} if args.skip_real else {"real": real_drives(
+        args.data, tuple(args.variants.split(",")), tuple(args.splits.split(",")), tuple(args.led_grades.split(",")),
+        tuple(x for x in args.only.split(",") if x))}
     if not args.skip_known:
         result["known_laws"] = known_laws(args.draws, tuple(args.grades.split(",")))
     if args.json:

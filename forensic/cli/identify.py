@@ -108,6 +108,9 @@ def identify_command(
         console_err.print(
             f"follower {i} ({ids[int(i)]}): {rep['structure']}; standstill {p['standstill_m']['estimate']:.3g} m, "
             f"engine lag {p['engine_time_constant_s']['estimate']:.3g} s; {modes}; "
-            f"{rep['fit']['windows']} windows, {len(rep['segments_rejected'])} blocks rejected",
+            f"{rep['fit']['windows']} windows, {len(rep['segments_rejected'])} blocks rejected; "
+            f"fit error {rep['fit']['residual_std']['accel_mps2']:.3g} m/s^2 in acceleration"
+            + (f"; at a bound of the search (not identified): {', '.join(rep['at_bound'])}" if rep["at_bound"] else "")
+            + ("" if rep["v2v_term"] else "; no V2V term: not a CACC law"),
             markup=False)
     console_err.print(f"wrote {out}", markup=False)
