@@ -138,7 +138,8 @@ def _gains_file(model: PlatoonModel, folder: Path) -> Path | None:
     return out
 
 
-def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, gains: Path | None = None) -> dict:
+def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, gains: Path | None = None,
+             after_s: float | None = None) -> dict:
     """``forensic replay`` of ``trace`` (the CLI, default options but the variant): per
     follower the flag, its time, the isolation, the largest ``r_c`` over ``J_DS``, and for
     the noise-aware variants the largest control deviation ``|rho|`` against its threshold."""
@@ -162,6 +163,14 @@ def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, 
         rc = r["r_c"].drop_nulls()
         row = {"peak_over_threshold": round(float(rc.max()) / jds, 2) if rc.len() else None,
                "evaluated_fraction": v.get("evaluated_fraction")}
+        # The raw peak (r_c; for the noise-aware variants |rho|, m/s^2): thresholds derived
+        # for each log differ between a log and its spliced copy.
+        raw = "u_dev_mps2" if "u_dev_mps2" in r.columns else "r_c"
+        whole = r[raw].drop_nulls().abs()
+        row["raw_peak"] = float(whole.max()) if whole.len() else None
+        if after_s is not None:
+            late = r.filter(pl.col("t_s") >= after_s)[raw].drop_nulls().abs()
+            row["raw_peak_after"] = float(late.max()) if late.len() else None
         if "u_dev_mps2" in r.columns and v.get("noise"):
             u = r["u_dev_mps2"].drop_nulls().to_numpy()
             mode1 = v["noise"]["filters"][0]["modes"]["1"]
@@ -331,8 +340,13 @@ def _attack(trace: Trace, model: PlatoonModel, model_file: Path, j: int, t_a: fl
     onset = t_a - window[0]
     out: dict = {"follower": j, "onset_s": round(onset, 2)}
     for variant in variants:
-        v = verdicts(spliced, model_file, variant, folder, gains)
+        v = verdicts(spliced, model_file, variant, folder, gains, after_s=onset)
         det = v.get("detected_s", {}).get(str(j))
+        # Could any threshold tell them apart? The attacked follower's peak after the onset
+        # against its peak over the whole nominal replay (> 1: a threshold between the two
+        # is quiet on the nominal drive and flags the attack, for this follower alone).
+        peak = (v.get("followers") or {}).get(str(j), {}).get("raw_peak_after")
+        base = (nominal[variant]["identified"].get("followers") or {}).get(str(j), {}).get("raw_peak")
         # A flag before the onset is not a detection of the attack (a false alarm); nor is a
         # flag of a follower the nominal replay of the same segment flags too.
         quiet = str(j) not in nominal[variant]["identified"].get("detected_s", {})
@@ -342,6 +356,7 @@ def _attack(trace: Trace, model: PlatoonModel, model_file: Path, j: int, t_a: fl
                         "flagged_before_onset": det is not None and det < onset,
                         "delay_s": None if det is None else round(det - onset, 2),
                         "isolated": j in v.get("isolated", []), "flagged": v.get("flagged"),
+                        "attacked_peak_over_nominal_peak": round(peak / base, 3) if peak and base else None,
                         **({"error": v["error"]} if "error" in v else {})}
     return out
 
@@ -435,6 +450,7 @@ def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
                 f"{var} " + ("detected" if r[var]["detected"] else "flagged before onset" if r[var]["flagged_before_onset"]
                              else "flagged after onset, but also in the nominal replay" if r[var]["flagged_after_onset"]
                              else "missed") + f" delay {r[var]['delay_s']} isolated {r[var]['isolated']}"
+                f" peak/nominal peak {r[var]['attacked_peak_over_nominal_peak']}"
                 for var in variants), flush=True)
 
 
