@@ -138,14 +138,22 @@ def _gains_file(model: PlatoonModel, folder: Path) -> Path | None:
     return out
 
 
+#: The pseudo-variant replayed with thresholds taken from the fit segment's own replay.
+FIT_THRESHOLDS = "recovered-control+fit-thresholds"
+
+
 def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, gains: Path | None = None,
-             after_s: float | None = None) -> dict:
+             after_s: float | None = None, thresholds: dict | None = None) -> dict:
     """``forensic replay`` of ``trace`` (the CLI, default options but the variant): per
     follower the flag, its time, the isolation, the largest ``r_c`` over ``J_DS``, and for
     the noise-aware variants the largest control deviation ``|rho|`` against its threshold."""
     src, out = folder / "replayed.parquet", folder / "findings.json"
     write_trace(trace, src)
-    cmd = [FORENSIC, "replay", str(src), "--out", str(out), "--variant", variant]
+    cmd = [FORENSIC, "replay", str(src), "--out", str(out), "--variant", variant.split("+")[0]]
+    if variant == FIT_THRESHOLDS:
+        if not thresholds:
+            return {"error": "no thresholds from the fit segment"}
+        cmd += ["--j-ds", repr(thresholds["J_DS"]), "--j-is", repr(thresholds["J_IS"])]
     cmd += ["--model", str(model_file)] if model_file else []
     cmd += ["--gains", str(gains)] if gains else []
     p = subprocess.run(cmd, capture_output=True, text=True)
@@ -168,6 +176,8 @@ def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, 
         raw = "u_dev_mps2" if "u_dev_mps2" in r.columns else "r_c"
         whole = r[raw].drop_nulls().abs()
         row["raw_peak"] = float(whole.max()) if whole.len() else None
+        psi = r["psi_m"].drop_nulls().abs()
+        row["raw_peak_psi"] = float(psi.max()) if psi.len() else None
         if after_s is not None:
             late = r.filter(pl.col("t_s") >= after_s)[raw].drop_nulls().abs()
             row["raw_peak_after"] = float(late.max()) if late.len() else None
@@ -335,12 +345,12 @@ def _laws(section: dict) -> dict:
 
 def _attack(trace: Trace, model: PlatoonModel, model_file: Path, j: int, t_a: float, kind: str, how: str,
             window: tuple[float, float], variants: tuple[str, ...], folder: Path, gains: Path | None,
-            nominal: dict) -> dict:
+            nominal: dict, thresholds: dict | None) -> dict:
     spliced = cut(splice(trace, model, j, t_a, kind, how), *window)
     onset = t_a - window[0]
     out: dict = {"follower": j, "onset_s": round(onset, 2)}
     for variant in variants:
-        v = verdicts(spliced, model_file, variant, folder, gains, after_s=onset)
+        v = verdicts(spliced, model_file, variant, folder, gains, after_s=onset, thresholds=thresholds)
         det = v.get("detected_s", {}).get(str(j))
         # Could any threshold tell them apart? The attacked follower's peak after the onset
         # against its peak over the whole nominal replay (> 1: a threshold between the two
@@ -398,9 +408,18 @@ def real_drives(data: Path, variants: tuple[str, ...], splits: tuple[str, ...], 
                 res: dict = {"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
                              "identify_s": round(seconds, 1), "laws": _laws(section),
                              "best_linear_law": best_linear_law(fit_part, test_part), "replay": {}, "attacks": {}}
+                # Thresholds from the identified model's own error on the fit segment: the
+                # largest r_c and |psi| of its replay there (recovered-control), for every follower.
+                own = verdicts(fit_part, model_file, "recovered-control", folder, gains).get("followers", {})
+                peaks = [(f["raw_peak"], f["raw_peak_psi"]) for f in own.values() if f["raw_peak"] and f["raw_peak_psi"]]
+                fit_thr = {"J_DS": max(p[0] for p in peaks), "J_IS": max(p[1] for p in peaks)} if peaks else None
+                res["fit_thresholds"] = fit_thr
+                variants = (*variants, FIT_THRESHOLDS)
                 for variant in variants:
-                    res["replay"][variant] = {"identified": verdicts(test_part, model_file, variant, folder, gains),
-                                              "paper": verdicts(test_part, None, variant, folder)}
+                    res["replay"][variant] = {"identified": verdicts(test_part, model_file, variant, folder, gains,
+                                                                     thresholds=fit_thr),
+                                              "paper": verdicts(test_part, None, variant, folder) if variant != FIT_THRESHOLDS
+                                              else {"skipped": "thresholds of the identified model"}}
                 n = trace.n_vehicles - 1
                 j = max(1, n // 2)
                 t_a = test_w[0] + 0.3 * (test_w[1] - test_w[0])
@@ -413,9 +432,10 @@ def real_drives(data: Path, variants: tuple[str, ...], splits: tuple[str, ...], 
                                                 "vehicle does, so its kinematics cannot show it"}
                         continue
                     res["attacks"][kind] = {how: _attack(trace, model, model_file, target, t_a, kind, how, test_w, variants,
-                                                         folder, gains, res["replay"]) for how in ("replace", "effect")}
+                                                         folder, gains, res["replay"], fit_thr) for how in ("replace", "effect")}
                 entry[split] = res
                 _print_split(split, res, variants)
+                variants = variants[:-1]
             out[name] = entry
     return out
 
@@ -428,9 +448,14 @@ def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
               f"{law['at_bound']}; fit error a {law['fit_residual_std']['accel_mps2']:.2f} m/s^2 ({law['criterion']}); "
               f"best linear law a error fit {bl['rms_fit_mps2']:.2f} (R2 {bl['r2_fit']:.2f}) test {bl['rms_test_mps2']:.2f} "
               f"max {bl['max_abs_test_mps2']:.2f} (a std {bl['accel_std_mps2']:.2f})", flush=True)
+    if res.get("fit_thresholds"):
+        print(f"    thresholds from the fit segment's own replay: J_DS {res['fit_thresholds']['J_DS']:.3g} m^2, "
+              f"J_IS {res['fit_thresholds']['J_IS']:.3g} m", flush=True)
     for variant in variants:
         for which in ("identified", "paper"):
             v = res["replay"][variant][which]
+            if "skipped" in v:
+                continue
             if "error" in v:
                 print(f"    {variant} {which}: {v['error']}", flush=True)
                 continue
