@@ -6,16 +6,25 @@ drives in ../shared/data (docs/identification.md records a run).
    known structure is fitted (coverage of the 95 % intervals, parameter by parameter) and
    ``identify`` chooses the structure (how often it picks the true one).
 2. Real drives (NGSIM I-80 lanes 1-4, the OpenACC platoon) and simulated platoons led by the
-   real UDDS and HWFET leaders with heterogeneous known laws: identified on the first 60 %
-   of each log, replayed on the last 40 % (disjoint) with the identified and the paper's
-   model: followers flagged.
-3. Attacks spliced into those drives: from a time in the replayed segment one follower (and
-   every follower behind it, re-simulated through their identified laws) runs its urban law
-   while the infrastructure says highway (V2I), or, for a law with a V2V term, receives
-   ``u_p + 1 m/s^2`` (V2V FDI): detection, delay after the onset, isolation.
+   real UDDS and HWFET leaders with heterogeneous known laws (at ``--led-grades``): per
+   follower the log's kinematic consistency (``a - v'``, ``h' - (v_p - v)``); identified on
+   60 % of each log (``--splits``: the first 60 % or the last), replayed with ``forensic
+   replay`` on the disjoint 40 % with the identified and the paper's model, for each of
+   ``--variants`` and with recovered-control at thresholds taken from the fit segment's own
+   replay; the best static linear car-following law's error on both segments; the
+   designed gains (``forensic design --model``) when the paper's do not stabilise an
+   identified law.
+3. Attacks spliced into those drives from 30 % into the replayed segment: one follower runs
+   its urban law while the infrastructure says highway (V2I), or, for a follower whose law
+   reads ``u_p``, receives ``u_p + 1 m/s^2`` (V2V FDI); it and the followers behind it go
+   through their identified laws, written over the log (``replace``) or added to it as the
+   attack's effect (``effect``). Detection (at or after the onset, and only of a follower
+   the nominal replay does not flag), delay, isolation, and the attacked follower's peak
+   against its nominal peak.
 
 Run: ``python bench/real_drives.py [--data ../shared/data] [--draws 2] [--skip-known]
-[--skip-real] [--grades clean,low,mid,high] [--json OUT]``.
+[--skip-real] [--grades clean,low,mid,high] [--variants ...] [--splits first,last]
+[--led-grades clean,mid] [--only NAME,...] [--json OUT]``.
 """
 
 from __future__ import annotations
