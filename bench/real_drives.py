@@ -213,8 +213,8 @@ def consistency(trace: Trace) -> dict:
     for i in range(1, trace.n_vehicles):
         p, q = parts[i], parts[i - 1]
         t = p["t_ns"].to_numpy() / 1e9
-        v, a, h, vp = (p["speed_mps"].to_numpy(), p["accel_mps2"].to_numpy(), p["gap_m"].to_numpy(),
-                       q["speed_mps"].to_numpy())
+        v, a, h = p["speed_mps"].to_numpy(), p["accel_mps2"].to_numpy(), p["gap_m"].to_numpy()
+        vp = np.interp(t, q["t_ns"].to_numpy() / 1e9, q["speed_mps"].to_numpy())  # stamps may differ (jitter)
         rel = vp - v
         drift = h - h[0] - np.concatenate([[0.0], np.cumsum(0.5 * (rel[1:] + rel[:-1]) * np.diff(t))])
         out[str(i)] = {"rms_a_minus_dv_dt_mps2": round(float(np.sqrt(np.mean((a - np.gradient(v, t)) ** 2))), 3),
@@ -231,7 +231,8 @@ def best_linear_law(fit: Trace, test: Trace) -> dict:
     def signals(trace: Trace, i: int) -> tuple[np.ndarray, ...]:
         f = trace.frame.sort("t_ns")
         p, q = f.filter(pl.col("vehicle") == i), f.filter(pl.col("vehicle") == i - 1)
-        return p["gap_m"].to_numpy(), p["speed_mps"].to_numpy(), p["accel_mps2"].to_numpy(), q["speed_mps"].to_numpy()
+        vp = np.interp(p["t_ns"].to_numpy(), q["t_ns"].to_numpy(), q["speed_mps"].to_numpy())
+        return p["gap_m"].to_numpy(), p["speed_mps"].to_numpy(), p["accel_mps2"].to_numpy(), vp
 
     out = {}
     for i in range(1, fit.n_vehicles):
@@ -319,11 +320,14 @@ def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str, how
         nom = _resimulate(model, j, k_a, t, log, None)
         h, v, a = (lg + at - nm for lg, at, nm in zip(log[:3], att[:3], nom[:3], strict=True))
         u_rx = att[3]
-    t_ns = np.asarray(trace.frame["t_ns"].unique().sort())
+    # Each sample at its nearest point of the replay's grid (jittered stamps: a regular grid).
+    grid = float(trace.frame["t_ns"].min()) + t * 1e9
     rows = []
     for i in range(n + 1):
         part = trace.frame.filter(pl.col("vehicle") == i).sort("t_ns")
-        idx = np.searchsorted(t_ns, part["t_ns"].to_numpy())
+        stamps = part["t_ns"].to_numpy().astype(float)
+        idx = np.clip(np.searchsorted(grid, stamps), 1, K - 1)
+        idx -= (stamps - grid[idx - 1]) < (grid[idx] - stamps)
         pos = part["pos_m"].to_numpy().copy()
         if i >= j:
             d = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:, i] + v[:-1, i]) * np.diff(t))])
