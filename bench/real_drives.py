@@ -331,7 +331,9 @@ def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str, how
         pos = part["pos_m"].to_numpy().copy()
         if i >= j:
             d = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:, i] + v[:-1, i]) * np.diff(t))])
-            pos[idx >= k_a] = pos[np.searchsorted(idx, k_a)] + (d[idx[idx >= k_a]] - d[k_a])
+            known = np.isfinite(pos) & (idx <= k_a)
+            base = pos[known][-1] + (d[k_a] - d[idx[known][-1]])  # the last position before the onset, moved on
+            pos[idx >= k_a] = base + (d[idx[idx >= k_a]] - d[k_a])
         cols = {"pos_m": pos, "speed_mps": v[idx, i], "accel_mps2": a[idx, i]}
         if i >= 1:
             cols["gap_m"] = h[idx, i]
