@@ -330,7 +330,10 @@ def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str, how
         idx -= (stamps - grid[idx - 1]) < (grid[idx] - stamps)
         pos = part["pos_m"].to_numpy().copy()
         if i >= j:
-            d = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:, i] + v[:-1, i]) * np.diff(t))])
+            vi = np.copy(v[:, i])
+            gone = ~np.isfinite(vi)  # samples the log dropped: the speed between its neighbours
+            vi[gone] = np.interp(t[gone], t[~gone], vi[~gone])
+            d = np.concatenate([[0.0], np.cumsum(0.5 * (vi[1:] + vi[:-1]) * np.diff(t))])
             known = np.isfinite(pos) & (idx <= k_a)
             base = pos[known][-1] + (d[k_a] - d[idx[known][-1]])  # the last position before the onset, moved on
             pos[idx >= k_a] = base + (d[idx[idx >= k_a]] - d[k_a])
