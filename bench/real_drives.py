@@ -320,28 +320,35 @@ def splice(trace: Trace, model: PlatoonModel, j: int, t_a: float, kind: str, how
         nom = _resimulate(model, j, k_a, t, log, None)
         h, v, a = (lg + at - nm for lg, at, nm in zip(log[:3], att[:3], nom[:3], strict=True))
         u_rx = att[3]
-    # Each sample at its nearest point of the replay's grid (jittered stamps: a regular grid).
+    # Each sample at its nearest point of the replay's grid (jittered stamps: a regular grid);
+    # samples before the onset, and the followers ahead of the attacked one, as logged.
     grid = float(trace.frame["t_ns"].min()) + t * 1e9
+
+    def filled(x: np.ndarray) -> np.ndarray:
+        """A grid series with the points the log left empty filled between their neighbours."""
+        out, gone = np.copy(x), ~np.isfinite(x)
+        out[gone] = np.interp(t[gone], t[~gone], x[~gone])
+        return out
+
     rows = []
     for i in range(n + 1):
         part = trace.frame.filter(pl.col("vehicle") == i).sort("t_ns")
+        if i < j:
+            rows.append(part)
+            continue
         stamps = part["t_ns"].to_numpy().astype(float)
         idx = np.clip(np.searchsorted(grid, stamps), 1, K - 1)
         idx -= (stamps - grid[idx - 1]) < (grid[idx] - stamps)
+        late = idx >= k_a
+        vi = filled(v[:, i])
+        d = np.concatenate([[0.0], np.cumsum(0.5 * (vi[1:] + vi[:-1]) * np.diff(t))])
         pos = part["pos_m"].to_numpy().copy()
-        if i >= j:
-            vi = np.copy(v[:, i])
-            gone = ~np.isfinite(vi)  # samples the log dropped: the speed between its neighbours
-            vi[gone] = np.interp(t[gone], t[~gone], vi[~gone])
-            d = np.concatenate([[0.0], np.cumsum(0.5 * (vi[1:] + vi[:-1]) * np.diff(t))])
-            known = np.isfinite(pos) & (idx <= k_a)
-            base = pos[known][-1] + (d[k_a] - d[idx[known][-1]])  # the last position before the onset, moved on
-            pos[idx >= k_a] = base + (d[idx[idx >= k_a]] - d[k_a])
-        cols = {"pos_m": pos, "speed_mps": v[idx, i], "accel_mps2": a[idx, i]}
-        if i >= 1:
-            cols["gap_m"] = h[idx, i]
-            cols["v2v_u_rx_mps2"] = u_rx[idx, i]
-        rows.append(part.with_columns([pl.Series(k, c, nan_to_null=True) for k, c in cols.items()]))
+        known = np.isfinite(pos) & ~late
+        pos[late] = pos[known][-1] + (d[idx[late]] - d[idx[known][-1]])  # on from the last logged position
+        cols = {"pos_m": pos, "speed_mps": vi, "accel_mps2": filled(a[:, i]), "gap_m": filled(h[:, i])}
+        new = {k: np.where(late, c[idx], part[k].to_numpy()) if k != "pos_m" else c for k, c in cols.items()}
+        new["v2v_u_rx_mps2"] = np.where(late, u_rx[idx, i], part["v2v_u_rx_mps2"].to_numpy().astype(float))
+        rows.append(part.with_columns([pl.Series(k, c, nan_to_null=True) for k, c in new.items()]))
     meta = json.loads(json.dumps(trace.meta))
     meta["platoon"]["model"] = None
     return Trace(pl.concat(rows).sort(["vehicle", "t_ns"]), meta)
