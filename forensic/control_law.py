@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from forensic.model import PlatoonModel
+from forensic.link_tests import LinkOptions
 from forensic.sequential_test import SequentialOptions
 
 __all__ = ["LawCoefficients", "NoiseOptions", "law_coefficients"]
@@ -60,6 +61,9 @@ class NoiseOptions:
         sequential: the CUSUM on the shortest filter's equation error against a lagged
             baseline (:mod:`forensic.sequential_test`), for small persistent anomalies;
             it takes an equal share of the false-alarm rate.
+        link: the V2V link tests (:mod:`forensic.link_tests`): each message received
+            against the sender's own recorded acceleration, and silences against the log's
+            own loss process; each takes an equal share of the false-alarm rate.
     """
 
     filter_tau_s: float | tuple[float, ...] = (0.5,)
@@ -72,6 +76,7 @@ class NoiseOptions:
     sequential: SequentialOptions = SequentialOptions()
     scale_to_residuals: bool = False
     min_kinematic_disturbance_mps2: float = 0.05
+    link: LinkOptions = LinkOptions()
 
     @property
     def taus(self) -> tuple[float, ...]:
@@ -109,7 +114,7 @@ class NoiseOptions:
             bad.append(f"min_kinematic_disturbance_mps2 must be >= 0, got {self.min_kinematic_disturbance_mps2}")
         if self.settle_s is not None and not (np.isfinite(self.settle_s) and self.settle_s >= 0):
             bad.append(f"settle_s must be >= 0, got {self.settle_s}")
-        return bad + self.sequential.validate()
+        return bad + self.sequential.validate() + self.link.validate()
 
     def to_json(self) -> dict[str, Any]:
         return {"filter_tau_s": list(self.taus), "false_alarm_rate_per_h": self.false_alarm_rate_per_h,
@@ -117,7 +122,7 @@ class NoiseOptions:
                 "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
                 "speed_acceleration_blend": "noise-optimal", "sequential": self.sequential.to_json(),
                 "scale_to_residuals": self.scale_to_residuals,
-                "min_kinematic_disturbance_mps2": self.min_kinematic_disturbance_mps2}
+                "min_kinematic_disturbance_mps2": self.min_kinematic_disturbance_mps2, "link": self.link.to_json()}
 
 
 @dataclass(frozen=True)

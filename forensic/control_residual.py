@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
+from forensic.link_tests import LinkResult, link_tests
 from forensic.model import PlatoonModel
 from forensic.noise_estimation import (
     NoiseEstimate,
@@ -101,6 +102,8 @@ class ControlResidualResult:
             when the sequential test is off.
         j_det_mps2, j_iso_mps2: (K, B, n) each sample's threshold in m/s^2 (its mode's).
         noise: per run, the estimated noise and the derived thresholds (JSON-ready).
+        link: the V2V link tests (:mod:`forensic.link_tests`; their ratios are in
+            ``statistic``), or None when both are off.
     """
 
     deviation_mps2: np.ndarray
@@ -113,6 +116,7 @@ class ControlResidualResult:
     j_det_mps2: np.ndarray
     j_iso_mps2: np.ndarray
     noise: list[dict[str, Any]]
+    link: LinkResult | None = None
 
 
 def _tm(x: np.ndarray) -> np.ndarray:
@@ -231,7 +235,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     since_change = t[:, None, None] - last_change  # (K, B, 1)
     s_gap, s_v, s_a = est.gap_m[:, 1:], est.speed_mps, est.accel_mps2
     seq_on = opts.sequential.enabled
-    rate = opts.false_alarm_rate_per_h / (len(opts.taus) + int(seq_on))
+    rate = opts.false_alarm_rate_per_h / (len(opts.taus) + int(seq_on) + opts.link.tests)
     tau_seq = min(opts.taus)
     seq_in: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     fixed_d = opts.sequential.disturbance_mps2
@@ -442,6 +446,19 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         seq_report = {"tau_s": tau_seq, "correlation_samples": json_float(correlation_samples(tau_seq, dt_med)),
                       "drift_sigma": opts.sequential.drift_sigma, "false_alarm_rate_per_h": json_float(rate)}
 
+    link: LinkResult | None = None
+    if opts.link.tests and K > 1:
+        # The V2V link tests: what each follower received against its sender's own log.
+        lags = np.array([0.0] + [model.for_follower(i).engine_time_constant_s for i in range(1, n)])
+        a_send = np.nan_to_num(accel_true[:, :, :-1])
+        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1) - a_send  # da/dt
+        link = link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1],
+                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, opts.link)
+        for extra in (link.content_ratio, link.outage_ratio):
+            if extra is not None:
+                statistic = np.fmax(statistic, extra)
+                evaluated |= np.isfinite(extra)
+
     noise = noise_report(est, rel_bias, np.max(kin_report, axis=0), per_tau, dt_med, B, n)
     for b, run in enumerate(noise):
         run["noise_scale"] = json_float(max(sc[b] for sc in scales))
@@ -449,5 +466,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         run["disturbance_source"] = "estimated" if fixed_d is None else "given"
         if seq_report is not None:
             run["sequential"] = seq_report
+        if link is not None:
+            run["link"] = link.report[b]
     return ControlResidualResult(rho, rho_iso_best, evaluated, _tm(present), _tm(restart), statistic, sequential,
-                                 j_det, j_iso, noise)
+                                 j_det, j_iso, noise, link)

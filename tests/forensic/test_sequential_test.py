@@ -10,6 +10,7 @@ import pytest
 
 from forensic.attacks import Attack
 from forensic.control_residual import NoiseOptions, control_residuals
+from forensic.link_tests import LinkOptions
 from forensic.observer import BankConfig, run_bank
 from forensic.profiles import builtin_profile
 from forensic.replay import trace_to_inputs
@@ -141,23 +142,31 @@ def _sim(name: str, seed: int = 1, **changes: object):
 
 
 def test_cusum_catches_a_small_offset_the_threshold_test_misses() -> None:
-    """An FDI offset of 0.2 m/s^2 on a clean drive: the sequential test flags it after its
-    start; the threshold test alone does not."""
+    """An FDI offset of 0.12 m/s^2 on a clean drive: the sequential test flags it after its
+    start; the threshold test alone does not (the V2V link tests, which would see it at
+    once in the sender's log, are off here: this is about the equation error's tests)."""
     tr = _sim("nominal-highway", duration_s=60.0, uncertainty=Uncertainty(std=0.0),
               attacks=(Attack("v2v", "fdi-offset", (3,), 30.0, value=0.12),))
     _, inp = trace_to_inputs(tr, 1.0)
-    res = control_residuals(inp, BankConfig(variant="control-residual"))
+    no_link = LinkOptions(content=False, outage=False)
+    res = control_residuals(inp, BankConfig(variant="control-residual", noise=NoiseOptions(link=no_link)))
     t = inp.t_s
     assert res.sequential is not None
     seq_flag = np.nan_to_num(res.sequential[:, 0, 2]) > 1
     assert seq_flag.any() and t[np.argmax(seq_flag)] >= 30.0
     off = control_residuals(inp, BankConfig(variant="control-residual",
-                                            noise=NoiseOptions(sequential=SequentialOptions(enabled=False))))
+                                            noise=NoiseOptions(sequential=SequentialOptions(enabled=False),
+                                                                  link=no_link)))
     assert off.sequential is None
     assert not (np.nan_to_num(off.statistic[:, 0, 2]) > 1).any()
-    out = run_bank(inp, BankConfig(variant="control-residual"))
+    out = run_bank(inp, BankConfig(variant="control-residual", noise=NoiseOptions(link=no_link)))
     assert [i + 1 for i, k in enumerate(out.detected_k[0]) if k >= 0] == [3]
     assert out.noise is not None and out.noise[0]["sequential"]["tau_s"] == 0.5
+    # With the link tests (the default), the content test sees the offset at once.
+    link_on = control_residuals(inp, BankConfig(variant="control-residual"))
+    assert link_on.link is not None and link_on.link.content_ratio is not None
+    flag = np.nan_to_num(link_on.link.content_ratio[:, 0, 2]) > 1
+    assert flag.any() and 30.0 <= t[np.argmax(flag)] < t[np.argmax(seq_flag)]
 
 
 def test_sequential_options_are_validated_and_recorded() -> None:
