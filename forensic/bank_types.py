@@ -200,6 +200,10 @@ class BankInputs:
         mode: (B, K) the infrastructure's mode index.
         valid: (B, K, n+1) a sample of this vehicle exists at this time.
         truth_u_mps2: (B, K, n+1) true applied control, only for ``paper-truth``.
+        payload_kind: what ``u_rx_mps2`` was made from (``forensic.trace.PAYLOAD_COLUMNS``):
+            ``control``, ``acceleration`` (the sender's acceleration in its place) or
+            ``speed_command``; the V2V link tests compare it with the matching part of the
+            sender's log.
     """
 
     t_s: np.ndarray
@@ -210,6 +214,7 @@ class BankInputs:
     mode: np.ndarray
     valid: np.ndarray
     truth_u_mps2: np.ndarray | None = None
+    payload_kind: str = "control"
 
     @property
     def shape(self) -> tuple[int, int, int]:

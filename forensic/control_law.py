@@ -12,8 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from forensic.model import PlatoonModel
 from forensic.link_tests import LinkOptions
+from forensic.model import PlatoonModel
 from forensic.sequential_test import SequentialOptions
 
 __all__ = ["LawCoefficients", "NoiseOptions", "law_coefficients"]

@@ -43,7 +43,7 @@ user's ``J_DS`` scales the derived thresholds).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -447,13 +447,19 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                       "drift_sigma": opts.sequential.drift_sigma, "false_alarm_rate_per_h": json_float(rate)}
 
     link: LinkResult | None = None
-    if opts.link.tests and K > 1:
-        # The V2V link tests: what each follower received against its sender's own log.
-        lags = np.array([0.0] + [model.for_follower(i).engine_time_constant_s for i in range(1, n)])
-        a_send = np.nan_to_num(accel_true[:, :, :-1])
+    payload = getattr(inputs, "payload_kind", "control")
+    link_opts = opts.link if payload != "speed_command" else replace(opts.link, content=False)
+    if link_opts.tests and K > 1:
+        # The V2V link tests: what each follower received against its sender's own log (the
+        # control it applied, or its acceleration for an acceleration payload; a speed
+        # command is not a state of the sender: its content is not tested).
+        lags = np.zeros(n)
+        if payload == "control":
+            lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
+        a_send = np.nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
         slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1) - a_send  # da/dt
         link = link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1],
-                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, opts.link)
+                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts)
         for extra in (link.content_ratio, link.outage_ratio):
             if extra is not None:
                 statistic = np.fmax(statistic, extra)

@@ -148,7 +148,7 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
     mode = _mode_on_grid(frame, t_ns, default_mode, trace)
     # `valid` is about a vehicle's kinematics (it feeds its follower); a follower whose own
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
-    inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
+    inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u, payload_kind=kind)
     return t_ns, inputs
 
 
