@@ -32,6 +32,7 @@ mode).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -131,9 +132,17 @@ def _shifted(x: np.ndarray, t: np.ndarray, lag_s: float) -> np.ndarray:
 
 def _robust_scale(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """1.4826 MAD about the median along ``axis``, ignoring NaN (NaN when empty)."""
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns give NaN
         med = np.nanmedian(x, axis=axis, keepdims=True)
         return 1.4826 * np.nanmedian(np.abs(x - med), axis=axis)
+
+
+def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
+    """``np.nanmedian`` that gives NaN for all-NaN slices without a warning."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmedian(x, axis=axis)
 
 
 def _since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:
@@ -223,8 +232,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
             better = np.isfinite(sc) & (sc < best_scale - 1e-12)
             best_scale = np.where(better, sc, best_scale)
             best_lag = np.where(better, lag, best_lag)
-        with np.errstate(all="ignore"):
-            run_lag = np.nanmedian(best_lag, axis=1)  # (B,)
+        run_lag = _nanmedian(best_lag, axis=1)  # (B,)
         run_lag = np.round(np.where(np.isfinite(run_lag), run_lag, 0.0) / opts.latency_step_s) * opts.latency_step_s
         ell = np.full((K, B, n), np.nan)
         for lag in np.unique(run_lag):
@@ -240,8 +248,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         v0 = sender_accel_noise**2 * np.einsum("jn,jk,kn->n", w, P, w)[None, :]
         v1 = sender_accel_noise**2 * np.einsum("jn,jk,kn->n", w, L1, w)[None, :]
         s_link = spread_of_differences(ell)
-        with np.errstate(all="ignore"):
-            s_platoon = np.nanmedian(np.where(np.isfinite(s_link), s_link, np.nan), axis=1)  # (B,)
+        s_platoon = _nanmedian(np.where(np.isfinite(s_link), s_link, np.nan), axis=1)  # (B,)
         s_platoon = np.where(np.isfinite(s_platoon), s_platoon, 0.0)
         sigma = np.maximum(np.sqrt(v0), s_platoon[:, None])
         corr = np.where(v0 > 0, v1 / np.where(v0 > 0, v0, 1.0), 0.0)

@@ -1,0 +1,180 @@
+"""The V2V link tests: message content against the sender's log, and silences."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from forensic.attacks import Attack
+from forensic.control_law import NoiseOptions
+from forensic.errors import ConfigError
+from forensic.impairments import GRADES
+from forensic.link_tests import LinkOptions, link_tests, outage_threshold_messages
+from forensic.observer import BankConfig, run_bank
+from forensic.profiles import builtin_profile
+from forensic.replay import trace_to_inputs
+from forensic.scenarios import BUILTIN_SCENARIOS
+from forensic.simulator import simulate
+
+SIGMA = 0.1
+DT = 0.1
+
+
+def _platoon(seed: int = 0, n: int = 3, K: int = 601, noise: float = 0.05, latency_s: float = 0.1):
+    """Synthetic senders: smooth accelerations, the control ``u = a + Sigma a'`` each sent,
+    received ``latency_s`` later; accelerometers with white noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(K) * DT
+    a = np.zeros((1, K, n))
+    u = np.zeros((1, K, n))
+    for i in range(n):
+        w = rng.uniform(0.2, 0.6, 3)
+        ph = rng.uniform(0, 2 * np.pi, 3)
+        amp = rng.uniform(0.3, 0.8, 3)
+        a[0, :, i] = (amp * np.sin(w * t[:, None] + ph)).sum(axis=1)
+        u[0, :, i] = a[0, :, i] + SIGMA * (amp * w * np.cos(w * t[:, None] + ph)).sum(axis=1)
+    received = np.stack([np.interp(t - latency_s, t, u[0, :, i]) for i in range(n)], axis=-1)[None]
+    received[:, t < latency_s] = np.nan
+    a_meas = a + rng.normal(0, noise, a.shape)
+    return t, received, a_meas, u
+
+
+def _run(t, received, a_meas, opts=LinkOptions(), present=None, noise=0.05):
+    B, K, n = received.shape
+    present = np.ones((B, K, n), bool) if present is None else present
+    restart = np.zeros((B, K, n), bool)
+    restart[:, 0] = True
+    lags = np.full(n, SIGMA)
+    slope = np.gradient(a_meas, t, axis=1)
+    return link_tests(t, received, a_meas, a_meas + lags * slope, lags, np.full((B, n), noise), present, restart,
+                      0.5, 3.0, 0.025, 1.25, opts)
+
+
+def test_honest_links_stay_quiet_and_the_latency_is_estimated() -> None:
+    t, rx, a, _ = _platoon()
+    res = _run(t, rx, a)
+    assert res.content_ratio is not None and res.outage_ratio is not None
+    assert np.nanmax(res.content_ratio) < 1.0
+    assert np.nanmax(res.outage_ratio) < 1.0
+    assert res.report[0]["content"]["latency_s"] == pytest.approx(0.1, abs=0.021)
+
+
+def test_an_fdi_offset_is_flagged_on_its_link_when_it_arrives() -> None:
+    t, rx, a, _ = _platoon(seed=1)
+    rx[0, t >= 30.0, 1] += 0.2
+    res = _run(t, rx, a)
+    flag = np.nan_to_num(res.content_ratio) > 1.0
+    assert not flag[:, 0, [0, 2]].any()
+    first = t[np.argmax(flag[:, 0, 1])]
+    assert flag[:, 0, 1].any() and 30.0 <= first <= 31.5
+    dev = res.deviation_mps2[t >= 33.0, 0, 1]
+    assert np.nanmedian(dev) == pytest.approx(0.2, abs=0.03)
+
+
+def test_lost_messages_are_filled_and_do_not_raise_alarms() -> None:
+    t, rx, a, _ = _platoon(seed=2)
+    rng = np.random.default_rng(7)
+    rx[rng.random(rx.shape) < 0.15] = np.nan
+    res = _run(t, rx, a)
+    assert np.nanmax(res.content_ratio) < 1.0
+    assert np.nanmax(res.outage_ratio) < 1.0
+
+
+def test_a_silence_is_an_outage_after_its_threshold_and_a_data_gap_is_not() -> None:
+    t, rx, a, _ = _platoon(seed=3)
+    rx[0, t >= 40.0, 0] = np.nan  # link 0 falls silent
+    present = np.ones(rx.shape, bool)
+    present[0, (t >= 20.0) & (t < 25.0), 2] = False  # no data on link 2: not a silence
+    rx[0, (t >= 20.0) & (t < 25.0), 2] = np.nan
+    rx[0, :, 1] = np.nan  # link 1 never had a message: not tested
+    res = _run(t, rx, a, present=present)
+    out = res.outage_ratio
+    assert np.isnan(out[:, 0, 1]).all()
+    assert np.nanmax(out[:, 0, 2]) < 1.0
+    flag = np.nan_to_num(out[:, 0, 0]) >= 1.0
+    limit = res.report[0]["outage"]["threshold_s"]
+    assert limit == pytest.approx(1.0)  # no loss in the log: the floor min_outage_s
+    assert t[np.argmax(flag)] == pytest.approx(40.0 - DT + limit, abs=1e-9)
+    # Content is not tested within a long silence.
+    assert np.isnan(res.content_ratio[t >= 41.2, 0, 0]).all()
+
+
+def test_the_outage_threshold_follows_the_logs_loss_process() -> None:
+    """Geometric bursts of mean 3 messages, 960 an hour: a silence of m* messages happens
+    at the false-alarm rate; bursts observed in a log set the threshold."""
+    m = outage_threshold_messages(3.0, 960.0, 0.025)
+    assert 960.0 * (2.0 / 3.0) ** (m - 1.0) == pytest.approx(0.025)
+    assert outage_threshold_messages(1.0, 960.0, 0.025) == 1.0
+    assert outage_threshold_messages(3.0, 0.0, 0.025) == 1.0
+    # From a log: bursty loss of about 3 messages on average.
+    t, rx, a, _ = _platoon(seed=4, K=3001)
+    rng = np.random.default_rng(11)
+    lost = np.zeros(rx.shape[1], bool)
+    k = 0
+    while k < lost.size:
+        if rng.random() < 0.03:
+            n_lost = int(rng.geometric(1.0 / 3.0))
+            lost[k:k + n_lost] = True
+            k += n_lost
+        k += 1
+    rx[0, lost, :] = np.nan
+    res = _run(t, rx, a)
+    rep = res.report[0]["outage"]
+    assert rep["message_period_s"] == pytest.approx(DT)
+    assert 2.0 < rep["mean_burst_messages"] < 4.5
+    assert rep["threshold_s"] > 1.5
+    assert np.nanmax(res.outage_ratio) < 1.0
+
+
+def test_acceleration_payloads_compare_with_the_raw_reading_and_speed_commands_are_not_tested() -> None:
+    """Through the bank: an acceleration payload is the sender's own accelerometer reading
+    (no engine lag, its bias included); a speed command has no state to compare with."""
+    sc = replace(BUILTIN_SCENARIOS["nominal-highway"], duration_s=40.0, impairments=GRADES["low"])
+    tr = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=3)
+    _, inp = trace_to_inputs(tr, 1.0)
+    acc = replace(inp, u_rx_mps2=np.where(np.isfinite(inp.u_rx_mps2), np.roll(inp.accel_mps2, 1, axis=2), np.nan),
+                  payload_kind="acceleration")
+    out = run_bank(acc, BankConfig(variant="control-residual"))
+    assert out.noise is not None
+    assert out.noise[0]["link"]["content"]["latency_s"] <= 0.11
+    cmd = replace(inp, payload_kind="speed_command")
+    out = run_bank(cmd, BankConfig(variant="control-residual"))
+    assert out.noise is not None and "content" not in out.noise[0]["link"]
+    assert out.noise[0]["link"]["outage"]["message_period_s"] == pytest.approx(0.1, rel=1e-3)
+
+
+@pytest.mark.parametrize("attack, expect", [
+    (None, []),
+    (Attack("v2v", "fdi-offset", (4,), 30.0, value=0.2), [4]),
+    (Attack("v2v", "dos", (6,), 30.0), [6]),
+])
+def test_at_the_mid_grade_small_v2v_attacks_are_caught_and_nominal_drives_are_not(attack, expect) -> None:
+    """The default noise-aware detector at the ``mid`` grade (noise 0.15 / 0.1 / 0.1, bias,
+    disturbance, 8 % bursty loss, 50 ms latency): an FDI offset of 0.2 m/s^2 and a DoS are
+    flagged on their vehicle after their start, through the link tests, and not isolated."""
+    sc = replace(BUILTIN_SCENARIOS["nominal-highway"], duration_s=60.0, impairments=GRADES["mid"],
+                 attacks=() if attack is None else (attack,))
+    tr = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=5)
+    _, inp = trace_to_inputs(tr, 1.0)
+    out = run_bank(inp, BankConfig(variant="control-residual"))
+    det = [i + 1 for i, k in enumerate(out.detected_k[0]) if k >= 0]
+    assert det == expect
+    assert (out.isolated_k < 0).all()
+    for i in expect:
+        assert 30.0 <= inp.t_s[out.detected_k[0][i - 1]] <= 35.0
+    link = out.noise[0]["link"]
+    assert link["content"]["latency_s"] == pytest.approx(0.1, abs=0.05)
+    assert 1.0 <= link["outage"]["threshold_s"] < 6.0
+
+
+def test_link_options_are_checked_and_recorded() -> None:
+    with pytest.raises(ConfigError, match="link max_latency_s"):
+        BankConfig(variant="control-residual", noise=NoiseOptions(link=LinkOptions(max_latency_s=-1.0))).validate()
+    with pytest.raises(ConfigError, match="link latency_step_s"):
+        BankConfig(variant="control-residual", noise=NoiseOptions(link=LinkOptions(latency_step_s=0.0))).validate()
+    j = NoiseOptions().to_json()["link"]
+    assert j["content"] and j["outage"] and j["min_deviation_mps2"] == 0.1
+    assert math.isclose(LinkOptions().max_latency_s, 0.3)
