@@ -31,7 +31,9 @@ VARIANTS["control-residual"] = (
     "noise-aware: the CACC law's equation error (the control applied beyond what the law "
     "predicts from the predecessor's measured kinematics), state-variable filtered, against a "
     "threshold derived from the log's own estimated noise and a false-alarm rate; isolator: the "
-    "same with the received u (forensic/control_residual.py)")
+    "same with the received u; plus the V2V link tests, each message received against the sender's own "
+    "log and silences against the log's own loss process (forensic/control_residual.py, "
+    "forensic/link_tests.py); the default")
 VARIANTS["combined"] = (
     "both detectors on the same log, each at its own thresholds: 'recovered-control' (J_DS, J_IS, "
     "calibrated per log like it) and 'control-residual' (its derived thresholds); a follower is "
@@ -42,7 +44,13 @@ NOISE_AWARE_VARIANTS = ("control-residual",)
 #: The parts of the ``combined`` variant: the one whose thresholds J_DS, J_IS are (and are
 #: calibrated like), and the noise-aware one at its derived thresholds.
 COMBINED_PARTS = ("recovered-control", "control-residual")
-DEFAULT_VARIANT = "recovered-control"
+#: The tool's default variant (the commands and the per-log pipeline): the noise-aware
+#: detector, measured better than ``recovered-control`` (the default until 2026-12-20) on
+#: clean and impaired logs (docs/observer-bank.md, "The V2V link tests").
+DEFAULT_VARIANT = "control-residual"
+#: The observer bank's own default (:class:`BankConfig`): the measured-input variant of the
+#: paper's observer scheme, the reference path's (``run_bank_reference``) and the baselines'.
+REFERENCE_VARIANT = "recovered-control"
 
 
 @dataclass(frozen=True)
@@ -71,7 +79,7 @@ class BankConfig:
             literal variants, ``measured`` for the others.
     """
 
-    variant: str = DEFAULT_VARIANT
+    variant: str = REFERENCE_VARIANT
     C: np.ndarray = field(default_factory=lambda: paper.DEFAULT_C.copy())
     detector_gains: dict[int, np.ndarray] = field(default_factory=lambda: dict(paper.PAPER_GAINS))
     isolator_gains: dict[int, np.ndarray] = field(default_factory=lambda: dict(paper.PAPER_GAINS))

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from forensic.errors import ConfigError
-from forensic.observer import DEFAULT_VARIANT, VARIANTS
+from forensic.observer import NOISE_AWARE_VARIANTS, REFERENCE_VARIANT, VARIANTS
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class CusumConfig:
 
     drift_m: float = 0.25
     h_m_s: float = 0.5
-    source_variant: str = DEFAULT_VARIANT
+    source_variant: str = REFERENCE_VARIANT
 
     def validate(self) -> None:
         """Raises:
@@ -53,9 +53,23 @@ class CusumConfig:
             raise ConfigError(
                 f"cusum.source_variant: unknown variant {self.source_variant!r}; known: {', '.join(VARIANTS)}"
             )
+        if not has_headway_residual(self.source_variant):
+            raise ConfigError(f"cusum.source_variant: {self.source_variant!r} has no headway residual r to "
+                              f"accumulate; an observer variant is needed (e.g. {REFERENCE_VARIANT!r})")
 
     def to_json(self) -> dict[str, Any]:
         return {"drift_m": self.drift_m, "h_m_s": self.h_m_s, "source_variant": self.source_variant}
+
+    @classmethod
+    def for_variant(cls, variant: str) -> CusumConfig:
+        """The baseline beside a variant: on its own residual ``r`` when it has one, else on
+        the reference observer's (the noise-aware variants test equation errors, not ``r``)."""
+        return cls(source_variant=variant if has_headway_residual(variant) else REFERENCE_VARIANT)
+
+
+def has_headway_residual(variant: str) -> bool:
+    """Whether a variant's outputs carry the observer's headway residual ``r`` (m)."""
+    return variant not in (*NOISE_AWARE_VARIANTS, "combined")
 
 
 def cusum_statistic(r_m: np.ndarray, t_s: np.ndarray, drift_m: float) -> np.ndarray:

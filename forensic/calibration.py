@@ -115,7 +115,7 @@ def calibrate(setup: CalibrationSetup, config: BankConfig, cusum: CusumConfig | 
         ConfigError, ModelError: an invalid setup or configuration.
     """
     setup.validate()
-    cusum = cusum or CusumConfig(source_variant=config.variant)
+    cusum = cusum or CusumConfig.for_variant(config.variant)
     maxima = nominal_maxima(setup, config, cusum)
     if setup.is_null == "v2v":
         j_ds = max(threshold_for(unit_maxima(maxima["r_c"], setup.unit), setup.pfa), float(np.nextafter(0.0, 1.0)))
@@ -165,7 +165,7 @@ def nominal_maxima(setup: CalibrationSetup, config: BankConfig, cusum: CusumConf
         ConfigError, ModelError: an invalid setup or configuration.
     """
     setup.validate()
-    cusum = cusum or CusumConfig(source_variant=config.variant)
+    cusum = cusum or CusumConfig.for_variant(config.variant)
     cusum.validate()
     rng = np.random.default_rng(setup.seed)
     scenarios, profiles = nominal_runs(setup, rng)

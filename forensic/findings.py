@@ -181,7 +181,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
                         "limits_detection": [v["index"] for v in out.noise[0]["vehicles"]
                                              if smallest_detectable_mps2(v) > NOISE_LIMIT_MPS2],
                         **{k: out.noise[0][k] for k in ("disturbance_mps2", "disturbance_source", "noise_scale",
-                                                        "sequential") if k in out.noise[0]}}
+                                                        "sequential", "link") if k in out.noise[0]}}
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
     return doc
@@ -231,15 +231,20 @@ def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[di
     if not noise:
         return []
     out = []
-    for v in noise[0]["vehicles"]:
+    content = (noise[0].get("link") or {}).get("content")
+    for j, v in enumerate(noise[0]["vehicles"]):
         limit = smallest_detectable_mps2(v)
         if limit > NOISE_LIMIT_MPS2:
+            link = ""
+            if content and j < len(content["threshold_mps2"]) and content["threshold_mps2"][j] is not None:
+                link = (f"; V2V messages that differ from the sender's own log by more than "
+                        f"{content['threshold_mps2'][j]:.2f} m/s^2 are still seen")
             out.append(TraceWarning(
                 "noise_limits_detection", str(trace.path or "trace"), f"vehicle {v['index']}",
                 f"the log's noise limits what can be detected on vehicle {v['index']}: "
                 f"control discrepancies under {limit:.2f} m/s^2 are not distinguishable "
                 f"from noise (estimated noise: gap {v['sigma_gap_m']:.3g} m, speed "
-                f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2)").to_json())
+                f"{v['sigma_speed_mps']:.3g} m/s, acceleration {v['sigma_accel_mps2']:.3g} m/s^2){link}").to_json())
     return out
 
 

@@ -24,6 +24,7 @@ import numpy as np
 from forensic.bank_types import (  # noqa: F401 - re-exported: the bank's public values
     DEFAULT_VARIANT,
     NOISE_AWARE_VARIANTS,
+    REFERENCE_VARIANT,
     VARIANTS,
     BankConfig,
     BankInputs,

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.errors import ConfigError, TraceFormatError
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
@@ -40,8 +41,9 @@ class ReplayResult:
         config: the bank configuration used.
         vehicle_ids: ids by platoon index.
         thresholds_source: where the thresholds came from: ``{"policy", "applied"}`` with
-            ``applied`` ``fixed`` or ``calibrated`` (then ``calibration``, the per-log
-            self-calibration of :mod:`forensic.self_calibration`).
+            ``applied`` ``fixed``, ``calibrated`` (then ``calibration``, the per-log
+            self-calibration of :mod:`forensic.self_calibration`) or ``derived`` (a
+            noise-aware variant under the ``auto`` policy: its own per-log thresholds).
         mode_assumed: where ``mode_ref`` is null at the start of the trace (samples before
             the infrastructure's first broadcast), the mode the bank ran with there:
             ``{"until_ns", "samples", "mode", "source"}`` (source ``"first broadcast"`` or
@@ -397,6 +399,12 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
         user_set = config.J_DS is not None and config.J_IS is not None
         if user_set:
             source["note"] = "thresholds given by the user are kept"
+        elif calibration.policy == "auto" and config.variant in NOISE_AWARE_VARIANTS:
+            # The noise-aware detector derives its thresholds from this log's own noise and
+            # a false-alarm rate: calibrating them again on simulated drives costs seconds
+            # per log and measured no better (docs/observer-bank.md).
+            source.update(applied="derived", note="the noise-aware variant's thresholds, derived from this "
+                                                  "log's own noise for its false-alarm rate")
         else:
             estimate = estimate_impairments(trace, calibration)
             source["impairments"] = estimate[1]

@@ -178,3 +178,28 @@ def test_link_options_are_checked_and_recorded() -> None:
     j = NoiseOptions().to_json()["link"]
     assert j["content"] and j["outage"] and j["min_deviation_mps2"] == 0.1
     assert math.isclose(LinkOptions().max_latency_s, 0.3)
+
+
+def test_replay_of_a_high_grade_log_says_the_noise_limits_detection(tmp_path) -> None:
+    """The default command on a nominal drive with the ``high`` grade's sensors: the
+    thresholds are the variant's own, derived for the log (no self-calibration), and the
+    findings warn that the log's noise limits what can be detected, naming what the V2V
+    link tests still see."""
+    import json
+
+    from typer.testing import CliRunner
+
+    from forensic.cli.app import app
+    from forensic.trace import write_trace
+
+    sc = replace(BUILTIN_SCENARIOS["nominal-highway"], duration_s=60.0, impairments=GRADES["high"])
+    path = write_trace(simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=2), tmp_path / "high.parquet")
+    result = CliRunner().invoke(app, ["replay", str(path), "--out", str(tmp_path / "f.json"), "--json"])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert doc["config"]["variant"] == "control-residual"
+    assert doc["config"]["thresholds_source"]["applied"] == "derived"
+    flagged = [v["index"] for v in doc["vehicles"] if v["verdict"] != "nominal"]
+    assert len(flagged) <= 1
+    limits = [w for w in doc["warnings"] if w["code"] == "noise_limits_detection"]
+    assert limits and "V2V messages that differ from the sender's own log" in limits[0]["message"]

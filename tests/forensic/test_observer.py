@@ -30,7 +30,7 @@ CLAIMS = {
 }
 
 
-def _replay(trace: Trace, variant: str = ob.DEFAULT_VARIANT):
+def _replay(trace: Trace, variant: str = ob.REFERENCE_VARIANT):
     return replay(trace, ob.BankConfig(variant=variant))
 
 

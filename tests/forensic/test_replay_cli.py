@@ -55,7 +55,9 @@ def test_findings_contract_and_verdicts(traces: dict[str, Path], tmp_path: Path,
     assert doc["inputs"][0]["sha256"] == sha256_file(traces[name])
     for key in ("C", "gains", "thresholds", "variant"):
         assert key in doc["config"]
-    assert doc["config"]["thresholds"] == {"J_DS": 0.25, "J_IS": 0.75}
+    # The default variant (control-residual): thresholds in units of each vehicle's derived one.
+    assert doc["config"]["variant"] == "control-residual"
+    assert doc["config"]["thresholds"] == {"J_DS": 1.0, "J_IS": 1.0}
     vehicles = doc["vehicles"]
     assert [v["index"] for v in vehicles] == list(range(12))
     verdicts = {v["index"]: v["verdict"] for v in vehicles if v["verdict"] != "nominal"}

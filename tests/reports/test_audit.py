@@ -81,7 +81,7 @@ def test_summary_lists_errors_and_logs(first_run: tuple[Path, int, str, str], in
     csv = (out / "summary.csv").read_text().splitlines()
     assert csv[0].startswith("name,source,kind,format,status,attacked") and len(csv) == 4
     assert "error: " in stderr and "garbage.bin" in stderr
-    assert "audit (recovered-control)" in stdout and "ok" in stdout and "error" in stdout
+    assert "audit (control-residual)" in stdout and "ok" in stdout and "error" in stdout
 
 
 def test_fail_on_findings_and_clean_logs(first_run: tuple[Path, int, str, str], inputs: Path, tmp_path: Path) -> None:
