@@ -34,7 +34,7 @@ import numpy as np
 from forensic import progress
 from forensic.batch_systems import _MAX_GROUPS, _config_modes, _configurations, _error_step, _error_system
 from forensic.errors import ConfigError
-from forensic.impairments import ImpairmentDraws, control_errors, draw_impairments, jitter_shift
+from forensic.impairment_draws import ImpairmentDraws, control_errors, draw_impairments, jitter_shift
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.profiles import LeaderProfile
 from forensic.scenarios import Scenario

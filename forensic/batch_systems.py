@@ -14,7 +14,7 @@ import json
 
 import numpy as np
 
-from forensic.impairments import control_error_matrix
+from forensic.impairment_draws import control_error_matrix
 from forensic.model import PlatoonModel, discretize
 from forensic.simulator import _system
 

@@ -22,7 +22,7 @@ import polars as pl
 from forensic import __version__
 from forensic.attacks import TIME_TOL_S, Attack
 from forensic.errors import ConfigError
-from forensic.impairments import (
+from forensic.impairment_draws import (
     ImpairmentDraws,
     control_error_matrix,
     control_errors,

@@ -12,18 +12,8 @@ import pytest
 from forensic.attacks import Attack
 from forensic.batch import simulate_batch
 from forensic.errors import ConfigError
-from forensic.impairments import (
-    CLEAN,
-    GRADES,
-    Impairments,
-    draw_impairments,
-    gauss_markov,
-    jitter_shift,
-    jittered_stamps,
-    loss_mask,
-    one_impairment,
-    resolve,
-)
+from forensic.impairment_draws import draw_impairments, gauss_markov, jitter_shift, jittered_stamps, loss_mask
+from forensic.impairments import CLEAN, GRADES, Impairments, one_impairment, resolve
 from forensic.profiles import builtin_profile
 from forensic.replay import trace_to_inputs
 from forensic.scenarios import BUILTIN_SCENARIOS, Scenario, Uncertainty
