@@ -368,7 +368,7 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
         if default_mode is None:
             raise ConfigError(
                 f"{trace.path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
-                "pass --mode to say which mode the platoon ran"
+                "pass `mode` to say which mode the platoon ran"
             )
         return np.full(t_ns.size, default_mode, dtype=np.int64)
     idx = np.searchsorted(mt, t_ns, side="right") - 1
@@ -411,7 +411,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
     if trace.n_vehicles < 2:
         raise ConfigError(
             f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
-            "a leader-only trace is a drive profile for `forensic simulate --profile`"
+            "a leader-only trace is a drive profile for `simulate.profile`"
         )
     grid, grid_choice = data_grid(trace)
     source["grid"] = grid_choice

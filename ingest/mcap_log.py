@@ -480,7 +480,7 @@ class McapIngester(Ingester):
         for path in paths:
             path = Path(path)
             if path.is_dir():
-                raise IngestError(f"{path}: is a folder; the mcap format reads .mcap files (a ROS 2 bag folder is --format ros2bag)")
+                raise IngestError(f"{path}: is a folder; the mcap format reads .mcap files (a ROS 2 bag folder is `format` ros2bag)")
             check_input(path)
             read_mcap(path, col, options.msg_dir, options.shared_budget)
             try:

@@ -98,7 +98,7 @@ def load_mode_map(path: Path, model: PlatoonModel | None = None, found_in_folder
             (names the file and the entry, e.g. ``rule[1].source``).
     """
     model = model or PlatoonModel()
-    where = f"--mode-map {path}"
+    where = f"`mode_map` {path}"
     try:
         raw = Path(path).read_bytes()
         data = tomllib.loads(raw.decode("utf-8"))

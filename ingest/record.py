@@ -71,7 +71,7 @@ def record_format_for(path: Path) -> str:
     if name.endswith(".ros2") or name.endswith("_ros2"):
         return "ros2"
     raise ConfigError(
-        f"--record {path}: cannot tell the log format from the name; use a name ending .mcap "
+        f"`record` {path}: cannot tell the log format from the name; use a name ending .mcap "
         "(MCAP, JSON channels), .bag (ROS 1 bag) or .ros2 / _ros2 (ROS 2 bag folder, sqlite3)"
     )
 
@@ -280,7 +280,7 @@ def record_trace(trace: Trace, path: Path, fmt: str | None = None, chunk_size: i
     if fmt not in RECORD_FORMATS:
         raise ConfigError(f"unknown record format {fmt!r}; known: {', '.join(RECORD_FORMATS)}")
     if path.exists():
-        raise ConfigError(f"--record {path}: exists already; a recording is never overwritten")
+        raise ConfigError(f"`record` {path}: exists already; a recording is never overwritten")
     path.parent.mkdir(parents=True, exist_ok=True)
     counts: Counter[str] = Counter()
     try:

@@ -196,8 +196,8 @@ def detect_format(path: Path) -> str:
         return hits[0]
     tried = ", ".join(sorted(registry))
     if not hits:
-        raise IngestError(f"{path}: unknown input format (tried: {tried}); pass --format")
-    raise IngestError(f"{path}: ambiguous input format, matches {', '.join(hits)}; pass --format")
+        raise IngestError(f"{path}: unknown input format (tried: {tried}); pass `format`")
+    raise IngestError(f"{path}: ambiguous input format, matches {', '.join(hits)}; pass `format`")
 
 
 def per_vehicle_format(folder: Path) -> str | None:
@@ -225,7 +225,7 @@ def ingest_sources(paths: Sequence[Path], fmt: str = "auto",
             raise IngestError(f"inputs are of several formats ({', '.join(sorted(formats))}); ingest them separately")
         fmt = formats.pop()
     if fmt not in registry:
-        raise IngestError(f"unknown --format {fmt!r}; known: auto, {', '.join(sorted(registry))}")
+        raise IngestError(f"unknown `format` {fmt!r}; known: auto, {', '.join(sorted(registry))}")
     for p in paths:  # a FIFO or a device is refused here, under every --format, before any open
         check_input(Path(p))
     return registry[fmt].ingest([Path(p) for p in paths], options)

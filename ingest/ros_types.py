@@ -51,23 +51,23 @@ def read_msg_dir(folder: Path) -> dict[str, str]:
         IngestError: the folder does not exist, a file is outside the layout or unreadable.
     """
     if not folder.is_dir():
-        raise IngestError(f"--msg-dir {folder}: no such folder")
+        raise IngestError(f"`msg_dir` {folder}: no such folder")
     found: dict[str, str] = {}
     for path in sorted(folder.rglob("*.msg")):
         if path.parent.name != "msg" or path.parent.parent == path.parent:
             raise IngestError(
-                f"--msg-dir {folder}: {path} is not laid out as <package>/msg/<Name>.msg"
+                f"`msg_dir` {folder}: {path} is not laid out as <package>/msg/<Name>.msg"
             )
         try:
             with open_regular(path, "a .msg definition") as handle:
                 raw = handle.read(_MAX_MSG_FILE_BYTES + 1)
             if len(raw) > _MAX_MSG_FILE_BYTES:
-                raise IngestError(f"--msg-dir {folder}: {path} is larger than {_MAX_MSG_FILE_BYTES} bytes")
+                raise IngestError(f"`msg_dir` {folder}: {path} is larger than {_MAX_MSG_FILE_BYTES} bytes")
             text = raw.decode("utf-8")
         except IngestError:
             raise
         except (OSError, UnicodeDecodeError) as err:
-            raise IngestError(f"--msg-dir {folder}: cannot read {path} ({err})") from None
+            raise IngestError(f"`msg_dir` {folder}: cannot read {path} ({err})") from None
         found[f"{path.parent.parent.name}/msg/{path.stem}"] = text
     return found
 
@@ -115,7 +115,7 @@ def _fallback_cached(msg_dir: str | None, _signature: tuple[tuple[str, int, int]
     store = get_typestore(Stores.ROS2_HUMBLE)
     _register_texts(store, read_msg_dir(SHIPPED_MSG_DIR), f"shipped definitions {SHIPPED_MSG_DIR}")
     if msg_dir is not None:
-        _register_texts(store, read_msg_dir(Path(msg_dir)), f"--msg-dir {msg_dir}")
+        _register_texts(store, read_msg_dir(Path(msg_dir)), f"`msg_dir` {msg_dir}")
     return store
 
 
@@ -175,7 +175,7 @@ def complete_from(store: Typestore, typename: str, fallback: Typestore, where: s
             used = "" if unknown[0] == typename else f" (used by {typename})"
             raise IngestError(
                 f"{where}: message type {unknown[0]}{used} has no definition in the log and is "
-                "not registered; pass --msg-dir with a folder of <package>/msg/<Name>.msg files"
+                "not registered; pass `msg_dir` with a folder of <package>/msg/<Name>.msg files"
             )
         try:
             store.register({t: fallback.fielddefs[t] for t in missing})

@@ -137,7 +137,7 @@ def _verify_ros2_storage(bag: Path, col: Collector, file: int, files: list[Path]
             try:
                 read_mcap(p, check, budget=budget)
             except IngestError as err:
-                raise IngestError(f"damaged bag: {err}; the mcap ingester (--format mcap {p}) can salvage "
+                raise IngestError(f"damaged bag: {err}; the mcap ingester (`format` mcap {p}) can salvage "
                                   "the intact chunks") from None
             col.integrity(file, f"{p.name}: " + "; ".join(check.files[0].integrity))
         if original in inflated:
@@ -303,7 +303,7 @@ def _ingest_bags(name: str, paths: Sequence[Path], options: IngestOptions, ros1:
         path = Path(path)
         check_input(path)
         if ros1 and path.is_dir():
-            raise IngestError(f"{path}: is a folder; ros1bag reads .bag files (a ROS 2 bag folder is --format ros2bag)")
+            raise IngestError(f"{path}: is a folder; ros1bag reads .bag files (a ROS 2 bag folder is `format` ros2bag)")
         if not ros1:
             _check_ros2_folder(path)
         _BagReader(path, ros1, col, options.msg_dir, options.shared_budget).read()
@@ -322,7 +322,7 @@ def _check_ros2_folder(path: Path) -> None:
         raise IngestError(f"{path}: a ROS 2 bag is a folder with metadata.yaml; got a file{hint}")
     if not (path / "metadata.yaml").is_file():
         mcaps = sorted(p.name for p in path.glob("*.mcap"))
-        hint = (f"; its MCAP storage can be read directly: --format mcap {path / mcaps[0]}" if mcaps
+        hint = (f"; its MCAP storage can be read directly: `format` mcap {path / mcaps[0]}" if mcaps
                 else "; `ros2 bag reindex` on a copy can rebuild it")
         raise IngestError(f"{path}: ROS 2 bag folder has no metadata.yaml (an interrupted recording?){hint}")
 

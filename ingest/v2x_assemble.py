@@ -290,7 +290,7 @@ def _nothing_kept(col: Collector) -> str:
             reasons[r] = reasons.get(r, 0) + n
     first = "; ".join(f"{w['location']}: {w['message']}" for w in col.warnings.items[:3])
     others = sorted({t for f in col.files for t in f.other_topics})
-    hint = f" Topics in the log: {', '.join(others[:12])}; map them with --topic-map." if others else ""
+    hint = f" Topics in the log: {', '.join(others[:12])}; map them with `topic_map`." if others else ""
     return (
         f"{_sources(col)}: no vehicle state kept from topic {tm.topics['state']!r} "
         f"({decoded} state messages decoded; rejected: {reasons or 'none'})."

@@ -39,10 +39,10 @@ def payload_kind(logs: list[VehicleLog], order: list[int], owner: dict[str, int]
                         have.add(kind)
     if requested is not None:
         if requested not in PAYLOAD_MESSAGES:
-            raise IngestError(f"--payload {requested!r}: expected one of {', '.join(PAYLOAD_MESSAGES)} "
+            raise IngestError(f"`payload` {requested!r}: expected one of {', '.join(PAYLOAD_MESSAGES)} "
                               "(no real V2X format carries the predecessor's control)")
         if requested not in have:
-            raise IngestError(f"--payload {requested}: no follower received such a message from its predecessor "
+            raise IngestError(f"`payload` {requested}: no follower received such a message from its predecessor "
                               f"(found: {', '.join(sorted(have)) or 'none'})")
         return requested
     return "speed_command" if "speed_command" in have else "acceleration"

@@ -143,7 +143,7 @@ def load_topic_map(path: Path | None) -> TopicMap:
     base = convention_topic_map()
     if path is None:
         return base
-    where = f"--topic-map {path}"
+    where = f"`topic_map` {path}"
     try:
         with open_regular(Path(path), "a topic-map TOML") as handle:
             raw = handle.read(_MAX_TOPIC_MAP_BYTES + 1)
@@ -151,7 +151,7 @@ def load_topic_map(path: Path | None) -> TopicMap:
             raise IngestError(f"{where}: larger than {_MAX_TOPIC_MAP_BYTES} bytes; not a topic map")
         data = tomllib.loads(raw.decode("utf-8"))
     except IngestError as err:
-        raise IngestError(f"--topic-map {err}") from None
+        raise IngestError(f"`topic_map` {err}") from None
     except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as err:
         raise IngestError(f"{where}: not a readable TOML file ({err})") from None
     unknown = sorted(set(data) - {"topics", "fields"})

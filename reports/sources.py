@@ -251,7 +251,7 @@ def _load_trace(bundle: Bundle, override: str | os.PathLike[str] | None) -> None
     if override is not None:
         path = Path(override)
         if not path.is_file():
-            raise ReportError(f"--trace {path}: no such trace file")
+            raise ReportError(f"`trace` {path}: no such trace file")
     elif rec is None or not rec.get("path"):
         bundle.warn("trace", str(bundle.findings_path), "the findings name no trace; log evidence and "
                     "kinematics plots omitted (pass --trace)")

@@ -107,13 +107,29 @@ def test_the_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
 FLAG = re.compile(r"(?<![\w-])--[a-z]")
 
 #: Library modules whose messages still name flags, each to be given neutral messages and a
-#: translation in the CLI (forensic/cli/): the replay's mode hints, and the
-#: ingesters' format, topic-map, mode-map, msg-dir, record, vehicle-length and payload options.
-FLAGS_PENDING = {
-    "forensic/replay.py",
-    "ingest/mcap_log.py", "ingest/mode_map.py", "ingest/record.py", "ingest/registry.py", "ingest/ros_types.py",
-    "ingest/rosbag_log.py", "ingest/v2x_assemble.py", "ingest/v2x_platoon.py", "ingest/v2x_rows.py",
-    "ingest/v2x_topic_map.py", "reports/sources.py",
+#: translation in the CLI (forensic/cli/): none left.
+FLAGS_PENDING: set[str] = set()
+
+#: Strings of the library that name a flag and are not messages but output data: values
+#: recorded in a document another program reads (findings, trace metadata, the incidents'
+#: warnings), written the same whichever caller runs the library, so no command can tell
+#: its own flag in them; changing them would change the bytes of every such document.
+#: Each is exempt by its exact text in its module (nothing else in the module is), with
+#: the document and field it goes to.
+OUTPUT_DATA: dict[tuple[str, str], str] = {
+    ("forensic/replay.py", "--mode"):
+        "findings `mode_assumed.source` (forensic.findings/1): where the mode before the first "
+        "broadcast came from, `--mode` or `first broadcast`; report and audit read the value",
+    ("ingest/v2x_platoon.py", " m, stated with --vehicle-length)"):
+        "trace metadata `positions.gap` of a per-vehicle V2X ingest: how gaps were computed, "
+        "recorded in the trace file",
+    ("ingest/v2x_rows.py", " regime messages (geofence speed/headway limits) received; no --mode-map given: "
+                           "v2i_mode_rx stays null"):
+        "a trace warning (code `no_mode_map`) recorded in the trace's metadata by the ingest",
+    ("reports/sources.py", "the findings name no trace; log evidence and kinematics plots omitted (pass --trace)"):
+        "an incidents warning (forensic.incidents/1 `warnings`, code `trace`), also in the report",
+    ("reports/sources.py", "trace not found; log evidence and kinematics plots omitted (pass --trace)"):
+        "an incidents warning (forensic.incidents/1 `warnings`, code `trace`), also in the report",
 }
 
 LIBRARY = [p for p in MODULES if layer_of(module_name(p)) != "app"]
@@ -133,11 +149,21 @@ def test_library_messages_name_no_flags(path: Path) -> None:
     """Library errors name the setting, the file or the place, never a CLI flag: the CLI
     tells its own flag (``forensic.cli.app.flag_errors``, or the place it passes)."""
     rel = path.relative_to(ROOT).as_posix()
-    found = [f"{rel}:{line}: {text[:80]!r}" for line, text in message_strings(path) if FLAG.search(text)]
+    found = [f"{rel}:{line}: {text[:80]!r}" for line, text in message_strings(path)
+             if FLAG.search(text) and (rel, text) not in OUTPUT_DATA]
     if rel in FLAGS_PENDING:
         assert found, f"{rel} names no flag any more: remove it from FLAGS_PENDING"
     else:
         assert found == []
+
+
+def test_output_data_exemptions_are_exact_and_used() -> None:
+    """Every exemption is a string its module still has, exactly (a changed or removed one
+    must leave the table), and each says where it goes."""
+    for (rel, text), why in OUTPUT_DATA.items():
+        assert FLAG.search(text), (rel, text)
+        assert text in {t for _, t in message_strings(ROOT / rel)}, f"{rel} has no string {text!r} any more"
+        assert why.strip(), (rel, text)
 
 
 def test_the_flag_scan_sees_flags_and_skips_docstrings(tmp_path: Path) -> None:

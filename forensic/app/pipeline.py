@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from forensic.app.flags import AUDIT_FLAGS, tell
 from forensic.app.options import ReplayOptions
-from forensic.errors import ConfigError
+from forensic.errors import ConfigError, ForensicError
 from forensic.observer import BankConfig
 from forensic.trace import Trace, read_trace
 from forensic.verdict import Verdict, findings_verdict
@@ -135,8 +136,21 @@ def run_log(path: Path, kind: str, options: ReplayOptions, out_dir: Path,
         index_href: link from the report back to the audit index.
 
     Raises:
-        ForensicError: the input cannot be ingested or replayed (the message names it).
+        ForensicError: the input cannot be ingested or replayed (the message names it; a
+            setting it names is told as the flag of ``forensic ingest`` or ``forensic replay``,
+            :data:`forensic.app.flags.AUDIT_FLAGS`).
     """
+    try:
+        return _run_log(path, kind, options, out_dir, generated_at, index_href)
+    except ForensicError as err:
+        told = tell(err, AUDIT_FLAGS)
+        if told is None:
+            raise
+        raise told from None
+
+
+def _run_log(path: Path, kind: str, options: ReplayOptions, out_dir: Path,
+             generated_at: str, index_href: str | None) -> LogResult:
     from forensic.provenance import dumps_deterministic, sha256_file
     from forensic.trace import write_trace
     from reports.html import render_report, write_text

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import functools
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
 import typer
 
 from forensic import __version__
+from forensic.app.flags import tell
 from forensic.app.guard import OutputGuard, refuse_irregular_inputs
 from forensic.errors import ForensicError, UsageError
 from reports.terminal import SafeConsole, strip_controls
@@ -118,10 +119,12 @@ def handle_errors(func: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
-def flag_errors(flags: dict[str, str]) -> Callable[[F], F]:
-    """A command's flags in the library's errors: an error about a setting the command takes
-    as a flag (``ForensicError.setting``, named at the start of its message) is told with the
-    flag (``duration_s must be > 0`` -> ``--duration must be > 0``), same type, same exit code.
+def flag_errors(flags: Mapping[str, str]) -> Callable[[F], F]:
+    """A command's flags in the library's errors (:func:`forensic.app.flags.tell`): an error
+    about a setting the command takes as a flag (``ForensicError.setting``, named at the start
+    of its message) is told with the flag (``duration_s must be > 0`` -> ``--duration must be
+    > 0``), and so is a setting the message names in backticks (``pass `mode``` -> ``pass
+    --mode``); same type, same exit code.
 
     Args:
         flags: setting -> the command's flag (``{"duration_s": "--duration"}``).
@@ -133,12 +136,10 @@ def flag_errors(flags: dict[str, str]) -> Callable[[F], F]:
             try:
                 return func(*args, **kwargs)
             except ForensicError as err:
-                flag = flags.get(err.setting or "")
-                if flag is None or err.setting is None:
+                told = tell(err, flags)
+                if told is None:
                     raise
-                text = str(err)
-                told = flag + text[len(err.setting):] if text.startswith(err.setting) else f"{flag}: {text}"
-                raise type(err)(told, setting=err.setting) from None
+                raise told from None
 
         return wrapper  # type: ignore[return-value]
 

@@ -8,8 +8,9 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
+from forensic.app.flags import INGEST_FLAGS
 from forensic.app.guard import refuse_irregular_inputs
-from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.errors import IngestError
 from forensic.provenance import dumps_deterministic
 from forensic.trace import Trace, write_trace
@@ -73,6 +74,7 @@ SELECTION_FLAGS = {"vehicle": "--vehicle", "platoon": "--platoon", "length": "--
 
 @app.command("ingest")
 @handle_errors
+@flag_errors(INGEST_FLAGS)
 def ingest_command(
     sources: Annotated[list[Path], typer.Argument(metavar="SOURCE...", help="Input files (or ROS 2 bag folders).")],
     out: Annotated[Path | None, typer.Option("--out", help="Trace file to write (.parquet). [required] (except with --list-platoons)")] = None,

@@ -9,8 +9,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from forensic.app.flags import REPLAY_FLAGS
 from forensic.app.options import DEFAULT_GAP_S
-from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.cli.replay_options import (
     FalseAlarmsOpt,
     GainsOpt,
@@ -33,6 +34,7 @@ from reports.terminal import SafeConsole
 
 @app.command("replay")
 @handle_errors
+@flag_errors(REPLAY_FLAGS)
 def replay_command(
     trace_path: Annotated[Path, typer.Argument(metavar="TRACE", help="A trace file (.parquet).")],
     out: Annotated[Path, typer.Option("--out", help="Findings file to write (FINDINGS.json); the residual series goes beside it.")],

@@ -7,12 +7,14 @@ from typing import Annotated
 
 import typer
 
+from forensic.app.flags import REPORT_FLAGS
 from forensic.app.guard import OutputGuard
-from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
+from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 
 
 @app.command("report")
 @handle_errors
+@flag_errors(REPORT_FLAGS)
 def report_command(
     findings: Annotated[Path, typer.Argument(metavar="FINDINGS", help="Findings file from `forensic replay` (FINDINGS.json).")],
     html: Annotated[Path | None, typer.Option("--html", help="Write the self-contained HTML report here.")] = None,

@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from forensic.app.flags import RECORD_FLAGS
 from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.errors import ConfigError
 from forensic.impairments import IMPAIR_HELP, one_impairment
@@ -43,9 +44,9 @@ def scenarios_command(
     SafeConsole().print(table)
 
 
-#: A scenario's settings -> this command's flags (library errors name settings).
+#: A scenario's settings and the recording's -> this command's flags (library errors name settings).
 SIMULATE_FLAGS = {"duration_s": "--duration", "rate_hz": "--rate", "seed": "--seed",
-                  "duration_s x rate_hz": "--duration x --rate"}
+                  "duration_s x rate_hz": "--duration x --rate", **RECORD_FLAGS}
 
 
 @app.command("simulate")

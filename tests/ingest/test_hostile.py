@@ -109,7 +109,7 @@ def test_topic_map_and_msg_dir_must_be_regular_files(tmp_path: Path) -> None:
     fifo = tmp_path / "map.toml"
     os.mkfifo(fifo)
     err = _outcome([bag], options=IngestOptions(topic_map=fifo), seconds=5)
-    assert isinstance(err, IngestError) and str(err).startswith("--topic-map") and "FIFO" in str(err)
+    assert isinstance(err, IngestError) and str(err).startswith("`topic_map`") and "FIFO" in str(err)
 
 
 # --- MCAP: decompression bounded, every loss counted ------------------------------------

@@ -116,7 +116,7 @@ def test_without_the_map_the_error_lists_the_logs_topics(tmp_path: Path) -> None
         ingest_sources([log])
     text = str(err.value)
     assert "no vehicle state kept from topic '/platoon/state'" in text
-    assert "/cav_0/gnss" in text and "--topic-map" in text
+    assert "/cav_0/gnss" in text and "map them with `topic_map`" in text
 
 
 def test_a_wrong_field_path_is_malformed_and_named(tmp_path: Path) -> None:

@@ -237,7 +237,7 @@ def test_an_unregistered_type_names_the_type_and_msg_dir_fixes_it(tmp_path: Path
     tmap.write_text(CAR_MAP)
     with pytest.raises(IngestError) as err:
         ingest_sources([bag], options=IngestOptions(topic_map=tmap))
-    assert "acme_msgs/msg/CarState" in str(err.value) and "--msg-dir" in str(err.value)
+    assert "acme_msgs/msg/CarState" in str(err.value) and "pass `msg_dir` with a folder" in str(err.value)
     assert "/acme/car_state" in str(err.value)
     got = ingest_sources([bag], options=IngestOptions(topic_map=tmap, msg_dir=_msg_dir(tmp_path)))
     assert_contract_equal(got, tiny_trace())

@@ -69,7 +69,7 @@ class _Everything(Ingester):
 def test_ambiguous_input_names_the_matches(monkeypatch: pytest.MonkeyPatch) -> None:
     load_all()
     monkeypatch.setitem(REGISTRY, "zz-everything", _Everything())
-    with pytest.raises(IngestError, match=r"ambiguous input format, matches epa, zz-everything; pass --format"):
+    with pytest.raises(IngestError, match=r"ambiguous input format, matches epa, zz-everything; pass `format`"):
         detect_format(EPA_URBAN)
 
 
@@ -85,5 +85,5 @@ def test_forced_wrong_format_is_an_ingest_error() -> None:
         ingest_sources([EPA_URBAN], "ngsim", IngestOptions(vehicle="1"))
     with pytest.raises(IngestError, match="a drive needs at least 2"):
         ingest_sources([NGSIM_TEXT], "epa")
-    with pytest.raises(IngestError, match="unknown --format 'nope'"):
+    with pytest.raises(IngestError, match="unknown `format` 'nope'"):
         ingest_sources([EPA_URBAN], "nope")

@@ -308,7 +308,7 @@ def test_etsi_cam_ros1_bag_and_msg_dir(tmp_path: Path) -> None:
     with closing(sqlite3.connect(next(bare.glob("*.db3")))) as db:  # a bag that stores no definitions
         db.execute("DELETE FROM message_definitions")
         db.commit()
-    with pytest.raises(IngestError, match="--msg-dir"):
+    with pytest.raises(IngestError, match="pass `msg_dir` with a folder"):
         ingest_sources([bare], "etsi-cam", IngestOptions())
     t = ingest_sources([bare], "etsi-cam", IngestOptions(msg_dir=enc.MSG_ROOT / "etsi"))
     assert t.n_vehicles == 1 and t.frame.height == 21
