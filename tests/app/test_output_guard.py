@@ -161,21 +161,40 @@ def evaluate_html_over_thresholds(i: Inputs, tmp: Path):
     return ["evaluate", "--runs", "6", "--duration", "2", "--thresholds", t, "--html", t], t
 
 
+def identify_over_its_trace(i: Inputs, tmp: Path):
+    t = _copy(i.trace, tmp)
+    return ["identify", t, "--out", t], t
+
+
 CASES: list[Case] = [
     ingest_over_source, ingest_into_bag, ingest_new_file_inside_bag, ingest_bag_file_named, ingest_hard_link,
     ingest_hard_link_inside_bag, ingest_symlink, simulate_over_profile, simulate_record_over_profile,
     replay_over_trace, replay_residuals_over_trace, replay_over_gains, replay_over_gains_symlink,
     report_over_findings, report_over_its_trace, report_mcap_over_override, audit_into_a_bag, audit_over_a_log,
     design_over_config, calibrate_over_gains, calibrate_over_profile_trace, evaluate_over_gains,
-    evaluate_html_over_thresholds,
+    evaluate_html_over_thresholds, identify_over_its_trace,
 ]
 
-#: Every command that writes appears in at least one case.
-WRITING_COMMANDS = {"ingest", "simulate", "replay", "report", "audit", "design", "calibrate", "evaluate"}
+#: Options that name a file or folder a command writes.
+OUTPUT_OPTIONS = {"--out", "--html", "--mcap", "--record"}
+
+
+def writing_commands() -> set[str]:
+    """Every command of the CLI with an output option (read from the application itself)."""
+    import typer.main
+
+    from forensic.cli.app import app
+
+    group = typer.main.get_command(app)
+    return {name for name, cmd in group.commands.items()  # type: ignore[attr-defined]
+            if any(opt in OUTPUT_OPTIONS for p in cmd.params for opt in p.opts)}
 
 
 def test_every_writing_command_is_covered() -> None:
-    assert {c.__name__.split("_")[0] for c in CASES} == WRITING_COMMANDS
+    """Every command that writes appears in at least one case."""
+    assert {"ingest", "simulate", "replay", "report", "audit", "design", "calibrate", "evaluate",
+            "identify"} <= writing_commands()
+    assert {c.__name__.split("_")[0] for c in CASES} == writing_commands()
 
 
 @pytest.mark.parametrize("case", CASES, ids=lambda c: c.__name__)
