@@ -14,8 +14,10 @@ class ForensicError(Exception):
     Attributes:
         setting: the setting the error is about (a field of a setup or an argument, for
             example ``duration_s``), named at the start of the message, or None. Library
-            messages name settings, never command-line flags; the CLI tells its own flag
-            instead (:func:`forensic.cli.app.flag_errors`).
+            messages name settings, never command-line flags; a setting named inside a
+            message is written in single backticks (``pass `mode` to say ...``). The CLI
+            tells its own flag for both (:func:`forensic.cli.app.flag_errors`,
+            :mod:`forensic.app.flags`).
     """
 
     def __init__(self, *args: object, setting: str | None = None) -> None:

@@ -147,7 +147,9 @@ def message_strings(path: Path) -> list[tuple[int, str]]:
 @pytest.mark.parametrize("path", LIBRARY, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_library_messages_name_no_flags(path: Path) -> None:
     """Library errors name the setting, the file or the place, never a CLI flag: the CLI
-    tells its own flag (``forensic.cli.app.flag_errors``, or the place it passes)."""
+    tells its own flag (``forensic.cli.app.flag_errors`` with the tables of
+    ``forensic.app.flags``: a setting at the start of a message, or in backticks inside it;
+    or the place it passes). Output data (:data:`OUTPUT_DATA`) is not a message."""
     rel = path.relative_to(ROOT).as_posix()
     found = [f"{rel}:{line}: {text[:80]!r}" for line, text in message_strings(path)
              if FLAG.search(text) and (rel, text) not in OUTPUT_DATA]
