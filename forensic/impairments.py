@@ -132,9 +132,10 @@ class Impairments:
 
 
 def _at(where: str, key: str) -> str:
-    """``impairments.noise_gap_m`` in a file (a dotted place), ``impairment overrides
-    noise_gap_m`` for a place told in words (the CLI tells its flag: ``--impair noise_gap_m``)."""
-    return f"{where} {key}" if where.startswith("--") or " " in where else f"{where}.{key}"
+    """``impairments.noise_gap_m`` in a file (a dotted place: names joined by dots),
+    ``impairment overrides noise_gap_m`` for any other place (told in words, or the flag the
+    CLI passes as the place: ``--impair noise_gap_m``)."""
+    return f"{where}.{key}" if all(part.isidentifier() for part in where.split(".")) else f"{where} {key}"
 
 
 _TEXT: dict[str, tuple[str, ...]] = {"grade": (), "v2v_loss_model": LOSS_MODELS, "v2v_loss_policy": LOSS_POLICIES}

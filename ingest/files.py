@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import BinaryIO
 
 from forensic.errors import IngestError
-from ingest.limits import option_name
 
 #: Most entries a ROS 2 bag folder may hold (a bag has a few storage files).
 MAX_FOLDER_ENTRIES = 10_000
@@ -120,7 +119,7 @@ def check_line_lengths(path: Path, max_line_bytes: int) -> None:
             if q < 0:
                 raise IngestError(
                     f"{path}: line {lines + 1} (byte offset {start}): line longer than {max_line_bytes} bytes "
-                    f"(no line break within {option_name('max_line_bytes')}); not a table of this format")
+                    f"(no line break within `max_line_bytes`); not a table of this format")
             lines += window.count(b"\n", 0, q + 1)
             start += q + 1
 
@@ -138,7 +137,7 @@ def check_lines_in(data: bytes, path: Path, max_line_bytes: int) -> None:
             line = data.count(b"\n", 0, start) + 1
             raise IngestError(
                 f"{path}: line {line} (byte offset {start}): line longer than "
-                f"{max_line_bytes} bytes (no line break within {option_name('max_line_bytes')}); not a table of "
+                f"{max_line_bytes} bytes (no line break within `max_line_bytes`); not a table of "
                 "this format")
         start = q + 1
 

@@ -16,7 +16,7 @@ from typing import BinaryIO
 import lz4.frame  # type: ignore[import-untyped]
 import zstandard
 
-from ingest.limits import Budget, option_name
+from ingest.limits import Budget
 
 _ZSTD_MAGIC = b"\x28\xb5\x2f\xfd"
 
@@ -39,10 +39,10 @@ def _limit_text(budget: Budget, stored: int, declared: int | None, cap: int) -> 
     if declared is not None and cap == declared:
         return f"its declared size {declared} bytes"
     if cap == lim.max_chunk_bytes:
-        return f"{option_name('max_chunk_bytes')} {lim.max_chunk_bytes}"
+        return f"`max_chunk_bytes` {lim.max_chunk_bytes}"
     if cap == max(stored, 1) * lim.max_inflation:
-        return f"{option_name('max_inflation')} {lim.max_inflation} x {stored} stored bytes"
-    return f"the {option_name('max_decompressed_bytes')} budget ({budget.left} of {lim.max_decompressed_bytes} bytes left)"
+        return f"`max_inflation` {lim.max_inflation} x {stored} stored bytes"
+    return f"the `max_decompressed_bytes` budget ({budget.left} of {lim.max_decompressed_bytes} bytes left)"
 
 
 def inflate(compression: str, data: bytes | memoryview, budget: Budget, declared: int | None = None) -> bytes:
@@ -140,9 +140,9 @@ def inflate_zstd_file(src: Path, dest: Path, budget: Budget) -> int:
                         break
                     written += len(piece)
                     if written > cap:
-                        bound = (f"{option_name('max_inflation')} {lim.max_inflation} x {stored} stored bytes"
+                        bound = (f"`max_inflation` {lim.max_inflation} x {stored} stored bytes"
                                  if cap == max(stored, 1) * lim.max_inflation else
-                                 f"the {option_name('max_decompressed_bytes')} budget ({budget.left} bytes left)")
+                                 f"the `max_decompressed_bytes` budget ({budget.left} bytes left)")
                         raise InflateError(f"zstd file inflates to more than {cap} bytes ({bound})", over_limit=True)
                     fout.write(piece)
     except InflateError:

@@ -1,10 +1,14 @@
 """Resource limits of the ingesters: every bound on memory, time and temporary space.
 
 A hostile or damaged input must not make an ingest allocate, inflate or wait without bound.
-Each limit here is an option of ``forensic ingest`` (the same names serve the audit), with
-a documented default (docs/ingest.md, "Limits"). Hitting a limit is either a located
-one-line :class:`~forensic.errors.IngestError` (exit 3) or, where the rest of the input can
-still be read (one oversized chunk among many), a counted, located warning.
+Each limit here is a setting with a documented default (docs/ingest.md, "Limits"), an
+option of ``forensic ingest`` (``max_line_bytes`` is ``--max-line-bytes``: the CLI's table,
+:data:`forensic.app.flags.LIMIT_FLAGS`). Hitting a limit is either a located one-line
+:class:`~forensic.errors.IngestError` (exit 3) or, where the rest of the input can still be
+read (one oversized chunk among many), a counted, located warning. Both name the limit by
+its setting in single backticks (``over `max_chunk_bytes` 268435456``): a command tells its
+own flag in its errors, and a warning recorded in a trace names the setting, whichever
+caller (``forensic ingest``, the audit, a library user) ran the ingest.
 """
 
 from __future__ import annotations
@@ -44,17 +48,17 @@ class Limits:
     max_schema_fields: int = 10_000
 
     def validate(self) -> None:
-        """Raises ConfigError: a limit that is not a positive integer (names the option)."""
+        """Raises ConfigError: a limit that is not a positive integer (its setting first)."""
         for f in fields(self):
             value = getattr(self, f.name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ConfigError(f"{option_name(f.name)}: expected a positive integer, got {value!r}")
+                raise ConfigError(f"{f.name}: expected a positive integer, got {value!r}", setting=f.name)
 
     def to_json(self) -> dict[str, int]:
         return dict(sorted(asdict(self).items()))
 
 
-#: Option help texts, by field (the CLI adds ``--max-...`` options from these).
+#: Help texts, by setting (the CLI's options for the limits show these).
 HELP: dict[str, str] = {
     "max_line_bytes": "Longest line of a table input (NGSIM, EPA, OpenACC), bytes.",
     "max_chunk_bytes": "Largest decompressed chunk or record of an MCAP or ROS 1 log, bytes.",
@@ -63,11 +67,6 @@ HELP: dict[str, str] = {
     "max_schema_bytes": "Largest message definition (schema) parsed, bytes.",
     "max_schema_fields": "Most field lines in one message definition.",
 }
-
-
-def option_name(field_name: str) -> str:
-    """``max_line_bytes`` -> ``--max-line-bytes``."""
-    return "--" + field_name.replace("_", "-")
 
 
 def limits_from(values: dict[str, Any]) -> Limits:
@@ -109,4 +108,4 @@ class Budget:
         self.used += n
 
 
-__all__ = ["GiB", "HELP", "KiB", "Budget", "Limits", "MiB", "limits_from", "option_name"]
+__all__ = ["GiB", "HELP", "KiB", "Budget", "Limits", "MiB", "limits_from"]

@@ -38,7 +38,7 @@ from forensic.provenance import input_record
 from forensic.trace import Trace
 from ingest.files import check_input, open_regular
 from ingest.inflate import InflateError, inflate
-from ingest.limits import Budget, Limits, option_name
+from ingest.limits import Budget, Limits
 from ingest.mcap_decode import Decoder, describe, make_decoder
 from ingest.mcap_records import (
     CHUNK_OPCODE,
@@ -131,7 +131,7 @@ class _Scan:
             if opcode == CHUNK_OPCODE:
                 if length > self.budget.limits.max_chunk_bytes:
                     raise Broken(start, f"chunk record declares {length} bytes, over "
-                                        f"{option_name('max_chunk_bytes')} {self.budget.limits.max_chunk_bytes}")
+                                        f"`max_chunk_bytes` {self.budget.limits.max_chunk_bytes}")
                 head, note = read_chunk(mm, start, length)
                 if note:
                     self._damage(f"byte {start}", note)

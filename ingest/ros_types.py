@@ -19,7 +19,7 @@ from rosbags.typesys.store import Typestore
 
 from forensic.errors import IngestError
 from ingest.files import open_regular
-from ingest.limits import Limits, option_name
+from ingest.limits import Limits
 
 #: The ``.msg`` definitions shipped with the package (``forensic_msgs``).
 SHIPPED_MSG_DIR = Path(__file__).with_name("msg")
@@ -79,12 +79,12 @@ def check_definition(text: str, typename: str, where: str, limits: Limits) -> No
     headers, over all the types the text defines.
 
     Raises:
-        IngestError: over ``--max-schema-bytes`` or ``--max-schema-fields`` (names both).
+        IngestError: over ``max_schema_bytes`` or ``max_schema_fields`` (names the setting).
     """
     size = len(text.encode("utf-8", "surrogatepass"))
     if size > limits.max_schema_bytes:
         raise IngestError(f"{where}: message definition {typename} is {size} bytes, over "
-                          f"{option_name('max_schema_bytes')} {limits.max_schema_bytes}")
+                          f"`max_schema_bytes` {limits.max_schema_bytes}")
     if text.count("\n") < limits.max_schema_fields:
         return
     n = 0
@@ -94,7 +94,7 @@ def check_definition(text: str, typename: str, where: str, limits: Limits) -> No
             n += 1
     if n > limits.max_schema_fields:
         raise IngestError(f"{where}: message definition {typename} has {n} field lines, over "
-                          f"{option_name('max_schema_fields')} {limits.max_schema_fields}")
+                          f"`max_schema_fields` {limits.max_schema_fields}")
 
 
 def _register_texts(store: Typestore, texts: dict[str, str], where: str) -> None:

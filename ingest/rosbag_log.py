@@ -33,7 +33,7 @@ from forensic.provenance import input_record, sha256_file
 from forensic.trace import Trace
 from ingest.files import bag_folder_files, check_input, open_regular
 from ingest.inflate import InflateError, inflate_zstd_file
-from ingest.limits import Budget, Limits, option_name
+from ingest.limits import Budget, Limits
 from ingest.mcap_decode import describe
 from ingest.mcap_log import MAGIC as MCAP_MAGIC
 from ingest.mcap_log import read_mcap
@@ -83,7 +83,7 @@ def _check_sqlite_definitions(db: sqlite3.Connection, p: Path, limits: Limits) -
     """Refuse message definitions over the limits in a ROS 2 database (before rosbags parses them).
 
     Raises:
-        IngestError: a definition over ``--max-schema-bytes`` or ``--max-schema-fields``.
+        IngestError: a definition over ``max_schema_bytes`` or ``max_schema_fields`` (names the setting).
     """
     has = db.execute("SELECT count(*) FROM sqlite_master WHERE type='table' AND name='message_definitions'").fetchone()
     if not has or not has[0]:
@@ -96,9 +96,9 @@ def _check_sqlite_definitions(db: sqlite3.Connection, p: Path, limits: Limits) -
         "LIMIT 1", (limits.max_schema_bytes, limits.max_schema_fields)).fetchone()
     if row is not None:
         name, size, lines = row
-        what = (f"is {size} bytes, over {option_name('max_schema_bytes')} {limits.max_schema_bytes}"
+        what = (f"is {size} bytes, over `max_schema_bytes` {limits.max_schema_bytes}"
                 if size > limits.max_schema_bytes else
-                f"has {lines} lines, over {option_name('max_schema_fields')} {limits.max_schema_fields}")
+                f"has {lines} lines, over `max_schema_fields` {limits.max_schema_fields}")
         raise IngestError(f"{p}: table message_definitions: message definition {name} {what}")
 
 

@@ -103,8 +103,10 @@ def test_the_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
 
 # ----------------------------------------------------------------------------- messages
 
-#: A command-line flag in a message: ``--duration``, not a ``---`` rule or ``x--y``.
-FLAG = re.compile(r"(?<![\w-])--[a-z]")
+#: A command-line flag in a message: ``--duration``, not a ``---`` rule or ``x--y``; also the
+#: start of one built at run time, from a prefix: ``--max-`` of ``f"--max-{name}"``, or a bare
+#: ``--`` (``"--" + name.replace("_", "-")``, ``f"--{name}"``) that ends its literal.
+FLAG = re.compile(r"(?<![\w-])--(?:[a-z]|$)")
 
 #: Library modules whose messages still name flags, each to be given neutral messages and a
 #: translation in the CLI (forensic/cli/): none left.
@@ -144,15 +146,55 @@ def message_strings(path: Path) -> list[tuple[int, str]]:
             if isinstance(n, ast.Constant) and isinstance(n.value, str) and id(n) not in bare]
 
 
+def flag_builders(paths: list[Path], root: Path = ROOT) -> set[str]:
+    """Names of the functions (and methods) of these modules that return a flag: a return
+    whose expression holds a flag literal (:data:`FLAG`, output data aside) or calls such a
+    function, followed to a fixed point (``def opt(n): return "--" + n``, ``def hint(n):
+    return f"pass {opt(n)}"``)."""
+    defs: list[tuple[str, str, list[ast.expr]]] = []
+    for path in paths:
+        rel = path.relative_to(root).as_posix()
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                returns = [r.value for r in ast.walk(node) if isinstance(r, ast.Return) and r.value is not None]
+                defs.append((rel, node.name, returns))
+    builders: set[str] = set()
+    while True:
+        found = {name for rel, name, returns in defs for value in returns
+                 if any(isinstance(n, ast.Constant) and isinstance(n.value, str) and FLAG.search(n.value)
+                        and (rel, n.value) not in OUTPUT_DATA for n in ast.walk(value))
+                 or calls_of(value, builders)}
+        if found <= builders:
+            return builders
+        builders |= found
+
+
+def calls_of(tree: ast.AST, names: set[str]) -> list[int]:
+    """Lines of the calls in ``tree`` of a function named in ``names`` (``f(...)``, ``m.f(...)``)."""
+    def called(n: ast.Call) -> str | None:
+        return n.func.id if isinstance(n.func, ast.Name) else n.func.attr if isinstance(n.func, ast.Attribute) else None
+
+    return sorted(n.lineno for n in ast.walk(tree) if isinstance(n, ast.Call) and called(n) in names)
+
+
+#: The functions of the project, in any layer, that return a flag (none at present: the CLI
+#: tells flags from the tables of ``forensic.app.flags``, and its literals are flags whole).
+FLAG_BUILDERS = flag_builders(MODULES)
+
+
 @pytest.mark.parametrize("path", LIBRARY, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_library_messages_name_no_flags(path: Path) -> None:
     """Library errors name the setting, the file or the place, never a CLI flag: the CLI
     tells its own flag (``forensic.cli.app.flag_errors`` with the tables of
     ``forensic.app.flags``: a setting at the start of a message, or in backticks inside it;
-    or the place it passes). Output data (:data:`OUTPUT_DATA`) is not a message."""
+    or the place it passes). Output data (:data:`OUTPUT_DATA`) is not a message. Neither is
+    a flag built at run time: a prefix literal (``"--"``, ``"--max-"``) or a call of a function
+    that returns a flag (:data:`FLAG_BUILDERS`, wherever it is defined)."""
     rel = path.relative_to(ROOT).as_posix()
     found = [f"{rel}:{line}: {text[:80]!r}" for line, text in message_strings(path)
              if FLAG.search(text) and (rel, text) not in OUTPUT_DATA]
+    tree = ast.parse(path.read_text(encoding="utf-8"))
+    found += [f"{rel}:{line}: a call of a function that returns a flag" for line in calls_of(tree, FLAG_BUILDERS)]
     if rel in FLAGS_PENDING:
         assert found, f"{rel} names no flag any more: remove it from FLAGS_PENDING"
     else:
@@ -174,6 +216,25 @@ def test_the_flag_scan_sees_flags_and_skips_docstrings(tmp_path: Path) -> None:
                    'X = "a --- rule, x--y"\n', encoding="utf-8")
     hits = [text for _, text in message_strings(mod) if FLAG.search(text)]
     assert hits == ["--runs must be >= "]
+
+
+def test_the_flag_scan_sees_flags_built_at_run_time(tmp_path: Path) -> None:
+    """A flag built from a prefix is caught where it is built, and every call of the function
+    that builds it (``ingest.limits.option_name`` once was one, called 13 times), through
+    other functions and modules too; a string that only holds ``--`` inside is not."""
+    opt, use = tmp_path / "opt.py", tmp_path / "use.py"
+    opt.write_text('def option_name(n):\n    return "--" + n.replace("_", "-")\n\n'
+                   'def prefixed(n):\n    return f"--max-{n}"\n\n'
+                   'def hint(n):\n    return "pass " + option_name(n)\n\n'
+                   'def fine(n):\n    return f"{n} -- see above; x--y, a --- rule"\n', encoding="utf-8")
+    use.write_text('from opt import hint, option_name\nimport opt\n\n'
+                   'def check(v):\n    raise ValueError(f"{option_name(\'max_x\')} {v}")\n\n'
+                   'def check2(v):\n    raise ValueError(f"over {opt.hint(\'max_y\')} {v}; {opt.fine(v)}")\n',
+                   encoding="utf-8")
+    assert [t for _, t in message_strings(opt) if FLAG.search(t)] == ["--", "--max-"]
+    assert flag_builders([opt, use], tmp_path) == {"option_name", "prefixed", "hint"}
+    assert calls_of(ast.parse(use.read_text()), {"option_name", "prefixed", "hint"}) == [5, 8]
+    assert FLAG.search("-- ") is None and FLAG.search("a--") is None
 
 
 def test_the_cli_tells_its_flag_for_a_setting() -> None:

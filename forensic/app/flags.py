@@ -16,12 +16,19 @@ from collections.abc import Mapping
 
 from forensic.errors import ForensicError
 
+#: ``forensic ingest``'s resource limits (:class:`ingest.limits.Limits`, one flag each).
+LIMIT_FLAGS: dict[str, str] = {
+    "max_line_bytes": "--max-line-bytes", "max_chunk_bytes": "--max-chunk-bytes",
+    "max_inflation": "--max-inflation", "max_decompressed_bytes": "--max-decompressed-bytes",
+    "max_schema_bytes": "--max-schema-bytes", "max_schema_fields": "--max-schema-fields",
+}
+
 #: ``forensic ingest``: the ingesters' settings -> its flags (the selection settings,
 #: ``vehicle``, ``platoon``, ``length`` and ``strict``, are passed down as names instead:
 #: ``IngestOptions.names``).
 INGEST_FLAGS: dict[str, str] = {
     "format": "--format", "topic_map": "--topic-map", "msg_dir": "--msg-dir", "mode_map": "--mode-map",
-    "payload": "--payload",
+    "payload": "--payload", **LIMIT_FLAGS,
 }
 
 #: ``forensic replay`` (and the audit): the replay's settings -> its flags; a leader-only

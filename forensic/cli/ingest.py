@@ -8,7 +8,7 @@ from typing import Annotated, Any
 import typer
 from rich.table import Table
 
-from forensic.app.flags import INGEST_FLAGS
+from forensic.app.flags import INGEST_FLAGS, told
 from forensic.app.guard import refuse_irregular_inputs
 from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
 from forensic.errors import IngestError
@@ -160,5 +160,6 @@ def ingest_command(
         f"wrote {out}: {summary['format']}, {summary['n_vehicles']} vehicle(s) "
         f"[{', '.join(summary['vehicle_ids'])}], {summary['rows']} rows, {summary['duration_s']:.2f} s, "
         f"{summary['warnings']} warning(s)", markup=False)
-    for w in summary["first_warnings"][:5]:
-        console_err.print(f"  warning: {w.get('location')}: {w.get('message')} (x{w.get('count')})", markup=False)
+    for w in summary["first_warnings"][:5]:  # the trace names settings; the terminal, this command's flags
+        console_err.print(f"  warning: {w.get('location')}: {told(str(w.get('message')), INGEST_FLAGS)} "
+                          f"(x{w.get('count')})", markup=False)

@@ -139,10 +139,10 @@ def test_an_lz4_chunk_is_not_inflated_beyond_the_limits(tmp_path: Path) -> None:
     trace = _outcome([_mcap(tmp_path, bomb)], seconds=10)
     prov = _prov(trace)
     (skip,) = [u for u in prov["unread"] if "chunk 1 skipped" in u["reason"]]
-    assert "limit: declares 1073741824 uncompressed bytes, over --max-chunk-bytes" in skip["reason"]
+    assert "limit: declares 1073741824 uncompressed bytes, over `max_chunk_bytes` 268435456" in skip["reason"]
     small = IngestOptions(limits=Limits(max_chunk_bytes=1 << 30, max_inflation=16))
     prov = _prov(_outcome([_mcap(tmp_path, bomb, "y.mcap")], options=small, seconds=10))
-    assert any("--max-inflation 16" in u["reason"] for u in prov["unread"])
+    assert any("`max_inflation` 16 x " in u["reason"] for u in prov["unread"])
 
 
 def test_the_decompression_budget_is_shared_by_every_chunk(tmp_path: Path) -> None:
@@ -150,9 +150,9 @@ def test_the_decompression_budget_is_shared_by_every_chunk(tmp_path: Path) -> No
     assert isinstance(data, bytes)
     options = IngestOptions(limits=Limits(max_decompressed_bytes=20_000))
     prov = _prov(_outcome([_mcap(tmp_path, data)], options=options))
-    assert any("--max-decompressed-bytes budget" in u["reason"] for u in prov["unread"])
+    assert any("the `max_decompressed_bytes` budget" in u["reason"] for u in prov["unread"])
     assert prov["messages_lost_to_damage"] > 0
-    with pytest.raises(IngestError, match="--max-decompressed-bytes"):
+    with pytest.raises(IngestError, match="`max_decompressed_bytes`"):
         ingest_sources([tmp_path / "x.mcap"], options=IngestOptions(strict=True, limits=options.limits))
 
 
@@ -200,10 +200,10 @@ def test_a_ros2msg_schema_with_200k_fields_is_refused_quickly(tmp_path: Path) ->
     path = tmp_path / "schema.mcap"
     h.ros2msg_schema_mcap(path, 200_000)
     err = _outcome([path], seconds=10)
-    assert isinstance(err, IngestError) and "--max-schema-bytes 1048576" in str(err)
+    assert isinstance(err, IngestError) and "over `max_schema_bytes` 1048576" in str(err)
     options = IngestOptions(limits=Limits(max_schema_bytes=1 << 24))
     err = _outcome([path], options=options, seconds=10)
-    assert isinstance(err, IngestError) and "200000 field lines, over --max-schema-fields 10000" in str(err)
+    assert isinstance(err, IngestError) and "200000 field lines, over `max_schema_fields` 10000" in str(err)
 
 
 # --- ROS 1 -------------------------------------------------------------------------------
@@ -242,7 +242,7 @@ def test_a_bag_chunk_over_the_limit_is_counted(tmp_path: Path) -> None:
     path.write_bytes(data)
     result = _outcome([path], options=IngestOptions(limits=Limits(max_chunk_bytes=1000)))
     assert isinstance(result, IngestError) and "no vehicle state kept" in str(result)
-    with pytest.raises(IngestError, match=r"chunk 0 at byte \d+ skipped \(limit: .*--max-chunk-bytes 1000"):
+    with pytest.raises(IngestError, match=r"chunk 0 at byte \d+ skipped \(limit: .*`max_chunk_bytes` 1000"):
         ingest_sources([path], options=IngestOptions(strict=True, limits=Limits(max_chunk_bytes=1000)))
 
 
@@ -259,9 +259,9 @@ def test_ros2_file_compression_is_inflated_within_the_budget(tmp_path: Path) -> 
     bomb[name] = h.zstd_bomb(256 << 20)
     folder = h.write_folder(bomb, tmp_path / "bomb.ros2")
     err = _outcome([folder], seconds=10)
-    assert isinstance(err, IngestError) and "--max-inflation 1024" in str(err) and name in str(err)
+    assert isinstance(err, IngestError) and "(`max_inflation` 1024 x " in str(err) and name in str(err)
     err = _outcome([good], options=IngestOptions(limits=Limits(max_decompressed_bytes=10_000)))
-    assert isinstance(err, IngestError) and "--max-decompressed-bytes budget" in str(err)
+    assert isinstance(err, IngestError) and "the `max_decompressed_bytes` budget" in str(err)
 
 
 # --- tables ------------------------------------------------------------------------------
@@ -275,7 +275,8 @@ def test_a_long_line_is_a_located_error_before_any_parser(tmp_path: Path) -> Non
     path.write_text("\n".join(lines) + "\n")
     options = IngestOptions(vehicle="130", limits=Limits(max_line_bytes=4096))
     err = _outcome([path], "ngsim", options)
-    assert isinstance(err, IngestError) and "line 8 (byte offset" in str(err) and "--max-line-bytes" in str(err)
+    assert isinstance(err, IngestError) and "line 8 (byte offset" in str(err)
+    assert "(no line break within `max_line_bytes`)" in str(err)
     for sample, fmt in ((EPA, "epa"),):
         err = _outcome([sample], fmt, IngestOptions(limits=Limits(max_line_bytes=10)))
         assert isinstance(err, IngestError) and "line 1 (byte offset 0)" in str(err)
