@@ -67,7 +67,7 @@ from forensic.sequential_test import (
     cusum_statistic,
     cusum_threshold,
     detrended_disturbance,
-    lagged_baseline,
+    lagged_baseline_and_weights,
     slow_disturbance,
 )
 from forensic.state_filter import StateVariableFilter
@@ -367,8 +367,12 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
             # of the disturbance (rho / |c|), so it carries over a change of mode_ref (whose c
             # differs) instead of restarting blind; it restarts after a data gap, and nothing
             # is tested before it has ``warmup_s`` of data.
-            base = lagged_baseline(r_t / c_t, settled, _tm(restart), dt_med, opts.sequential) * c_t
-            r_test = r_t - base
+            base, w2 = lagged_baseline_and_weights(r_t / c_t, settled, _tm(restart), dt_med, opts.sequential)
+            base = base * c_t
+            # The baseline's own noise: early in a segment it is the mean of a few seconds
+            # (its variance n_c w2 of the residual's, at most 1); r_test is scaled back to
+            # the residual's stationary noise so the thresholds below hold from the start.
+            r_test = (r_t - base) / np.sqrt(1.0 + np.minimum(1.0, correlation_samples(tau, dt_med) * w2))
         else:
             r_test = r_t
 

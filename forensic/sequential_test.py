@@ -39,7 +39,7 @@ import numpy as np
 from scipy.optimize import brentq
 
 __all__ = ["SequentialOptions", "correlation_samples", "cusum_statistic", "cusum_threshold", "detrended_disturbance",
-           "lagged_baseline", "slow_disturbance"]
+           "lagged_baseline", "lagged_baseline_and_weights", "slow_disturbance"]
 
 
 @dataclass(frozen=True)
@@ -170,16 +170,19 @@ def detrended_disturbance(dt_s: float, opts: SequentialOptions) -> tuple[float, 
 
 
 def _baseline_kernel(x: np.ndarray, ok: np.ndarray, restart: np.ndarray, guard: int, alpha: float,
-                     warm: int, out: np.ndarray) -> None:
-    """Lagged EWMA of ``x`` (K, N) into ``out`` (NaN before ``warm`` samples of it)."""
+                     warm: int, out: np.ndarray, weight2: np.ndarray) -> None:
+    """Lagged EWMA of ``x`` (K, N) into ``out`` (NaN before ``warm`` samples of it), and the
+    sum of its squared weights into ``weight2`` (its variance over a white sample's)."""
     K, N = x.shape
     for j in range(N):
         base = 0.0
+        v = 0.0
         nb = 0
         seg = 0  # first sample of the current segment
         for k in range(K):
             if restart[k, j]:
                 base = 0.0
+                v = 0.0
                 nb = 0
                 seg = k
             kb = k - guard
@@ -189,7 +192,9 @@ def _baseline_kernel(x: np.ndarray, ok: np.ndarray, restart: np.ndarray, guard: 
                 if w < alpha:
                     w = alpha
                 base += w * (x[kb, j] - base)
+                v = (1.0 - w) * (1.0 - w) * v + w * w
             out[k, j] = base if nb >= warm else np.nan
+            weight2[k, j] = v if nb >= warm else np.nan
 
 
 def _cusum_kernel(z: np.ndarray, ok: np.ndarray, restart: np.ndarray, nu: float, out: np.ndarray) -> None:
@@ -244,14 +249,25 @@ def lagged_baseline(x: np.ndarray, ok: np.ndarray, restart: np.ndarray, dt_s: fl
     Returns:
         (K, ...) the baseline, NaN until ``warmup_s`` of samples entered it.
     """
+    return lagged_baseline_and_weights(x, ok, restart, dt_s, opts)[0]
+
+
+def lagged_baseline_and_weights(x: np.ndarray, ok: np.ndarray, restart: np.ndarray, dt_s: float,
+                                opts: SequentialOptions) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`lagged_baseline` and the sum of its squared weights (K, ...): the baseline's
+    variance over one white sample's. Early in a segment the baseline is the mean of few
+    samples and far noisier than at steady state (``alpha / (2 - alpha)``); for filtered
+    noise of integral time ``n_c`` samples its variance is about ``min(1, n_c w2)`` times
+    the signal's."""
     shape = x.shape
     X = _flat(np.nan_to_num(x), float)
     out = np.empty_like(X)
+    w2 = np.empty_like(X)
     guard = int(round(opts.guard_s / dt_s))
     alpha = min(1.0, dt_s / opts.baseline_s)
     warm = max(1, int(round(opts.warmup_s / dt_s)))
-    _compiled("baseline")(X, _flat(ok & np.isfinite(x), bool), _flat(restart, bool), guard, alpha, warm, out)
-    return out.reshape(shape)
+    _compiled("baseline")(X, _flat(ok & np.isfinite(x), bool), _flat(restart, bool), guard, alpha, warm, out, w2)
+    return out.reshape(shape), w2.reshape(shape)
 
 
 def cusum_statistic(z: np.ndarray, ok: np.ndarray, restart: np.ndarray, drift: float) -> np.ndarray:

@@ -200,3 +200,27 @@ def test_scale_to_residuals_raises_the_thresholds_of_a_noisier_log() -> None:
     assert plain.noise[0]["noise_scale"] == 1.0 and factor >= 1.0
     ok = np.isfinite(plain.j_det_mps2) & (plain.j_det_mps2 > 0.150001)  # above the floor
     assert np.all(scaled.j_det_mps2[ok] >= plain.j_det_mps2[ok] - 1e-12)
+
+
+def test_the_baseline_reports_its_own_noise() -> None:
+    """The squared weights of the lagged baseline: ``1 / n`` while it is the mean of ``n``
+    samples, ``alpha / (2 - alpha)`` at steady state; the variance of the baseline of white
+    noise follows them (early in a segment the baseline is much noisier)."""
+    from forensic.sequential_test import lagged_baseline_and_weights
+
+    opts = SequentialOptions()
+    dt, K, N = 0.1, 1200, 4000
+    rng = np.random.default_rng(9)
+    x = rng.normal(0.0, 1.0, (K, N))
+    ok = np.ones((K, N), dtype=bool)
+    restart = np.zeros((K, N), dtype=bool)
+    restart[0] = True
+    base, w2 = lagged_baseline_and_weights(x, ok, restart, dt, opts)
+    guard, warm = int(opts.guard_s / dt), int(opts.warmup_s / dt)
+    k = guard + warm - 1  # the first sample with a baseline: the mean of `warm` samples
+    assert np.isnan(w2[k - 1]).all() and w2[k, 0] == pytest.approx(1.0 / warm)
+    assert np.var(base[k]) == pytest.approx(w2[k, 0], rel=0.1)
+    alpha = dt / opts.baseline_s
+    assert w2[-1, 0] == pytest.approx(alpha / (2 - alpha), rel=1e-3)
+    assert np.var(base[-1]) == pytest.approx(w2[-1, 0], rel=0.1)
+    assert np.array_equal(base, lagged_baseline(x, ok, restart, dt, opts), equal_nan=True)
