@@ -7,6 +7,7 @@ import json
 import os
 from collections.abc import Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -73,17 +74,44 @@ def truth_onsets(trace: Trace) -> list[dict[str, Any]] | None:
     return sorted(out, key=lambda d: (d["vehicle"], d["channel"]))
 
 
-def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
+@dataclass(frozen=True)
+class TraceFacts:
+    """What the findings read from the replayed trace besides the replay itself: from a
+    :class:`~forensic.trace.Trace` (:meth:`of`), or gathered vehicle by vehicle by a streamed
+    replay (:mod:`forensic.replay_stream`).
+
+    Attributes:
+        path: where the trace was read from.
+        meta: its metadata document.
+        sample_rate_hz: :func:`forensic.trace.summarize`'s ``sample_rate_hz``.
+        model_warnings: :func:`_model_warnings`.
+        truth: :func:`truth_onsets`.
+    """
+
+    path: Path | None
+    meta: dict[str, Any]
+    sample_rate_hz: float | None
+    model_warnings: list[dict[str, Any]]
+    truth: list[dict[str, Any]] | None
+
+    @classmethod
+    def of(cls, trace: Trace) -> TraceFacts:
+        return cls(trace.path, trace.meta, summarize(trace)["sample_rate_hz"], _model_warnings(trace),
+                   truth_onsets(trace))
+
+
+def build_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: str | os.PathLike[str] | None,
                    residuals_file: Path | None = None, trace_sha256: str | None = None) -> dict[str, Any]:
     """The findings document of one replay (B = 1).
 
     Args:
         result: the replay.
-        trace: the replayed trace.
+        trace: the replayed trace, or what the findings read of it (:class:`TraceFacts`).
         trace_path: where the trace was read from (hashed into ``inputs``).
         residuals_file: the residual series written beside the findings, if any.
         trace_sha256: the sha256 of ``trace_path`` when already computed (else it is).
     """
+    facts = trace if isinstance(trace, TraceFacts) else TraceFacts.of(trace)
     out = result.outputs
     cfg = result.config
     t_s = result.inputs.t_s
@@ -94,7 +122,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         "v2x_detected_s": None, "v2i_isolated_s": None, "events": [],
     }]
     detected, isolated = [], []
-    valid_all = result.inputs.valid[0]
+    valid_all = result.inputs.valid
     end_s = float(t_s[-1])
     for j in range(n):
         i = j + 1
@@ -109,7 +137,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         for ex in excursions(t_s, np.abs(psi_all[0, :, j]), cfg.j_is):
             events.append({"type": "v2i_excursion", "residual": "psi", "threshold": cfg.j_is, **_rounded(ex)})
         events.extend(_gap_events(t_s, out.valid[0, :, j], out.gap_starts[0, :, j]))
-        own = valid_all[:, i]
+        own = valid_all[0, :, i]
         left = False
         if own.any() and not own[-1]:
             last = int(np.nonzero(own)[0][-1])
@@ -117,7 +145,7 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
                 left = True
                 events.append({"type": "left_platoon", "start_s": _round(t_s[last]), "end_s": None,
                                "column": "t_ns"})
-        events.extend(_not_evaluated_events(t_s, out.valid[0, :, j], own, valid_all[:, i - 1],
+        events.extend(_not_evaluated_events(t_s, out.valid[0, :, j], own, valid_all[0, :, i - 1],
                                             np.isfinite(result.inputs.gap_m[0, :, i]), left, i))
         events.sort(key=lambda e: (e["start_s"] if e["start_s"] is not None else -1.0, e["type"]))
         r_c = r_c_all[0, :, j]
@@ -136,10 +164,9 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         if iso_s is not None:
             isolated.append(i)
     firsts = [v["v2x_detected_s"] for v in vehicles if v["v2x_detected_s"] is not None]
-    model_warnings = _model_warnings(trace)
+    model_warnings = facts.model_warnings
     verdict = decide(detected, sum(1 for v in vehicles if v.get("evaluated_fraction")),
                      not any(w["code"] == NO_V2V_CODE for w in model_warnings))
-    summary = summarize(trace)
     inputs = []
     if trace_path is not None:
         p = Path(trace_path)
@@ -153,13 +180,13 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
         "trace": {
             "t0_ns": int(result.t_ns[0]),
             "duration_s": _round(end_s),
-            "sample_rate_hz": _round(summary["sample_rate_hz"]) if summary["sample_rate_hz"] else None,
+            "sample_rate_hz": _round(facts.sample_rate_hz) if facts.sample_rate_hz else None,
             "n_vehicles": len(result.vehicle_ids),
             "vehicle_ids": result.vehicle_ids,
-            "warnings": len(trace.meta.get("warnings") or []),
-            "ingest_warnings": list(trace.meta.get("warnings") or []),
-            "source_provenance": trace.meta.get("provenance", []),
-            "attacks_recorded": trace.meta.get("attacks"),
+            "warnings": len(facts.meta.get("warnings") or []),
+            "ingest_warnings": list(facts.meta.get("warnings") or []),
+            "source_provenance": facts.meta.get("provenance", []),
+            "attacks_recorded": facts.meta.get("attacks"),
         },
         "config": {**cfg.to_json(), **({"thresholds_source": result.thresholds_source}
                                          if result.thresholds_source else {})},
@@ -173,8 +200,8 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
             "first_detection_s": min(firsts) if firsts else None,
         },
         "vehicles": vehicles,
-        "truth": truth_onsets(trace),
-        "warnings": model_warnings + _noise_warnings(trace, out.noise) + _calibration_warnings(trace, result),
+        "truth": facts.truth,
+        "warnings": model_warnings + _noise_warnings(facts, out.noise) + _calibration_warnings(facts, result),
     }
     if out.noise:
         doc["noise"] = {"leader": out.noise[0]["leader"], "sample_period_s": out.noise[0]["sample_period_s"],
@@ -187,14 +214,29 @@ def build_findings(result: ReplayResult, trace: Trace, trace_path: str | os.Path
     return doc
 
 
+def payload_column(meta: dict[str, Any], columns: Iterable[str]) -> str:
+    """The column holding the V2V payload the findings' warnings speak of."""
+    payload = payload_of(meta)
+    return payload["column"] if payload["column"] in columns else "v2v_u_rx_mps2"
+
+
 def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
     """What limits the reading of the verdicts, from what the trace did not record."""
     frame = trace.frame
-    src = str(trace.path or "trace")
-    out = []
-    payload = payload_of(trace.meta)
-    column = payload["column"] if payload["column"] in frame.columns else "v2v_u_rx_mps2"
+    column = payload_column(trace.meta, frame.columns)
     followers = frame.select("vehicle", column).filter(pl.col("vehicle") > 0)  # only what is read
+    return model_warnings(trace.path, trace.meta, column,
+                          bool(followers.height) and followers[column].null_count() == followers.height,
+                          frame["mode_ref"].null_count() == frame.height)
+
+
+def model_warnings(path: Path | None, meta: dict[str, Any], column: str, no_v2v: bool,
+                   no_mode: bool) -> list[dict[str, Any]]:
+    """:func:`_model_warnings` from what was counted: ``no_v2v``, the followers' ``column``
+    is all null (and they have rows); ``no_mode``, ``mode_ref`` is all null."""
+    src = str(path or "trace")
+    out = []
+    payload = payload_of(meta)
     if payload["kind"] != "control":
         how = (f"(CMDSPEED - SPEED) / {SPEED_COMMAND_TIME_S:g} s from {column} and v2v_speed_rx_mps"
                if payload["kind"] == "speed_command" else column)
@@ -203,12 +245,12 @@ def _model_warnings(trace: Trace) -> list[dict[str, Any]]:
             f"the V2V messages carry {payload['kind']}, not the predecessor's control u_(i-1): the observer "
             f"bank and the isolator used {how} as the feed-forward input; verdicts hold as far as the "
             "followers' controllers use that value").to_json())
-    if followers.height and followers[column].null_count() == followers.height:
+    if no_v2v:
         out.append(TraceWarning(
             NO_V2V_CODE, src, f"column {column}",
             "no V2V message recorded: the platoon may not run CACC (human drivers or ACC); a flag then "
             "measures a departure from the paper's CACC model, not necessarily an attack").to_json())
-    if frame["mode_ref"].null_count() == frame.height:
+    if no_mode:
         out.append(TraceWarning(
             NO_MODE_CODE, src, "column mode_ref",
             "no infrastructure mode recorded: the bank ran in the default mode given to the replay").to_json())
@@ -226,7 +268,7 @@ def smallest_detectable_mps2(vehicle_noise: dict[str, Any]) -> float:
     return min(m["threshold_mps2"] for f in vehicle_noise["filters"] for m in f["modes"].values())
 
 
-def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[dict[str, Any]]:
+def _noise_warnings(trace: TraceFacts, noise: list[dict[str, Any]] | None) -> list[dict[str, Any]]:
     """A warning per vehicle whose log is too noisy for the detector's specified sensitivity."""
     if not noise:
         return []
@@ -243,7 +285,7 @@ def _noise_warnings(trace: Trace, noise: list[dict[str, Any]] | None) -> list[di
     return out
 
 
-def _calibration_warnings(trace: Trace, result: ReplayResult) -> list[dict[str, Any]]:
+def _calibration_warnings(trace: TraceFacts, result: ReplayResult) -> list[dict[str, Any]]:
     """Where the thresholds were derived for the log's noise: what that costs in sensitivity."""
     src = result.thresholds_source or {}
     if src.get("applied") != "calibrated":
@@ -414,7 +456,7 @@ def write_residual_pieces(pieces: Iterable[pl.DataFrame], path: str | os.PathLik
     return out
 
 
-def write_findings(result: ReplayResult, trace: Trace, trace_path: str | os.PathLike[str] | None,
+def write_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: str | os.PathLike[str] | None,
                    out_path: str | os.PathLike[str],
                    extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None,
                    trace_sha256: str | None = None,

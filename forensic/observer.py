@@ -33,8 +33,29 @@ from forensic.errors import ConfigError
 from forensic.observer_steps import _SHARED_STEPS, _Discretizer, _step_tables  # noqa: F401 - re-exported
 
 
+@dataclass(frozen=True)
+class WholeLog:
+    """What the whole log decides for a chunk of it (a streamed replay, :mod:`forensic.replay_stream`),
+    so that the chunk's signals are the whole log's bit for bit.
+
+    Attributes:
+        uniform, step0: the grid's steps are uniform (to 1e-9), and its first step, s.
+        all_present: every vehicle's kinematics are present at every grid time.
+        any_missing: some follower misses a V2V message somewhere.
+        held: (n,) the held V2V message of each follower at the chunk's first sample (its
+            last sample of the previous chunk; NaN before the first message).
+    """
+
+    uniform: bool
+    step0: float
+    all_present: bool
+    any_missing: bool
+    held: np.ndarray | None = None
+
+
 def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
-                      valid: np.ndarray | None = None, axis: int = 0) -> np.ndarray:
+                      valid: np.ndarray | None = None, axis: int = 0,
+                      whole: WholeLog | None = None) -> np.ndarray:
     """The control a vehicle applied, from its measured acceleration: ``u = a + Sigma da/dt``.
 
     Args:
@@ -43,6 +64,9 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
         sigma_s: engine time constant in s.
         valid: where samples exist, same shape (default: where ``accel_mps2`` is finite).
         axis: the time axis.
+        whole: for a chunk of a longer log (a streamed replay), what the whole log decides:
+            whether its steps are uniform (then its first step), and whether every sample
+            is present; the chunk is then computed with the whole log's formulas.
 
     Returns:
         Control in m/s^2, same shape (0 where absent). ``da/dt`` by central differences
@@ -52,7 +76,7 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
         return (slice(None),) * axis + (sl,)
 
     ok = np.isfinite(accel_mps2) if valid is None else valid & np.isfinite(accel_mps2)
-    all_ok = bool(ok.all())
+    all_ok = bool(ok.all()) if whole is None else whole.all_present
     a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
     K = t_s.size
     if K < 2:
@@ -63,12 +87,16 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
     first, last = along(slice(0, 1)), along(slice(-1, None))
     inner, head, tail = along(slice(1, -1)), along(slice(None, -1)), along(slice(1, None))
     steps = np.diff(t_s)
-    uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    if whole is None:
+        uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+        step0 = float(steps[0])
+    else:
+        uniform, step0 = whole.uniform, whole.step0
     # On a uniform grid (to rounding) the step is a scalar: no broadcast operand, which is
     # slow with a short inner axis.
     slope = np.subtract(a[tail], a[head])  # slope of step k -> k+1 (in place from here on)
     if uniform:
-        slope *= 1.0 / steps[0]
+        slope *= 1.0 / step0
     else:
         slope /= dt
     w_b, w_f = dt[tail], dt[head]  # the backward slope is weighted by the forward step
@@ -152,7 +180,12 @@ def _time_major(x: np.ndarray) -> np.ndarray:
     return np.swapaxes(x, 0, 1)
 
 
-def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared:
+def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray, whole: WholeLog | None = None) -> _Prepared:
+    """The bank's signals of ``inputs`` (time first).
+
+    ``whole``: ``inputs`` are a chunk of a longer log starting one sample before the chunk
+    (the previous chunk's last sample: its restarts and held message are the caller's to
+    drop); its recovered controls and V2V holds follow the whole log (:class:`WholeLog`)."""
     B, K, n = inputs.shape
     t = np.asarray(inputs.t_s, dtype=float)
     sigma = _Discretizer(config).sigmas(n) if config.model.followers else config.model.engine_time_constant_s
@@ -187,15 +220,20 @@ def _prepare(inputs: BankInputs, config: BankConfig, C: np.ndarray) -> _Prepared
     restart_rm[:, 1:] &= ~present_rm[:, :-1] | long_step[None, 1:, None]
     restart_rm[:, 0] = False
     restart = _time_major(restart_rm)
-    u_all = _time_major(recovered_control(inputs.accel_mps2, t, sigma, valid_rm, axis=1))
+    u_all = _time_major(recovered_control(inputs.accel_mps2, t, sigma, valid_rm, axis=1, whole=whole))
     u_rec = np.copy(u_all[:, :, :-1])
     u_rec[:, :, 0] = a0[:, :, 0]  # the leader's u_0 = a_0 (paper)
     rx = inputs.u_rx_mps2[:, :, 1:]
     missing = np.isnan(rx)
     policy = config.v2v_loss_resolved
     u_alt = None
-    if missing.any():
-        held = _time_major(hold_last(rx, axis=1))
+    if (missing.any() if whole is None else whole.any_missing):
+        if whole is not None and whole.held is not None and K:
+            carried = np.copy(rx)
+            carried[:, 0] = whole.held  # the previous chunk's held message at its last sample
+            held = _time_major(hold_last(carried, axis=1))
+        else:
+            held = _time_major(hold_last(rx, axis=1))
         before_first = np.isnan(held)
         # Before the first message ever, the vehicle's own feed-forward is unknown: recovered.
         np.copyto(held, u_rec, where=before_first)

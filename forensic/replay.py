@@ -63,13 +63,22 @@ def model_of(trace: Trace) -> PlatoonModel:
     Raises:
         TraceFormatError: the recorded model is invalid.
     """
-    data = (trace.meta.get("platoon") or {}).get("model")
+    return model_from_meta(trace.meta, trace.path)
+
+
+def model_from_meta(meta: dict[str, Any], path: Any = None) -> PlatoonModel:
+    """:func:`model_of` from a trace's metadata document (read from ``path``).
+
+    Raises:
+        TraceFormatError: the recorded model is invalid.
+    """
+    data = (meta.get("platoon") or {}).get("model")
     if not data:
         return PlatoonModel()
     try:
         return PlatoonModel.from_json(data)
     except ConfigError as err:
-        raise TraceFormatError(f"{trace.path or 'trace'}: platoon.model in metadata: {err}") from None
+        raise TraceFormatError(f"{path or 'trace'}: platoon.model in metadata: {err}") from None
 
 
 def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
@@ -110,46 +119,60 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
               *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
     cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
-    t_grid_f: np.ndarray | None = None
+    grid_f: dict[str, np.ndarray] = {}
     for i, rows in vehicle_rows(cols):
-        tv = rows["t_ns"].to_numpy()
-        # A vehicle sampled at every grid point (the usual simulated or resampled log): its
-        # values are the samples themselves (interpolation at a node returns the node), its
-        # k-th sample is at the k-th grid point.
-        every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
-        pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
-        valid[0, :, i] = True if every_point else _supported(tv, t_ns, gap_ns)
-        for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
-            col = rows[name].to_numpy().astype(float)
-            good = ~np.isnan(col)
-            if every_point and good.all():
-                target[0, :, i] = col
-                continue
-            if not good.any():
-                continue
-            if t_grid_f is None:
-                t_grid_f = t_ns.astype(float)
-            # Each column is interpolated only between its own present values, so a
-            # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
-            tg = tv[good]
-            vals = np.interp(t_grid_f, tg.astype(float), col[good])
-            target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
-        rx = feedforward_mps2(rows, kind)
-        if pos is None or exact is None:
-            u_rx[0, :, i] = rx
-        else:
-            u_rx[0, exact, i] = rx[pos[exact]]
-        if truth_u is not None:
-            tu = rows["truth_u_mps2"].to_numpy().astype(float)
-            if pos is None or exact is None:
-                truth_u[0, :, i] = tu
-            else:
-                truth_u[0, exact, i] = tu[pos[exact]]
+        vehicle_on_grid(rows, t_ns, gap_ns, kind, {"gap_m": gap[0, :, i], "speed_mps": speed[0, :, i],
+                                                   "accel_mps2": accel[0, :, i], "valid": valid[0, :, i],
+                                                   "u_rx": u_rx[0, :, i],
+                                                   **({"truth_u": truth_u[0, :, i]} if truth_u is not None else {})},
+                        grid_f)
     mode = _mode_on_grid(frame, t_ns, default_mode, trace)
     # `valid` is about a vehicle's kinematics (it feeds its follower); a follower whose own
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
     inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
     return t_ns, inputs
+
+
+def vehicle_on_grid(rows: pl.DataFrame, t_ns: np.ndarray, gap_ns: int, kind: str, out: dict[str, np.ndarray],
+                    grid_f: dict[str, np.ndarray]) -> None:
+    """Put one vehicle's rows (time order) on the grid ``t_ns`` (K,): fills ``out``'s (K,)
+    arrays ``gap_m``, ``speed_mps``, ``accel_mps2``, ``u_rx`` (NaN where none), ``valid``
+    (False) and, if present, ``truth_u``. ``grid_f`` caches the grid as floats."""
+    K = t_ns.size
+    tv = rows["t_ns"].to_numpy()
+    # A vehicle sampled at every grid point (the usual simulated or resampled log): its
+    # values are the samples themselves (interpolation at a node returns the node), its
+    # k-th sample is at the k-th grid point.
+    every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
+    pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
+    out["valid"][:] = True if every_point else _supported(tv, t_ns, gap_ns)
+    for name in ("gap_m", "speed_mps", "accel_mps2"):
+        target = out[name]
+        col = rows[name].to_numpy().astype(float)
+        good = ~np.isnan(col)
+        if every_point and good.all():
+            target[:] = col
+            continue
+        if not good.any():
+            continue
+        if "t" not in grid_f:
+            grid_f["t"] = t_ns.astype(float)
+        # Each column is interpolated only between its own present values, so a
+        # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
+        tg = tv[good]
+        vals = np.interp(grid_f["t"], tg.astype(float), col[good])
+        target[:] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
+    rx = feedforward_mps2(rows, kind)
+    if pos is None or exact is None:
+        out["u_rx"][:] = rx
+    else:
+        out["u_rx"][exact] = rx[pos[exact]]
+    if "truth_u" in out:
+        tu = rows["truth_u_mps2"].to_numpy().astype(float)
+        if pos is None or exact is None:
+            out["truth_u"][:] = tu
+        else:
+            out["truth_u"][exact] = tu[pos[exact]]
 
 
 def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
@@ -189,19 +212,30 @@ def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
     """
     frame = trace.frame
     union = _union_of_times(frame)
-    periods, worst = [], 0.0
-    for _, rows in vehicle_rows(frame.select("vehicle", "t_ns")):
-        tv = np.sort(rows["t_ns"].to_numpy())
-        if tv.size < 3:
-            continue
-        d = np.diff(tv).astype(float)
-        P = float(np.median(d))
-        if P <= 0:
-            continue
-        periods.append(P)
-        k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(d / P), 1.0))])  # missing samples skip
-        fit = np.polyfit(k, tv - tv[0], 1)
-        worst = max(worst, float(np.max(np.abs((tv - tv[0]) - np.polyval(fit, k)))) / P)
+    periods = [vehicle_period(np.sort(rows["t_ns"].to_numpy())) for _, rows in vehicle_rows(frame.select("vehicle", "t_ns"))]
+    return grid_of(union, periods)
+
+
+def vehicle_period(tv: np.ndarray) -> tuple[float, float] | None:
+    """One vehicle's nominal period ``P`` (ns, the median step) and its stamps' largest
+    deviation from the regular clock of that period, in periods; None for fewer than 3
+    samples (or no positive period). ``tv`` sorted."""
+    if tv.size < 3:
+        return None
+    d = np.diff(tv).astype(float)
+    P = float(np.median(d))
+    if P <= 0:
+        return None
+    k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(d / P), 1.0))])  # missing samples skip
+    fit = np.polyfit(k, tv - tv[0], 1)
+    return P, float(np.max(np.abs((tv - tv[0]) - np.polyval(fit, k)))) / P
+
+
+def grid_of(union: np.ndarray, vehicle_periods: list[tuple[float, float] | None]) -> tuple[np.ndarray, dict[str, Any]]:
+    """:func:`data_grid` from the union of the sample times and each vehicle's
+    :func:`vehicle_period`."""
+    periods = [p[0] for p in vehicle_periods if p is not None]
+    worst = max([0.0, *(p[1] for p in vehicle_periods if p is not None)])
     choice: dict[str, Any] = {"kind": "union", "points": int(union.size)}
     if not periods:
         return union, choice
@@ -243,26 +277,46 @@ def _merge_first(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray
     The first part is the base; of the others only the times the base lacks are kept, and
     one stable sort orders them (vehicles on one clock, the usual log: no sort at all).
     """
-    parts = [(t, v) for t, v in parts if t.size]
-    if not parts:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    base_t, base_v = parts[0]
-    ts, vs = [base_t], [base_v]
-    for t, v in parts[1:]:
+    merge = FirstMerge()
+    for t, v in parts:
+        merge.add(t, v)
+    return merge.result()
+
+
+class FirstMerge:
+    """:func:`_merge_first` one part at a time (a streamed replay adds vehicle after vehicle):
+    it holds the base part and, of the others, the times the base lacks."""
+
+    def __init__(self) -> None:
+        self.ts: list[np.ndarray] = []
+        self.vs: list[np.ndarray] = []
+
+    def add(self, t: np.ndarray, v: np.ndarray) -> None:
+        if not t.size:
+            return
+        if not self.ts:
+            self.ts, self.vs = [t], [v]
+            return
+        base_t = self.ts[0]
         if np.array_equal(t, base_t):
-            continue
+            return
         pos = np.minimum(np.searchsorted(base_t, t), base_t.size - 1)
         new = base_t[pos] != t
         if new.any():
-            ts.append(t[new])
-            vs.append(v[new])
-    if len(ts) == 1:
-        return base_t.copy(), base_v.copy()
-    t_all, v_all = np.concatenate(ts), np.concatenate(vs)
-    order = np.argsort(t_all, kind="stable")  # ties keep the earlier part first
-    t_all, v_all = t_all[order], v_all[order]
-    first = np.concatenate([[True], t_all[1:] != t_all[:-1]])
-    return t_all[first], v_all[first]
+            self.ts.append(t[new])
+            self.vs.append(v[new])
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        ts, vs = self.ts, self.vs
+        if not ts:
+            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+        if len(ts) == 1:
+            return ts[0].copy(), vs[0].copy()
+        t_all, v_all = np.concatenate(ts), np.concatenate(vs)
+        order = np.argsort(t_all, kind="stable")  # ties keep the earlier part first
+        t_all, v_all = t_all[order], v_all[order]
+        first = np.concatenate([[True], t_all[1:] != t_all[:-1]])
+        return t_all[first], v_all[first]
 
 
 def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
@@ -364,10 +418,15 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     broadcast ``default_mode`` or, without it, the first broadcast's mode (see
     :func:`mode_assumed`, which reports that stretch)."""
     mt, mv = _first_modes(frame)
+    return modes_at(mt, mv, t_ns, default_mode, trace.path)
+
+
+def modes_at(mt: np.ndarray, mv: np.ndarray, t_ns: np.ndarray, default_mode: int | None, path: Any) -> np.ndarray:
+    """:func:`_mode_on_grid` from the recorded modes ``(mt, mv)`` of :func:`_first_modes`."""
     if mt.size == 0:
         if default_mode is None:
             raise ConfigError(
-                f"{trace.path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
+                f"{path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
                 "pass --mode to say which mode the platoon ran"
             )
         return np.full(t_ns.size, default_mode, dtype=np.int64)

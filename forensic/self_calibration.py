@@ -125,41 +125,64 @@ def estimate_impairments(trace: Any, options: SelfCalibrationOptions | None = No
         ``(impairments, report)``: the impairments to simulate, and what was estimated
         from which data (JSON-ready).
     """
+    return impairments_from([vehicle_estimate(rows) for rows in _vehicle_rows(trace)], options)
+
+
+def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
+    """One vehicle's contribution to :func:`estimate_impairments`, from its rows in time order
+    (columns ``t_ns``, ``gap_m``, ``speed_mps``, ``accel_mps2`` and ``v2v_u_rx_mps2`` if
+    recorded): None for fewer than 12 samples. A streamed replay calls it vehicle by vehicle."""
+    t_ns = rows["t_ns"].to_numpy()
+    if t_ns.size < 12:
+        return None
+    out: dict[str, Any] = {"sigma": {}}
+    dt = np.diff(t_ns) / NS_PER_S
+    period = float(np.median(dt))
+    out["period"] = period
+    k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(dt / period), 1.0))])  # missing samples skip
+    rel = (t_ns - t_ns[0]) / NS_PER_S
+    dev = rel - np.polyval(np.polyfit(k, rel, 1), k)
+    out["jitter"] = float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev)))  # uniform half-width
+    cols = {c: rows[c].cast(pl.Float64).fill_null(np.nan).to_numpy() for c in ("gap_m", "speed_mps", "accel_mps2")}
+    for c, x in cols.items():
+        if np.isfinite(x).sum() >= 12:
+            out["sigma"][c] = float(robust_sigma(x[None, :])[0])
+    v, a = cols["speed_mps"], cols["accel_mps2"]
+    ok = np.isfinite(v) & np.isfinite(a)
+    if ok.sum() > 20:
+        t = (t_ns[ok] - t_ns[ok][0]) / NS_PER_S
+        span = t[-1] - t[0]
+        if span > 2.0:
+            out["bias"] = float((np.trapezoid(a[ok], t) - (v[ok][-1] - v[ok][0])) / span)
+    rx = rows["v2v_u_rx_mps2"].cast(pl.Float64).fill_null(np.nan).to_numpy() if "v2v_u_rx_mps2" in rows.columns \
+        else np.full(t_ns.size, np.nan)
+    present = np.isfinite(rx)
+    if present.sum() > 10:
+        after = present[int(np.argmax(present)):]
+        out["loss"] = float(1.0 - after.mean())
+        edges = np.diff(np.concatenate([[0], (~after).astype(np.int8), [0]]))
+        lengths = np.nonzero(edges == -1)[0] - np.nonzero(edges == 1)[0]
+        if lengths.size:
+            out["burst"] = float(lengths.mean()) * period
+    return out
+
+
+def impairments_from(parts: list[dict[str, Any] | None],
+                     options: SelfCalibrationOptions | None = None) -> tuple[Impairments, dict[str, Any]]:
+    """:func:`estimate_impairments` from the vehicles' :func:`vehicle_estimate` (in vehicle order)."""
     opts = options or SelfCalibrationOptions()
     sig: dict[str, list[float]] = {"gap_m": [], "speed_mps": [], "accel_mps2": []}
     biases, losses, bursts, jitters, periods = [], [], [], [], []
-    for rows in _vehicle_rows(trace):
-        t_ns = rows["t_ns"].to_numpy()
-        if t_ns.size < 12:
+    for part in parts:
+        if part is None:
             continue
-        dt = np.diff(t_ns) / NS_PER_S
-        period = float(np.median(dt))
-        periods.append(period)
-        k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(dt / period), 1.0))])  # missing samples skip
-        rel = (t_ns - t_ns[0]) / NS_PER_S
-        dev = rel - np.polyval(np.polyfit(k, rel, 1), k)
-        jitters.append(float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev))))  # uniform half-width
-        cols = {c: rows[c].cast(pl.Float64).fill_null(np.nan).to_numpy() for c in sig}
-        for c, x in cols.items():
-            if np.isfinite(x).sum() >= 12:
-                sig[c].append(float(robust_sigma(x[None, :])[0]))
-        v, a = cols["speed_mps"], cols["accel_mps2"]
-        ok = np.isfinite(v) & np.isfinite(a)
-        if ok.sum() > 20:
-            t = (t_ns[ok] - t_ns[ok][0]) / NS_PER_S
-            span = t[-1] - t[0]
-            if span > 2.0:
-                biases.append(float((np.trapezoid(a[ok], t) - (v[ok][-1] - v[ok][0])) / span))
-        rx = rows["v2v_u_rx_mps2"].cast(pl.Float64).fill_null(np.nan).to_numpy() if "v2v_u_rx_mps2" in rows.columns \
-            else np.full(t_ns.size, np.nan)
-        present = np.isfinite(rx)
-        if present.sum() > 10:
-            after = present[int(np.argmax(present)):]
-            losses.append(float(1.0 - after.mean()))
-            edges = np.diff(np.concatenate([[0], (~after).astype(np.int8), [0]]))
-            lengths = np.nonzero(edges == -1)[0] - np.nonzero(edges == 1)[0]
-            if lengths.size:
-                bursts.append(float(lengths.mean()) * period)
+        periods.append(part["period"])
+        jitters.append(part["jitter"])
+        for c, x in part["sigma"].items():
+            sig[c].append(x)
+        for key, into in (("bias", biases), ("loss", losses), ("burst", bursts)):
+            if key in part:
+                into.append(part[key])
 
     def med(x: list[float]) -> float:
         return float(np.median(x)) if x else 0.0
