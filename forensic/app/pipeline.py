@@ -83,8 +83,24 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
 
     from forensic.findings import write_findings
     from forensic.provenance import sha256_file
-    from forensic.replay import model_of, replay
+    from forensic.replay import model_from_meta, model_of, replay
 
+    if trace is None:  # a trace file: streamed, when the variant and the file allow it
+        from forensic.replay_stream import replay_streamed
+        from forensic.trace import read_metadata
+
+        meta = read_metadata(trace_path)
+        model, model_info = options.platoon_model(model_from_meta(meta, trace_path),
+                                                  bool((meta.get("platoon") or {}).get("model")))
+        config = options.bank_config(model)
+        with ThreadPoolExecutor(max_workers=1) as hasher:
+            digest = hasher.submit(sha256_file, trace_path)
+            doc = replay_streamed(trace_path, meta, config, options.default_mode(model), options.calibration(),
+                                  findings_out, require_mode=require_mode,
+                                  extra_inputs=[(role, p) for role, p in options.input_files()],
+                                  trace_sha256=digest, model_info=model_info)
+        if doc is not None:
+            return Replayed(doc, config, findings_out)
     trace = trace if trace is not None else read_trace(trace_path)
     # The trace's hash (for the findings) is computed beside the replay, once the file has
     # read as a trace: hashlib releases the interpreter while it hashes, so the hash of a

@@ -1,0 +1,476 @@
+"""The streamed replay: a trace file read, checked, put on the grid and replayed in bounded
+pieces, with the findings and the residual series of the whole-log replay, bit for bit.
+
+Which path a replay takes is decided by :func:`stream_reason` (docs/observer-bank.md "Speed"):
+
+- the observer variants of the compiled kernel (:data:`STREAMED_VARIANTS`) are streamed;
+- the noise-aware variants (``control-residual``, ``combined``) estimate the noise from the
+  whole log: they are replayed from the whole log (:func:`forensic.replay.replay`);
+- a trace whose rows are not in ``(vehicle, t_ns)`` order (every file this tool writes is),
+  that fails a check (the whole-log reader then reports the problem, naming row and
+  column), or whose thresholds must be calibrated on the log (the self-calibration
+  simulates the whole log) is replayed from the whole log as well.
+
+How it goes, for a trace in ``(vehicle, t_ns)`` order (the rows of a vehicle together):
+
+1. the ``vehicle``, ``t_ns`` and ``mode_ref`` columns are read in row batches, vehicle by
+   vehicle: the grid (:func:`forensic.replay.grid_of`) and the mode at each grid time;
+2. the columns the replay reads are read again vehicle by vehicle: each vehicle is
+   checked, summarised, its impairments estimated and its signals put on the grid
+   (:func:`forensic.replay.vehicle_on_grid`) into a spool on disk;
+3. the bank runs over chunks of :data:`CHUNK_SAMPLES` grid times, each with one sample of
+   the chunk before and two after, the kernel's state carried from chunk to chunk
+   (:class:`forensic.bank_kernel.KernelState`); the residual series go to the spool;
+4. the findings and the residual file are built follower by follower from the spool.
+
+What is held in memory: one vehicle's rows of the columns read, the grid and the mode
+(one int64 each per grid time), one chunk of the bank, one follower's series.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any, cast
+
+import numpy as np
+import polars as pl
+import pyarrow.parquet as pq
+
+from forensic.bank_kernel import VARIANT_CODES, KernelState, run_kernel
+from forensic.errors import ConfigError
+from forensic.findings import TraceFacts, _round, model_warnings, payload_column, write_findings
+from forensic.observer import BankConfig, BankInputs, BankOutputs, WholeLog, _kernel_arrays, _prepare
+from forensic.observer_steps import _Discretizer, _step_tables
+from forensic.replay import FirstMerge, ReplayResult, grid_of, modes_at, vehicle_on_grid, vehicle_period
+from forensic.self_calibration import (
+    SelfCalibrationOptions,
+    impairments_from,
+    needs_calibration,
+    vehicle_estimate,
+)
+from forensic.trace import (
+    CONTRACT_COLUMNS,
+    NON_NULL_COLUMNS,
+    OPTIONAL_COLUMNS,
+    PAYLOAD_COLUMNS,
+    PLAUSIBLE_RANGES,
+    payload_of,
+)
+from forensic.trace_values import NS_PER_S, ns_to_s
+
+#: The variants a replay streams: those of the compiled kernel.
+STREAMED_VARIANTS = tuple(VARIANT_CODES)
+#: Grid times per chunk of the bank.
+CHUNK_SAMPLES = 1 << 15
+#: Rows per batch read from the file.
+BATCH_ROWS = 1 << 16
+#: Columns checked for NaN and infinite values (as :func:`forensic.trace.validate_frame`).
+FLOAT_COLUMNS = ("pos_m", "speed_mps", "accel_mps2", "gap_m", "v2v_u_rx_mps2", "v2v_accel_rx_mps2",
+                 "v2v_cmd_speed_rx_mps", "v2v_speed_rx_mps")
+
+
+def stream_reason(config: BankConfig, calibration: SelfCalibrationOptions | None) -> str | None:
+    """Why a replay with this configuration is not streamed (None: it is streamed)."""
+    if config.variant not in STREAMED_VARIANTS:
+        return f"variant {config.variant!r} estimates its noise from the whole log"
+    if calibration is not None and calibration.policy == "calibrated" and not (
+            config.J_DS is not None and config.J_IS is not None):
+        return "thresholds calibrated on the log (the self-calibration simulates the whole log)"
+    return None
+
+
+class _Whole(Exception):
+    """This trace is replayed from the whole log (the reason is the message)."""
+
+
+class Spool:
+    """Arrays of shape (columns, K) in files of one folder, written and read in pieces with
+    ``pwrite``/``pread`` (never mapped: what was read is not kept resident)."""
+
+    def __init__(self, folder: Path, K: int) -> None:
+        self.folder, self.K = folder, K
+        self._files: dict[str, tuple[int, np.dtype[Any], int]] = {}
+
+    def create(self, name: str, columns: int, dtype: Any) -> None:
+        dt = np.dtype(dtype)
+        fd = os.open(self.folder / f"{name}.bin", os.O_RDWR | os.O_CREAT | os.O_TRUNC, 0o600)
+        os.ftruncate(fd, columns * self.K * dt.itemsize)
+        self._files[name] = (fd, dt, columns)
+
+    def columns(self, name: str) -> int:
+        return self._files[name][2]
+
+    def put(self, name: str, j: int, values: np.ndarray, k0: int = 0) -> None:
+        """Column ``j`` from sample ``k0`` on."""
+        fd, dt, _ = self._files[name]
+        os.pwrite(fd, np.ascontiguousarray(values, dtype=dt).tobytes(), (j * self.K + k0) * dt.itemsize)
+
+    def put_block(self, name: str, k0: int, block: np.ndarray) -> None:
+        """Samples ``k0..`` of every column: ``block`` (samples, columns)."""
+        for j in range(block.shape[1]):
+            self.put(name, j, block[:, j], k0)
+
+    def column(self, name: str, j: int, k0: int = 0, k1: int | None = None) -> np.ndarray:
+        fd, dt, _ = self._files[name]
+        k1 = self.K if k1 is None else k1
+        data = os.pread(fd, (k1 - k0) * dt.itemsize, (j * self.K + k0) * dt.itemsize)
+        return np.frombuffer(data, dtype=dt)
+
+    def block(self, name: str, k0: int, k1: int) -> np.ndarray:
+        """(k1 - k0, columns) samples of every column."""
+        _, dt, cols = self._files[name]
+        out = np.empty((k1 - k0, cols), dtype=dt)
+        for j in range(cols):
+            out[:, j] = self.column(name, j, k0, k1)
+        return out
+
+    def close(self) -> None:
+        for fd, _, _ in self._files.values():
+            os.close(fd)
+        self._files.clear()
+
+
+class SpoolView:
+    """A spooled array seen as a (1, K, columns) array indexed ``[0, slice, j]`` (what the
+    findings and the residual file read: one column at a time)."""
+
+    def __init__(self, spool: Spool, name: str) -> None:
+        self.spool, self.name = spool, name
+        self.shape = (1, spool.K, spool.columns(name))
+
+    def __getitem__(self, key: tuple[int, slice, int]) -> np.ndarray:
+        b, ks, j = key
+        if b != 0 or not isinstance(ks, slice) or not isinstance(j, int | np.integer):
+            raise TypeError(f"spooled array {self.name}: index [0, slice, column], got {key!r}")
+        k0, k1, step = ks.indices(self.spool.K)
+        if step != 1:
+            raise TypeError(f"spooled array {self.name}: slices of step 1 only")
+        return self.spool.column(self.name, int(j), k0, k1)
+
+
+def _by_vehicle(pf: pq.ParquetFile, columns: list[str], batch_rows: int) -> Iterator[tuple[int, pl.DataFrame]]:
+    """``(vehicle, rows)`` of a file whose rows are grouped by increasing vehicle, one
+    vehicle at a time, read in batches of ``batch_rows``.
+
+    Raises:
+        _Whole: a null vehicle, or rows not grouped by increasing vehicle.
+    """
+    pending: list[pl.DataFrame] = []
+    current = -1
+    for batch in _batches(pf, columns, batch_rows):
+        frame = cast(pl.DataFrame, pl.from_arrow(batch))
+        if frame["vehicle"].null_count():
+            raise _Whole("a null vehicle")
+        veh = frame["vehicle"].to_numpy().astype(np.int64)
+        bounds = [0, *(np.flatnonzero(veh[1:] != veh[:-1]) + 1).tolist(), veh.size]
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+            v = int(veh[a])
+            if v == current:
+                pending.append(frame.slice(a, b - a))
+                continue
+            if v < current:
+                raise _Whole("rows not in (vehicle, t_ns) order")
+            if pending:
+                yield current, pl.concat(pending, rechunk=True)
+            current, pending = v, [frame.slice(a, b - a)]
+    if pending:
+        yield current, pl.concat(pending, rechunk=True)
+
+
+def _batches(pf: pq.ParquetFile, columns: list[str], batch_rows: int) -> Iterator[Any]:
+    """The file's rows of ``columns`` in order: a row group at a time, or in batches of
+    ``batch_rows`` within a row group larger than 16 batches (pyarrow's batch reader over
+    the whole file kept the decoded column chunks of the file it had read: 380 MB of the
+    24-hour trace's 10 columns, against one row group's with this)."""
+    for i in range(pf.num_row_groups):
+        if pf.metadata.row_group(i).num_rows <= 16 * batch_rows:
+            yield pf.read_row_group(i, columns=columns, use_threads=False)
+        else:
+            yield from pf.iter_batches(batch_size=batch_rows, row_groups=[i], columns=columns, use_threads=False)
+
+
+def _schema_ok(pf: pq.ParquetFile) -> list[str]:
+    """The file's columns, if its contract and optional columns have their dtypes.
+
+    Raises:
+        _Whole: a missing or mistyped column, or no rows.
+    """
+    schema = cast(pl.DataFrame, pl.from_arrow(pf.schema_arrow.empty_table())).schema
+    for name, dtype in CONTRACT_COLUMNS.items():
+        if schema.get(name) != dtype:
+            raise _Whole(f"column {name!r} missing or of another dtype")
+    for name, dtype in OPTIONAL_COLUMNS.items():
+        if name in schema and schema[name] != dtype:
+            raise _Whole(f"column {name!r} of another dtype")
+    if pf.metadata.num_rows == 0:
+        raise _Whole("no rows")
+    return list(schema)
+
+
+def _problem(rows: pl.DataFrame) -> bool:
+    """Whether one vehicle's rows fail a check of :func:`forensic.trace.validate_frame`."""
+    exprs = [pl.col(c).null_count() > 0 for c in NON_NULL_COLUMNS]
+    exprs += [(pl.col(c).is_nan() | pl.col(c).is_infinite()).any() for c in FLOAT_COLUMNS if c in rows.columns]
+    exprs.append((pl.col("vehicle_id") != pl.col("vehicle_id").first()).any())
+    exprs += [((pl.col(c) < lo) | (pl.col(c) > hi)).any() for c, lo, hi, _ in PLAUSIBLE_RANGES if c in rows.columns]
+    return bool(rows.select(pl.any_horizontal(exprs)).item())
+
+
+class _Scan:
+    """Pass 1: the grid, the modes and the vehicles' times, from three columns."""
+
+    def __init__(self, pf: pq.ParquetFile, batch_rows: int) -> None:
+        times, modes = FirstMerge(), FirstMerge()
+        periods = []
+        self.rows = 0
+        self.mode_nulls = 0
+        self.vehicles: list[int] = []
+        for v, rows in _by_vehicle(pf, ["vehicle", "t_ns", "mode_ref"], batch_rows):
+            if rows["t_ns"].null_count():
+                raise _Whole("a null t_ns")
+            t = rows["t_ns"].to_numpy()
+            if t.size > 1 and not bool(np.all(np.diff(t) > 0)):
+                raise _Whole("t_ns not strictly increasing")
+            self.vehicles.append(v)
+            self.rows += rows.height
+            self.mode_nulls += rows["mode_ref"].null_count()
+            periods.append(vehicle_period(t))
+            times.add(t, t)
+            known = rows.filter(pl.col("mode_ref").is_not_null())
+            modes.add(known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64))
+        if self.vehicles != list(range(len(self.vehicles))):
+            raise _Whole("vehicle indices with holes")
+        self.union = times.result()[0]
+        self.grid, self.choice = grid_of(self.union, periods)
+        self.mt, self.mv = modes.result()
+
+    def mode_assumed(self, default_mode: int | None) -> dict[str, Any] | None:
+        """:func:`forensic.replay.mode_assumed` from the scan."""
+        if self.mt.size == 0:
+            if default_mode is None:
+                return None
+            return {"until_ns": None, "samples": int(self.union.size), "mode": int(default_mode), "source": "--mode"}
+        first_t = int(self.mt[0])
+        before = int(np.searchsorted(self.union, first_t))
+        if before == 0:
+            return None
+        return {"until_ns": first_t, "samples": before,
+                "mode": int(default_mode) if default_mode is not None else int(self.mv[0]),
+                "source": "--mode" if default_mode is not None else "first broadcast"}
+
+
+def replay_streamed(trace_path: Path, meta: dict[str, Any], config: BankConfig, default_mode: int | None,
+                    calibration: SelfCalibrationOptions | None, findings_out: Path, *,
+                    require_mode: bool = False, extra_inputs: list[Any] | None = None,
+                    trace_sha256: Any = None, model_info: dict[str, Any] | None = None,
+                    chunk_samples: int = CHUNK_SAMPLES, batch_rows: int = BATCH_ROWS) -> dict[str, Any] | None:
+    """Replay a trace file in bounded pieces and write the findings and the residual series;
+    None when the trace is to be replayed from the whole log (see the module's notes).
+
+    Args:
+        trace_path: the trace file; ``meta`` its checked metadata document.
+        config, default_mode, calibration: as :func:`forensic.replay.replay`.
+        findings_out: the findings file to write (the residual series beside it).
+        require_mode: refuse a trace without ``mode_ref`` when no default mode is given.
+        extra_inputs, model_info: as :func:`forensic.findings.write_findings`.
+        trace_sha256: the trace's sha256, or a future of it.
+        chunk_samples: grid times per chunk of the bank.
+        batch_rows: rows per batch read from the file.
+
+    Raises:
+        ConfigError, ModelError: invalid configuration, as the whole-log replay.
+    """
+    config.validate()
+    if stream_reason(config, calibration) is not None:
+        return None
+    try:
+        pf = pq.ParquetFile(trace_path)
+        columns = _schema_ok(pf)
+        scan = _Scan(pf, batch_rows)
+    except _Whole:
+        return None
+    where = trace_path
+    if require_mode and default_mode is None and scan.mode_nulls == scan.rows:
+        raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
+                          "recorded) and no default mode given")
+    n1 = len(scan.vehicles)
+    if n1 < 2:
+        raise ConfigError(
+            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
+            "a leader-only trace is a drive profile for `forensic simulate --profile`"
+        )
+    truth = config.variant == "paper-truth"
+    if truth and "truth_u_mps2" not in columns:
+        raise ConfigError("variant 'paper-truth' needs the true control (a simulated trace with truth_u_mps2)")
+    grid = scan.grid
+    mode = modes_at(scan.mt, scan.mv, grid, default_mode, where)
+    unknown = sorted(set(np.unique(mode).tolist()) - set(config.model.modes))
+    if unknown:
+        raise ConfigError(f"{where}: column 'mode_ref' holds modes {unknown} that are not in the mode "
+                          f"table {sorted(config.model.modes)} of the platoon model")
+    findings_out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".forensic-replay-", dir=findings_out.parent) as folder:
+        spool = Spool(Path(folder), grid.size)
+        try:
+            return _replay(pf, columns, scan, mode, spool, trace_path, meta, config, default_mode, calibration,
+                           findings_out, extra_inputs, trace_sha256, model_info, chunk_samples, batch_rows)
+        except _Whole:
+            return None
+        finally:
+            spool.close()
+
+
+def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarray, spool: Spool,
+            trace_path: Path, meta: dict[str, Any], config: BankConfig, default_mode: int | None,
+            calibration: SelfCalibrationOptions | None, findings_out: Path,
+            extra_inputs: list[Any] | None, trace_sha256: Any,
+            model_info: dict[str, Any] | None, chunk_samples: int, batch_rows: int) -> dict[str, Any]:
+    """Passes 2 to 4 of :func:`replay_streamed` (raises :class:`_Whole` to fall back)."""
+    grid = scan.grid
+    n1 = len(scan.vehicles)
+    truth = config.variant == "paper-truth"
+    for name in ("gap_m", "speed_mps", "accel_mps2", "u_rx", *(["truth_u"] if truth else [])):
+        spool.create(name, n1, np.float64)
+    spool.create("valid", n1, np.bool_)
+    source: dict[str, Any] = {"policy": calibration.policy if calibration else "fixed", "applied": "fixed"}
+    estimate = calibration is not None and calibration.policy != "fixed"
+    if estimate:
+        assert calibration is not None
+        calibration.validate()
+        if config.J_DS is not None and config.J_IS is not None:
+            source["note"] = "thresholds given by the user are kept"
+            estimate = False
+    facts = _put_on_grid(pf, columns, scan, spool, config, meta, trace_path, truth, estimate, batch_rows)
+    if estimate:
+        assert calibration is not None
+        report = impairments_from(facts.pop("estimates"), calibration)[1]
+        source["impairments"] = report
+        if needs_calibration(report, calibration):
+            raise _Whole("a noisy log: thresholds calibrated on it")
+        source["note"] = "the log is as clean as a simulation: the variant's fixed thresholds"
+    source["grid"] = scan.choice
+    outputs = _run_chunks(spool, grid, mode, config, facts, chunk_samples)
+    view = {name: cast(np.ndarray, SpoolView(spool, name)) for name in spool._files}
+    t_s = (grid - grid[0]) / NS_PER_S
+    inputs = BankInputs(t_s, view["gap_m"], view["speed_mps"], view["accel_mps2"], view["u_rx"], mode[None, :],
+                        view["valid"])
+    result = ReplayResult(grid, inputs, outputs, config, facts["vehicle_ids"], source, scan.mode_assumed(default_mode))
+    sha = trace_sha256.result() if hasattr(trace_sha256, "result") else trace_sha256
+    return write_findings(result, facts["facts"], trace_path, findings_out, extra_inputs=extra_inputs,
+                          trace_sha256=sha, model_info=model_info)
+
+
+def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spool, config: BankConfig,
+                 meta: dict[str, Any], trace_path: Path, truth: bool, estimate: bool,
+                 batch_rows: int) -> dict[str, Any]:
+    """Pass 2: check, summarise and estimate each vehicle, and spool its signals on the grid."""
+    grid = scan.grid
+    K = grid.size
+    kind = payload_of(meta)["kind"]
+    column = payload_column(meta, columns)
+    wanted = {"t_ns", "vehicle", "vehicle_id", *NON_NULL_COLUMNS, *FLOAT_COLUMNS, "truth_v2v", "truth_v2i",
+              *PAYLOAD_COLUMNS.values(), column, *(["truth_u_mps2"] if truth else [])}
+    read = [c for c in columns if c in wanted]
+    gap_ns = int(config.gap_s * NS_PER_S)
+    grid_f: dict[str, np.ndarray] = {}
+    ids, dt_medians, estimates, onsets = [], [], [], []
+    all_present, any_missing, follower_rows, follower_nulls = True, False, 0, 0
+    t0 = int(scan.union[0])
+    for v, rows in _by_vehicle(pf, read, batch_rows):
+        if _problem(rows):
+            raise _Whole(f"vehicle {v} fails a check")
+        ids.append(rows["vehicle_id"][0])
+        dt_medians.append(rows.select(pl.col("t_ns").diff().median()).item())
+        if v > 0:
+            follower_rows += rows.height
+            follower_nulls += rows[column].null_count()
+        for col, channel in (("truth_v2v", "v2v"), ("truth_v2i", "v2i")):
+            if col in rows.columns:
+                hit = rows.filter(pl.col(col))
+                if hit.height:
+                    onsets.append({"vehicle": v, "channel": channel,
+                                   "from_s": _round(ns_to_s(int(hit["t_ns"].min()) - t0))})  # type: ignore[arg-type]
+        if estimate:
+            estimates.append(vehicle_estimate(rows))
+        out = {name: np.full(K, np.nan) for name in ("gap_m", "speed_mps", "accel_mps2", "u_rx")}
+        out["valid"] = np.zeros(K, dtype=bool)
+        if truth:
+            out["truth_u"] = np.full(K, np.nan)
+        vehicle_on_grid(rows, grid, gap_ns, kind, out, grid_f)
+        del rows
+        all_present = all_present and bool((out["valid"] & np.isfinite(out["speed_mps"])
+                                            & np.isfinite(out["accel_mps2"])).all())
+        if v > 0:
+            any_missing = any_missing or bool(np.isnan(out["u_rx"]).any())
+        for name, values in out.items():
+            spool.put(name, v, values)
+    dt = pl.Series(dt_medians, dtype=pl.Float64).drop_nulls()
+    dt_med = float(cast(float, dt.median())) if len(dt) else 0.0
+    has_truth = "truth_v2v" in columns
+    facts = TraceFacts(trace_path, meta, NS_PER_S / dt_med if dt_med > 0 else None,
+                       model_warnings(trace_path, meta, column, follower_rows > 0 and follower_nulls == follower_rows,
+                                      scan.mode_nulls == scan.rows),
+                       sorted(onsets, key=lambda d: (d["vehicle"], d["channel"])) if has_truth else None)
+    return {"facts": facts, "vehicle_ids": ids, "estimates": estimates, "all_present": all_present,
+            "any_missing": any_missing}
+
+
+def _run_chunks(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConfig, facts: dict[str, Any],
+                chunk_samples: int) -> BankOutputs:
+    """Pass 3: the bank over chunks of grid times, its state carried; the series spooled."""
+    K, n1 = grid.size, spool.columns("valid")
+    n = n1 - 1
+    t_s = (grid - grid[0]) / NS_PER_S
+    steps = np.diff(t_s)
+    uniform = bool(steps.size) and bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    step0 = float(steps[0]) if steps.size else 0.0
+    for name in ("r_m", "r_c", "psi_m"):
+        spool.create(name, n, np.float64)
+    spool.create("present", n, np.bool_)
+    spool.create("gaps", n, np.bool_)
+    truth = config.variant == "paper-truth"
+    disc = _Discretizer(config)
+    state = KernelState.empty(1, n)
+    seen = np.zeros(n, dtype=bool)
+    held = np.full(n, np.nan)
+    from_detector = config.isolator_start_resolved == "detector"
+    chunk = max(2, int(chunk_samples))
+    for k0 in range(0, K, chunk):
+        k1 = min(k0 + chunk, K)
+        e0, e1 = max(k0 - 1, 0), min(k1 + 2, K)  # one sample before, two after (the look-ahead's neighbour)
+        blk = {name: spool.block(name, e0, e1)[None] for name in
+               ("gap_m", "speed_mps", "accel_mps2", "u_rx", "valid", *(["truth_u"] if truth else []))}
+        inputs = BankInputs(t_s[e0:e1], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
+                            mode[None, e0:e1], blk["valid"], blk.get("truth_u"))
+        whole = WholeLog(uniform, step0, facts["all_present"], facts["any_missing"], held if e0 < k0 else None)
+        prep = _prepare(inputs, config, disc.C, whole)
+        s, L, m = k0 - e0, min(k1 + 1, K) - k0, k1 - k0
+        arrays = {name: a[:, s:s + L] for name, a in _kernel_arrays(prep, inputs, config).items()}
+        if k0 == 0:
+            state.x[:] = prep.init(0)[None]
+        state.offset = k0
+        cfg, tables = _step_tables(disc, config, t_s[k0:k0 + L], mode[None, k0:k0 + L], n)
+        series = run_kernel(arrays, disc.C, cfg, tables, config.variant, config.j_ds, config.j_is, from_detector,
+                            state, True, last_chunk=k1 == K)
+        assert series is not None
+        for name, values in zip(("r_m", "r_c", "psi_m"), series, strict=True):
+            spool.put_block(name, k0, values[0])
+        present = prep.present[s:s + m, 0]
+        cum = np.logical_or.accumulate(present, axis=0)
+        before = np.empty_like(present)
+        before[0] = seen
+        before[1:] = cum[:-1] | seen
+        seen = seen | cum[-1]
+        spool.put_block("present", k0, present)
+        spool.put_block("gaps", k0, prep.restart[s:s + m, 0] & before)
+        rx = blk["u_rx"][0, s:s + m, 1:]  # the message held at the chunk's last sample
+        has = ~np.isnan(rx)
+        last = m - 1 - np.argmax(has[::-1], axis=0)
+        held = np.where(has.any(axis=0), rx[last, np.arange(n)], held)
+    return BankOutputs(cast(np.ndarray, SpoolView(spool, "r_m")), cast(np.ndarray, SpoolView(spool, "r_c")),
+                       cast(np.ndarray, SpoolView(spool, "psi_m")), cast(np.ndarray, SpoolView(spool, "present")),
+                       state.detected, state.isolated, cast(np.ndarray, SpoolView(spool, "gaps")), state.peak_rc,
+                       state.peak_psi)
