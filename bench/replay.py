@@ -3,10 +3,12 @@ measured in the same run on this machine.
 
 Prints:
   (a) whole-process `forensic replay` of one long 12-vehicle 10 Hz trace (default 24 h,
-      `forensic simulate nominal-highway --duration 86400`, generated first and not timed):
-      wall and CPU time, vehicle-steps/s, peak RSS of the replay process (os.wait4), beside
-      the plain per-vehicle, per-step Python loop with exact discretisation (`naive_bank`)
-      on the first minutes of the same trace; target (issue 13) >= 50x, under 1 GB;
+      `forensic simulate nominal-highway --duration 86400`, generated first and not timed),
+      with `--variant recovered-control` and with the default variant (each run says which
+      variant it measured and whether it was streamed): wall and CPU time, vehicle-steps/s,
+      peak RSS of the replay process (os.wait4), beside the plain per-vehicle, per-step
+      Python loop with exact discretisation (`naive_bank`) on the first minutes of the same
+      trace; target (issue 13) >= 50x, under 1 GB;
   (b) a log with +-5 ms stamp jitter against the same log without jitter (one-minute
       12-vehicle 10 Hz paper-v2x-mixed drive): replay time (median of repeats, in this
       process) and verdicts; target within 10 %, the same verdicts;
@@ -42,7 +44,9 @@ from forensic import observer as ob  # noqa: E402
 from forensic.memory import reuse_freed_memory  # noqa: E402
 from forensic.profiles import builtin_profile  # noqa: E402
 from forensic.replay import replay, trace_to_inputs  # noqa: E402
+from forensic.replay_stream import stream_reason  # noqa: E402
 from forensic.scenarios import BUILTIN_SCENARIOS  # noqa: E402
+from forensic.self_calibration import SelfCalibrationOptions  # noqa: E402
 from forensic.simulator import simulate  # noqa: E402
 from forensic.trace import read_trace  # noqa: E402
 
@@ -50,8 +54,8 @@ FORENSIC = [str(Path(sys.executable).with_name("forensic"))]  # the installed co
 
 
 def naive_bank(inputs: ob.BankInputs, config: ob.BankConfig) -> tuple[np.ndarray, np.ndarray]:
-    """The detector/isolator equations of the default variant, one vehicle and one step at
-    a time (plain Python, exact discretisation): the baseline.
+    """The detector/isolator equations of the ``recovered-control`` variant, one vehicle and
+    one step at a time (plain Python, exact discretisation): the baseline.
 
     Returns ``(r_c, psi)`` of shape (B, K, n) like :func:`forensic.observer.run_bank`.
     """
@@ -151,22 +155,30 @@ def long_trace(duration_s: float, tmp: Path) -> None:
     trace_path = tmp / "long.parquet"
     subprocess.run([*FORENSIC, "simulate", "nominal-highway", "--duration", str(duration_s), "--out",
                     str(trace_path)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    out = tmp / "long" / "FINDINGS.json"
-    wall, cpu, rss, _ = _timed_process([*FORENSIC, "replay", str(trace_path), "--out", str(out)])
-    doc = json.loads(out.read_text())
-    K = round(duration_s * 10) + 1
-    steps = K * 11
-    print(f"    replay: {steps} vehicle-steps, wall {wall:.1f} s, CPU {cpu:.1f} s = "
-          f"{steps / wall / 1e6:.2f} M/s (wall), {steps / cpu / 1e6:.2f} M/s (CPU); peak RSS {rss:.0f} MB; "
-          f"detected {doc['summary']['v2x_detected']}; {_load()}")
     trace = read_trace(trace_path)
     _, inputs = trace_to_inputs(trace, 1.0)
     del trace
-    naive = _naive_rate(inputs, ob.BankConfig(), 3000)
-    ratio = steps / wall / naive
-    print(f"    ratio whole process (wall) / plain loop: {ratio:.0f}x (CPU: {steps / cpu / naive:.0f}x); "
-          f"target >= 50x: {'met' if ratio >= 50 else 'NOT met'}; peak RSS under 1 GB: "
-          f"{'met' if rss < 1024 else 'NOT met'}")
+    naive = _naive_rate(inputs, ob.BankConfig(variant="recovered-control"), 3000)
+    del inputs
+    K = round(duration_s * 10) + 1
+    steps = K * 11
+    # The variant is named on the command line, then left to the default (which may be a
+    # noise-aware variant, replayed from the whole log: forensic/replay_stream.py).
+    for label, extra in (("--variant recovered-control", ["--variant", "recovered-control"]),
+                         (f"default variant ({ob.DEFAULT_VARIANT})", [])):
+        out = tmp / "long" / f"FINDINGS-{len(extra)}.json"
+        wall, cpu, rss, _ = _timed_process([*FORENSIC, "replay", str(trace_path), "--out", str(out), *extra])
+        doc = json.loads(out.read_text())
+        variant = doc["config"]["variant"]
+        reason = stream_reason(ob.BankConfig(variant=variant), SelfCalibrationOptions())
+        print(f"    replay, {label}: variant {variant}, {'streamed' if reason is None else 'whole log: ' + reason}; "
+              f"{steps} vehicle-steps, wall {wall:.1f} s, CPU {cpu:.1f} s = "
+              f"{steps / wall / 1e6:.2f} M/s (wall), {steps / cpu / 1e6:.2f} M/s (CPU); peak RSS {rss:.0f} MB; "
+              f"detected {doc['summary']['v2x_detected']}; {_load()}")
+        ratio = steps / wall / naive
+        print(f"      ratio whole process (wall) / plain loop: {ratio:.0f}x (CPU: {steps / cpu / naive:.0f}x); "
+              f"target >= 50x: {'met' if ratio >= 50 else 'NOT met'}; peak RSS under 1 GB: "
+              f"{'met' if rss < 1024 else 'NOT met'}")
 
 
 def jitter(repeats: int = 11) -> None:
