@@ -149,25 +149,62 @@ def _naive_rate(inputs: ob.BankInputs, config: ob.BankConfig, samples: int) -> f
     return B * K * n / dt
 
 
+#: The whole-log replay of a trace (``argv``: trace, findings), as ``forensic replay`` ran it
+#: before streaming: the pipeline given the trace read whole.
+_WHOLE_LOG = """
+import os, sys
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+from pathlib import Path
+from forensic.memory import reuse_freed_memory
+reuse_freed_memory()
+from forensic.app.options import ReplayOptions
+from forensic.app.pipeline import replay_trace
+from forensic.trace import read_trace
+path = Path(sys.argv[1])
+replay_trace(path, ReplayOptions.parse(variant="recovered-control"), Path(sys.argv[2]), trace=read_trace(path))
+"""
+
+
+def _same_findings(a: Path, b: Path) -> bool:
+    """The findings apart from ``generated_at`` and the residual file's name, and the residual
+    files' sha256 (in the findings) equal."""
+    docs = [json.loads(p.read_text()) for p in (a, b)]
+    for doc in docs:
+        doc.pop("generated_at")
+        doc["residuals"].pop("path")
+    return docs[0] == docs[1]
+
+
 def long_trace(duration_s: float, tmp: Path) -> None:
     print(f"(a) whole-process `forensic replay` of a {duration_s / 3600:g} h 12-vehicle 10 Hz trace "
           "(nominal-highway)")
     trace_path = tmp / "long.parquet"
     subprocess.run([*FORENSIC, "simulate", "nominal-highway", "--duration", str(duration_s), "--out",
                     str(trace_path)], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    trace = read_trace(trace_path)
-    _, inputs = trace_to_inputs(trace, 1.0)
-    del trace
-    naive = _naive_rate(inputs, ob.BankConfig(variant="recovered-control"), 3000)
-    del inputs
     K = round(duration_s * 10) + 1
     steps = K * 11
+    runs = []
+    # The baseline of memory: the same replay from the whole log (the pipeline given the
+    # trace read whole), whole process, in the same run.
+    whole_out = tmp / "whole" / "FINDINGS.json"
+    wall, cpu, rss, _ = _timed_process([sys.executable, "-c", _WHOLE_LOG, str(trace_path), str(whole_out)])
+    print(f"    whole-log replay (baseline, recovered-control): wall {wall:.1f} s, CPU {cpu:.1f} s, "
+          f"peak RSS {rss:.0f} MB; {_load()}")
     # The variant is named on the command line, then left to the default (which may be a
     # noise-aware variant, replayed from the whole log: forensic/replay_stream.py).
     for label, extra in (("--variant recovered-control", ["--variant", "recovered-control"]),
                          (f"default variant ({ob.DEFAULT_VARIANT})", [])):
         out = tmp / "long" / f"FINDINGS-{len(extra)}.json"
         wall, cpu, rss, _ = _timed_process([*FORENSIC, "replay", str(trace_path), "--out", str(out), *extra])
+        runs.append((label, extra, out, wall, cpu, rss))
+    # The plain loop last: the trace read whole here would count in the peak RSS of the
+    # processes started after it (Linux hands a vfork-ed child its parent's peak at exec).
+    trace = read_trace(trace_path)
+    _, inputs = trace_to_inputs(trace, 1.0)
+    del trace
+    naive = _naive_rate(inputs, ob.BankConfig(variant="recovered-control"), 3000)
+    del inputs
+    for label, extra, out, wall, cpu, rss in runs:
         doc = json.loads(out.read_text())
         variant = doc["config"]["variant"]
         reason = stream_reason(ob.BankConfig(variant=variant), SelfCalibrationOptions())
@@ -179,6 +216,8 @@ def long_trace(duration_s: float, tmp: Path) -> None:
         print(f"      ratio whole process (wall) / plain loop: {ratio:.0f}x (CPU: {steps / cpu / naive:.0f}x); "
               f"target >= 50x: {'met' if ratio >= 50 else 'NOT met'}; peak RSS under 1 GB: "
               f"{'met' if rss < 1024 else 'NOT met'}")
+        if extra:
+            print(f"      findings and residual file identical to the whole-log replay's: {_same_findings(whole_out, out)}")
 
 
 def jitter(repeats: int = 11) -> None:
