@@ -125,3 +125,31 @@ def test_an_unsorted_or_failing_trace_takes_the_whole_log_path(tmp_path: Path) -
     assert _streamed(bad, options, tmp_path / "b" / "f.json") is None
     with pytest.raises(TraceFormatError, match=r"bad.parquet: column 'speed_mps' has 1 NaN .*row 1234"):
         replay_trace(bad, options, tmp_path / "c.json")
+
+
+def test_streamed_replay_of_a_jittered_heterogeneous_platoon_with_a_late_and_a_leaving_vehicle(tmp_path: Path) -> None:
+    """The regular grid of a jittered log, a follower law per vehicle, vehicle 9 from 5 s on,
+    vehicle 7 gone after 30 s; then the same log without mode_ref, replayed with a mode."""
+    from dataclasses import replace
+
+    from tests.forensic.test_bank_heterogeneous import heterogeneous_model
+
+    sc = BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=40.0, rate_hz=10.0)
+    sc = replace(sc, model=heterogeneous_model(), impairments=replace(sc.impairments, jitter_s=0.005))
+    trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=1)
+    f = trace.frame
+    rel = pl.col("t_ns") - int(f["t_ns"].min())
+    f = f.filter(~((pl.col("vehicle") == 9) & (rel < 5_000_000_000)) & ~((pl.col("vehicle") == 7) & (rel > 30_000_000_000)))
+    path = write_trace(Trace(f, trace.meta), tmp_path / "het.parquet")
+    no_mode = write_trace(Trace(f.with_columns(pl.lit(None, dtype=pl.Int8).alias("mode_ref")), trace.meta),
+                          tmp_path / "nomode.parquet")
+    for p, options in ((path, ReplayOptions.parse(variant="paper")), (path, ReplayOptions.parse()),
+                       (no_mode, ReplayOptions.parse(mode="1"))):
+        whole = tmp_path / f"{p.stem}-{options.variant}" / "whole.json"
+        replay_trace(p, options, whole, trace=read_trace(p))
+        streamed = whole.with_name("streamed.json")
+        assert _streamed(p, options, streamed, chunk=33) is not None
+        _same(whole, streamed)
+        doc = json.loads(whole.read_text())
+        assert doc["config"]["thresholds_source"]["grid"]["kind"] == "regular"
+        assert any(e["type"] == "left_platoon" for e in doc["vehicles"][7]["events"])
