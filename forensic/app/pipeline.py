@@ -85,28 +85,31 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
     from forensic.provenance import sha256_file
     from forensic.replay import model_from_meta, model_of, replay
 
+    sha: str | None = None  # the trace's hash, once computed
     if trace is None:  # a trace file: streamed, when the variant and the file allow it
-        from forensic.replay_stream import replay_streamed
+        from forensic.replay_stream import replay_streamed, stream_reason
         from forensic.trace import read_metadata
 
         meta = read_metadata(trace_path)
         model, model_info = options.platoon_model(model_from_meta(meta, trace_path),
                                                   bool((meta.get("platoon") or {}).get("model")))
         config = options.bank_config(model)
-        with ThreadPoolExecutor(max_workers=1) as hasher:
-            digest = hasher.submit(sha256_file, trace_path)
-            doc = replay_streamed(trace_path, meta, config, options.default_mode(model), options.calibration(),
-                                  findings_out, require_mode=require_mode,
-                                  extra_inputs=[(role, p) for role, p in options.input_files()],
-                                  trace_sha256=digest, model_info=model_info)
-        if doc is not None:
-            return Replayed(doc, config, findings_out)
+        if stream_reason(config, options.calibration()) is None:
+            with ThreadPoolExecutor(max_workers=1) as hasher:
+                digest = hasher.submit(sha256_file, trace_path)
+                doc = replay_streamed(trace_path, meta, config, options.default_mode(model), options.calibration(),
+                                      findings_out, require_mode=require_mode,
+                                      extra_inputs=[(role, p) for role, p in options.input_files()],
+                                      trace_sha256=digest, model_info=model_info)
+                sha = digest.result()
+            if doc is not None:
+                return Replayed(doc, config, findings_out)
     trace = trace if trace is not None else read_trace(trace_path)
     # The trace's hash (for the findings) is computed beside the replay, once the file has
     # read as a trace: hashlib releases the interpreter while it hashes, so the hash of a
     # long trace costs little wall time of its own.
     with ThreadPoolExecutor(max_workers=1) as hasher:
-        digest = hasher.submit(sha256_file, trace_path)
+        hashing = hasher.submit(sha256_file, trace_path) if sha is None else None
         model, model_info = options.platoon_model(model_of(trace),
                                                   bool((trace.meta.get("platoon") or {}).get("model")))
         if require_mode and options.mode is None and trace.frame["mode_ref"].null_count() == trace.frame.height:
@@ -116,7 +119,7 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
         result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
         doc = write_findings(result, trace, trace_path, findings_out,
                              extra_inputs=[(role, p) for role, p in options.input_files()],
-                             trace_sha256=digest.result(), model_info=model_info)
+                             trace_sha256=sha if hashing is None else hashing.result(), model_info=model_info)
     return Replayed(doc, config, findings_out)
 
 
