@@ -186,10 +186,30 @@ def _batches(pf: pq.ParquetFile, columns: list[str], batch_rows: int) -> Iterato
     the whole file kept the decoded column chunks of the file it had read: 380 MB of the
     24-hour trace's 10 columns, against one row group's with this)."""
     for i in range(pf.num_row_groups):
-        if pf.metadata.row_group(i).num_rows <= 16 * batch_rows:
-            yield pf.read_row_group(i, columns=columns, use_threads=False)
-        else:
-            yield from pf.iter_batches(batch_size=batch_rows, row_groups=[i], columns=columns, use_threads=False)
+        try:
+            if pf.metadata.row_group(i).num_rows <= 16 * batch_rows:
+                parts: Any = [pf.read_row_group(i, columns=columns, use_threads=False)]
+            else:
+                parts = pf.iter_batches(batch_size=batch_rows, row_groups=[i], columns=columns, use_threads=False)
+            yield from parts
+        except MemoryError:
+            raise
+        except Exception as err:  # a damaged file: the whole-log reader names the problem
+            raise _Whole(f"row group {i}: {type(err).__name__}") from None
+
+
+def _open(path: Path) -> pq.ParquetFile:
+    """The file, opened for reading row groups.
+
+    Raises:
+        _Whole: it does not open as Parquet (the whole-log reader names the problem).
+    """
+    try:
+        return pq.ParquetFile(path)
+    except MemoryError:
+        raise
+    except Exception as err:
+        raise _Whole(f"not Parquet: {type(err).__name__}") from None
 
 
 def _schema_ok(pf: pq.ParquetFile) -> list[str]:
@@ -287,7 +307,7 @@ def replay_streamed(trace_path: Path, meta: dict[str, Any], config: BankConfig, 
     if stream_reason(config, calibration) is not None:
         return None
     try:
-        pf = pq.ParquetFile(trace_path)
+        pf = _open(trace_path)
         columns = _schema_ok(pf)
         scan = _Scan(pf, batch_rows)
     except _Whole:

@@ -153,3 +153,21 @@ def test_streamed_replay_of_a_jittered_heterogeneous_platoon_with_a_late_and_a_l
         doc = json.loads(whole.read_text())
         assert doc["config"]["thresholds_source"]["grid"]["kind"] == "regular"
         assert any(e["type"] == "left_platoon" for e in doc["vehicles"][7]["events"])
+
+
+def test_a_damaged_trace_file_gives_the_whole_log_readers_error(tmp_path: Path) -> None:
+    path = _trace(tmp_path)
+    data = bytearray(path.read_bytes())
+    meta = pq.read_metadata(path)
+    chunk = meta.row_group(0).column(meta.schema.to_arrow_schema().get_field_index("t_ns"))
+    start = chunk.data_page_offset
+    data[start:start + chunk.total_compressed_size] = bytes(chunk.total_compressed_size)  # t_ns pages zeroed
+    bad = tmp_path / "damaged.parquet"
+    bad.write_bytes(bytes(data))
+    options = ReplayOptions.parse(variant="recovered-control")
+    assert _streamed(bad, options, tmp_path / "a" / "f.json") is None
+    with pytest.raises(TraceFormatError) as whole:
+        read_trace(bad)
+    with pytest.raises(TraceFormatError) as streamed:
+        replay_trace(bad, options, tmp_path / "b.json")
+    assert str(streamed.value) == str(whole.value) and "damaged.parquet" in str(whole.value)
