@@ -376,7 +376,7 @@ def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarra
     view = {name: cast(np.ndarray, SpoolView(spool, name)) for name in spool._files}
     t_s = (grid - grid[0]) / NS_PER_S
     inputs = BankInputs(t_s, view["gap_m"], view["speed_mps"], view["accel_mps2"], view["u_rx"], mode[None, :],
-                        view["valid"])
+                        view["valid"], payload_kind=facts["payload_kind"])
     result = ReplayResult(grid, inputs, outputs, config, facts["vehicle_ids"], source, scan.mode_assumed(default_mode))
     sha = trace_sha256.result() if hasattr(trace_sha256, "result") else trace_sha256
     return write_findings(result, facts["facts"], trace_path, findings_out, extra_inputs=extra_inputs,
@@ -435,7 +435,7 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
                                       scan.mode_nulls == scan.rows),
                        sorted(onsets, key=lambda d: (d["vehicle"], d["channel"])) if has_truth else None)
     return {"facts": facts, "vehicle_ids": ids, "estimates": estimates, "all_present": all_present,
-            "any_missing": any_missing}
+            "any_missing": any_missing, "payload_kind": kind}
 
 
 def _run_chunks(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConfig, facts: dict[str, Any],
@@ -464,7 +464,7 @@ def _run_chunks(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankCo
         blk = {name: spool.block(name, e0, e1)[None] for name in
                ("gap_m", "speed_mps", "accel_mps2", "u_rx", "valid", *(["truth_u"] if truth else []))}
         inputs = BankInputs(t_s[e0:e1], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
-                            mode[None, e0:e1], blk["valid"], blk.get("truth_u"))
+                            mode[None, e0:e1], blk["valid"], blk.get("truth_u"), payload_kind=facts["payload_kind"])
         whole = WholeLog(uniform, step0, facts["all_present"], facts["any_missing"], held if e0 < k0 else None)
         prep = _prepare(inputs, config, disc.C, whole)
         s, L, m = k0 - e0, min(k1 + 1, K) - k0, k1 - k0
