@@ -19,6 +19,17 @@ import polars as pl
 from forensic.errors import ConfigError, TraceFormatError
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
+from forensic.replay_grid import (  # noqa: F401 - re-exported: the grid's public functions
+    JITTER_TOLERANCE,
+    FirstMerge,
+    _first_modes,
+    _sample_at,
+    _supported,
+    _union_of_times,
+    data_grid,
+    grid_of,
+    vehicle_period,
+)
 from forensic.self_calibration import (
     SelfCalibrationOptions,
     estimate_impairments,
@@ -197,191 +208,6 @@ def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
     return col(PAYLOAD_COLUMNS["control"])
 
 
-#: Stamps jittered by up to this fraction of the nominal period are put on a regular grid.
-JITTER_TOLERANCE = 0.25
-
-
-def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
-    """The replay grid: ``(t_ns (K,), choice)``.
-
-    The union of all sample times, unless every vehicle samples at one nominal period ``P``
-    with stamps jittered by at most ``JITTER_TOLERANCE * P`` while the union is denser than
-    that period (each vehicle on its own jittered clock): then the regular grid
-    ``t_first + k P``, which follows the data instead of multiplying its points; each
-    message is taken at the grid point nearest its stamp (within ``P / 2``).
-    """
-    frame = trace.frame
-    union = _union_of_times(frame)
-    periods = [vehicle_period(np.sort(rows["t_ns"].to_numpy())) for _, rows in vehicle_rows(frame.select("vehicle", "t_ns"))]
-    return grid_of(union, periods)
-
-
-def vehicle_period(tv: np.ndarray) -> tuple[float, float] | None:
-    """One vehicle's nominal period ``P`` (ns, the median step) and its stamps' largest
-    deviation from the regular clock of that period, in periods; None for fewer than 3
-    samples (or no positive period). ``tv`` sorted."""
-    if tv.size < 3:
-        return None
-    d = np.diff(tv).astype(float)
-    P = float(np.median(d))
-    if P <= 0:
-        return None
-    k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(d / P), 1.0))])  # missing samples skip
-    fit = np.polyfit(k, tv - tv[0], 1)
-    return P, float(np.max(np.abs((tv - tv[0]) - np.polyval(fit, k)))) / P
-
-
-def grid_of(union: np.ndarray, vehicle_periods: list[tuple[float, float] | None]) -> tuple[np.ndarray, dict[str, Any]]:
-    """:func:`data_grid` from the union of the sample times and each vehicle's
-    :func:`vehicle_period`."""
-    periods = [p[0] for p in vehicle_periods if p is not None]
-    worst = max([0.0, *(p[1] for p in vehicle_periods if p is not None)])
-    choice: dict[str, Any] = {"kind": "union", "points": int(union.size)}
-    if not periods:
-        return union, choice
-    P = float(np.median(periods))
-    span = float(union[-1] - union[0])
-    regular = int(round(span / P)) + 1
-    same_rate = max(periods) <= 1.05 * min(periods)
-    if union.size > 1.2 * regular and same_rate and worst <= JITTER_TOLERANCE:
-        grid = union[0] + np.round(np.arange(regular) * P).astype(np.int64)
-        choice = {"kind": "regular", "period_s": round(P / NS_PER_S, 9), "points": regular, "union_points": int(union.size),
-                  "largest_stamp_deviation_periods": round(worst, 4), "tolerance_periods": JITTER_TOLERANCE}
-        return grid, choice
-    choice["largest_stamp_deviation_periods"] = round(worst, 4)
-    return union, choice
-
-
-def _vehicle_blocks(frame: pl.DataFrame, columns: list[str]) -> list[pl.DataFrame] | None:
-    """Each vehicle's rows of ``columns`` as zero-copy slices, in frame order, when the frame
-    holds each vehicle's rows together with strictly increasing ``t_ns`` (every trace read
-    from a file); None otherwise."""
-    veh = frame["vehicle"].to_numpy()
-    if veh.size == 0 or not bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
-        return None
-    blocks = [rows for _, rows in vehicle_rows(frame.select(["vehicle", *columns]))]
-    for rows in blocks:
-        t = rows["t_ns"].to_numpy()
-        if t.size > 1 and not bool(np.all(np.diff(t) > 0)):
-            return None
-    return blocks
-
-
-def _merge_first(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted times, each once, with the value of the first part (in order) holding each.
-
-    Args:
-        parts: ``(t (m,), value (m,))`` in frame order, each part's times strictly
-            increasing.
-
-    The first part is the base; of the others only the times the base lacks are kept, and
-    one stable sort orders them (vehicles on one clock, the usual log: no sort at all).
-    """
-    merge = FirstMerge()
-    for t, v in parts:
-        merge.add(t, v)
-    return merge.result()
-
-
-class FirstMerge:
-    """:func:`_merge_first` one part at a time (a streamed replay adds vehicle after vehicle):
-    it holds the base part and, of the others, the times the base lacks."""
-
-    def __init__(self) -> None:
-        self.ts: list[np.ndarray] = []
-        self.vs: list[np.ndarray] = []
-
-    def add(self, t: np.ndarray, v: np.ndarray) -> None:
-        if not t.size:
-            return
-        if not self.ts:
-            self.ts, self.vs = [t], [v]
-            return
-        base_t = self.ts[0]
-        if np.array_equal(t, base_t):
-            return
-        pos = np.minimum(np.searchsorted(base_t, t), base_t.size - 1)
-        new = base_t[pos] != t
-        if new.any():
-            self.ts.append(t[new])
-            self.vs.append(v[new])
-
-    def result(self) -> tuple[np.ndarray, np.ndarray]:
-        ts, vs = self.ts, self.vs
-        if not ts:
-            return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-        if len(ts) == 1:
-            return ts[0].copy(), vs[0].copy()
-        t_all, v_all = np.concatenate(ts), np.concatenate(vs)
-        order = np.argsort(t_all, kind="stable")  # ties keep the earlier part first
-        t_all, v_all = t_all[order], v_all[order]
-        first = np.concatenate([[True], t_all[1:] != t_all[:-1]])
-        return t_all[first], v_all[first]
-
-
-def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
-    """All sample times of the frame, sorted, each once: (K,) int64 (vehicle by vehicle
-    over a frame grouped by vehicle)."""
-    blocks = _vehicle_blocks(frame, ["t_ns"])
-    if blocks is None:
-        return frame["t_ns"].unique().sort().to_numpy()
-    parts = [(t, t) for t in (rows["t_ns"].to_numpy() for rows in blocks)]
-    return _merge_first(parts)[0]
-
-
-def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    """The times with a recorded ``mode_ref`` (sorted, each once) and, at each, the first
-    row's mode in frame order: ``(t_ns (M,), mode (M,) int64)``."""
-    blocks = _vehicle_blocks(frame, ["t_ns", "mode_ref"])
-    if blocks is None:
-        modes = (
-            frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
-            .group_by("t_ns")
-            .agg(pl.col("mode_ref").first())
-            .sort("t_ns")
-        )
-        return modes["t_ns"].to_numpy(), modes["mode_ref"].to_numpy().astype(np.int64)
-    parts = []
-    for rows in blocks:
-        known = rows.filter(pl.col("mode_ref").is_not_null())
-        parts.append((known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64)))
-    return _merge_first(parts)
-
-
-def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each grid time, the index of the sample taken there and whether there is one.
-
-    A sample belongs to the grid point nearest its stamp (half the grid step on either
-    side); on the union grid that is the sample with exactly that stamp."""
-    if t_samples.size == 0 or t_grid.size == 0:
-        return np.zeros(t_grid.size, dtype=np.int64), np.zeros(t_grid.size, dtype=bool)
-    pos = np.minimum(np.searchsorted(t_samples, t_grid), t_samples.size - 1)
-    exact = t_samples[pos] == t_grid
-    # Every sample on the grid (stamps strictly increasing: each exact match is a different
-    # sample), else the regular grid of a jittered log.
-    if t_grid.size > 1 and int(np.count_nonzero(exact)) != t_samples.size:
-        # Regular grid: each sample to its nearest grid point.
-        near = np.clip(np.round((t_samples - t_grid[0]) / np.median(np.diff(t_grid))).astype(np.int64),
-                       0, t_grid.size - 1)
-        pos = np.zeros(t_grid.size, dtype=np.int64)
-        exact = np.zeros(t_grid.size, dtype=bool)
-        pos[near] = np.arange(t_samples.size)  # the later sample wins a shared point
-        exact[near] = True
-    return pos, exact
-
-
-def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.ndarray:
-    """Grid times at a sample, or between two samples at most ``gap_ns`` apart: (K,) bool."""
-    if t_samples.size == 0:
-        return np.zeros(t_grid.size, dtype=bool)
-    pos = np.searchsorted(t_samples, t_grid)
-    exact = (pos < t_samples.size) & (t_samples[np.minimum(pos, t_samples.size - 1)] == t_grid)
-    lo = np.clip(pos - 1, 0, t_samples.size - 1)
-    hi = np.clip(pos, 0, t_samples.size - 1)
-    inside = (pos > 0) & (pos < t_samples.size) & ((t_samples[hi] - t_samples[lo]) <= gap_ns)
-    return exact | inside
-
-
 def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any] | None:
     """What the replay assumes where ``mode_ref`` is null before the first broadcast.
 
@@ -399,18 +225,37 @@ def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any
     frame = trace.frame.select("t_ns", "mode_ref")  # a filtered copy of these columns only
     known = frame.filter(pl.col("mode_ref").is_not_null())
     if known.height == 0:
-        if default_mode is None:
-            return None
-        return {"until_ns": None, "samples": int(frame["t_ns"].n_unique()), "mode": int(default_mode),
-                "source": "--mode"}
+        return assumed_mode(None, int(frame["t_ns"].n_unique()), 0, default_mode)
     first_t = int(known["t_ns"].to_numpy().min())
     before = int(frame.filter(pl.col("t_ns") < first_t)["t_ns"].n_unique())
     if before == 0:
         return None
-    first_mode = int(known.sort("t_ns")["mode_ref"].to_list()[0])
+    return assumed_mode(first_t, before, int(known.sort("t_ns")["mode_ref"].to_list()[0]), default_mode)
+
+
+def assumed_mode(first_t: int | None, before: int, first_mode: int, default_mode: int | None) -> dict[str, Any] | None:
+    """:func:`mode_assumed` from the first broadcast's time (None: no broadcast), the number
+    of distinct sample times before it (all of them without a broadcast) and its mode."""
+    if first_t is None:
+        if default_mode is None:
+            return None
+        return {"until_ns": None, "samples": before, "mode": int(default_mode), "source": "--mode"}
     return {"until_ns": first_t, "samples": before,
             "mode": int(default_mode) if default_mode is not None else first_mode,
             "source": "--mode" if default_mode is not None else "first broadcast"}
+
+
+def require_followers(n_vehicles: int, where: Any) -> None:
+    """Refuse a trace with no follower to monitor.
+
+    Raises:
+        ConfigError: fewer than 2 vehicles.
+    """
+    if n_vehicles < 2:
+        raise ConfigError(
+            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
+            "a leader-only trace is a drive profile for `forensic simulate --profile`"
+        )
 
 
 def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | None, trace: Trace) -> np.ndarray:
@@ -467,11 +312,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
             else:
                 source["note"] = "the log is as clean as a simulation: the variant's fixed thresholds"
     where = trace.path or "trace"
-    if trace.n_vehicles < 2:
-        raise ConfigError(
-            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
-            "a leader-only trace is a drive profile for `forensic simulate --profile`"
-        )
+    require_followers(trace.n_vehicles, where)
     grid, grid_choice = data_grid(trace)
     source["grid"] = grid_choice
     t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid, truth=config.variant == "paper-truth")

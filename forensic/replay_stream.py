@@ -14,7 +14,7 @@ Which path a replay takes is decided by :func:`stream_reason` (docs/observer-ban
 How it goes, for a trace in ``(vehicle, t_ns)`` order (the rows of a vehicle together):
 
 1. the ``vehicle``, ``t_ns`` and ``mode_ref`` columns are read in row batches, vehicle by
-   vehicle: the grid (:func:`forensic.replay.grid_of`) and the mode at each grid time;
+   vehicle: the grid (:func:`forensic.replay_grid.grid_of`) and the mode at each grid time;
 2. the columns the replay reads are read again vehicle by vehicle: each vehicle is
    checked, summarised, its impairments estimated and its signals put on the grid
    (:func:`forensic.replay.vehicle_on_grid`) into a spool on disk;
@@ -44,7 +44,8 @@ from forensic.errors import ConfigError
 from forensic.findings import TraceFacts, _round, model_warnings, payload_column, write_findings
 from forensic.observer import BankConfig, BankInputs, BankOutputs, WholeLog, _kernel_arrays, _prepare
 from forensic.observer_steps import _Discretizer, _step_tables
-from forensic.replay import FirstMerge, ReplayResult, grid_of, modes_at, vehicle_on_grid, vehicle_period
+from forensic.replay import ReplayResult, assumed_mode, modes_at, require_followers, vehicle_on_grid
+from forensic.replay_grid import FirstMerge, grid_of, vehicle_period
 from forensic.self_calibration import (
     SelfCalibrationOptions,
     impairments_from,
@@ -270,16 +271,9 @@ class _Scan:
     def mode_assumed(self, default_mode: int | None) -> dict[str, Any] | None:
         """:func:`forensic.replay.mode_assumed` from the scan."""
         if self.mt.size == 0:
-            if default_mode is None:
-                return None
-            return {"until_ns": None, "samples": int(self.union.size), "mode": int(default_mode), "source": "--mode"}
-        first_t = int(self.mt[0])
-        before = int(np.searchsorted(self.union, first_t))
-        if before == 0:
-            return None
-        return {"until_ns": first_t, "samples": before,
-                "mode": int(default_mode) if default_mode is not None else int(self.mv[0]),
-                "source": "--mode" if default_mode is not None else "first broadcast"}
+            return assumed_mode(None, int(self.union.size), 0, default_mode)
+        before = int(np.searchsorted(self.union, int(self.mt[0])))
+        return assumed_mode(int(self.mt[0]), before, int(self.mv[0]), default_mode) if before else None
 
 
 def replay_streamed(trace_path: Path, meta: dict[str, Any], config: BankConfig, default_mode: int | None,
@@ -316,12 +310,7 @@ def replay_streamed(trace_path: Path, meta: dict[str, Any], config: BankConfig, 
     if require_mode and default_mode is None and scan.mode_nulls == scan.rows:
         raise ConfigError(f"{trace_path}: no mode_ref in the trace (the infrastructure's mode was not "
                           "recorded) and no default mode given")
-    n1 = len(scan.vehicles)
-    if n1 < 2:
-        raise ConfigError(
-            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
-            "a leader-only trace is a drive profile for `forensic simulate --profile`"
-        )
+    require_followers(len(scan.vehicles), where)
     truth = config.variant == "paper-truth"
     if truth and "truth_u_mps2" not in columns:
         raise ConfigError("variant 'paper-truth' needs the true control (a simulated trace with truth_u_mps2)")
