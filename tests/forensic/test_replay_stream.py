@@ -143,8 +143,8 @@ def test_streamed_replay_of_a_jittered_heterogeneous_platoon_with_a_late_and_a_l
     path = write_trace(Trace(f, trace.meta), tmp_path / "het.parquet")
     no_mode = write_trace(Trace(f.with_columns(pl.lit(None, dtype=pl.Int8).alias("mode_ref")), trace.meta),
                           tmp_path / "nomode.parquet")
-    for p, options in ((path, ReplayOptions.parse(variant="paper")), (path, ReplayOptions.parse()),
-                       (no_mode, ReplayOptions.parse(mode="1"))):
+    for p, options in ((path, ReplayOptions.parse(variant="paper")), (path, ReplayOptions.parse(variant="recovered-control")),
+                       (no_mode, ReplayOptions.parse(variant="measured-inputs", mode="1"))):
         whole = tmp_path / f"{p.stem}-{options.variant}" / "whole.json"
         replay_trace(p, options, whole, trace=read_trace(p))
         streamed = whole.with_name("streamed.json")
