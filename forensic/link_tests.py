@@ -17,7 +17,8 @@ second, much quieter witness: the sender's own log. Two tests use it (issue 9):
   message gives its difference to what the sender did. Missing messages are filled with the
   sender's recovered control (raw, ``a + Sigma da/dt``: it adds noise, not a bias; linear
   interpolation across a burst of losses bends the filtered signal by 0.1-0.2 m/s^2 at the
-  ``mid`` grade); silences longer than ``max_fill_s`` are not tested for content.
+  ``mid`` grade); between messages of the link's own period (a 10 Hz link on a denser
+  grid) the last one holds; silences longer than ``max_fill_s`` are not tested for content.
 - **Outage** (``outage_statistic``): the time since the link's last message, against the
   longest silence the log's own loss process makes possible at the false-alarm rate: the
   bursts of lost messages are geometric in length (Gilbert-Elliott), with the mean burst
@@ -195,7 +196,20 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
     content = deviation = outage = None
 
     if opts.content and K > 1:
-        fill = np.where(have, received, np.nan_to_num(sender_control))
+        # Between two messages of the link's own period (a 10 Hz link on a denser grid) the
+        # last one holds, as a controller holds it; a message that did not come (a silence
+        # of a period, less half a grid step) is filled with the sender's recovered control.
+        period = np.full((B, n), np.inf)
+        for b in range(B):
+            for i in range(n):
+                tk = t[have[b, :, i]]
+                if tk.size >= 2:
+                    period[b, i] = float(np.median(np.diff(tk)))
+        last = np.where(have, np.arange(K)[None, :, None], -1)
+        np.maximum.accumulate(last, axis=1, out=last)
+        held = np.take_along_axis(np.nan_to_num(received), np.maximum(last, 0), axis=1)
+        on_time = (last >= 0) & (tm(since_msg, 0, 1) <= period[:, None, :] - 0.5 * dt + 1e-9)
+        fill = np.where(have, received, np.where(on_time, held, np.nan_to_num(sender_control)))
         svf = StateVariableFilter(tau_s)
         rs = tm(restart, 0, 1).reshape(K, B * n)
         W = np.concatenate([tm(fill, 0, 1).reshape(K, B * n), tm(sender_accel, 0, 1).reshape(K, B * n)], axis=1)

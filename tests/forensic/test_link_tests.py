@@ -203,3 +203,26 @@ def test_replay_of_a_high_grade_log_says_the_noise_limits_detection(tmp_path) ->
     assert len(flagged) <= 1
     limits = [w for w in doc["warnings"] if w["code"] == "noise_limits_detection"]
     assert limits and "V2V messages that differ from the sender's own log" in limits[0]["message"]
+
+
+def test_a_link_slower_than_the_grid_keeps_its_sensitivity() -> None:
+    """Messages at 10 Hz on a 100 Hz grid: between two of them the last one holds (not the
+    sender's control), so an FDI offset keeps its full size in the residual."""
+    rng = np.random.default_rng(2)
+    ta = np.arange(6001) * 0.01  # 60 s on a 100 Hz grid
+    acc = np.zeros((1, 6001, 3))
+    ctl = np.zeros((1, 6001, 3))
+    for i in range(3):
+        w, ph = 0.3 + 0.1 * i, 0.5 * i
+        acc[0, :, i] = 0.6 * np.sin(w * ta + ph)
+        ctl[0, :, i] = acc[0, :, i] + SIGMA * 0.6 * w * np.cos(w * ta + ph)
+    rx = np.full(ctl.shape, np.nan)
+    rx[:, ::10] = ctl[:, ::10]
+    rx[0, ta >= 30.0, 1] += 0.2
+    meas = acc + rng.normal(0, 0.02, acc.shape)
+    res = _run(ta, rx, meas)
+    assert res.report[0]["outage"]["message_period_s"] == pytest.approx(0.1)
+    flag = np.nan_to_num(res.content_ratio) > 1.0
+    assert not flag[:, 0, [0, 2]].any()
+    assert flag[:, 0, 1].any() and 30.0 <= ta[np.argmax(flag[:, 0, 1])] <= 31.5
+    assert np.nanmedian(res.deviation_mps2[ta >= 33.0, 0, 1]) == pytest.approx(0.2, abs=0.03)
