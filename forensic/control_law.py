@@ -58,12 +58,23 @@ class NoiseOptions:
             standard deviation of ``rho / sigma``, never below 1). Off by default: measured,
             it costs 3-6 points of detection at ``mid`` for a small gain in false alarms
             where the noise model is short (docs/observer-bank.md).
+        scale_from_s: on a log at least this long (s of grid) the noise scale is applied
+            even without ``scale_to_residuals``: a long log shows whether its residuals are
+            noisier than modelled, where a one-minute drive's estimate is too noisy to act
+            on (measured: an 800 s ``mid`` drive had 4 of 11 honest followers cross by
+            0-1 %; with the scale, none). None: never.
         sequential: the CUSUM on the shortest filter's equation error against a lagged
             baseline (:mod:`forensic.sequential_test`), for small persistent anomalies;
             it takes an equal share of the false-alarm rate.
         link: the V2V link tests (:mod:`forensic.link_tests`): each message received
             against the sender's own recorded acceleration, and silences against the log's
             own loss process; each takes an equal share of the false-alarm rate.
+        segment_s: a log longer than 1.5 times this is processed in segments of this
+            length, s, each with its own noise estimates (memory bounded by a segment; a
+            day's sensors, loss and roads change); None: always the whole log
+            (:mod:`forensic.control_segments`).
+        segment_overlap_s: data before each segment that its filters, baseline and noise
+            estimates start on (not tested), s.
     """
 
     filter_tau_s: float | tuple[float, ...] = (0.5,)
@@ -75,8 +86,11 @@ class NoiseOptions:
     noise_in_loop: bool = True
     sequential: SequentialOptions = SequentialOptions()
     scale_to_residuals: bool = False
+    scale_from_s: float | None = 300.0
     min_kinematic_disturbance_mps2: float = 0.05
     link: LinkOptions = LinkOptions()
+    segment_s: float | None = 3600.0
+    segment_overlap_s: float = 120.0
 
     @property
     def taus(self) -> tuple[float, ...]:
@@ -112,6 +126,12 @@ class NoiseOptions:
             bad.append(f"min_deviation_mps2 must be >= 0, got {self.min_deviation_mps2}")
         if not (np.isfinite(self.min_kinematic_disturbance_mps2) and self.min_kinematic_disturbance_mps2 >= 0):
             bad.append(f"min_kinematic_disturbance_mps2 must be >= 0, got {self.min_kinematic_disturbance_mps2}")
+        if self.scale_from_s is not None and not (np.isfinite(self.scale_from_s) and self.scale_from_s >= 0):
+            bad.append(f"scale_from_s must be >= 0 or None, got {self.scale_from_s}")
+        if self.segment_s is not None and not (np.isfinite(self.segment_s) and self.segment_s > 0):
+            bad.append(f"segment_s must be > 0 or None, got {self.segment_s}")
+        if not (np.isfinite(self.segment_overlap_s) and self.segment_overlap_s >= 0):
+            bad.append(f"segment_overlap_s must be >= 0, got {self.segment_overlap_s}")
         if self.settle_s is not None and not (np.isfinite(self.settle_s) and self.settle_s >= 0):
             bad.append(f"settle_s must be >= 0, got {self.settle_s}")
         return bad + self.sequential.validate() + self.link.validate()
@@ -121,8 +141,9 @@ class NoiseOptions:
                 "min_deviation_mps2": self.min_deviation_mps2, "threshold_margin": self.threshold_margin,
                 "settle_s": [self.settle_for(x) for x in self.taus], "bias_correction": self.bias_correction, "noise_in_loop": self.noise_in_loop,
                 "speed_acceleration_blend": "noise-optimal", "sequential": self.sequential.to_json(),
-                "scale_to_residuals": self.scale_to_residuals,
-                "min_kinematic_disturbance_mps2": self.min_kinematic_disturbance_mps2, "link": self.link.to_json()}
+                "scale_to_residuals": self.scale_to_residuals, "scale_from_s": self.scale_from_s,
+                "min_kinematic_disturbance_mps2": self.min_kinematic_disturbance_mps2, "link": self.link.to_json(),
+                "segment_s": self.segment_s, "segment_overlap_s": self.segment_overlap_s}
 
 
 @dataclass(frozen=True)

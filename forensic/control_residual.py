@@ -392,7 +392,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         for _m, label, sel, c_abs, v0, v1 in pending:
             if label == "det":
                 sd_t[sel] = np.broadcast_to(np.sqrt(modelled(label, c_abs, v0, v1)[0])[None], (K, B, n))[sel]
-        scale = (noise_scale(r_test / sd_t, settled, min_samples=int(10.0 / dt_med)) if opts.scale_to_residuals
+        long_log = opts.scale_from_s is not None and K > 1 and float(t[-1] - t[0]) >= opts.scale_from_s
+        scale = (noise_scale(r_test / sd_t, settled, min_samples=int(10.0 / dt_med))
+                 if opts.scale_to_residuals or long_log
                  else np.ones(B))
         for m, label, sel, c_abs, v0, v1 in pending:
             out = thresholds.setdefault(str(m), {})

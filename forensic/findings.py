@@ -208,7 +208,8 @@ def build_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
                         "limits_detection": [v["index"] for v in out.noise[0]["vehicles"]
                                              if smallest_detectable_mps2(v) > NOISE_LIMIT_MPS2],
                         **{k: out.noise[0][k] for k in ("disturbance_mps2", "disturbance_source", "noise_scale",
-                                                        "sequential", "link") if k in out.noise[0]}}
+                                                        "sequential", "link", "segments", "segment_reported")
+                           if k in out.noise[0]}}
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
     return doc

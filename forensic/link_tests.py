@@ -19,11 +19,13 @@ second, much quieter witness: the sender's own log. Two tests use it (issue 9):
   interpolation across a burst of losses bends the filtered signal by 0.1-0.2 m/s^2 at the
   ``mid`` grade); between messages of the link's own period (a 10 Hz link on a denser
   grid) the last one holds; silences longer than ``max_fill_s`` are not tested for content.
-- **Outage** (``outage_statistic``): the time since the link's last message, against the
-  longest silence the log's own loss process makes possible at the false-alarm rate: the
-  bursts of lost messages are geometric in length (Gilbert-Elliott), with the mean burst
-  and their rate estimated from the log's own short silences (under ``estimate_below_s``),
-  so a silence of ``m*`` messages has probability ``q^(m* - 1)`` per burst.
+- **Outage**: the time since the link's last message, against the longest silence the
+  log's own loss process makes possible at the false-alarm rate: the bursts of lost
+  messages are geometric in length (Gilbert-Elliott), their tail (bursts of two or more
+  messages: single losses also come from messages merged on one grid point) and rate
+  estimated from the log's own short silences (under ``estimate_below_s``), the mean length
+  at its upper 2-sigma bound, so a silence of ``m*`` messages has probability
+  ``q^(m* - 2)`` per burst of two or more.
 
 Both flag the vehicle that received the messages, on the V2V channel (an honest sender
 under a V2I attack still sends what it does, so the content test stays quiet for a wrong
@@ -153,14 +155,16 @@ def _since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:
     return t[:, None, None] - last
 
 
-def outage_threshold_messages(mean_burst_messages: float, bursts_per_h: float, rate_per_h: float) -> float:
-    """The silence, in lost messages, that geometric bursts of mean ``mean_burst_messages``
-    arriving ``bursts_per_h`` an hour exceed ``rate_per_h`` times an hour:
-    ``bursts_per_h q^(m - 1) = rate_per_h``, ``q = 1 - 1 / mean`` (at least one message)."""
+def outage_threshold_messages(mean_burst_messages: float, bursts_per_h: float, rate_per_h: float,
+                              shortest: int = 1) -> float:
+    """The silence, in lost messages, that geometric bursts exceed ``rate_per_h`` times an
+    hour: ``bursts_per_h`` of them an hour at least ``shortest`` messages long, whose length
+    beyond ``shortest - 1`` has mean ``mean_burst_messages``:
+    ``bursts_per_h q^(m - shortest) = rate_per_h``, ``q = 1 - 1 / mean``."""
     if bursts_per_h <= rate_per_h or mean_burst_messages <= 1.0:
-        return 1.0
+        return float(shortest)
     q = 1.0 - 1.0 / mean_burst_messages
-    return 1.0 + math.log(rate_per_h / bursts_per_h) / math.log(q)
+    return shortest + math.log(rate_per_h / bursts_per_h) / math.log(q)
 
 
 def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, sender_control: np.ndarray,
@@ -199,16 +203,16 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         # Between two messages of the link's own period (a 10 Hz link on a denser grid) the
         # last one holds, as a controller holds it; a message that did not come (a silence
         # of a period, less half a grid step) is filled with the sender's recovered control.
-        period = np.full((B, n), np.inf)
+        link_period = np.full((B, n), np.inf)
         for b in range(B):
             for i in range(n):
                 tk = t[have[b, :, i]]
                 if tk.size >= 2:
-                    period[b, i] = float(np.median(np.diff(tk)))
+                    link_period[b, i] = float(np.median(np.diff(tk)))
         last = np.where(have, np.arange(K)[None, :, None], -1)
         np.maximum.accumulate(last, axis=1, out=last)
         held = np.take_along_axis(np.nan_to_num(received), np.maximum(last, 0), axis=1)
-        on_time = (last >= 0) & (tm(since_msg, 0, 1) <= period[:, None, :] - 0.5 * dt + 1e-9)
+        on_time = (last >= 0) & (tm(since_msg, 0, 1) <= link_period[:, None, :] - 0.5 * dt + 1e-9)
         fill = np.where(have, received, np.where(on_time, held, np.nan_to_num(sender_control)))
         svf = StateVariableFilter(tau_s)
         rs = tm(restart, 0, 1).reshape(K, B * n)
@@ -299,14 +303,25 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
             lost = np.round(g / period) - 1.0  # messages lost in each interval
             bursts = lost[(lost >= 1) & (g <= opts.estimate_below_s)]
             mean_burst = float(bursts.mean()) if bursts.size else 1.0
-            per_h = float(bursts.size) / hours if hours > 0 else 0.0
-            m_star = outage_threshold_messages(mean_burst, per_h, rate_per_h)
+            # The tail from bursts of two or more: single losses also come from two messages
+            # landing on one grid point (jitter, latency), which would shorten the mean and
+            # thin the tail (measured: mean 2.35 for a true 3, and outages at 2.2 s on an
+            # honest 25-minute drive). The mean length is taken at its upper 2-sigma bound
+            # (a one-minute log holds a few dozen bursts).
+            shortest = 2 if int((bursts >= 2).sum()) >= 5 else 1
+            tail = bursts[bursts >= shortest]
+            excess = tail - (shortest - 1)
+            mean_excess = float(excess.mean() * (1.0 + 2.0 / math.sqrt(tail.size))) if tail.size else 1.0
+            per_h = float(tail.size) / hours if hours > 0 else 0.0
+            m_star = outage_threshold_messages(mean_excess, per_h, rate_per_h, shortest)
             limit = max(period * (1.0 + m_star), opts.min_outage_s)
             # A silence counts while both vehicles' data are present, after a first message
             # (after a data gap it counts from the data's return).
             sil = _since_last(t, have_t[:, b:b + 1] | ~pres_t[:, b:b + 1])[:, 0]
             outage[:, b] = np.where(pres_t[:, b] & seen[:, b], sil / limit, np.nan)
             report[b]["outage"] = {"message_period_s": json_float(period), "mean_burst_messages": json_float(mean_burst),
-                                   "bursts_per_h": json_float(per_h), "threshold_s": json_float(limit),
+                                   "bursts_per_h": json_float(float(bursts.size) / hours if hours > 0 else 0.0),
+                                   "tail_from_messages": shortest, "tail_mean_messages": json_float(mean_excess),
+                                   "tail_bursts_per_h": json_float(per_h), "threshold_s": json_float(limit),
                                    "false_alarm_rate_per_h": json_float(rate_per_h)}
     return LinkResult(content, outage, deviation, report)

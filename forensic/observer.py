@@ -299,9 +299,9 @@ def run_bank_reference(inputs: BankInputs, config: BankConfig) -> BankOutputs:
 
 def _run_control_residual(inputs: BankInputs, config: BankConfig, series: bool) -> BankOutputs:
     """The noise-aware variant: equation errors over their derived thresholds."""
-    from forensic.control_residual import control_residuals
+    from forensic.control_segments import residuals_by_segment
 
-    res = control_residuals(inputs, config)
+    res = residuals_by_segment(inputs, config)  # the whole log unless it is long
     K = res.present.shape[0]
     r_c = res.statistic
     over = np.nan_to_num(r_c, nan=0.0) > config.j_ds
