@@ -16,9 +16,21 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.errors import ConfigError, TraceFormatError
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
+from forensic.replay_grid import (  # noqa: F401 - re-exported: the grid's public functions
+    JITTER_TOLERANCE,
+    FirstMerge,
+    _first_modes,
+    _sample_at,
+    _supported,
+    _union_of_times,
+    data_grid,
+    grid_of,
+    vehicle_period,
+)
 from forensic.self_calibration import (
     SelfCalibrationOptions,
     estimate_impairments,
@@ -40,8 +52,9 @@ class ReplayResult:
         config: the bank configuration used.
         vehicle_ids: ids by platoon index.
         thresholds_source: where the thresholds came from: ``{"policy", "applied"}`` with
-            ``applied`` ``fixed`` or ``calibrated`` (then ``calibration``, the per-log
-            self-calibration of :mod:`forensic.self_calibration`).
+            ``applied`` ``fixed``, ``calibrated`` (then ``calibration``, the per-log
+            self-calibration of :mod:`forensic.self_calibration`) or ``derived`` (a
+            noise-aware variant under the ``auto`` policy: its own per-log thresholds).
         mode_assumed: where ``mode_ref`` is null at the start of the trace (samples before
             the infrastructure's first broadcast), the mode the bank ran with there:
             ``{"until_ns", "samples", "mode", "source"}`` (source ``"first broadcast"`` or
@@ -63,13 +76,22 @@ def model_of(trace: Trace) -> PlatoonModel:
     Raises:
         TraceFormatError: the recorded model is invalid.
     """
-    data = (trace.meta.get("platoon") or {}).get("model")
+    return model_from_meta(trace.meta, trace.path)
+
+
+def model_from_meta(meta: dict[str, Any], path: Any = None) -> PlatoonModel:
+    """:func:`model_of` from a trace's metadata document (read from ``path``).
+
+    Raises:
+        TraceFormatError: the recorded model is invalid.
+    """
+    data = (meta.get("platoon") or {}).get("model")
     if not data:
         return PlatoonModel()
     try:
         return PlatoonModel.from_json(data)
     except ConfigError as err:
-        raise TraceFormatError(f"{trace.path or 'trace'}: platoon.model in metadata: {err}") from None
+        raise TraceFormatError(f"{path or 'trace'}: platoon.model in metadata: {err}") from None
 
 
 def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
@@ -110,46 +132,60 @@ def trace_to_inputs(trace: Trace, gap_s: float, default_mode: int | None = None,
               *PAYLOAD_COLUMNS.values(),
               "v2v_speed_rx_mps"]
     cols = frame.select([c for c in wanted if c in frame.columns])  # a vehicle's rows: only what is read
-    t_grid_f: np.ndarray | None = None
+    grid_f: dict[str, np.ndarray] = {}
     for i, rows in vehicle_rows(cols):
-        tv = rows["t_ns"].to_numpy()
-        # A vehicle sampled at every grid point (the usual simulated or resampled log): its
-        # values are the samples themselves (interpolation at a node returns the node), its
-        # k-th sample is at the k-th grid point.
-        every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
-        pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
-        valid[0, :, i] = True if every_point else _supported(tv, t_ns, gap_ns)
-        for name, target in (("gap_m", gap), ("speed_mps", speed), ("accel_mps2", accel)):
-            col = rows[name].to_numpy().astype(float)
-            good = ~np.isnan(col)
-            if every_point and good.all():
-                target[0, :, i] = col
-                continue
-            if not good.any():
-                continue
-            if t_grid_f is None:
-                t_grid_f = t_ns.astype(float)
-            # Each column is interpolated only between its own present values, so a
-            # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
-            tg = tv[good]
-            vals = np.interp(t_grid_f, tg.astype(float), col[good])
-            target[0, :, i] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
-        rx = feedforward_mps2(rows, kind)
-        if pos is None or exact is None:
-            u_rx[0, :, i] = rx
-        else:
-            u_rx[0, exact, i] = rx[pos[exact]]
-        if truth_u is not None:
-            tu = rows["truth_u_mps2"].to_numpy().astype(float)
-            if pos is None or exact is None:
-                truth_u[0, :, i] = tu
-            else:
-                truth_u[0, exact, i] = tu[pos[exact]]
+        vehicle_on_grid(rows, t_ns, gap_ns, kind, {"gap_m": gap[0, :, i], "speed_mps": speed[0, :, i],
+                                                   "accel_mps2": accel[0, :, i], "valid": valid[0, :, i],
+                                                   "u_rx": u_rx[0, :, i],
+                                                   **({"truth_u": truth_u[0, :, i]} if truth_u is not None else {})},
+                        grid_f)
     mode = _mode_on_grid(frame, t_ns, default_mode, trace)
     # `valid` is about a vehicle's kinematics (it feeds its follower); a follower whose own
     # headway is missing (NaN in `gap`) is not evaluated there (observer's `present`).
-    inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u)
+    inputs = BankInputs(t_s, gap, speed, accel, u_rx, mode[None, :], valid, truth_u, payload_kind=kind)
     return t_ns, inputs
+
+
+def vehicle_on_grid(rows: pl.DataFrame, t_ns: np.ndarray, gap_ns: int, kind: str, out: dict[str, np.ndarray],
+                    grid_f: dict[str, np.ndarray]) -> None:
+    """Put one vehicle's rows (time order) on the grid ``t_ns`` (K,): fills ``out``'s (K,)
+    arrays ``gap_m``, ``speed_mps``, ``accel_mps2``, ``u_rx`` (NaN where none), ``valid``
+    (False) and, if present, ``truth_u``. ``grid_f`` caches the grid as floats."""
+    K = t_ns.size
+    tv = rows["t_ns"].to_numpy()
+    # A vehicle sampled at every grid point (the usual simulated or resampled log): its
+    # values are the samples themselves (interpolation at a node returns the node), its
+    # k-th sample is at the k-th grid point.
+    every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
+    pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
+    out["valid"][:] = True if every_point else _supported(tv, t_ns, gap_ns)
+    for name in ("gap_m", "speed_mps", "accel_mps2"):
+        target = out[name]
+        col = rows[name].to_numpy().astype(float)
+        good = ~np.isnan(col)
+        if every_point and good.all():
+            target[:] = col
+            continue
+        if not good.any():
+            continue
+        if "t" not in grid_f:
+            grid_f["t"] = t_ns.astype(float)
+        # Each column is interpolated only between its own present values, so a
+        # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
+        tg = tv[good]
+        vals = np.interp(grid_f["t"], tg.astype(float), col[good])
+        target[:] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
+    rx = feedforward_mps2(rows, kind)
+    if pos is None or exact is None:
+        out["u_rx"][:] = rx
+    else:
+        out["u_rx"][exact] = rx[pos[exact]]
+    if "truth_u" in out:
+        tu = rows["truth_u_mps2"].to_numpy().astype(float)
+        if pos is None or exact is None:
+            out["truth_u"][:] = tu
+        else:
+            out["truth_u"][exact] = tu[pos[exact]]
 
 
 def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
@@ -174,160 +210,6 @@ def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
     return col(PAYLOAD_COLUMNS["control"])
 
 
-#: Stamps jittered by up to this fraction of the nominal period are put on a regular grid.
-JITTER_TOLERANCE = 0.25
-
-
-def data_grid(trace: Trace) -> tuple[np.ndarray, dict[str, Any]]:
-    """The replay grid: ``(t_ns (K,), choice)``.
-
-    The union of all sample times, unless every vehicle samples at one nominal period ``P``
-    with stamps jittered by at most ``JITTER_TOLERANCE * P`` while the union is denser than
-    that period (each vehicle on its own jittered clock): then the regular grid
-    ``t_first + k P``, which follows the data instead of multiplying its points; each
-    message is taken at the grid point nearest its stamp (within ``P / 2``).
-    """
-    frame = trace.frame
-    union = _union_of_times(frame)
-    periods, worst = [], 0.0
-    for _, rows in vehicle_rows(frame.select("vehicle", "t_ns")):
-        tv = np.sort(rows["t_ns"].to_numpy())
-        if tv.size < 3:
-            continue
-        d = np.diff(tv).astype(float)
-        P = float(np.median(d))
-        if P <= 0:
-            continue
-        periods.append(P)
-        k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(d / P), 1.0))])  # missing samples skip
-        fit = np.polyfit(k, tv - tv[0], 1)
-        worst = max(worst, float(np.max(np.abs((tv - tv[0]) - np.polyval(fit, k)))) / P)
-    choice: dict[str, Any] = {"kind": "union", "points": int(union.size)}
-    if not periods:
-        return union, choice
-    P = float(np.median(periods))
-    span = float(union[-1] - union[0])
-    regular = int(round(span / P)) + 1
-    same_rate = max(periods) <= 1.05 * min(periods)
-    if union.size > 1.2 * regular and same_rate and worst <= JITTER_TOLERANCE:
-        grid = union[0] + np.round(np.arange(regular) * P).astype(np.int64)
-        choice = {"kind": "regular", "period_s": round(P / NS_PER_S, 9), "points": regular, "union_points": int(union.size),
-                  "largest_stamp_deviation_periods": round(worst, 4), "tolerance_periods": JITTER_TOLERANCE}
-        return grid, choice
-    choice["largest_stamp_deviation_periods"] = round(worst, 4)
-    return union, choice
-
-
-def _vehicle_blocks(frame: pl.DataFrame, columns: list[str]) -> list[pl.DataFrame] | None:
-    """Each vehicle's rows of ``columns`` as zero-copy slices, in frame order, when the frame
-    holds each vehicle's rows together with strictly increasing ``t_ns`` (every trace read
-    from a file); None otherwise."""
-    veh = frame["vehicle"].to_numpy()
-    if veh.size == 0 or not bool(np.all(np.diff(veh.astype(np.int64)) >= 0)):
-        return None
-    blocks = [rows for _, rows in vehicle_rows(frame.select(["vehicle", *columns]))]
-    for rows in blocks:
-        t = rows["t_ns"].to_numpy()
-        if t.size > 1 and not bool(np.all(np.diff(t) > 0)):
-            return None
-    return blocks
-
-
-def _merge_first(parts: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    """Sorted times, each once, with the value of the first part (in order) holding each.
-
-    Args:
-        parts: ``(t (m,), value (m,))`` in frame order, each part's times strictly
-            increasing.
-
-    The first part is the base; of the others only the times the base lacks are kept, and
-    one stable sort orders them (vehicles on one clock, the usual log: no sort at all).
-    """
-    parts = [(t, v) for t, v in parts if t.size]
-    if not parts:
-        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    base_t, base_v = parts[0]
-    ts, vs = [base_t], [base_v]
-    for t, v in parts[1:]:
-        if np.array_equal(t, base_t):
-            continue
-        pos = np.minimum(np.searchsorted(base_t, t), base_t.size - 1)
-        new = base_t[pos] != t
-        if new.any():
-            ts.append(t[new])
-            vs.append(v[new])
-    if len(ts) == 1:
-        return base_t.copy(), base_v.copy()
-    t_all, v_all = np.concatenate(ts), np.concatenate(vs)
-    order = np.argsort(t_all, kind="stable")  # ties keep the earlier part first
-    t_all, v_all = t_all[order], v_all[order]
-    first = np.concatenate([[True], t_all[1:] != t_all[:-1]])
-    return t_all[first], v_all[first]
-
-
-def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
-    """All sample times of the frame, sorted, each once: (K,) int64 (vehicle by vehicle
-    over a frame grouped by vehicle)."""
-    blocks = _vehicle_blocks(frame, ["t_ns"])
-    if blocks is None:
-        return frame["t_ns"].unique().sort().to_numpy()
-    parts = [(t, t) for t in (rows["t_ns"].to_numpy() for rows in blocks)]
-    return _merge_first(parts)[0]
-
-
-def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    """The times with a recorded ``mode_ref`` (sorted, each once) and, at each, the first
-    row's mode in frame order: ``(t_ns (M,), mode (M,) int64)``."""
-    blocks = _vehicle_blocks(frame, ["t_ns", "mode_ref"])
-    if blocks is None:
-        modes = (
-            frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
-            .group_by("t_ns")
-            .agg(pl.col("mode_ref").first())
-            .sort("t_ns")
-        )
-        return modes["t_ns"].to_numpy(), modes["mode_ref"].to_numpy().astype(np.int64)
-    parts = []
-    for rows in blocks:
-        known = rows.filter(pl.col("mode_ref").is_not_null())
-        parts.append((known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64)))
-    return _merge_first(parts)
-
-
-def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each grid time, the index of the sample taken there and whether there is one.
-
-    A sample belongs to the grid point nearest its stamp (half the grid step on either
-    side); on the union grid that is the sample with exactly that stamp."""
-    if t_samples.size == 0 or t_grid.size == 0:
-        return np.zeros(t_grid.size, dtype=np.int64), np.zeros(t_grid.size, dtype=bool)
-    pos = np.minimum(np.searchsorted(t_samples, t_grid), t_samples.size - 1)
-    exact = t_samples[pos] == t_grid
-    # Every sample on the grid (stamps strictly increasing: each exact match is a different
-    # sample), else the regular grid of a jittered log.
-    if t_grid.size > 1 and int(np.count_nonzero(exact)) != t_samples.size:
-        # Regular grid: each sample to its nearest grid point.
-        near = np.clip(np.round((t_samples - t_grid[0]) / np.median(np.diff(t_grid))).astype(np.int64),
-                       0, t_grid.size - 1)
-        pos = np.zeros(t_grid.size, dtype=np.int64)
-        exact = np.zeros(t_grid.size, dtype=bool)
-        pos[near] = np.arange(t_samples.size)  # the later sample wins a shared point
-        exact[near] = True
-    return pos, exact
-
-
-def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.ndarray:
-    """Grid times at a sample, or between two samples at most ``gap_ns`` apart: (K,) bool."""
-    if t_samples.size == 0:
-        return np.zeros(t_grid.size, dtype=bool)
-    pos = np.searchsorted(t_samples, t_grid)
-    exact = (pos < t_samples.size) & (t_samples[np.minimum(pos, t_samples.size - 1)] == t_grid)
-    lo = np.clip(pos - 1, 0, t_samples.size - 1)
-    hi = np.clip(pos, 0, t_samples.size - 1)
-    inside = (pos > 0) & (pos < t_samples.size) & ((t_samples[hi] - t_samples[lo]) <= gap_ns)
-    return exact | inside
-
-
 def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any] | None:
     """What the replay assumes where ``mode_ref`` is null before the first broadcast.
 
@@ -345,18 +227,37 @@ def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any
     frame = trace.frame.select("t_ns", "mode_ref")  # a filtered copy of these columns only
     known = frame.filter(pl.col("mode_ref").is_not_null())
     if known.height == 0:
-        if default_mode is None:
-            return None
-        return {"until_ns": None, "samples": int(frame["t_ns"].n_unique()), "mode": int(default_mode),
-                "source": "--mode"}
+        return assumed_mode(None, int(frame["t_ns"].n_unique()), 0, default_mode)
     first_t = int(known["t_ns"].to_numpy().min())
     before = int(frame.filter(pl.col("t_ns") < first_t)["t_ns"].n_unique())
     if before == 0:
         return None
-    first_mode = int(known.sort("t_ns")["mode_ref"].to_list()[0])
+    return assumed_mode(first_t, before, int(known.sort("t_ns")["mode_ref"].to_list()[0]), default_mode)
+
+
+def assumed_mode(first_t: int | None, before: int, first_mode: int, default_mode: int | None) -> dict[str, Any] | None:
+    """:func:`mode_assumed` from the first broadcast's time (None: no broadcast), the number
+    of distinct sample times before it (all of them without a broadcast) and its mode."""
+    if first_t is None:
+        if default_mode is None:
+            return None
+        return {"until_ns": None, "samples": before, "mode": int(default_mode), "source": "--mode"}
     return {"until_ns": first_t, "samples": before,
             "mode": int(default_mode) if default_mode is not None else first_mode,
             "source": "--mode" if default_mode is not None else "first broadcast"}
+
+
+def require_followers(n_vehicles: int, where: Any) -> None:
+    """Refuse a trace with no follower to monitor.
+
+    Raises:
+        ConfigError: fewer than 2 vehicles.
+    """
+    if n_vehicles < 2:
+        raise ConfigError(
+            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
+            "a leader-only trace is a drive profile for `simulate.profile`"
+        )
 
 
 def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | None, trace: Trace) -> np.ndarray:
@@ -364,11 +265,16 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     broadcast ``default_mode`` or, without it, the first broadcast's mode (see
     :func:`mode_assumed`, which reports that stretch)."""
     mt, mv = _first_modes(frame)
+    return modes_at(mt, mv, t_ns, default_mode, trace.path)
+
+
+def modes_at(mt: np.ndarray, mv: np.ndarray, t_ns: np.ndarray, default_mode: int | None, path: Any) -> np.ndarray:
+    """:func:`_mode_on_grid` from the recorded modes ``(mt, mv)`` of :func:`_first_modes`."""
     if mt.size == 0:
         if default_mode is None:
             raise ConfigError(
-                f"{trace.path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
-                "pass --mode to say which mode the platoon ran"
+                f"{path or 'trace'}: no mode_ref in the trace (no infrastructure mode recorded); "
+                "pass `mode` to say which mode the platoon ran"
             )
         return np.full(t_ns.size, default_mode, dtype=np.int64)
     idx = np.searchsorted(mt, t_ns, side="right") - 1
@@ -397,6 +303,12 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
         user_set = config.J_DS is not None and config.J_IS is not None
         if user_set:
             source["note"] = "thresholds given by the user are kept"
+        elif calibration.policy == "auto" and config.variant in NOISE_AWARE_VARIANTS:
+            # The noise-aware detector derives its thresholds from this log's own noise and
+            # a false-alarm rate: calibrating them again on simulated drives costs seconds
+            # per log and measured no better (docs/observer-bank.md).
+            source.update(applied="derived", note="the noise-aware variant's thresholds, derived from this "
+                                                  "log's own noise for its false-alarm rate")
         else:
             estimate = estimate_impairments(trace, calibration)
             source["impairments"] = estimate[1]
@@ -408,11 +320,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
             else:
                 source["note"] = "the log is as clean as a simulation: the variant's fixed thresholds"
     where = trace.path or "trace"
-    if trace.n_vehicles < 2:
-        raise ConfigError(
-            f"{where}: the trace holds only the leader (vehicle 0): there is no follower to monitor; "
-            "a leader-only trace is a drive profile for `forensic simulate --profile`"
-        )
+    require_followers(trace.n_vehicles, where)
     grid, grid_choice = data_grid(trace)
     source["grid"] = grid_choice
     t_ns, inputs = trace_to_inputs(trace, config.gap_s, default_mode, grid, truth=config.variant == "paper-truth")

@@ -33,7 +33,7 @@ from forensic.provenance import input_record, sha256_file
 from forensic.trace import Trace
 from ingest.files import bag_folder_files, check_input, open_regular
 from ingest.inflate import InflateError, inflate_zstd_file
-from ingest.limits import Budget, Limits, option_name
+from ingest.limits import Budget, Limits
 from ingest.mcap_decode import describe
 from ingest.mcap_log import MAGIC as MCAP_MAGIC
 from ingest.mcap_log import read_mcap
@@ -83,7 +83,7 @@ def _check_sqlite_definitions(db: sqlite3.Connection, p: Path, limits: Limits) -
     """Refuse message definitions over the limits in a ROS 2 database (before rosbags parses them).
 
     Raises:
-        IngestError: a definition over ``--max-schema-bytes`` or ``--max-schema-fields``.
+        IngestError: a definition over ``max_schema_bytes`` or ``max_schema_fields`` (names the setting).
     """
     has = db.execute("SELECT count(*) FROM sqlite_master WHERE type='table' AND name='message_definitions'").fetchone()
     if not has or not has[0]:
@@ -96,9 +96,9 @@ def _check_sqlite_definitions(db: sqlite3.Connection, p: Path, limits: Limits) -
         "LIMIT 1", (limits.max_schema_bytes, limits.max_schema_fields)).fetchone()
     if row is not None:
         name, size, lines = row
-        what = (f"is {size} bytes, over {option_name('max_schema_bytes')} {limits.max_schema_bytes}"
+        what = (f"is {size} bytes, over `max_schema_bytes` {limits.max_schema_bytes}"
                 if size > limits.max_schema_bytes else
-                f"has {lines} lines, over {option_name('max_schema_fields')} {limits.max_schema_fields}")
+                f"has {lines} lines, over `max_schema_fields` {limits.max_schema_fields}")
         raise IngestError(f"{p}: table message_definitions: message definition {name} {what}")
 
 
@@ -137,7 +137,7 @@ def _verify_ros2_storage(bag: Path, col: Collector, file: int, files: list[Path]
             try:
                 read_mcap(p, check, budget=budget)
             except IngestError as err:
-                raise IngestError(f"damaged bag: {err}; the mcap ingester (--format mcap {p}) can salvage "
+                raise IngestError(f"damaged bag: {err}; the mcap ingester (`format` mcap {p}) can salvage "
                                   "the intact chunks") from None
             col.integrity(file, f"{p.name}: " + "; ".join(check.files[0].integrity))
         if original in inflated:
@@ -303,7 +303,7 @@ def _ingest_bags(name: str, paths: Sequence[Path], options: IngestOptions, ros1:
         path = Path(path)
         check_input(path)
         if ros1 and path.is_dir():
-            raise IngestError(f"{path}: is a folder; ros1bag reads .bag files (a ROS 2 bag folder is --format ros2bag)")
+            raise IngestError(f"{path}: is a folder; ros1bag reads .bag files (a ROS 2 bag folder is `format` ros2bag)")
         if not ros1:
             _check_ros2_folder(path)
         _BagReader(path, ros1, col, options.msg_dir, options.shared_budget).read()
@@ -322,7 +322,7 @@ def _check_ros2_folder(path: Path) -> None:
         raise IngestError(f"{path}: a ROS 2 bag is a folder with metadata.yaml; got a file{hint}")
     if not (path / "metadata.yaml").is_file():
         mcaps = sorted(p.name for p in path.glob("*.mcap"))
-        hint = (f"; its MCAP storage can be read directly: --format mcap {path / mcaps[0]}" if mcaps
+        hint = (f"; its MCAP storage can be read directly: `format` mcap {path / mcaps[0]}" if mcaps
                 else "; `ros2 bag reindex` on a copy can rebuild it")
         raise IngestError(f"{path}: ROS 2 bag folder has no metadata.yaml (an interrupted recording?){hint}")
 

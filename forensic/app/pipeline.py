@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from forensic.app.flags import AUDIT_FLAGS, tell
 from forensic.app.options import ReplayOptions
-from forensic.errors import ConfigError
+from forensic.errors import ConfigError, ForensicError
 from forensic.observer import BankConfig
 from forensic.trace import Trace, read_trace
 from forensic.verdict import Verdict, findings_verdict
@@ -83,14 +84,33 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
 
     from forensic.findings import write_findings
     from forensic.provenance import sha256_file
-    from forensic.replay import model_of, replay
+    from forensic.replay import model_from_meta, model_of, replay
 
+    sha: str | None = None  # the trace's hash, once computed
+    if trace is None:  # a trace file: streamed, when the variant and the file allow it
+        from forensic.replay_stream import replay_streamed, stream_reason
+        from forensic.trace import read_metadata
+
+        meta = read_metadata(trace_path)
+        model, model_info = options.platoon_model(model_from_meta(meta, trace_path),
+                                                  bool((meta.get("platoon") or {}).get("model")))
+        config = options.bank_config(model)
+        if stream_reason(config, options.calibration()) is None:
+            with ThreadPoolExecutor(max_workers=1) as hasher:
+                digest = hasher.submit(sha256_file, trace_path)
+                doc = replay_streamed(trace_path, meta, config, options.default_mode(model), options.calibration(),
+                                      findings_out, require_mode=require_mode,
+                                      extra_inputs=[(role, p) for role, p in options.input_files()],
+                                      trace_sha256=digest, model_info=model_info)
+                sha = digest.result()
+            if doc is not None:
+                return Replayed(doc, config, findings_out)
     trace = trace if trace is not None else read_trace(trace_path)
     # The trace's hash (for the findings) is computed beside the replay, once the file has
     # read as a trace: hashlib releases the interpreter while it hashes, so the hash of a
     # long trace costs little wall time of its own.
     with ThreadPoolExecutor(max_workers=1) as hasher:
-        digest = hasher.submit(sha256_file, trace_path)
+        hashing = hasher.submit(sha256_file, trace_path) if sha is None else None
         model, model_info = options.platoon_model(model_of(trace),
                                                   bool((trace.meta.get("platoon") or {}).get("model")))
         if require_mode and options.mode is None and trace.frame["mode_ref"].null_count() == trace.frame.height:
@@ -100,7 +120,7 @@ def replay_trace(trace_path: Path, options: ReplayOptions, findings_out: Path, t
         result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
         doc = write_findings(result, trace, trace_path, findings_out,
                              extra_inputs=[(role, p) for role, p in options.input_files()],
-                             trace_sha256=digest.result(), model_info=model_info)
+                             trace_sha256=sha if hashing is None else hashing.result(), model_info=model_info)
     return Replayed(doc, config, findings_out)
 
 
@@ -135,8 +155,21 @@ def run_log(path: Path, kind: str, options: ReplayOptions, out_dir: Path,
         index_href: link from the report back to the audit index.
 
     Raises:
-        ForensicError: the input cannot be ingested or replayed (the message names it).
+        ForensicError: the input cannot be ingested or replayed (the message names it; a
+            setting it names is told as the flag of ``forensic ingest`` or ``forensic replay``,
+            :data:`forensic.app.flags.AUDIT_FLAGS`).
     """
+    try:
+        return _run_log(path, kind, options, out_dir, generated_at, index_href)
+    except ForensicError as err:
+        told = tell(err, AUDIT_FLAGS)
+        if told is None:
+            raise
+        raise told from None
+
+
+def _run_log(path: Path, kind: str, options: ReplayOptions, out_dir: Path,
+             generated_at: str, index_href: str | None) -> LogResult:
     from forensic.provenance import dumps_deterministic, sha256_file
     from forensic.trace import write_trace
     from reports.html import render_report, write_text

@@ -10,6 +10,7 @@ import pytest
 
 from forensic.attacks import Attack
 from forensic.control_residual import NoiseOptions, control_residuals
+from forensic.link_tests import LinkOptions
 from forensic.observer import BankConfig, run_bank
 from forensic.profiles import builtin_profile
 from forensic.replay import trace_to_inputs
@@ -141,23 +142,31 @@ def _sim(name: str, seed: int = 1, **changes: object):
 
 
 def test_cusum_catches_a_small_offset_the_threshold_test_misses() -> None:
-    """An FDI offset of 0.2 m/s^2 on a clean drive: the sequential test flags it after its
-    start; the threshold test alone does not."""
+    """An FDI offset of 0.12 m/s^2 on a clean drive: the sequential test flags it after its
+    start; the threshold test alone does not (the V2V link tests, which would see it at
+    once in the sender's log, are off here: this is about the equation error's tests)."""
     tr = _sim("nominal-highway", duration_s=60.0, uncertainty=Uncertainty(std=0.0),
               attacks=(Attack("v2v", "fdi-offset", (3,), 30.0, value=0.12),))
     _, inp = trace_to_inputs(tr, 1.0)
-    res = control_residuals(inp, BankConfig(variant="control-residual"))
+    no_link = LinkOptions(content=False, outage=False)
+    res = control_residuals(inp, BankConfig(variant="control-residual", noise=NoiseOptions(link=no_link)))
     t = inp.t_s
     assert res.sequential is not None
     seq_flag = np.nan_to_num(res.sequential[:, 0, 2]) > 1
     assert seq_flag.any() and t[np.argmax(seq_flag)] >= 30.0
     off = control_residuals(inp, BankConfig(variant="control-residual",
-                                            noise=NoiseOptions(sequential=SequentialOptions(enabled=False))))
+                                            noise=NoiseOptions(sequential=SequentialOptions(enabled=False),
+                                                                  link=no_link)))
     assert off.sequential is None
     assert not (np.nan_to_num(off.statistic[:, 0, 2]) > 1).any()
-    out = run_bank(inp, BankConfig(variant="control-residual"))
+    out = run_bank(inp, BankConfig(variant="control-residual", noise=NoiseOptions(link=no_link)))
     assert [i + 1 for i, k in enumerate(out.detected_k[0]) if k >= 0] == [3]
     assert out.noise is not None and out.noise[0]["sequential"]["tau_s"] == 0.5
+    # With the link tests (the default), the content test sees the offset at once.
+    link_on = control_residuals(inp, BankConfig(variant="control-residual"))
+    assert link_on.link is not None and link_on.link.content_ratio is not None
+    flag = np.nan_to_num(link_on.link.content_ratio[:, 0, 2]) > 1
+    assert flag.any() and 30.0 <= t[np.argmax(flag)] < t[np.argmax(seq_flag)]
 
 
 def test_sequential_options_are_validated_and_recorded() -> None:
@@ -191,3 +200,27 @@ def test_scale_to_residuals_raises_the_thresholds_of_a_noisier_log() -> None:
     assert plain.noise[0]["noise_scale"] == 1.0 and factor >= 1.0
     ok = np.isfinite(plain.j_det_mps2) & (plain.j_det_mps2 > 0.150001)  # above the floor
     assert np.all(scaled.j_det_mps2[ok] >= plain.j_det_mps2[ok] - 1e-12)
+
+
+def test_the_baseline_reports_its_own_noise() -> None:
+    """The squared weights of the lagged baseline: ``1 / n`` while it is the mean of ``n``
+    samples, ``alpha / (2 - alpha)`` at steady state; the variance of the baseline of white
+    noise follows them (early in a segment the baseline is much noisier)."""
+    from forensic.sequential_test import lagged_baseline_and_weights
+
+    opts = SequentialOptions()
+    dt, K, N = 0.1, 1200, 4000
+    rng = np.random.default_rng(9)
+    x = rng.normal(0.0, 1.0, (K, N))
+    ok = np.ones((K, N), dtype=bool)
+    restart = np.zeros((K, N), dtype=bool)
+    restart[0] = True
+    base, w2 = lagged_baseline_and_weights(x, ok, restart, dt, opts)
+    guard, warm = int(opts.guard_s / dt), int(opts.warmup_s / dt)
+    k = guard + warm - 1  # the first sample with a baseline: the mean of `warm` samples
+    assert np.isnan(w2[k - 1]).all() and w2[k, 0] == pytest.approx(1.0 / warm)
+    assert np.var(base[k]) == pytest.approx(w2[k, 0], rel=0.1)
+    alpha = dt / opts.baseline_s
+    assert w2[-1, 0] == pytest.approx(alpha / (2 - alpha), rel=1e-3)
+    assert np.var(base[-1]) == pytest.approx(w2[-1, 0], rel=0.1)
+    assert np.array_equal(base, lagged_baseline(x, ok, restart, dt, opts), equal_nan=True)
