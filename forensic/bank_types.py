@@ -5,7 +5,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -228,6 +228,13 @@ class BankInputs:
     def shape(self) -> tuple[int, int, int]:
         B, K, n1 = self.speed_mps.shape
         return B, K, n1 - 1
+
+    def window(self, lo: int, hi: int) -> BankInputs:
+        """The inputs between grid samples ``lo`` and ``hi`` (exclusive), every run."""
+        truth = self.truth_u_mps2[:, lo:hi] if self.truth_u_mps2 is not None else None
+        return replace(self, t_s=self.t_s[lo:hi], gap_m=self.gap_m[:, lo:hi], speed_mps=self.speed_mps[:, lo:hi],
+                       accel_mps2=self.accel_mps2[:, lo:hi], u_rx_mps2=self.u_rx_mps2[:, lo:hi],
+                       mode=self.mode[:, lo:hi], valid=self.valid[:, lo:hi], truth_u_mps2=truth)
 
 
 @dataclass

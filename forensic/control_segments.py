@@ -16,7 +16,6 @@ must cite) and every segment's under ``segments`` (``start_s``, ``end_s``, its r
 
 from __future__ import annotations
 
-from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -45,14 +44,6 @@ def segment_bounds(t_s: np.ndarray, segment_s: float | None, overlap_s: float) -
         warm = int(np.searchsorted(t_s, float(t_s[a]) - overlap_s, side="left")) if j else 0
         out.append((warm, a, b))
     return out
-
-
-def _sliced(inputs: Any, lo: int, hi: int) -> Any:
-    """The bank inputs between samples ``lo`` and ``hi`` (exclusive)."""
-    truth = inputs.truth_u_mps2[:, lo:hi] if inputs.truth_u_mps2 is not None else None
-    return replace(inputs, t_s=inputs.t_s[lo:hi], gap_m=inputs.gap_m[:, lo:hi], speed_mps=inputs.speed_mps[:, lo:hi],
-                   accel_mps2=inputs.accel_mps2[:, lo:hi], u_rx_mps2=inputs.u_rx_mps2[:, lo:hi],
-                   mode=inputs.mode[:, lo:hi], valid=inputs.valid[:, lo:hi], truth_u_mps2=truth)
 
 
 def _smallest_detectable(report: dict[str, Any]) -> float:
@@ -89,7 +80,7 @@ def residuals_by_segment(inputs: Any, config: Any) -> ControlResidualResult:
     out: dict[str, np.ndarray | None] = {}
     link_out: dict[str, np.ndarray | None] = {}
     for warm, a, b in bounds:
-        res = control_residuals(_sliced(inputs, warm, b), config)
+        res = control_residuals(inputs.window(warm, b), config)
         off = a - warm
         for name in names:
             x = getattr(res, name)

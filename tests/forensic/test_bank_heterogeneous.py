@@ -26,8 +26,7 @@ from forensic.profiles import LeaderProfile, builtin_profile
 from forensic.replay import trace_to_inputs
 from forensic.scenarios import BUILTIN_SCENARIOS, Scenario, Uncertainty
 from forensic.simulator import simulate
-from forensic.trace import Trace
-from tests.forensic.test_observer import _assert_same
+from tests.forensic.test_observer import _assert_same, thinned_batch
 
 #: The paper's JSON of the default model, as it was before followers existed.
 OLD_DEFAULT_JSON = {
@@ -133,13 +132,7 @@ def _het_inputs() -> ob.BankInputs:
     sc = _het_scenario()
     parts = [simulate(replace(sc, mode_schedule=schedule), builtin_profile(sc.profile, sc.duration_s), seed=seed)
              for seed, schedule in ((0, ((25.0, 2),)), (1, ()))]
-    times = parts[0].frame.filter(pl.col("vehicle") == 0)["t_ns"].to_numpy()
-    keep = times[(rng.random(times.size) > 0.2) | (np.arange(times.size) == 0)]
-    ins = [trace_to_inputs(Trace(p.frame.filter(pl.col("t_ns").is_in(keep.tolist())), p.meta), 1.0)[1]
-           for p in parts]
-    stack = lambda name: np.concatenate([getattr(p, name) for p in ins], axis=0)  # noqa: E731
-    inputs = ob.BankInputs(ins[0].t_s, stack("gap_m"), stack("speed_mps"), stack("accel_mps2"),
-                           stack("u_rx_mps2"), stack("mode"), stack("valid"), stack("truth_u_mps2"))
+    inputs = thinned_batch(parts, rng)
     inputs.u_rx_mps2[rng.random(inputs.u_rx_mps2.shape) < 0.3] = np.nan
     return inputs
 

@@ -45,11 +45,7 @@ def test_each_segment_is_the_detector_on_its_own_stretch(long_log) -> None:
     bounds = segment_bounds(long_log.t_s, 300.0, 120.0)
     assert len(bounds) == 3  # 800 s: 300 s, 300 s and the 200 s rest
     warm, a, b = bounds[1]
-    sub = replace(long_log, t_s=long_log.t_s[warm:b], gap_m=long_log.gap_m[:, warm:b],
-                  speed_mps=long_log.speed_mps[:, warm:b], accel_mps2=long_log.accel_mps2[:, warm:b],
-                  u_rx_mps2=long_log.u_rx_mps2[:, warm:b], mode=long_log.mode[:, warm:b],
-                  valid=long_log.valid[:, warm:b])
-    own = control_residuals(sub, cfg)
+    own = control_residuals(long_log.window(warm, b), cfg)
     assert np.array_equal(seg.statistic[a:b], own.statistic[a - warm:], equal_nan=True)
     assert np.array_equal(seg.j_det_mps2[a:b], own.j_det_mps2[a - warm:], equal_nan=True)
     noise = seg.noise[0]

@@ -372,6 +372,21 @@ def test_fast_path_equals_reference_on_non_uniform_steps_with_a_mode_switch() ->
     _assert_same(ob.run_bank(inputs, cfg), ob.run_bank_reference(inputs, cfg))
 
 
+def thinned_batch(parts: list[Trace], rng: np.random.Generator) -> ob.BankInputs:
+    """Simulated runs of one grid as one batch, with about 20 % of the grid times dropped
+    (the first kept): non-uniform steps for every run, the truth included."""
+    times = parts[0].frame.filter(pl.col("vehicle") == 0)["t_ns"].to_numpy()
+    keep = times[(rng.random(times.size) > 0.2) | (np.arange(times.size) == 0)]
+    ins = [trace_to_inputs(Trace(p.frame.filter(pl.col("t_ns").is_in(keep.tolist())), p.meta), 1.0)[1]
+           for p in parts]
+
+    def stack(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in ins], axis=0)
+
+    return ob.BankInputs(ins[0].t_s, stack("gap_m"), stack("speed_mps"), stack("accel_mps2"),
+                         stack("u_rx_mps2"), stack("mode"), stack("valid"), stack("truth_u_mps2"))
+
+
 def _hard_inputs() -> tuple[ob.BankInputs, np.ndarray]:
     """Two runs with everything the recursion must follow: jittered (non-uniform) steps,
     a mode switch in one run only, a data gap (restart) and a vehicle leaving and coming
@@ -382,13 +397,7 @@ def _hard_inputs() -> tuple[ob.BankInputs, np.ndarray]:
     for seed, schedule in ((0, ((30.0, 2),)), (1, ())):
         trace = simulate(replace(sc, mode_schedule=schedule), builtin_profile(sc.profile, sc.duration_s), seed=seed)
         parts.append(trace)
-    times = parts[0].frame.filter(pl.col("vehicle") == 0)["t_ns"].to_numpy()
-    keep = times[(rng.random(times.size) > 0.2) | (np.arange(times.size) == 0)]
-    ins = [trace_to_inputs(Trace(p.frame.filter(pl.col("t_ns").is_in(keep.tolist())), p.meta), 1.0)[1]
-           for p in parts]
-    stack = lambda name: np.concatenate([getattr(p, name) for p in ins], axis=0)  # noqa: E731
-    inputs = ob.BankInputs(ins[0].t_s, stack("gap_m"), stack("speed_mps"), stack("accel_mps2"),
-                           stack("u_rx_mps2"), stack("mode"), stack("valid"), stack("truth_u_mps2"))
+    inputs = thinned_batch(parts, rng)
     t = inputs.t_s
     gap = (t > 12.0) & (t < 14.5)  # vehicle 4 has no data for 2.5 s: a restart
     inputs.valid[0, gap, 4] = False
