@@ -23,7 +23,7 @@ import numpy as np
 from forensic.control_residual import ControlResidualResult, control_residuals
 from forensic.link_tests import LinkResult
 
-__all__ = ["residuals_by_segment", "segment_bounds"]
+__all__ = ["residuals_by_segment", "segment_bounds", "segmented_report"]
 
 
 def segment_bounds(t_s: np.ndarray, segment_s: float | None, overlap_s: float) -> list[tuple[int, int, int]]:
@@ -55,6 +55,23 @@ def _smallest_detectable(report: dict[str, Any]) -> float:
         if vals:
             worst = max(worst, min(vals))
     return worst
+
+
+def segmented_report(t: np.ndarray, bounds: list[tuple[int, int, int]], reports: list[dict[str, Any]]) -> dict[str, Any]:
+    """One run's noise report of a segmented log: the noisiest segment's report, with every
+    segment's under ``segments`` and the noisiest one's index as ``segment_reported``.
+
+    Args:
+        t: (K,) the whole grid, s.
+        bounds: :func:`segment_bounds` of ``t``.
+        reports: the run's report of each segment, in order.
+    """
+    worst = int(np.argmax([_smallest_detectable(r) for r in reports]))
+    top = dict(reports[worst])
+    top["segments"] = [{"start_s": float(t[a]), "end_s": float(t[b - 1]), "processed_from_s": float(t[warm]),
+                        **r} for (warm, a, b), r in zip(bounds, reports, strict=True)]
+    top["segment_reported"] = worst
+    return top
 
 
 def residuals_by_segment(inputs: Any, config: Any) -> ControlResidualResult:
@@ -100,15 +117,7 @@ def residuals_by_segment(inputs: Any, config: Any) -> ControlResidualResult:
                     link_out[name] = np.full((K, B, n), np.nan)
                 link_out[name][a:b] = x[off:]  # type: ignore[index]
         parts.append((warm, a, b, res))
-    noise: list[dict[str, Any]] = []
-    for run in range(B):
-        reports = [p[3].noise[run] for p in parts]
-        worst = int(np.argmax([_smallest_detectable(r) for r in reports]))
-        top = dict(reports[worst])
-        top["segments"] = [{"start_s": float(t[a]), "end_s": float(t[b - 1]), "processed_from_s": float(t[warm]),
-                            **r} for (warm, a, b, _), r in zip(parts, reports, strict=True)]
-        top["segment_reported"] = worst
-        noise.append(top)
+    noise = [segmented_report(t, bounds, [p[3].noise[run] for p in parts]) for run in range(B)]
     link = None
     if any(p[3].link is not None for p in parts):
         link = LinkResult(link_out.get("content_ratio"), link_out.get("outage_ratio"), link_out.get("deviation_mps2"),
