@@ -40,6 +40,9 @@ from forensic.self_calibration import (
 from forensic.trace import PAYLOAD_COLUMNS, SPEED_COMMAND_TIME_S, Trace, payload_of, vehicle_rows
 from forensic.trace_values import NS_PER_S
 
+#: The thresholds' source under the ``auto`` policy for a noise-aware variant.
+DERIVED_NOTE = "the noise-aware variant's thresholds, derived from this log's own noise for its false-alarm rate"
+
 
 @dataclass
 class ReplayResult:
@@ -307,8 +310,7 @@ def replay(trace: Trace, config: BankConfig, default_mode: int | None = None,
             # The noise-aware detector derives its thresholds from this log's own noise and
             # a false-alarm rate: calibrating them again on simulated drives costs seconds
             # per log and measured no better (docs/observer-bank.md).
-            source.update(applied="derived", note="the noise-aware variant's thresholds, derived from this "
-                                                  "log's own noise for its false-alarm rate")
+            source.update(applied="derived", note=DERIVED_NOTE)
         else:
             estimate = estimate_impairments(trace, calibration)
             source["impairments"] = estimate[1]

@@ -39,12 +39,21 @@ import polars as pl
 import pyarrow.parquet as pq
 
 from forensic.bank_kernel import VARIANT_CODES
+from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.errors import ConfigError
 from forensic.findings import TraceFacts, _round, model_warnings, payload_column, write_findings
 from forensic.observer import BankConfig, BankInputs
-from forensic.replay import ReplayResult, assumed_mode, modes_at, require_followers, vehicle_on_grid
+from forensic.replay import (
+    DERIVED_NOTE,
+    ReplayResult,
+    assumed_mode,
+    modes_at,
+    require_followers,
+    vehicle_on_grid,
+)
 from forensic.replay_grid import FirstMerge, grid_of, vehicle_period
 from forensic.replay_spool import CHUNK_SAMPLES, Spool, SpoolView, run_chunks
+from forensic.replay_stream_aware import AWARE_VARIANTS, run_aware, run_combined_chunks
 from forensic.self_calibration import (
     SelfCalibrationOptions,
     impairments_from,
@@ -61,8 +70,8 @@ from forensic.trace import (
 )
 from forensic.trace_values import NS_PER_S, ns_to_s
 
-#: The variants a replay streams: those of the compiled kernel.
-STREAMED_VARIANTS = tuple(VARIANT_CODES)
+#: The variants a replay streams: those of the compiled kernel and the noise-aware ones.
+STREAMED_VARIANTS = (*VARIANT_CODES, *AWARE_VARIANTS)
 #: Rows per batch read from the file.
 BATCH_ROWS = 1 << 16
 #: Columns checked for NaN and infinite values (as :func:`forensic.trace.validate_frame`).
@@ -284,6 +293,9 @@ def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarra
         if config.J_DS is not None and config.J_IS is not None:
             source["note"] = "thresholds given by the user are kept"
             estimate = False
+        elif calibration.policy == "auto" and config.variant in NOISE_AWARE_VARIANTS:
+            source.update(applied="derived", note=DERIVED_NOTE)  # as forensic.replay.replay
+            estimate = False
     facts = _put_on_grid(pf, columns, scan, spool, config, meta, trace_path, truth, estimate, batch_rows)
     if estimate:
         assert calibration is not None
@@ -293,7 +305,12 @@ def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarra
             raise _Whole("a noisy log: thresholds calibrated on it")
         source["note"] = "the log is as clean as a simulation: the variant's fixed thresholds"
     source["grid"] = scan.choice
-    outputs = run_chunks(spool, grid, mode, config, facts, chunk_samples)
+    if config.variant in NOISE_AWARE_VARIANTS:
+        outputs = run_aware(spool, grid, mode, config, facts["payload_kind"])
+    elif config.variant == "combined":
+        outputs = run_combined_chunks(spool, grid, mode, config, facts, chunk_samples)
+    else:
+        outputs = run_chunks(spool, grid, mode, config, facts, chunk_samples)
     view = {name: cast(np.ndarray, SpoolView(spool, name)) for name in spool._files}
     t_s = (grid - grid[0]) / NS_PER_S
     inputs = BankInputs(t_s, view["gap_m"], view["speed_mps"], view["accel_mps2"], view["u_rx"], mode[None, :],

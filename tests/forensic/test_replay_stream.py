@@ -92,9 +92,9 @@ def test_streamed_replay_under_each_loss_policy_and_chunk_size(tmp_path: Path, l
         _same(whole, streamed)
 
 
-def test_forensic_replay_streams_the_kernel_variants_and_not_the_noise_aware(tmp_path: Path) -> None:
+def test_forensic_replay_streams_every_variant(tmp_path: Path) -> None:
     path = _trace(tmp_path)
-    for variant, streamed in (("recovered-control", True), ("control-residual", False), ("combined", False)):
+    for variant, streamed in (("recovered-control", True), ("control-residual", True), ("combined", True)):
         options = ReplayOptions.parse(variant=variant)
         assert (_streamed(path, options, tmp_path / variant / "f.json") is not None) is streamed
         whole = tmp_path / f"{variant}-whole.json"

@@ -1,0 +1,140 @@
+"""The streamed replay of the noise-aware variants (``control-residual``, ``combined``)
+against the whole-log replay, on logs cut into segments (a small ``NoiseOptions.segment_s``):
+the same findings (JSON apart from ``generated_at`` and the residual file's name) and the
+same residual series, with lost V2V messages, a data gap and a headway dropout across
+segment edges, a mode change, a jittered heterogeneous platoon; and the dispatch."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from forensic.app.options import ReplayOptions
+from forensic.app.pipeline import replay_trace
+from forensic.findings import write_findings
+from forensic.observer import BankConfig
+from forensic.replay import model_from_meta, replay
+from forensic.replay_stream import replay_streamed, stream_reason
+from forensic.replay_stream_aware import _Flags
+from forensic.trace import read_metadata, read_trace
+from tests.forensic.test_replay_stream import _same, _trace
+
+
+def _config(path: Path, options: ReplayOptions, **noise: float) -> tuple[BankConfig, dict]:
+    meta = read_metadata(path)
+    model, info = options.platoon_model(model_from_meta(meta, path), bool((meta.get("platoon") or {}).get("model")))
+    config = options.bank_config(model)
+    return replace(config, noise=replace(config.noise, **noise)), info
+
+
+def _both(path: Path, options: ReplayOptions, out: Path, chunk: int = 64, **noise: float) -> dict:
+    """The whole-log and the streamed replay with these noise options; the whole-log findings."""
+    config, info = _config(path, options, **noise)
+    trace = read_trace(path)
+    model = config.model
+    result = replay(trace, config, options.default_mode(model), calibration=options.calibration())
+    whole = out / "whole" / "f.json"
+    write_findings(result, trace, path, whole, extra_inputs=[], model_info=info)
+    streamed = out / "streamed" / "f.json"
+    doc = replay_streamed(path, read_metadata(path), config, options.default_mode(model), options.calibration(),
+                          streamed, extra_inputs=[], model_info=info, chunk_samples=chunk, batch_rows=97)
+    assert doc is not None
+    _same(whole, streamed)
+    assert not list(streamed.parent.glob(".forensic-replay-*"))  # the spool is removed
+    return json.loads(whole.read_text())
+
+
+SEGMENTS = {"segment_s": 16.0, "segment_overlap_s": 6.0, "scale_from_s": 10.0}
+
+
+@pytest.mark.parametrize("variant", ["control-residual", "combined"])
+def test_a_segmented_log_streamed_equals_the_whole_log(tmp_path: Path, variant: str) -> None:
+    """Segment edges at 16, 32 and 48 s: the first inside vehicle 3's data gap (15-18 s), the
+    second at the end of vehicle 5's headway dropout (30-32 s); the mode changes at 10 s."""
+    doc = _both(_trace(tmp_path), ReplayOptions.parse(variant=variant), tmp_path, **SEGMENTS)
+    assert [s["start_s"] for s in doc["noise"]["segments"]] == [0.0, 16.0, 32.0, 48.0]
+    assert doc["noise"]["segments"][1]["processed_from_s"] == 10.0
+    kinds = {e["type"] for v in doc["vehicles"] for e in v["events"]}
+    assert "data_gap" in kinds and doc["summary"]["v2x_detected"]  # the cases the fixture is for
+
+
+@pytest.mark.parametrize("loss", ["either", "drop"])
+def test_segmented_streamed_replay_under_each_loss_policy(tmp_path: Path, loss: str) -> None:
+    options = ReplayOptions.parse(variant="control-residual", v2v_loss=loss)
+    doc = _both(_trace(tmp_path), options, tmp_path, segment_s=25.0, segment_overlap_s=10.0, scale_from_s=10.0)
+    assert len(doc["noise"]["segments"]) == 2  # 60 s in 25 s segments: the last takes the rest
+
+
+@pytest.mark.parametrize("variant", ["control-residual", "combined"])
+def test_an_unsegmented_log_streamed_equals_the_whole_log(tmp_path: Path, variant: str) -> None:
+    doc = _both(_trace(tmp_path), ReplayOptions.parse(variant=variant), tmp_path, chunk=7)
+    assert "segments" not in doc["noise"]
+
+
+def test_a_segmented_jittered_heterogeneous_platoon_streamed(tmp_path: Path) -> None:
+    """The regular grid of a jittered log, a follower law per vehicle, a late and a leaving vehicle."""
+    import polars as pl
+
+    from forensic.profiles import builtin_profile
+    from forensic.scenarios import BUILTIN_SCENARIOS
+    from forensic.simulator import simulate
+    from forensic.trace import Trace, write_trace
+    from tests.forensic.test_bank_heterogeneous import heterogeneous_model
+
+    sc = BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=40.0, rate_hz=10.0)
+    sc = replace(sc, model=heterogeneous_model(), impairments=replace(sc.impairments, jitter_s=0.005))
+    trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=1)
+    f = trace.frame
+    rel = pl.col("t_ns") - int(f["t_ns"].min())
+    f = f.filter(~((pl.col("vehicle") == 9) & (rel < 5_000_000_000)) & ~((pl.col("vehicle") == 7) & (rel > 30_000_000_000)))
+    path = write_trace(Trace(f, trace.meta), tmp_path / "het.parquet")
+    doc = _both(path, ReplayOptions.parse(variant="control-residual"), tmp_path, **SEGMENTS)
+    assert doc["config"]["thresholds_source"]["grid"]["kind"] == "regular"
+    assert len(doc["noise"]["segments"]) >= 2
+
+
+def test_the_flags_folded_block_by_block_are_the_whole_logs() -> None:
+    """Detection at the first crossing, the isolator from there on, peaks and data gaps, over
+    blocks of 1 to 50 samples, against one block of the whole series."""
+    rng = np.random.default_rng(4)
+    K, n = 200, 5
+    stat = np.where(rng.random((K, 1, n)) < 0.1, np.nan, rng.random((K, 1, n)) * 1.2)
+    evaluated = rng.random((K, 1, n)) < 0.9
+    iso = rng.normal(size=(K, 1, n))
+    j_iso = np.full((K, 1, n), 0.8)
+    present = rng.random((K, 1, n)) < 0.8
+    present[:20, 0, 2] = False  # a late vehicle
+    restart = rng.random((K, 1, n)) < 0.05
+    whole = _Flags(n, 1.0, 1.0)
+    psi_w, gaps_w = whole.block(0, stat, evaluated, iso, j_iso, present, restart)
+    assert (whole.detected >= 0).any() and (whole.isolated >= 0).any() and gaps_w.any()
+    for size in (1, 7, 50):
+        f = _Flags(n, 1.0, 1.0)
+        parts = [f.block(k0, *(x[k0:k0 + size] for x in (stat, evaluated, iso, j_iso, present, restart)))
+                 for k0 in range(0, K, size)]
+        np.testing.assert_array_equal(np.concatenate([p[0] for p in parts]), psi_w)
+        np.testing.assert_array_equal(np.concatenate([p[1] for p in parts]), gaps_w)
+        for name in ("detected", "isolated", "peak_rc", "peak_psi"):
+            np.testing.assert_array_equal(getattr(f, name), getattr(whole, name))
+
+
+def test_forensic_replay_streams_the_noise_aware_variants_unless_calibrated(tmp_path: Path) -> None:
+    path = _trace(tmp_path)
+    for variant in ("control-residual", "combined"):
+        options = ReplayOptions.parse(variant=variant)
+        config, _ = _config(path, options)
+        assert stream_reason(config, options.calibration()) is None
+        whole = tmp_path / f"{variant}-whole.json"
+        replay_trace(path, options, whole, trace=read_trace(path))
+        cli = tmp_path / f"{variant}-cli.json"
+        replay_trace(path, options, cli)  # what `forensic replay` runs: streamed
+        _same(whole, cli)
+        assert json.loads(cli.read_text())["config"]["thresholds_source"]["applied"] == (
+            "derived" if variant == "control-residual" else "fixed")
+    calibrated = ReplayOptions.parse(variant="control-residual", threshold_policy="calibrated")
+    config, _ = _config(path, calibrated)
+    assert stream_reason(config, calibrated.calibration()) is not None
