@@ -6,7 +6,8 @@ Prints:
       `forensic simulate nominal-highway --duration 86400`, generated first and not timed),
       with `--variant recovered-control` and with the default variant (each run says which
       variant it measured and whether it was streamed): wall and CPU time, vehicle-steps/s,
-      peak RSS of the replay process (os.wait4), beside the plain per-vehicle, per-step
+      peak RSS of the replay process (os.wait4), beside the same replay from the whole log
+      (whole process; and whether the findings are identical) and the plain per-vehicle, per-step
       Python loop with exact discretisation (`naive_bank`) on the first minutes of the same
       trace; target (issue 13) >= 50x, under 1 GB;
   (b) a log with +-5 ms stamp jitter against the same log without jitter (one-minute
@@ -161,7 +162,8 @@ from forensic.app.options import ReplayOptions
 from forensic.app.pipeline import replay_trace
 from forensic.trace import read_trace
 path = Path(sys.argv[1])
-replay_trace(path, ReplayOptions.parse(variant="recovered-control"), Path(sys.argv[2]), trace=read_trace(path))
+options = ReplayOptions.parse(variant=sys.argv[3]) if sys.argv[3] else ReplayOptions.parse()
+replay_trace(path, options, Path(sys.argv[2]), trace=read_trace(path))
 """
 
 
@@ -184,19 +186,19 @@ def long_trace(duration_s: float, tmp: Path) -> None:
     K = round(duration_s * 10) + 1
     steps = K * 11
     runs = []
-    # The baseline of memory: the same replay from the whole log (the pipeline given the
-    # trace read whole), whole process, in the same run.
-    whole_out = tmp / "whole" / "FINDINGS.json"
-    wall, cpu, rss, _ = _timed_process([sys.executable, "-c", _WHOLE_LOG, str(trace_path), str(whole_out)])
-    print(f"    whole-log replay (baseline, recovered-control): wall {wall:.1f} s, CPU {cpu:.1f} s, "
-          f"peak RSS {rss:.0f} MB; {_load()}")
-    # The variant is named on the command line, then left to the default (which may be a
-    # noise-aware variant, replayed from the whole log: forensic/replay_stream.py).
+    # The variant is named on the command line, then left to the default. The baseline of
+    # each: the same replay from the whole log (the pipeline given the trace read whole, what
+    # `forensic replay` ran before it streamed), whole process, in the same run.
     for label, extra in (("--variant recovered-control", ["--variant", "recovered-control"]),
                          (f"default variant ({ob.DEFAULT_VARIANT})", [])):
+        whole_out = tmp / "whole" / f"FINDINGS-{len(extra)}.json"
+        wall, cpu, rss, _ = _timed_process([sys.executable, "-c", _WHOLE_LOG, str(trace_path), str(whole_out),
+                                            extra[1] if extra else ""])
+        print(f"    whole-log replay (baseline), {label}: wall {wall:.1f} s, CPU {cpu:.1f} s, "
+              f"peak RSS {rss:.0f} MB; {_load()}")
         out = tmp / "long" / f"FINDINGS-{len(extra)}.json"
         wall, cpu, rss, _ = _timed_process([*FORENSIC, "replay", str(trace_path), "--out", str(out), *extra])
-        runs.append((label, extra, out, wall, cpu, rss))
+        runs.append((label, whole_out, out, wall, cpu, rss))
     # The plain loop last: the trace read whole here would count in the peak RSS of the
     # processes started after it (Linux hands a vfork-ed child its parent's peak at exec).
     trace = read_trace(trace_path)
@@ -204,7 +206,7 @@ def long_trace(duration_s: float, tmp: Path) -> None:
     del trace
     naive = _naive_rate(inputs, ob.BankConfig(variant="recovered-control"), 3000)
     del inputs
-    for label, extra, out, wall, cpu, rss in runs:
+    for label, whole_out, out, wall, cpu, rss in runs:
         doc = json.loads(out.read_text())
         variant = doc["config"]["variant"]
         reason = stream_reason(ob.BankConfig(variant=variant), SelfCalibrationOptions())
@@ -216,8 +218,7 @@ def long_trace(duration_s: float, tmp: Path) -> None:
         print(f"      ratio whole process (wall) / plain loop: {ratio:.0f}x (CPU: {steps / cpu / naive:.0f}x); "
               f"target >= 50x: {'met' if ratio >= 50 else 'NOT met'}; peak RSS under 1 GB: "
               f"{'met' if rss < 1024 else 'NOT met'}")
-        if extra:
-            print(f"      findings and residual file identical to the whole-log replay's: {_same_findings(whole_out, out)}")
+        print(f"      findings and residual file identical to the whole-log replay's: {_same_findings(whole_out, out)}")
 
 
 def jitter(repeats: int = 11) -> None:

@@ -3,13 +3,13 @@ pieces, with the findings and the residual series of the whole-log replay, bit f
 
 Which path a replay takes is decided by :func:`stream_reason` (docs/observer-bank.md "Speed"):
 
-- the observer variants of the compiled kernel (:data:`STREAMED_VARIANTS`) are streamed;
-- the noise-aware variants (``control-residual``, ``combined``) estimate the noise from the
-  whole log: they are replayed from the whole log (:func:`forensic.replay.replay`);
+- every variant is streamed (:data:`STREAMED_VARIANTS`): the observer variants of the
+  compiled kernel over chunks of grid times, the noise-aware ones (``control-residual``,
+  ``combined``) segment by segment (:mod:`forensic.replay_stream_aware`);
 - a trace whose rows are not in ``(vehicle, t_ns)`` order (every file this tool writes is),
   that fails a check (the whole-log reader then reports the problem, naming row and
   column), or whose thresholds must be calibrated on the log (the self-calibration
-  simulates the whole log) is replayed from the whole log as well.
+  simulates the whole log) is replayed from the whole log (:func:`forensic.replay.replay`).
 
 How it goes, for a trace in ``(vehicle, t_ns)`` order (the rows of a vehicle together):
 
@@ -20,11 +20,14 @@ How it goes, for a trace in ``(vehicle, t_ns)`` order (the rows of a vehicle tog
    (:func:`forensic.replay.vehicle_on_grid`) into a spool on disk;
 3. the bank runs over chunks of :data:`CHUNK_SAMPLES` grid times, each with one sample of
    the chunk before and two after, the kernel's state carried from chunk to chunk
-   (:class:`forensic.bank_kernel.KernelState`); the residual series go to the spool;
+   (:class:`forensic.bank_kernel.KernelState`); a noise-aware variant runs over the
+   segments of :func:`forensic.control_segments.segment_bounds` (each from its warm-up on,
+   as the whole-log replay cuts a long log); the residual series go to the spool;
 4. the findings and the residual file are built follower by follower from the spool.
 
 What is held in memory: one vehicle's rows of the columns read, the grid and the mode
-(one int64 each per grid time), one chunk of the bank, one follower's series.
+(one int64 each per grid time), one chunk of the bank or one segment of the noise-aware
+detector, one follower's series.
 """
 
 from __future__ import annotations
@@ -80,9 +83,10 @@ FLOAT_COLUMNS = ("pos_m", "speed_mps", "accel_mps2", "gap_m", "v2v_u_rx_mps2", "
 
 
 def stream_reason(config: BankConfig, calibration: SelfCalibrationOptions | None) -> str | None:
-    """Why a replay with this configuration is not streamed (None: it is streamed)."""
+    """Why a replay with this configuration is not streamed (None: it is streamed): its
+    thresholds are calibrated on the log (every variant is streamed otherwise)."""
     if config.variant not in STREAMED_VARIANTS:
-        return f"variant {config.variant!r} estimates its noise from the whole log"
+        return f"variant {config.variant!r} has no streamed replay"
     if calibration is not None and calibration.policy == "calibrated" and not (
             config.J_DS is not None and config.J_IS is not None):
         return "thresholds calibrated on the log (the self-calibration simulates the whole log)"
