@@ -40,3 +40,22 @@ def reuse_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
     ok = mallopt(_M_MMAP_THRESHOLD, int(threshold_bytes)) == 1
     ok = mallopt(_M_TRIM_THRESHOLD, 2 * int(threshold_bytes)) == 1 and ok
     return bool(ok)
+
+
+def release_freed_memory() -> bool:
+    """Return the heap's free memory to the system (glibc's ``malloc_trim``); True if it did.
+
+    Under :func:`reuse_freed_memory` the heap keeps what was freed, so a process's resident
+    memory stays at its largest heap. A phase that ends with large temporaries freed (the
+    noise-aware detector's segments of a streamed replay) calls this before the next phase,
+    whose own allocators (polars', pyarrow's) cannot reuse glibc's heap, so the two peaks do
+    not add up. Does nothing where glibc's ``malloc_trim`` is absent.
+    """
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        trim = ctypes.CDLL(name).malloc_trim
+    except (OSError, AttributeError):
+        return False
+    return bool(trim(0))

@@ -39,12 +39,14 @@ from typing import Any, cast
 
 import numpy as np
 import polars as pl
+import pyarrow as pa
 import pyarrow.parquet as pq
 
 from forensic.bank_kernel import VARIANT_CODES
 from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.errors import ConfigError
 from forensic.findings import TraceFacts, _round, model_warnings, payload_column, write_findings
+from forensic.memory import release_freed_memory
 from forensic.observer import BankConfig, BankInputs
 from forensic.replay import (
     DERIVED_NOTE,
@@ -301,6 +303,8 @@ def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarra
             source.update(applied="derived", note=DERIVED_NOTE)  # as forensic.replay.replay
             estimate = False
     facts = _put_on_grid(pf, columns, scan, spool, config, meta, trace_path, truth, estimate, batch_rows)
+    pa.default_memory_pool().release_unused()  # the rows read: not kept resident under the bank's peak
+    release_freed_memory()
     if estimate:
         assert calibration is not None
         report = impairments_from(facts.pop("estimates"), calibration)[1]

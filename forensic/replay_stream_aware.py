@@ -31,6 +31,7 @@ from forensic.bank_combined import combine_outputs
 from forensic.bank_types import COMBINED_PARTS, BankConfig, BankInputs, BankOutputs
 from forensic.control_residual import control_residuals
 from forensic.control_segments import segment_bounds, segmented_report
+from forensic.memory import release_freed_memory
 from forensic.replay_spool import Spool, SpoolView, run_chunks
 from forensic.trace_values import NS_PER_S
 
@@ -114,6 +115,7 @@ def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConf
         reports.append(res.noise[0])
         del res, psi, gaps
     noise = [reports[0] if len(bounds) == 1 else segmented_report(t_s, bounds, reports)]
+    release_freed_memory()  # the segments' temporaries: not kept resident under the findings' peak
 
     def view(name: str) -> np.ndarray:
         return cast(np.ndarray, SpoolView(spool, prefix + name))
