@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from forensic.noise_estimation import json_float, upcrossing_threshold
+from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
 __all__ = ["LinkOptions", "LinkResult", "link_tests", "outage_threshold_messages"]
@@ -137,8 +137,8 @@ def _robust_scale(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """1.4826 MAD about the median along ``axis``, ignoring NaN (NaN when empty)."""
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns give NaN
-        med = np.nanmedian(x, axis=axis, keepdims=True)
-        return 1.4826 * np.nanmedian(np.abs(x - med), axis=axis)
+        med = nanmedian(x, axis=axis, keepdims=True)
+        return 1.4826 * nanmedian(np.abs(x - med), axis=axis)
 
 
 def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:

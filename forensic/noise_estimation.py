@@ -52,6 +52,42 @@ class NoiseEstimate:
     rel_speed_bias_mps: np.ndarray
 
 
+#: Slices at least this long take :func:`nanmedian`'s own path (shorter ones numpy's, which
+#: takes another algorithm for them: masked arrays).
+_LONG_SLICE = 600
+
+
+def nanmedian(x: np.ndarray, axis: int, keepdims: bool = False) -> np.ndarray:
+    """``np.nanmedian(x, axis, keepdims=keepdims)``, the same values (NaN for an all-NaN
+    slice, without a warning), faster on long slices: each slice's finite values, its middle
+    order statistics by one ``np.partition``, their mean as ``np.median`` takes it. (A
+    median of zeros may differ from numpy's in the sign of the zero, which no caller sees:
+    each takes absolute values or squares of differences from it.)"""
+    x = np.asarray(x, dtype=float)
+    if x.ndim == 0 or x.shape[axis] < _LONG_SLICE:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmedian(x, axis=axis, keepdims=keepdims)
+    rows = np.ascontiguousarray(np.moveaxis(x, axis, -1))
+    flat = rows.reshape(-1, rows.shape[-1])
+    out = np.empty(flat.shape[0])
+    for i, row in enumerate(flat):
+        v = row[~np.isnan(row)]
+        m = v.size
+        if m == 0:
+            out[i] = np.nan
+            continue
+        lo, hi = (m - 1) // 2, m // 2
+        if lo == hi:
+            v.partition(lo)
+            out[i] = v[lo]
+        else:
+            v.partition([lo, hi])
+            out[i] = (v[lo] + v[hi]) / 2.0
+    result = out.reshape(rows.shape[:-1])
+    return np.expand_dims(result, axis) if keepdims else result
+
+
 def robust_sigma(x: np.ndarray, axis: int = 1) -> np.ndarray:
     """White-noise standard deviation of ``x`` (NaN where absent) from its third differences.
 
@@ -64,10 +100,9 @@ def robust_sigma(x: np.ndarray, axis: int = 1) -> np.ndarray:
         order of ``dt^3`` times its third derivative.
     """
     d3 = np.diff(x, n=3, axis=axis)
-    with warnings.catch_warnings():  # columns without data (the leader's gap): NaN, then 0
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(d3, axis=axis, keepdims=True)
-        mad = np.nanmedian(np.abs(d3 - med), axis=axis)
+    # Columns without data (the leader's gap): NaN, then 0.
+    med = nanmedian(d3, axis=axis, keepdims=True)
+    mad = nanmedian(np.abs(d3 - med), axis=axis)
     count = np.isfinite(d3).sum(axis=axis)
     return np.where(count >= 8, np.nan_to_num(mad) * _MAD_TO_SIGMA / _D3_GAIN, 0.0)
 
@@ -204,7 +239,7 @@ def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok
     k = np.where(ok, speed_states[:, 1] - accel_states[:, 0], np.nan)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(k, axis=0)
+        med = nanmedian(k, axis=0)
         # The root mean square about the median, not a robust scale: the disturbance of a
         # real drive is intermittent (large while the vehicle accelerates hard), and its tails
         # are what a residual leaning on the speed's derivative must allow for. No attack on a

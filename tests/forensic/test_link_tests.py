@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import replace
 
 import numpy as np
@@ -226,3 +227,26 @@ def test_a_link_slower_than_the_grid_keeps_its_sensitivity() -> None:
     assert not flag[:, 0, [0, 2]].any()
     assert flag[:, 0, 1].any() and 30.0 <= ta[np.argmax(flag[:, 0, 1])] <= 31.5
     assert np.nanmedian(res.deviation_mps2[ta >= 33.0, 0, 1]) == pytest.approx(0.2, abs=0.03)
+
+
+def test_the_fast_nanmedian_gives_numpys_values() -> None:
+    """Long and short slices, odd and even counts of finite values, all-NaN slices, ties and
+    infinities, along each axis, with and without keepdims."""
+    from forensic.noise_estimation import nanmedian
+
+    rng = np.random.default_rng(7)
+    for shape in ((1500, 1, 11), (601, 3), (599, 4), (2000,), (40, 700)):
+        x = rng.normal(size=shape)
+        x[rng.random(shape) < 0.1] = np.nan
+        x = np.where(rng.random(shape) < 0.05, np.round(x), x)  # ties
+        flat = x.reshape(shape[0], -1)
+        flat[:, 0] = np.nan  # an all-NaN slice
+        if flat.shape[1] > 2:
+            flat[::2, 1] = np.nan  # an even count of finite values
+            flat[5, 2] = np.inf
+        for axis in range(x.ndim):
+            for keepdims in (False, True):
+                with np.errstate(all="ignore"), warnings.catch_warnings():
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    want = np.nanmedian(x, axis=axis, keepdims=keepdims)
+                np.testing.assert_array_equal(nanmedian(x, axis=axis, keepdims=keepdims), want)
