@@ -137,8 +137,9 @@ def _robust_scale(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """1.4826 MAD about the median along ``axis``, ignoring NaN (NaN when empty)."""
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns give NaN
-        med = nanmedian(x, axis=axis, keepdims=True)
-        return 1.4826 * nanmedian(np.abs(x - med), axis=axis)
+        xt = np.ascontiguousarray(np.moveaxis(x, axis, -1))  # each slice contiguous, once for both medians
+        med = nanmedian(xt, axis=-1, keepdims=True)
+        return 1.4826 * nanmedian(np.abs(xt - med), axis=-1)
 
 
 def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
