@@ -126,9 +126,16 @@ def _shifted(x: np.ndarray, t: np.ndarray, lag_s: float) -> np.ndarray:
     q = t + lag_s
     j = np.searchsorted(t, q, side="right")
     inside = (j < t.size) & (q >= t[0])
-    j = np.clip(j, 1, t.size - 1)
-    w = ((q - t[j - 1]) / (t[j] - t[j - 1]))[:, None]
-    out = x[j - 1].reshape(t.size, -1) * (1.0 - w) + x[j].reshape(t.size, -1) * w
+    np.clip(j, 1, t.size - 1, out=j)
+    before = j - 1
+    t_before = t[before]
+    w = ((q - t_before) / (t[j] - t_before))[:, None]
+    rows = x.reshape(t.size, -1)
+    out = np.take(rows, before, axis=0)  # x[j - 1] (1 - w) + x[j] w, in place
+    out *= 1.0 - w
+    after = np.take(rows, j, axis=0)
+    after *= w
+    out += after
     out[~inside] = np.nan
     return out.reshape(x.shape)
 

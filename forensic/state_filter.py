@@ -3,6 +3,8 @@ derivatives without numeric differentiation, discretised exactly per step."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from scipy import signal as sps
 from scipy.linalg import expm, solve_discrete_lyapunov
@@ -97,13 +99,15 @@ class StateVariableFilter:
         Phi, g0, g1 = self.step(dt_s, first_order)
         # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
         Bd = (Phi @ g1 + g0)[:, None]
-        out = np.empty((w.shape[0], 3, w.shape[1]))
+        nums, dens, inits = [], [], []
         for j in range(3):
             b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
             b = np.atleast_1d(np.squeeze(b))
-            zi = _zi_for_constant(b, a, w[0])  # steady state at the first value: [w_0, 0, 0]
-            out[:, j, :], _ = sps.lfilter(b, a, w, axis=0, zi=zi)
-        return out
+            b = np.concatenate([b, np.zeros(len(a) - len(b))]) if len(b) < len(a) else b
+            inits.append(_zi_for_constant(b, a, w[0]))  # steady state at the first value: [w_0, 0, 0]
+            nums.append(b / a[0])  # normalised as lfilter does
+            dens.append(a / a[0])
+        return lfilter_states(np.array(nums), np.array(dens), np.array(inits), w)
 
     def stationary(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray]:
         """Covariance of the states for unit-variance white samples, and the lag-one
@@ -126,6 +130,47 @@ class StateVariableFilter:
         dB = (Phi @ g1f + g0f) - (Phi @ g1z + g0z)
         Q = solve_discrete_lyapunov(Phi, np.outer(dB, dB))
         return np.outer(d0, d0) + Q, np.outer(dB, d0) + Phi @ Q
+
+
+def _lfilter_kernel(b, a, zi, w, out):  # pragma: no cover - compiled
+    """Three filters of :func:`scipy.signal.lfilter` (transposed direct form II, its
+    operations in its order) on the columns of ``w`` (K, N) in one pass: ``b``, ``a`` (3, L)
+    normalised, ``zi`` (3, L - 1, N) initial delays, ``out`` (K, 3, N) written."""
+    K, N = w.shape
+    L = b.shape[1]
+    z = zi.copy()
+    for k in range(K):
+        for c in range(N):
+            x = w[k, c]
+            for j in range(3):
+                y = z[j, 0, c] + b[j, 0] * x
+                for m in range(L - 2):
+                    z[j, m, c] = z[j, m + 1, c] + x * b[j, m + 1] - y * a[j, m + 1]
+                z[j, L - 2, c] = x * b[j, L - 1] - y * a[j, L - 1]
+                out[k, j, c] = y
+
+
+_LFILTER: Callable[..., None] | None = None
+
+
+def lfilter_states(b: np.ndarray, a: np.ndarray, zi: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``scipy.signal.lfilter(b[j], a[j], w, axis=0, zi=zi[j])`` for j = 0, 1, 2 as one
+    compiled pass (numba, no fast-math: the same operations in the same order, so the same
+    values bit for bit, tested), stacked (K, 3, N).
+
+    Args:
+        b, a: (3, L) numerators and denominators, normalised (``a[:, 0] == 1``), of one length.
+        zi: (3, L - 1, N) initial delays; ``w``: (K, N) the inputs.
+    """
+    global _LFILTER
+    if _LFILTER is None:
+        import numba
+
+        _LFILTER = numba.njit(cache=True, nogil=True)(_lfilter_kernel)
+    out = np.empty((w.shape[0], 3, w.shape[1]))
+    _LFILTER(np.ascontiguousarray(b, dtype=float), np.ascontiguousarray(a, dtype=float),
+             np.ascontiguousarray(zi, dtype=float), np.ascontiguousarray(w, dtype=float), out)
+    return out
 
 
 def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:

@@ -45,6 +45,29 @@ def test_filter_reference_and_compiled_paths_agree() -> None:
         assert np.max(np.abs(ref - fast)) <= 1e-9 * np.max(np.abs(ref))
 
 
+def test_the_uniform_filter_is_scipys_lfilter_bit_for_bit() -> None:
+    """The compiled pass of ``run_uniform`` against :func:`scipy.signal.lfilter` of each
+    state's transfer function (what it replaced): every value equal, both holds, three
+    time constants and steps, one to 57 columns."""
+    from scipy import signal as sps
+
+    from forensic.state_filter import _zi_for_constant
+
+    rng = np.random.default_rng(5)
+    for tau, dt in ((0.5, 0.1), (1.0, 0.05), (2.0, 0.02)):
+        f = StateVariableFilter(tau)
+        for first_order in (True, False):
+            for N in (1, 7, 57):
+                w = np.cumsum(rng.normal(size=(1500, N)), axis=0) * 0.01 + rng.normal(size=(1500, N)) + 20.0
+                Phi, g0, g1 = f.step(dt, first_order)
+                want = np.empty((1500, 3, N))
+                for j in range(3):
+                    b, a = sps.ss2tf(Phi, (Phi @ g1 + g0)[:, None], np.eye(3)[j:j + 1], np.array([[g1[j]]]))
+                    b = np.atleast_1d(np.squeeze(b))
+                    want[:, j, :] = sps.lfilter(b, a, w, axis=0, zi=_zi_for_constant(b, a, w[0]))[0]
+                np.testing.assert_array_equal(f.run_uniform(w, dt, first_order), want)
+
+
 def test_filter_compiled_path_handles_gaps_restarts_and_uneven_steps() -> None:
     """The compiled filter against the step-by-step reference: jittered steps, a long step,
     restarts in some columns, both holds; to 1e-9 of the signal's scale."""
