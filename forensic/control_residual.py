@@ -70,7 +70,7 @@ from forensic.sequential_test import (
     lagged_baseline_and_weights,
     slow_disturbance,
 )
-from forensic.state_filter import StateVariableFilter
+from forensic.state_filter import StateVariableFilter, filter_signals
 
 __all__ = ["ControlResidualResult", "LawCoefficients", "NoiseEstimate", "NoiseOptions", "StateVariableFilter",
            "blend_weights", "control_residuals", "estimate_noise", "kinematic_disturbance", "law_coefficients",
@@ -122,78 +122,6 @@ class ControlResidualResult:
 def _tm(x: np.ndarray) -> np.ndarray:
     """(B, K, ...) -> (K, B, ...) view."""
     return np.swapaxes(x, 0, 1)
-
-
-@dataclass
-class _Signals:
-    """Filtered signals of every follower, (K, 3, B, n) each: ``[x_f, x_f', x_f'']``."""
-
-    gap: np.ndarray
-    speed: np.ndarray
-    pred_speed: np.ndarray
-    accel: np.ndarray
-    pred_accel: np.ndarray
-    true_accel: np.ndarray  # bias removed: the estimate of what the engine did
-    true_pred_accel: np.ndarray
-    received: list[np.ndarray]  # one per loss hypothesis of the isolator
-
-
-def _filtered(svf: StateVariableFilter, own: list[np.ndarray], vehicles: list[np.ndarray], zoh: list[np.ndarray],
-              lead: list[np.ndarray], t: np.ndarray, restart: np.ndarray, simple: bool) -> _Signals:
-    """Filter the signals of :class:`_Signals`.
-
-    Args:
-        own: (B, K, n) ``gap``, ``speed``, ``pred_speed`` (first-order hold).
-        vehicles: (B, K, n+1) accelerations of every vehicle, measured and bias removed:
-            their columns ``1:`` are ``accel``, ``true_accel``, their columns ``:-1``
-            ``pred_accel``, ``true_pred_accel`` (first-order hold).
-        zoh: (B, K, n) the received controls (zero-order hold).
-        lead: (B, K) the leader's accelerations, measured and bias removed: follower 1's
-            predecessor control, held like a message (zero-order hold), in column 0 of
-            ``pred_accel`` and ``true_pred_accel``.
-        restart: (B, K, n) where each follower's filters restart.
-        simple: a uniform grid with every sample present (no restart): each vehicle's
-            acceleration is filtered once, for itself and for its follower, and the leader's
-            signals on their own columns (each column is filtered alone: the same values).
-    """
-    B, K, n = own[0].shape
-    N = B * n
-
-    def cols(x: np.ndarray) -> np.ndarray:
-        return np.nan_to_num(_tm(x)).reshape(K, -1)
-
-    if simple:
-        dt = float(t[1] - t[0])
-        nv = B * (n + 1)
-        XU = svf.run_uniform(np.concatenate([cols(x) for x in (*own, *vehicles)], axis=1), dt, first_order=True)
-        XF = np.empty((K, 3, len(own) + 2 * len(vehicles), B, n))
-        XF[:, :, :len(own)] = XU[:, :, :len(own) * N].reshape(K, 3, len(own), B, n)
-        for c in range(len(vehicles)):
-            V = XU[:, :, len(own) * N + c * nv:len(own) * N + (c + 1) * nv].reshape(K, 3, B, n + 1)
-            XF[:, :, len(own) + 2 * c] = V[..., 1:]
-            XF[:, :, len(own) + 2 * c + 1] = V[..., :-1]
-        del XU
-        ZU = svf.run_uniform(np.concatenate([cols(x) for x in zoh] + [np.nan_to_num(x.T) for x in lead], axis=1), dt,
-                             first_order=False)
-        XZ = ZU[:, :, :len(zoh) * N].reshape(K, 3, len(zoh), B, n)
-        L = ZU[:, :, len(zoh) * N:].reshape(K, 3, len(lead), B)
-    else:
-        foh = [*own, *(v for x in vehicles for v in (x[:, :, 1:], x[:, :, :-1]))]
-        leaders = []
-        for x in lead:
-            col0 = np.zeros((B, K, n))
-            col0[:, :, 0] = np.nan_to_num(x)
-            leaders.append(col0)
-        rs = _tm(restart).reshape(K, N)
-        XF = svf.run_compiled(np.concatenate([cols(x) for x in foh], axis=1), t, np.tile(rs, (1, len(foh))),
-                              first_order=True).reshape(K, 3, len(foh), B, n)
-        Z = np.concatenate([cols(x) for x in (*zoh, *leaders)], axis=1)
-        XZ = svf.run_compiled(Z, t, np.tile(rs, (1, len(zoh) + len(lead))), first_order=False)
-        XZ = XZ.reshape(K, 3, len(zoh) + len(lead), B, n)
-        L = XZ[:, :, len(zoh):, :, 0]
-    for c in range(len(lead)):  # follower 1's predecessor control: the leader's, held
-        XF[:, :, len(own) + 2 * c + 1, :, 0] = L[:, :, c]
-    return _Signals(*(XF[:, :, c] for c in range(XF.shape[2])), received=[XZ[:, :, c] for c in range(len(zoh))])
 
 
 def _comb(X: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -291,7 +219,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         svf = StateVariableFilter(tau)
         # The leader's acceleration is its control u_0 (paper), an input that follower 1's
         # controller holds between samples like a message: zero-order hold, in column 0.
-        X = _filtered(svf, own, [accel, accel_true], received, [accel[:, :, 0], accel_true[:, :, 0]], t, restart,
+        X = filter_signals(svf, own, [accel, accel_true], received, [accel[:, :, 0], accel_true[:, :, 0]], t, restart,
                       simple)
         P, L1 = svf.stationary(dt_med, first_order=True)
         P_hold, L_hold = svf.hold_mismatch(dt_med)
