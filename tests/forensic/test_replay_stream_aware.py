@@ -62,6 +62,14 @@ def test_a_segmented_log_streamed_equals_the_whole_log(tmp_path: Path, variant: 
     assert "data_gap" in kinds and doc["summary"]["v2x_detected"]  # the cases the fixture is for
 
 
+def test_a_segment_edge_at_the_mode_change(tmp_path: Path) -> None:
+    """Segments of 10 s: an edge at the mode change (10 s), and the warm-up of the segment
+    from 20 s starting (16 s) within vehicle 3's data gap (15-18 s)."""
+    doc = _both(_trace(tmp_path), ReplayOptions.parse(variant="control-residual"), tmp_path, chunk=13,
+                segment_s=10.0, segment_overlap_s=4.0, scale_from_s=8.0)
+    assert [s["start_s"] for s in doc["noise"]["segments"]][:3] == [0.0, 10.0, 20.0]
+
+
 @pytest.mark.parametrize("loss", ["either", "drop"])
 def test_segmented_streamed_replay_under_each_loss_policy(tmp_path: Path, loss: str) -> None:
     options = ReplayOptions.parse(variant="control-residual", v2v_loss=loss)
