@@ -146,3 +146,30 @@ def test_forensic_replay_streams_the_noise_aware_variants_unless_calibrated(tmp_
     calibrated = ReplayOptions.parse(variant="control-residual", threshold_policy="calibrated")
     config, _ = _config(path, calibrated)
     assert stream_reason(config, calibrated.calibration()) is not None
+
+
+def test_threshold_policies_of_the_noise_aware_variants(tmp_path: Path) -> None:
+    """``fixed``: streamed, equal to the whole log; ``combined`` under ``auto`` on a log the
+    estimate finds noisy (``mid``): its thresholds are calibrated on the log, so it takes
+    the whole-log path, and `forensic replay` gives the whole-log findings."""
+    from forensic.impairments import GRADES
+    from forensic.profiles import builtin_profile
+    from forensic.scenarios import BUILTIN_SCENARIOS
+    from forensic.simulator import simulate
+    from forensic.trace import write_trace
+
+    sc = replace(BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=60.0, rate_hz=10.0),
+                 impairments=GRADES["mid"])
+    path = write_trace(simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=5), tmp_path / "mid.parquet")
+    for variant in ("control-residual", "combined"):
+        doc = _both(path, ReplayOptions.parse(variant=variant, threshold_policy="fixed"), tmp_path / variant, **SEGMENTS)
+        assert doc["config"]["thresholds_source"]["applied"] == "fixed"
+    options = ReplayOptions.parse(variant="combined")
+    config, info = _config(path, options)
+    assert replay_streamed(path, read_metadata(path), config, options.default_mode(config.model), options.calibration(),
+                           tmp_path / "s" / "f.json", extra_inputs=[], model_info=info) is None
+    whole, cli = tmp_path / "whole.json", tmp_path / "cli.json"
+    replay_trace(path, options, whole, trace=read_trace(path))
+    replay_trace(path, options, cli)
+    _same(whole, cli)
+    assert json.loads(whole.read_text())["config"]["thresholds_source"]["applied"] == "calibrated"
