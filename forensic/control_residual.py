@@ -264,24 +264,25 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                     continue
                 pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
                     ep[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
-            meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
-                    + _comb(X.gap, vec("gap")) + _comb(X.pred_speed, vec("pred_speed"))
-                    + _comb(X.pred_accel, vec("measured_pred_accel")) + coef[0].constant)
-            own_engine = _comb(X.true_accel, wa) + _comb(X.speed, wv)
-            pred_engine = _comb(X.true_pred_accel, pa) + _comb(X.pred_speed, pv)
-            out: dict[str, np.ndarray] = {}
+            # The residuals of a mode are kept where it is on and settled only: a mode the
+            # segment never tests (the usual second mode of a drive) has its thresholds, not them.
+            tested = bool(sel.any())
+            if tested:
+                meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
+                        + _comb(X.gap, vec("gap")) + _comb(X.pred_speed, vec("pred_speed"))
+                        + _comb(X.pred_accel, vec("measured_pred_accel")) + coef[0].constant)
+                own_engine = _comb(X.true_accel, wa) + _comb(X.speed, wv)
+                pred_engine = _comb(X.true_pred_accel, pa) + _comb(X.pred_speed, pv)
             for label in ("det", "iso"):
-                if label == "det":
-                    r = own_engine + meas + pred_engine
-                    target = r_t
-                else:
+                if tested and label == "det":
+                    r_t[sel] = (own_engine + meas + pred_engine)[sel]
+                elif tested:
                     ff_u = np.array([cf.ff_u for cf in coef])  # (n,): 0 for an ACC
                     cands = [own_engine + meas - ff_u * Xr[:, 0] for Xr in X.received]
                     r = cands[0]
                     for c in cands[1:]:
                         r = np.where(np.abs(c) < np.abs(r), c, r)
-                    target = ri_t
-                target[sel] = r[sel]
+                    ri_t[sel] = r[sel]
                 # Variance of the residual under the estimated white noise, and its lag-one
                 # correlation, channel by channel (B, n). In the loop (the controller acted on
                 # the recorded values) the measured terms cancel against what the controller
