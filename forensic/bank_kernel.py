@@ -74,24 +74,24 @@ def _compiled() -> Callable[..., None]:
 
 
 def _bank_kernel(h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, u_alt, truth,
-                 C, cfg, Pd, G0d, G1d, Pi, G0i, G1i, variant, J, J_IS, from_detector, has_alt,
+                 C, cfg, Pd, Gd0, Gd1, Pi, Gi0, Gi1, variant, J, J_IS, from_detector, has_alt,
                  series, x, active, detected, isolated, peak_rc, peak_psi, offset, last_chunk,
                  r_m, r_c, psi_m):  # pragma: no cover - compiled
     """The recursion, runs in parallel. Arrays (B, K, n) unless said; ``truth`` (B, K, n+1)
     (``paper-truth``); ``C`` (q, 4); ``cfg`` (B, K, n) table index of step k -> k+1 of
     follower j; tables
-    (T, 4, 4) and (T, 4, m) with ``m = 4 + q``; state arrays as :class:`KernelState`
+    transposed, (T, 4, 4) and (T, m, 4) with ``m = 4 + q`` (``[c, column, state]``); state arrays as :class:`KernelState`
     (updated in place); ``r_m``, ``r_c``, ``psi_m`` (B, K, n) outputs when ``series``.
     """
     for b in _prange(h.shape[0]):
         _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, u_alt, truth,
-                 C, cfg, Pd, G0d, G1d, Pi, G0i, G1i, variant, J, J_IS, from_detector, has_alt,
+                 C, cfg, Pd, Gd0, Gd1, Pi, Gi0, Gi1, variant, J, J_IS, from_detector, has_alt,
                  series, x, active, detected, isolated, peak_rc, peak_psi, offset, last_chunk,
                  r_m, r_c, psi_m)
 
 
 def _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, u_alt, truth,
-             C, cfg, Pd, G0d, G1d, Pi, G0i, G1i, variant, J, J_IS, from_detector, has_alt,
+             C, cfg, Pd, Gd0, Gd1, Pi, Gi0, Gi1, variant, J, J_IS, from_detector, has_alt,
              series, x, active, detected, isolated, peak_rc, peak_psi, offset, last_chunk,
              r_m, r_c, psi_m):  # pragma: no cover - compiled
     """Run ``b`` of :func:`_bank_kernel`, sample by sample."""
@@ -241,13 +241,30 @@ def _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, 
             w0[1] = ap0
             w1[0] = vp1
             w1[1] = ap1
-            for s in range(4):
-                acc = G0d[c, s, m] * up + G0d[c, s, m + 1]
-                for t in range(4):
-                    acc += Pd[c, s, t] * xd[j, t]
-                for t in range(m):
-                    acc += G0d[c, s, t] * w0[t] + G1d[c, s, t] * w1[t]
-                nd[j, s] = acc
+            # The tables are transposed, (T, column, state): the four states of each
+            # column are contiguous, so each update is one vector operation per column, and
+            # each state's sum is taken in the order of the reference (the same bits).
+            z0 = Gd0[c, m, 0] * up + Gd0[c, m + 1, 0]
+            z1 = Gd0[c, m, 1] * up + Gd0[c, m + 1, 1]
+            z2 = Gd0[c, m, 2] * up + Gd0[c, m + 1, 2]
+            z3 = Gd0[c, m, 3] * up + Gd0[c, m + 1, 3]
+            for t in range(4):
+                xt = xd[j, t]
+                z0 += Pd[c, t, 0] * xt
+                z1 += Pd[c, t, 1] * xt
+                z2 += Pd[c, t, 2] * xt
+                z3 += Pd[c, t, 3] * xt
+            for t in range(m):
+                p0 = w0[t]
+                p1 = w1[t]
+                z0 += Gd0[c, t, 0] * p0 + Gd1[c, t, 0] * p1
+                z1 += Gd0[c, t, 1] * p0 + Gd1[c, t, 1] * p1
+                z2 += Gd0[c, t, 2] * p0 + Gd1[c, t, 2] * p1
+                z3 += Gd0[c, t, 3] * p0 + Gd1[c, t, 3] * p1
+            nd[j, 0] = z0
+            nd[j, 1] = z1
+            nd[j, 2] = z2
+            nd[j, 3] = z3
             # Isolators (shared first-order-hold part, own u column).
             w0[0] = vpi0
             w0[1] = api0
@@ -255,17 +272,44 @@ def _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, 
             w1[1] = api1
             ui = u_iso[b, k, j]
             ua = u_alt[b, k, j] if has_alt else 0.0
-            for s in range(4):
-                f = G0i[c, s, m + 1]
-                for t in range(m):
-                    f += G0i[c, s, t] * w0[t] + G1i[c, s, t] * w1[t]
-                acc_i = f + G0i[c, s, m] * ui
-                acc_a = f + G0i[c, s, m] * ua
-                for t in range(4):
-                    acc_i += Pi[c, s, t] * xi[j, t]
-                    acc_a += Pi[c, s, t] * xa[j, t]
-                ni[j, s] = acc_i
-                na[j, s] = acc_a
+            f0 = Gi0[c, m + 1, 0]
+            f1 = Gi0[c, m + 1, 1]
+            f2 = Gi0[c, m + 1, 2]
+            f3 = Gi0[c, m + 1, 3]
+            for t in range(m):
+                p0 = w0[t]
+                p1 = w1[t]
+                f0 += Gi0[c, t, 0] * p0 + Gi1[c, t, 0] * p1
+                f1 += Gi0[c, t, 1] * p0 + Gi1[c, t, 1] * p1
+                f2 += Gi0[c, t, 2] * p0 + Gi1[c, t, 2] * p1
+                f3 += Gi0[c, t, 3] * p0 + Gi1[c, t, 3] * p1
+            i0 = f0 + Gi0[c, m, 0] * ui
+            i1 = f1 + Gi0[c, m, 1] * ui
+            i2 = f2 + Gi0[c, m, 2] * ui
+            i3 = f3 + Gi0[c, m, 3] * ui
+            e0 = f0 + Gi0[c, m, 0] * ua
+            e1 = f1 + Gi0[c, m, 1] * ua
+            e2 = f2 + Gi0[c, m, 2] * ua
+            e3 = f3 + Gi0[c, m, 3] * ua
+            for t in range(4):
+                xt = xi[j, t]
+                yt = xa[j, t]
+                i0 += Pi[c, t, 0] * xt
+                i1 += Pi[c, t, 1] * xt
+                i2 += Pi[c, t, 2] * xt
+                i3 += Pi[c, t, 3] * xt
+                e0 += Pi[c, t, 0] * yt
+                e1 += Pi[c, t, 1] * yt
+                e2 += Pi[c, t, 2] * yt
+                e3 += Pi[c, t, 3] * yt
+            ni[j, 0] = i0
+            ni[j, 1] = i1
+            ni[j, 2] = i2
+            ni[j, 3] = i3
+            na[j, 0] = e0
+            na[j, 1] = e1
+            na[j, 2] = e2
+            na[j, 3] = e3
         for j in range(n):
             for s in range(4):
                 xd[j, s] = nd[j, s]
@@ -310,7 +354,8 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
                 arrays["v_prev"], arrays["a_prev"], arrays["u_rec"], arrays["u_iso"],
                 alt if alt is not None else arrays["u_iso"],
                 truth if truth is not None else np.zeros((1, 1, 1)),
-                np.ascontiguousarray(C, dtype=float), np.asarray(cfg, dtype=np.int64), *tables,
+                np.ascontiguousarray(C, dtype=float), np.asarray(cfg, dtype=np.int64),
+                *(np.ascontiguousarray(np.swapaxes(x, 1, 2)) for x in tables),
                 VARIANT_CODES[variant], float(J), float(J_IS), bool(from_detector), alt is not None,
                 bool(series), state.x, state.active, state.detected, state.isolated, state.peak_rc,
                 state.peak_psi, int(state.offset), bool(last_chunk), *out)
