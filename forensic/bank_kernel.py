@@ -58,32 +58,40 @@ class KernelState:
 
 
 _KERNEL: Any = None
-_prange = range  # numba.prange once compiled
 
 
 def _compiled() -> Callable[..., None]:
     """The numba kernel, compiled (or loaded from the cache) on first use."""
-    global _KERNEL, _one_run, _prange
+    global _KERNEL, _one_run
     if _KERNEL is None:
         import numba
 
         _one_run = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_one_run)
-        _prange = numba.prange
-        _KERNEL = numba.njit(cache=True, nogil=True, fastmath={"contract"}, parallel=True)(_bank_kernel)
+        _KERNEL = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_bank_kernel)
     return _KERNEL
+
+
+def load(hold: bool = False) -> None:
+    """Load the bank's compiled code (and the held-message fill's when ``hold``) now, e.g.
+    before threads share it."""
+    _compiled()
+    if hold:
+        _hold()
 
 
 def _bank_kernel(h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, u_alt, truth,
                  C, cfg, Pd, Gd0, Gd1, Pi, Gi0, Gi1, variant, J, J_IS, from_detector, has_alt,
                  series, x, active, detected, isolated, peak_rc, peak_psi, offset, last_chunk,
                  r_m, r_c, psi_m):  # pragma: no cover - compiled
-    """The recursion, runs in parallel. Arrays (B, K, n) unless said; ``truth`` (B, K, n+1)
+    """The recursion, run after run (without the GIL: threads run blocks of runs,
+    :mod:`forensic.bank_blocks`). Arrays (B, K, n) unless said; ``truth`` (B, K, n+1)
     (``paper-truth``); ``C`` (q, 4); ``cfg`` (B, K, n) table index of step k -> k+1 of
     follower j; tables
-    transposed, (T, 4, 4) and (T, m, 4) with ``m = 4 + q`` (``[c, column, state]``); state arrays as :class:`KernelState`
-    (updated in place); ``r_m``, ``r_c``, ``psi_m`` (B, K, n) outputs when ``series``.
+    transposed, (T, 4, 4) and (T, m, 4) with ``m = 4 + q`` (``[c, column, state]``); state arrays
+    as :class:`KernelState` (updated in place); ``r_m``, ``r_c``, ``psi_m`` (B, K, n)
+    outputs when ``series``.
     """
-    for b in _prange(h.shape[0]):
+    for b in range(h.shape[0]):
         _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, u_alt, truth,
                  C, cfg, Pd, Gd0, Gd1, Pi, Gi0, Gi1, variant, J, J_IS, from_detector, has_alt,
                  series, x, active, detected, isolated, peak_rc, peak_psi, offset, last_chunk,
@@ -324,8 +332,9 @@ def _one_run(b, h, v, a, u_own, present, restart, v_prev, a_prev, u_rec, u_iso, 
 
 def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
                tables: tuple[np.ndarray, ...], variant: str, J: float, J_IS: float,
-               from_detector: bool, state: KernelState, series: bool,
-               last_chunk: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+               from_detector: bool, state: KernelState, series: bool, last_chunk: bool = True,
+               out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
     """Advance the bank over one chunk of samples.
 
     Args:
@@ -339,6 +348,8 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
         series: return ``(r_m, r_c, psi_m)`` (B, K, n), else None.
         last_chunk: False: the chunk's last sample is a look-ahead (the first sample of the
             next chunk): the state is advanced to it, its residuals are left to the next call.
+        out: when ``series``, C-contiguous float arrays (B, K or K-1, n) to write the
+            series into (e.g. a block's rows of a batch's outputs); new arrays if None.
 
     Returns:
         The residual series of the chunk's evaluated samples (B, K or K-1, n), or None.
@@ -349,7 +360,10 @@ def run_kernel(arrays: dict[str, np.ndarray], C: np.ndarray, cfg: np.ndarray,
     truth = arrays.get("truth")
     K_eval = K if last_chunk else K - 1
     shape = (B, K_eval, n) if series else (0, 0, 0)
-    out: tuple[np.ndarray, np.ndarray, np.ndarray] = (np.empty(shape), np.empty(shape), np.empty(shape))
+    if out is None or not series:
+        out = (np.empty(shape), np.empty(shape), np.empty(shape))
+    elif any(x.shape != shape or x.dtype != np.float64 or not x.flags.c_contiguous for x in out):
+        raise ValueError(f"the series outputs must be C-contiguous float64 arrays of shape {shape}")
     _compiled()(h, arrays["v"], arrays["a"], arrays["u_own"], arrays["present"], arrays["restart"],
                 arrays["v_prev"], arrays["a_prev"], arrays["u_rec"], arrays["u_iso"],
                 alt if alt is not None else arrays["u_iso"],
@@ -426,15 +440,19 @@ def _hold_kernel(values, out):  # pragma: no cover - compiled
 _HOLD: Callable[..., None] | None = None
 
 
-def hold_last_runs(values: np.ndarray) -> np.ndarray:
-    """Forward fill of NaN along axis 1 of a (B, K, n) float array with the last non-NaN
-    value (NaN before the first), compiled: values are copied, never computed, so the
-    result is :func:`forensic.observer.hold_last`'s bit for bit (tested)."""
+def _hold() -> Callable[..., None]:
     global _HOLD
     if _HOLD is None:
         import numba
 
         _HOLD = numba.njit(cache=True, nogil=True)(_hold_kernel)
+    return _HOLD
+
+
+def hold_last_runs(values: np.ndarray) -> np.ndarray:
+    """Forward fill of NaN along axis 1 of a (B, K, n) float array with the last non-NaN
+    value (NaN before the first), compiled: values are copied, never computed, so the
+    result is :func:`forensic.observer.hold_last`'s bit for bit (tested)."""
     out = np.empty(values.shape)
-    _HOLD(values, out)
+    _hold()(values, out)
     return out

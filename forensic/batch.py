@@ -32,6 +32,7 @@ from typing import TypeVar
 import numpy as np
 
 from forensic import progress
+from forensic.bank_blocks import bank_threads, set_bank_threads
 from forensic.batch_systems import _MAX_GROUPS, _config_modes, _configurations, _error_step, _error_system
 from forensic.errors import ConfigError
 from forensic.impairment_draws import ImpairmentDraws, control_errors, draw_impairments, jitter_shift
@@ -406,7 +407,12 @@ def map_chunks(
             progress.advance(len(sc))
         return out
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=ctx) as pool:
+    procs = min(workers, len(jobs))
+    # The cores are shared between the worker processes: each bank runs its blocks of runs
+    # on its share of them (forensic/bank_blocks.py).
+    share = max(1, bank_threads() // procs)
+    with ProcessPoolExecutor(max_workers=procs, mp_context=ctx, initializer=set_bank_threads,
+                             initargs=(share,)) as pool:
         futures = [pool.submit(_run_chunk, sc, pr, configs, reducer) for sc, pr in jobs]
         sizes = {f: len(sc) for f, (sc, _) in zip(futures, jobs, strict=True)}
         for f in as_completed(futures):

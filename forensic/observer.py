@@ -276,9 +276,9 @@ def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> Ban
         from forensic.bank_combined import run_combined
 
         return run_combined(inputs, config, series)
-    disc = _Discretizer(config)
-    prep = _prepare(inputs, config, disc.C)
-    return _run_compiled(inputs, config, disc, prep, series)
+    from forensic.bank_blocks import run_compiled
+
+    return run_compiled(inputs, config, series)
 
 
 def run_bank_reference(inputs: BankInputs, config: BankConfig) -> BankOutputs:
@@ -365,30 +365,11 @@ def _kernel_arrays(prep: _Prepared, inputs: BankInputs, config: BankConfig) -> d
     return arrays
 
 
-def _run_compiled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared,
-                  series: bool = True) -> BankOutputs:
-    """The fast path of every observer variant: the compiled recursion of
-    :mod:`forensic.bank_kernel` (the equations of :func:`_run_coupled`, in one pass)."""
-    from forensic.bank_kernel import KernelState, run_kernel
-
-    K, B, n = prep.h.shape
-    cfg, tables = _step_tables(disc, config, np.asarray(inputs.t_s, dtype=float), np.asarray(inputs.mode), n)
-    state = KernelState.empty(B, n)
-    if K:
-        state.x[:] = prep.init(0)[None]
-    out = run_kernel(_kernel_arrays(prep, inputs, config), disc.C, cfg, tables, config.variant,
-                     config.j_ds, config.j_is, config.isolator_start_resolved == "detector", state, series)
-    seen_before = np.zeros_like(prep.present)
-    seen_before[1:] = np.logical_or.accumulate(prep.present[:-1], axis=0)
-    r_m, r_c, psi = out if out is not None else (None, None, None)
-    return BankOutputs(r_m, r_c, psi, _time_major(prep.present), state.detected, state.isolated,
-                       _time_major(prep.restart & seen_before), state.peak_rc, state.peak_psi)
-
-
 def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
     """The general path: observers fed with other observers' estimates (paper variants,
     measured-inputs). One step at a time; estimates enter with a zero-order hold. It runs
-    every observer variant step by step: the reference (test oracle) of :func:`_run_compiled`."""
+    every observer variant step by step: the reference (test oracle) of
+    :func:`forensic.bank_blocks.run_compiled`."""
     K, B, n = prep.h.shape
     t = np.asarray(inputs.t_s, dtype=float)
     dt = np.diff(t)

@@ -115,3 +115,26 @@ def test_map_chunks_is_independent_of_chunking_and_workers() -> None:
         np.testing.assert_allclose(np.concatenate([p[key] for p in parts]), whole[key], rtol=0, atol=1e-9)
     with pytest.raises(ConfigError, match="chunk"):
         map_chunks(scenarios, profiles, configs, reducer, chunk_runs=0)
+
+
+def _bank_threads_of_worker(sim, outputs) -> int:  # noqa: ANN001 - a map_chunks reducer
+    from forensic.bank_blocks import bank_threads
+
+    return bank_threads()
+
+
+def test_worker_processes_share_the_cores_between_their_banks() -> None:
+    from forensic.bank_blocks import bank_threads, set_bank_threads
+
+    sc = replace(BUILTIN_SCENARIOS["paper-v2i-fdi"], duration_s=5.0, rate_hz=10.0)
+    prof = builtin_profile(sc.profile, sc.duration_s)
+    try:
+        set_bank_threads(4)
+        got = map_chunks([sc] * 4, [prof] * 4, {"r": BankConfig()}, _bank_threads_of_worker, chunk_runs=1, workers=2)
+        assert got == [2, 2, 2, 2]
+        set_bank_threads(1)
+        got = map_chunks([sc] * 2, [prof] * 2, {"r": BankConfig()}, _bank_threads_of_worker, chunk_runs=1, workers=2)
+        assert got == [1, 1]
+    finally:
+        set_bank_threads(None)
+    assert bank_threads() >= 1
