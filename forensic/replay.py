@@ -18,6 +18,7 @@ import polars as pl
 
 from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.errors import ConfigError, TraceFormatError
+from forensic.grid_kernel import modes_on_grid, on_grid
 from forensic.model import PlatoonModel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, run_bank
 from forensic.replay_grid import (  # noqa: F401 - re-exported: the grid's public functions
@@ -29,6 +30,8 @@ from forensic.replay_grid import (  # noqa: F401 - re-exported: the grid's publi
     _union_of_times,
     data_grid,
     grid_of,
+    grid_step,
+    mode_parts,
     vehicle_period,
 )
 from forensic.self_calibration import (
@@ -157,24 +160,50 @@ def vehicle_on_grid(rows: pl.DataFrame, t_ns: np.ndarray, gap_ns: int, kind: str
     # values are the samples themselves (interpolation at a node returns the node), its
     # k-th sample is at the k-th grid point.
     every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
-    pos, exact = (None, None) if every_point else _sample_at(tv, t_ns)
-    out["valid"][:] = True if every_point else _supported(tv, t_ns, gap_ns)
-    for name in ("gap_m", "speed_mps", "accel_mps2"):
+    names = ("gap_m", "speed_mps", "accel_mps2")
+    cols = {name: rows[name].to_numpy().astype(float) for name in names}
+    good = {name: ~np.isnan(col) for name, col in cols.items()}
+    complete = {name: bool(g.all()) for name, g in good.items()}
+    pos: np.ndarray | None = None
+    exact: np.ndarray | None = None
+    on: dict[str, np.ndarray] = {}
+    if every_point:
+        out["valid"][:] = True
+    elif tv.size:
+        if "t" not in grid_f:
+            grid_f["t"] = t_ns.astype(float)
+        if "step" not in grid_f and K > 1:
+            grid_f["step"] = np.array(grid_step(t_ns))
+        # One compiled pass: the samples' places, the vehicle's support and the
+        # interpolation of its columns without nulls (their support is the vehicle's).
+        whole = [name for name in names if complete[name]]
+        pos, exact, supported, vals = on_grid(tv, t_ns, grid_f["t"], gap_ns, [cols[name] for name in whole],
+                                              float(grid_f["step"]) if K > 1 else None)
+        out["valid"][:] = supported
+        for name, row in zip(whole, vals, strict=True):
+            row[~supported] = np.nan
+            on[name] = row
+    else:
+        pos, exact = _sample_at(tv, t_ns)
+        out["valid"][:] = _supported(tv, t_ns, gap_ns)
+    for name in names:
         target = out[name]
-        col = rows[name].to_numpy().astype(float)
-        good = ~np.isnan(col)
-        if every_point and good.all():
+        col = cols[name]
+        if every_point and complete[name]:
             target[:] = col
             continue
-        if not good.any():
+        if name in on:
+            target[:] = on[name]
+            continue
+        if not good[name].any():
             continue
         if "t" not in grid_f:
             grid_f["t"] = t_ns.astype(float)
         # Each column is interpolated only between its own present values, so a
         # stretch of nulls (e.g. a headway sensor dropout) is a gap, not a bridge.
-        tg = tv[good]
-        vals = np.interp(grid_f["t"], tg.astype(float), col[good])
-        target[:] = np.where(_supported(tg, t_ns, gap_ns), vals, np.nan)
+        tg = tv[good[name]]
+        vals_g = np.interp(grid_f["t"], tg.astype(float), col[good[name]])
+        target[:] = np.where(_supported(tg, t_ns, gap_ns), vals_g, np.nan)
     rx = feedforward_mps2(rows, kind)
     if pos is None or exact is None:
         out["u_rx"][:] = rx
@@ -232,7 +261,9 @@ def mode_assumed(trace: Trace, default_mode: int | None = None) -> dict[str, Any
     before = int(frame.filter(pl.col("t_ns") < first_t)["t_ns"].n_unique())
     if before == 0:
         return None
-    return assumed_mode(first_t, before, int(known.sort("t_ns")["mode_ref"].to_list()[0]), default_mode)
+    # The first broadcast: the first row (in frame order) at the earliest time, no sort.
+    first_mode = int(known["mode_ref"][int(np.argmin(known["t_ns"].to_numpy()))])
+    return assumed_mode(first_t, before, first_mode, default_mode)
 
 
 def assumed_mode(first_t: int | None, before: int, first_mode: int, default_mode: int | None) -> dict[str, Any] | None:
@@ -264,8 +295,14 @@ def _mode_on_grid(frame: pl.DataFrame, t_ns: np.ndarray, default_mode: int | Non
     """The mode per grid time: the latest ``mode_ref`` at or before it; before the first
     broadcast ``default_mode`` or, without it, the first broadcast's mode (see
     :func:`mode_assumed`, which reports that stretch)."""
-    mt, mv = _first_modes(frame)
-    return modes_at(mt, mv, t_ns, default_mode, trace.path)
+    parts = mode_parts(frame)
+    if parts is None or not any(t.size for t, _ in parts):
+        mt, mv = _first_modes(frame)
+        return modes_at(mt, mv, t_ns, default_mode, trace.path)
+    # modes_at of the merged modes, from each vehicle's own (one compiled pass, no merge).
+    mode, has, first = modes_on_grid(parts, t_ns)
+    fill = default_mode if default_mode is not None else first  # first: there are records
+    return np.where(has, mode, int(fill or 0))
 
 
 def modes_at(mt: np.ndarray, mv: np.ndarray, t_ns: np.ndarray, default_mode: int | None, path: Any) -> np.ndarray:

@@ -143,15 +143,30 @@ def _union_of_times(frame: pl.DataFrame) -> np.ndarray:
     blocks = _vehicle_blocks(frame, ["t_ns"])
     if blocks is None:
         return frame["t_ns"].unique().sort().to_numpy()
-    parts = [(t, t) for t in (rows["t_ns"].to_numpy() for rows in blocks)]
-    return _merge_first(parts)[0]
+    return union_of([rows["t_ns"].to_numpy() for rows in blocks])
+
+
+def union_of(times: list[np.ndarray]) -> np.ndarray:
+    """The sorted union of strictly increasing time arrays, each time once (the times of
+    :func:`_merge_first`): vehicles on one clock cost one comparison each, vehicles on
+    their own (jittered) clocks one sort of all their times."""
+    times = [t for t in times if t.size]
+    if not times:
+        return np.zeros(0, dtype=np.int64)
+    if all(np.array_equal(t, times[0]) for t in times[1:]):
+        return times[0].copy()
+    t_all = np.sort(np.concatenate(times))
+    keep = np.empty(t_all.size, dtype=bool)
+    keep[0] = True
+    np.not_equal(t_all[1:], t_all[:-1], out=keep[1:])
+    return t_all[keep]
 
 
 def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
     """The times with a recorded ``mode_ref`` (sorted, each once) and, at each, the first
     row's mode in frame order: ``(t_ns (M,), mode (M,) int64)``."""
-    blocks = _vehicle_blocks(frame, ["t_ns", "mode_ref"])
-    if blocks is None:
+    parts = mode_parts(frame)
+    if parts is None:
         modes = (
             frame.select("t_ns", "mode_ref").filter(pl.col("mode_ref").is_not_null())
             .group_by("t_ns")
@@ -159,11 +174,20 @@ def _first_modes(frame: pl.DataFrame) -> tuple[np.ndarray, np.ndarray]:
             .sort("t_ns")
         )
         return modes["t_ns"].to_numpy(), modes["mode_ref"].to_numpy().astype(np.int64)
+    return _merge_first(parts)
+
+
+def mode_parts(frame: pl.DataFrame) -> list[tuple[np.ndarray, np.ndarray]] | None:
+    """Each vehicle's times with a recorded ``mode_ref`` and those modes, in frame order
+    (None: a frame not grouped by vehicle in time order, see :func:`_vehicle_blocks`)."""
+    blocks = _vehicle_blocks(frame, ["t_ns", "mode_ref"])
+    if blocks is None:
+        return None
     parts = []
     for rows in blocks:
-        known = rows.filter(pl.col("mode_ref").is_not_null())
+        known = rows if rows["mode_ref"].null_count() == 0 else rows.filter(pl.col("mode_ref").is_not_null())
         parts.append((known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64)))
-    return _merge_first(parts)
+    return parts
 
 
 def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +210,11 @@ def _sample_at(t_samples: np.ndarray, t_grid: np.ndarray) -> tuple[np.ndarray, n
         pos[near] = np.arange(t_samples.size)  # the later sample wins a shared point
         exact[near] = True
     return pos, exact
+
+
+def grid_step(t_grid: np.ndarray) -> float:
+    """The median step of the grid (the regular grid's period), ns."""
+    return float(np.median(np.diff(t_grid)))
 
 
 def _supported(t_samples: np.ndarray, t_grid: np.ndarray, gap_ns: int) -> np.ndarray:
