@@ -9,9 +9,11 @@ Prints:
       peak RSS of the replay process (os.wait4), beside the plain per-vehicle, per-step
       Python loop with exact discretisation (`naive_bank`) on the first minutes of the same
       trace; target (issue 13) >= 50x, under 1 GB;
-  (b) a log with +-5 ms stamp jitter against the same log without jitter (one-minute
-      12-vehicle 10 Hz paper-v2x-mixed drive): replay time (median of repeats, in this
-      process) and verdicts; target within 10 %, the same verdicts;
+  (b) a log with +-5 ms stamp jitter against the same log without jitter (12-vehicle 10 Hz
+      paper-v2x-mixed drives): the replay in this process of a one-minute and a ten-minute
+      log (wall and CPU, medians of repeats) with the verdicts, and whole-process
+      `forensic replay --variant recovered-control` of a one-hour log; target within 10 %,
+      the same verdicts;
   (c) the batched bank: 720 runs of 60 s at 100 Hz (12 vehicles), flags and peaks only,
       with series, and split between 2 processes, beside the naive loop; target 30 M
       vehicle-steps/s;
@@ -48,7 +50,7 @@ from forensic.replay_stream import stream_reason  # noqa: E402
 from forensic.scenarios import BUILTIN_SCENARIOS  # noqa: E402
 from forensic.self_calibration import SelfCalibrationOptions  # noqa: E402
 from forensic.simulator import simulate  # noqa: E402
-from forensic.trace import read_trace  # noqa: E402
+from forensic.trace import read_trace, write_trace  # noqa: E402
 
 FORENSIC = [str(Path(sys.executable).with_name("forensic"))]  # the installed command
 
@@ -220,33 +222,71 @@ def long_trace(duration_s: float, tmp: Path) -> None:
             print(f"      findings and residual file identical to the whole-log replay's: {_same_findings(whole_out, out)}")
 
 
-def jitter(repeats: int = 11) -> None:
-    print("(b) +-5 ms stamp jitter against the same log without jitter (paper-v2x-mixed, 60 s, 10 Hz)")
-    sc = BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=60.0, rate_hz=10.0)
-    profile = builtin_profile(sc.profile, sc.duration_s)
+def _jitter_traces(duration_s: float):
     from dataclasses import replace
 
+    sc = BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=duration_s, rate_hz=10.0)
+    profile = builtin_profile(sc.profile, sc.duration_s)
     plain = simulate(sc, profile, seed=0)
     jittered = simulate(replace(sc, impairments=replace(sc.impairments, jitter_s=0.005)), profile, seed=0)
-    traces = {"no jitter": plain, "+-5 ms jitter": jittered}
-    times: dict[str, list[float]] = {name: [] for name in traces}
-    results = {}
-    for _ in range(repeats):  # interleaved, so that the load of the machine hits both alike
-        for name, trace in traces.items():
-            t0 = time.perf_counter()
-            results[name] = replay(trace, ob.BankConfig())
-            times[name].append(time.perf_counter() - t0)
-    rows = {}
-    for name, res in results.items():
-        verdicts = (res.outputs.detected_k[0] >= 0).tolist(), (res.outputs.isolated_k[0] >= 0).tolist()
-        grid = res.thresholds_source["grid"]
-        rows[name] = (float(np.median(times[name])), verdicts, grid)
-        print(f"    {name:14s}: replay {rows[name][0] * 1e3:.0f} ms (median of {repeats}), grid {grid['kind']} "
-              f"{grid['points']} points; V2X {np.flatnonzero(verdicts[0]) + 1}, V2I {np.flatnonzero(verdicts[1]) + 1}")
-    ratio = rows["+-5 ms jitter"][0] / rows["no jitter"][0]
-    same = rows["+-5 ms jitter"][1] == rows["no jitter"][1]
-    print(f"    jittered / plain time: {ratio:.2f}; same verdicts: {same}; target within 10 %: "
-          f"{'met' if ratio <= 1.1 and same else 'NOT met'}")
+    return {"no jitter": plain, "+-5 ms jitter": jittered}
+
+
+def _verdicts(res) -> tuple[list[bool], list[bool]]:
+    return (res.outputs.detected_k[0] >= 0).tolist(), (res.outputs.isolated_k[0] >= 0).tolist()
+
+
+def jitter(tmp: Path, repeats: int = 15, process_s: float = 3600.0, process_repeats: int = 3) -> None:
+    print("(b) +-5 ms stamp jitter against the same log without jitter (paper-v2x-mixed, 12 vehicles, 10 Hz)")
+    for duration_s in (60.0, 600.0):
+        traces = _jitter_traces(duration_s)
+        times: dict[str, list[float]] = {name: [] for name in traces}
+        cpu: dict[str, list[float]] = {name: [] for name in traces}
+        results = {name: replay(trace, ob.BankConfig()) for name, trace in traces.items()}  # warm
+        for _ in range(repeats):  # interleaved, so that the load of the machine hits both alike
+            for name, trace in traces.items():
+                t0, c0 = time.perf_counter(), time.process_time()
+                results[name] = replay(trace, ob.BankConfig())
+                times[name].append(time.perf_counter() - t0)
+                cpu[name].append(time.process_time() - c0)
+        rows = {}
+        for name, res in results.items():
+            verdicts = _verdicts(res)
+            grid = res.thresholds_source["grid"]
+            rows[name] = (float(np.median(times[name])), float(np.median(cpu[name])), verdicts)
+            print(f"    {duration_s:4.0f} s log, {name:14s}: replay (in process) {rows[name][0] * 1e3:.1f} ms wall, "
+                  f"{rows[name][1] * 1e3:.1f} ms CPU (medians of {repeats}), grid {grid['kind']} {grid['points']} "
+                  f"points; V2X {np.flatnonzero(verdicts[0]) + 1}, V2I {np.flatnonzero(verdicts[1]) + 1}")
+        ratio = rows["+-5 ms jitter"][0] / rows["no jitter"][0]
+        ratio_cpu = rows["+-5 ms jitter"][1] / rows["no jitter"][1]
+        same = rows["+-5 ms jitter"][2] == rows["no jitter"][2]
+        print(f"      jittered / plain: {ratio:.2f} wall, {ratio_cpu:.2f} CPU; same verdicts: {same}; target within "
+              f"10 %: {'met' if max(ratio, ratio_cpu) <= 1.1 and same else 'NOT met'}; {_load()}")
+    # Whole process, a longer log: `forensic replay` of the trace file (streamed).
+    paths = {}
+    for name, trace in _jitter_traces(process_s).items():
+        paths[name] = tmp / f"jitter-{len(paths)}.parquet"
+        write_trace(trace, paths[name])
+    walls: dict[str, list[float]] = {name: [] for name in paths}
+    cpus: dict[str, list[float]] = {name: [] for name in paths}
+    docs = {}
+    for r in range(process_repeats):
+        for name, path in paths.items():
+            out = tmp / "jitter" / f"{r}-{path.stem}.json"
+            wall, cpu_s, _, _ = _timed_process([*FORENSIC, "replay", str(path), "--variant", "recovered-control",
+                                                "--out", str(out)])
+            walls[name].append(wall)
+            cpus[name].append(cpu_s)
+            docs[name] = json.loads(out.read_text())["summary"]
+    for name in paths:
+        print(f"    {process_s / 3600:g} h log, {name:14s}: whole-process `forensic replay --variant recovered-control` "
+              f"{np.median(walls[name]):.2f} s wall, {np.median(cpus[name]):.2f} s CPU (medians of {process_repeats}); "
+              f"V2X detected {docs[name]['v2x_detected']}")
+    ratio = float(np.median(walls["+-5 ms jitter"]) / np.median(walls["no jitter"]))
+    ratio_cpu = float(np.median(cpus["+-5 ms jitter"]) / np.median(cpus["no jitter"]))
+    same = docs["+-5 ms jitter"]["v2x_detected"] == docs["no jitter"]["v2x_detected"]
+    print(f"      jittered / plain: {ratio:.2f} wall, {ratio_cpu:.2f} CPU; same detections: {same}; target within "
+          f"10 %: {'met' if max(ratio, ratio_cpu) <= 1.1 and same else 'NOT met'}; {_load()}")
 
 
 def _inputs_for(name: str, duration_s: float, rate_hz: float, seeds: range) -> ob.BankInputs:
@@ -350,7 +390,7 @@ def main() -> None:
         if "a" not in skip:
             long_trace(args.duration, tmp)
         if "b" not in skip:
-            jitter()
+            jitter(tmp)
         if "c" not in skip:
             batch(args.runs, args.chunk)
         if "d" not in skip:

@@ -56,7 +56,7 @@ class WholeLog:
 
 def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
                       valid: np.ndarray | None = None, axis: int = 0,
-                      whole: WholeLog | None = None) -> np.ndarray:
+                      whole: WholeLog | None = None, compiled: bool = True) -> np.ndarray:
     """The control a vehicle applied, from its measured acceleration: ``u = a + Sigma da/dt``.
 
     Args:
@@ -68,6 +68,8 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
         whole: for a chunk of a longer log (a streamed replay), what the whole log decides:
             whether its steps are uniform (then its first step), and whether every sample
             is present; the chunk is then computed with the whole log's formulas.
+        compiled: (B, K, n+1) arrays with time on axis 1 take the compiled pass of
+            :mod:`forensic.recovered_kernel` (the same values); False: numpy's passes.
 
     Returns:
         Control in m/s^2, same shape (0 where absent). ``da/dt`` by central differences
@@ -78,8 +80,21 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
 
     ok = np.isfinite(accel_mps2) if valid is None else valid & np.isfinite(accel_mps2)
     all_ok = bool(ok.all()) if whole is None else whole.all_present
-    a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
     K = t_s.size
+    if (compiled and K >= 2 and accel_mps2.ndim == 3 and axis == 1 and accel_mps2.dtype == np.float64
+            and np.shape(sigma_s) in ((), (accel_mps2.shape[2],))):
+        # The bank's (B, K, n+1) arrays: the same formulas in one compiled pass.
+        from forensic.recovered_kernel import recovered_runs
+
+        gaps = np.diff(t_s)
+        if whole is None:
+            flat = bool(np.max(np.abs(gaps - gaps[0])) <= 1e-9 * gaps[0])
+            first_step = float(gaps[0])
+        else:
+            flat, first_step = whole.uniform, whole.step0
+        return recovered_runs(np.ascontiguousarray(accel_mps2), np.ascontiguousarray(ok), np.asarray(t_s, dtype=float),
+                              sigma_s, flat, first_step, all_ok)
+    a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
     if K < 2:
         return np.copy(a)
     shape = [1] * a.ndim
