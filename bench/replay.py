@@ -43,6 +43,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from forensic import observer as ob  # noqa: E402
+from forensic.bank_blocks import bank_threads  # noqa: E402
 from forensic.memory import reuse_freed_memory  # noqa: E402
 from forensic.profiles import builtin_profile  # noqa: E402
 from forensic.replay import replay, trace_to_inputs  # noqa: E402
@@ -309,7 +310,7 @@ def _take(inputs: ob.BankInputs, runs: int) -> ob.BankInputs:
                          inputs.u_rx_mps2[:runs], inputs.mode[:runs], inputs.valid[:runs])
 
 
-def _parallel_worker(args: tuple) -> tuple[float, float, int]:
+def _parallel_worker(args: tuple) -> tuple[float, float, int, float]:
     """One worker of the 2-process batch: build its runs (not timed), wait, bank them."""
     barrier, runs, chunk = args
     reuse_freed_memory()
@@ -319,13 +320,13 @@ def _parallel_worker(args: tuple) -> tuple[float, float, int]:
     config = ob.BankConfig()
     ob.run_bank(_take(part, 1), config, series=False)  # load the compiled code before the start
     barrier.wait()
-    start = time.time()
+    start, c0 = time.time(), time.process_time()
     done = 0
     while done < runs:
         take = min(chunk, runs - done)
         ob.run_bank(part if take == chunk else _take(part, take), config, series=False)
         done += take
-    return start, time.time(), runs * part.shape[1] * part.shape[2]
+    return start, time.time(), runs * part.shape[1] * part.shape[2], time.process_time() - c0
 
 
 def batch(runs: int, chunk_runs: int) -> None:
@@ -339,15 +340,16 @@ def batch(runs: int, chunk_runs: int) -> None:
     rates = {}
     for series in (False, True):
         done = 0
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         while done < runs:
             take = min(Bc, runs - done)
             ob.run_bank(chunk if take == Bc else _take(chunk, take), config, series=series)
             done += take
-        dt = time.perf_counter() - t0
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
         rates[series] = steps / dt
         what = "with full residual series" if series else "flags and peaks (Monte Carlo)"
-        print(f"    one process, {what}: {steps} vehicle-steps in {dt:.2f} s = {rates[series] / 1e6:.1f} M/s")
+        print(f"    one process ({bank_threads()} bank threads), {what}: {steps} vehicle-steps in {dt:.2f} s = "
+              f"{rates[series] / 1e6:.1f} M/s ({cpu:.2f} s CPU: {steps / cpu / 1e6:.1f} M per CPU-second)")
     best = rates[False]
     workers = min(2, os.cpu_count() or 1)
     if workers > 1:
@@ -357,10 +359,11 @@ def batch(runs: int, chunk_runs: int) -> None:
             share = [runs // workers + (1 if w < runs % workers else 0) for w in range(workers)]
             with ctx.Pool(workers) as pool:
                 spans = pool.map(_parallel_worker, [(barrier, r, min(Bc, r)) for r in share])
-        wall = max(e for _, e, _ in spans) - min(s for s, _, _ in spans)
-        par = sum(x for _, _, x in spans) / wall
-        print(f"    {workers} processes, flags and peaks: {sum(x for _, _, x in spans)} vehicle-steps in "
-              f"{wall:.2f} s = {par / 1e6:.1f} M/s")
+        wall = max(e for _, e, _, _ in spans) - min(s for s, _, _, _ in spans)
+        par = sum(x for _, _, x, _ in spans) / wall
+        cpu = sum(c for _, _, _, c in spans)
+        print(f"    {workers} processes (1 bank thread each), flags and peaks: {sum(x for _, _, x, _ in spans)} "
+              f"vehicle-steps in {wall:.2f} s = {par / 1e6:.1f} M/s ({cpu:.2f} s CPU)")
         best = max(best, par)
     naive = _naive_rate(_take(base, 1), config, K)
     print(f"    best / plain loop: {best / naive:.0f}x; target >= 30 M vehicle-steps/s: "

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import datetime as _dt
-import json
 import os
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +16,18 @@ import polars as pl
 from forensic import __version__
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
+from forensic.residual_file import (  # noqa: F401 - re-exported: the residual file's writer
+    NON_NULL_COLUMNS,
+    RESIDUALS_KEY,
+    ROW_GROUP_ROWS,
+    SORTED_BY,
+    _residual_pieces,
+    _series,
+    residual_frame,
+    residual_tables,
+    write_residual_pieces,
+    write_residuals,
+)
 from forensic.trace import SPEED_COMMAND_TIME_S, Trace, payload_of, summarize
 from forensic.trace_values import Warning as TraceWarning
 from forensic.trace_values import ns_to_s
@@ -24,7 +35,6 @@ from forensic.verdict import NO_MODE_CODE, NO_V2V_CODE, decide
 
 FINDINGS_FORMAT = "forensic.findings/1"
 RESIDUALS_FORMAT = "forensic.residuals/1"
-RESIDUALS_KEY = "forensic.residuals"
 
 
 #: Tolerance of "at or after the flag time" (times in findings are rounded to 1 us), s.
@@ -356,112 +366,6 @@ def _not_evaluated_events(t_s: np.ndarray, valid: np.ndarray, own: np.ndarray, p
     return events
 
 
-#: Residual columns that are never null (declared non-nullable in the Parquet schema).
-NON_NULL_COLUMNS = ("t_ns", "t_s", "vehicle", "vehicle_id", "v2x_flag", "v2i_flag", "mode_ref", "valid")
-#: The residual series' declared sort order.
-SORTED_BY = ("vehicle", "t_ns")
-
-
-def _series(result: ReplayResult) -> tuple[np.ndarray, np.ndarray]:
-    """``(r_c, psi_m)``, each (1, K, n): a replay always keeps its series.
-
-    Raises:
-        ValueError: the replay was run without series (a programming error).
-    """
-    out = result.outputs
-    if out.r_c is None or out.psi_m is None:
-        raise ValueError("findings need the residual series; replay with series kept")
-    return out.r_c, out.psi_m
-
-
-#: Rows per row group of the residual file: the series is built and written one row group
-#: at a time, so writing it needs memory for one group, not for the whole table.
-ROW_GROUP_ROWS = 1 << 20
-
-
-def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS) -> Iterator[pl.DataFrame]:
-    """The residual series in file order (follower, then time), at most ``rows`` rows a piece."""
-    out = result.outputs
-    cfg = result.config
-    r_c_all, psi_all = _series(result)
-    K, n = r_c_all.shape[1], r_c_all.shape[2]
-    t_s = result.inputs.t_s
-    mode = result.inputs.mode[0].astype(np.int8)
-    step = max(1, min(K, rows))
-    for j in range(n):
-        vid = str(result.vehicle_ids[j + 1])
-        for k0 in range(0, K, step):
-            k1 = min(k0 + step, K)
-            r_c = r_c_all[0, k0:k1, j]
-            psi = psi_all[0, k0:k1, j]
-            frame = pl.DataFrame({
-                "t_ns": result.t_ns[k0:k1],
-                "t_s": t_s[k0:k1],
-                "vehicle": np.full(k1 - k0, j + 1, dtype=np.int16),
-                "r_m": out.r_m[0, k0:k1, j] if out.r_m is not None else np.full(k1 - k0, np.nan),
-                "r_c": r_c,
-                "psi_m": psi,
-                "v2x_flag": np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds,
-                "v2i_flag": np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is,
-                "mode_ref": mode[k0:k1],
-                "valid": np.asarray(out.valid[0, k0:k1, j], dtype=bool),
-            }).with_columns(pl.repeat(vid, k1 - k0, dtype=pl.String).alias("vehicle_id"))
-            if out.deviation_mps2 is not None:
-                frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0, k0:k1, j]).fill_nan(None))
-            yield frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
-                                     pl.col("psi_m").fill_nan(None))
-
-
-def residual_frame(result: ReplayResult) -> pl.DataFrame:
-    """The residual series (docs/findings-format.md), one row per (follower, sample).
-
-    Sorted by ``(vehicle, t_ns)``; ``vehicle_id`` is the follower's id as in the trace.
-    """
-    return pl.concat(list(_residual_pieces(result)))
-
-
-def write_residuals(frame: pl.DataFrame, path: str | os.PathLike[str], meta: dict[str, Any]) -> Path:
-    """Write the residual series as Parquet (zstd): non-null columns declared non-nullable,
-    the sort order ``(vehicle, t_ns)`` declared, ``meta`` under ``forensic.residuals``.
-
-    Raises:
-        ValueError: a column declared non-null holds a null (a bug, never input).
-    """
-    return write_residual_pieces([frame], path, meta)
-
-
-def write_residual_pieces(pieces: Iterable[pl.DataFrame], path: str | os.PathLike[str],
-                          meta: dict[str, Any]) -> Path:
-    """:func:`write_residuals` from pieces of the series in file order, one row group at a
-    time (pyarrow's ``ParquetWriter``): memory for one piece, not for the whole series.
-
-    Raises:
-        ValueError: a column declared non-null holds a null (a bug, never input).
-    """
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    out = Path(path)
-    writer = None
-    try:
-        for piece in pieces:
-            table = piece.to_arrow()
-            fields = [f.with_nullable(f.name not in NON_NULL_COLUMNS) for f in table.schema]
-            schema = pa.schema(fields, metadata={RESIDUALS_KEY.encode(): json.dumps(meta, sort_keys=True).encode()})
-            for name in NON_NULL_COLUMNS:
-                if table.column(name).null_count:
-                    raise ValueError(f"residual column {name} holds nulls")
-            table = pa.Table.from_arrays(table.columns, schema=schema)
-            if writer is None:
-                sorting = [pq.SortingColumn(table.schema.get_field_index(c)) for c in SORTED_BY]
-                writer = pq.ParquetWriter(out, table.schema, compression="zstd", sorting_columns=sorting)
-            writer.write_table(table)
-    finally:
-        if writer is not None:
-            writer.close()
-    return out
-
-
 def write_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: str | os.PathLike[str] | None,
                    out_path: str | os.PathLike[str],
                    extra_inputs: list[tuple[str, str | os.PathLike[str] | None]] | None = None,
@@ -494,7 +398,7 @@ def write_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
     # The residual file is written (pyarrow, outside the interpreter lock) while the findings
     # are built from the same arrays; its hash is taken once it is complete.
     with ThreadPoolExecutor(max_workers=1) as writer:
-        written = writer.submit(write_residual_pieces, _residual_pieces(result), res_path, meta)
+        written = writer.submit(write_residual_pieces, residual_tables(result), res_path, meta)
         doc = build_findings(result, trace, trace_path, None, trace_sha256=trace_sha256)
         written.result()
     doc["residuals"] = {"path": res_path.name, "sha256": sha256_file(res_path)}

@@ -36,6 +36,7 @@ import polars as pl
 from forensic.control_residual import robust_sigma
 from forensic.errors import ConfigError
 from forensic.impairments import CLEAN, Impairments, with_fields
+from forensic.noise_estimation import _D3_GAIN, _MAD_TO_SIGMA
 from forensic.trace_values import NS_PER_S
 
 #: Threshold policies: ``auto`` (calibrate when the log is noisier than the clean limits),
@@ -142,11 +143,11 @@ def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
     k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(dt / period), 1.0))])  # missing samples skip
     rel = (t_ns - t_ns[0]) / NS_PER_S
     dev = rel - np.polyval(np.polyfit(k, rel, 1), k)
-    out["jitter"] = float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev)))  # uniform half-width
-    cols = {c: rows[c].cast(pl.Float64).fill_null(np.nan).to_numpy() for c in ("gap_m", "speed_mps", "accel_mps2")}
+    out["jitter"] = float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev), overwrite_input=True))  # uniform half-width
+    cols = {c: _floats(rows[c]) for c in ("gap_m", "speed_mps", "accel_mps2")}
     for c, x in cols.items():
         if np.isfinite(x).sum() >= 12:
-            out["sigma"][c] = float(robust_sigma(x[None, :])[0])
+            out["sigma"][c] = _robust_sigma_1d(x)
     v, a = cols["speed_mps"], cols["accel_mps2"]
     ok = np.isfinite(v) & np.isfinite(a)
     if ok.sum() > 20:
@@ -154,8 +155,7 @@ def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
         span = t[-1] - t[0]
         if span > 2.0:
             out["bias"] = float((np.trapezoid(a[ok], t) - (v[ok][-1] - v[ok][0])) / span)
-    rx = rows["v2v_u_rx_mps2"].cast(pl.Float64).fill_null(np.nan).to_numpy() if "v2v_u_rx_mps2" in rows.columns \
-        else np.full(t_ns.size, np.nan)
+    rx = _floats(rows["v2v_u_rx_mps2"]) if "v2v_u_rx_mps2" in rows.columns else np.full(t_ns.size, np.nan)
     present = np.isfinite(rx)
     if present.sum() > 10:
         after = present[int(np.argmax(present)):]
@@ -165,6 +165,26 @@ def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
         if lengths.size:
             out["burst"] = float(lengths.mean()) * period
     return out
+
+
+def _floats(column: pl.Series) -> np.ndarray:
+    """The column as float64 with NaN for nulls (no copy for a float64 column without nulls)."""
+    if column.dtype == pl.Float64 and column.null_count() == 0:
+        return column.to_numpy()
+    return column.cast(pl.Float64).fill_null(np.nan).to_numpy()
+
+
+def _robust_sigma_1d(x: np.ndarray) -> float:
+    """``robust_sigma(x[None, :])[0]``, the same value: without NaN in a long series the
+    medians are taken in place of the temporaries (numpy's nanmedian then takes the same
+    ``np.median`` of a copy)."""
+    d3 = np.diff(x, n=3)
+    if d3.size < 600 or bool(np.isnan(d3).any()):  # short or with gaps: nanmedian's own paths
+        return float(robust_sigma(x[None, :])[0])
+    med = np.median(d3)
+    d3 -= med
+    mad = np.median(np.abs(d3, out=d3), overwrite_input=True)
+    return float(mad * _MAD_TO_SIGMA / _D3_GAIN)
 
 
 def impairments_from(parts: list[dict[str, Any] | None],

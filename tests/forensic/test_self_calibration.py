@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+import polars as pl
 import pytest
 
 from forensic.attacks import Attack
@@ -164,3 +165,19 @@ def test_evaluate_cli_threshold_policy(tmp_path) -> None:
     assert grade["thresholds"]["recovered-control"]["J_DS"] > 1.0
     bad = CliRunner().invoke(app, ["evaluate", "--threshold-policy", "sometimes"])
     assert bad.exit_code == 2
+
+
+def test_one_series_noise_is_robust_sigmas_bit_for_bit() -> None:
+    from forensic.noise_estimation import robust_sigma
+    from forensic.self_calibration import _floats, _robust_sigma_1d
+
+    rng = np.random.default_rng(4)
+    for size in (40, 599, 603, 5000, 50_001):
+        x = np.cumsum(rng.normal(size=size)) * 0.01 + rng.normal(size=size) * 0.003
+        assert _robust_sigma_1d(x) == float(robust_sigma(x[None, :])[0])
+        x[size // 3] = np.nan
+        assert _robust_sigma_1d(x) == float(robust_sigma(x[None, :])[0])
+    col = pl.Series("a", [1.0, None, 3.0])
+    np.testing.assert_array_equal(_floats(col), [1.0, np.nan, 3.0])
+    np.testing.assert_array_equal(_floats(pl.Series("b", [1, 2], dtype=pl.Int32)), [1.0, 2.0])
+    np.testing.assert_array_equal(_floats(pl.Series("c", [0.5, 2.0])), [0.5, 2.0])
