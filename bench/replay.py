@@ -43,7 +43,6 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 
 from forensic import observer as ob  # noqa: E402
-from forensic.bank_blocks import bank_threads  # noqa: E402
 from forensic.memory import reuse_freed_memory  # noqa: E402
 from forensic.profiles import builtin_profile  # noqa: E402
 from forensic.replay import replay, trace_to_inputs  # noqa: E402
@@ -330,6 +329,8 @@ def _parallel_worker(args: tuple) -> tuple[float, float, int, float]:
 
 
 def batch(runs: int, chunk_runs: int) -> None:
+    from forensic.bank_blocks import bank_threads
+
     print(f"(c) batched bank: {runs} runs, 60 s at 100 Hz, 12 vehicles (paper-v2x-mixed, 12 seeds tiled)")
     config = ob.BankConfig()
     base = _inputs_for("paper-v2x-mixed", 60.0, 100.0, range(12))
