@@ -72,8 +72,8 @@ from forensic.sequential_test import (
 )
 from forensic.state_filter import StateVariableFilter, filter_signals
 
-__all__ = ["ControlResidualResult", "LawCoefficients", "NoiseEstimate", "NoiseOptions", "StateVariableFilter",
-           "blend_weights", "control_residuals", "estimate_noise", "kinematic_disturbance", "law_coefficients",
+__all__ = ["BatchFlags", "ControlResidualResult", "LawCoefficients", "NoiseEstimate", "NoiseOptions", "StateVariableFilter",
+           "batch_flags", "blend_weights", "control_residuals", "estimate_noise", "kinematic_disturbance", "law_coefficients",
            "robust_sigma", "upcrossing_threshold"]
 
 #: The slow disturbance assumed for a log whose followers are too few or too short to show
@@ -131,7 +131,46 @@ def _comb(X: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.einsum("kjbn,jbn->kbn", X, w)
 
 
-def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
+@dataclass(frozen=True)
+class BatchFlags:
+    """What :func:`control_residuals` decides from the whole batch, not per run: given to
+    each block of a batch cut by runs (:mod:`forensic.control_segments`), every block's
+    values are then those of one pass over the whole batch, bit for bit.
+
+    Attributes:
+        valid: every vehicle's kinematics are valid at every grid time.
+        senders: the same for every sender (the leader and followers 1..n-1).
+        present: every follower's and its predecessor's data are present everywhere.
+        missing: some follower misses a V2V message somewhere.
+    """
+
+    valid: bool
+    senders: bool
+    present: bool
+    missing: bool
+
+
+def batch_flags(inputs: Any) -> BatchFlags:
+    """The :class:`BatchFlags` of ``inputs`` (:class:`forensic.observer.BankInputs`)."""
+    valid = inputs.valid & np.isfinite(inputs.speed_mps) & np.isfinite(inputs.accel_mps2)
+    present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(inputs.gap_m[:, :, 1:])
+    return BatchFlags(bool(valid.all()), bool(valid[:, :, :-1].all()), bool(present.all()),
+                      bool(np.isnan(inputs.u_rx_mps2[:, :, 1:]).any()))
+
+
+def _whole_log(t: np.ndarray, all_present: bool, missing: bool) -> Any:
+    """The decisions of :func:`forensic.observer.recovered_control` for a batch's flags
+    (None on a grid too short to have a step)."""
+    from forensic.observer import WholeLog
+
+    if t.size < 2:
+        return None
+    steps = np.diff(t)
+    uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
+    return WholeLog(uniform, float(steps[0]), all_present, missing)
+
+
+def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None) -> ControlResidualResult:
     """Equation errors of every follower of every run, with their thresholds.
 
     One residual per filter time constant (``NoiseOptions.filter_tau_s``), each against its
@@ -141,6 +180,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     Args:
         inputs: :class:`forensic.observer.BankInputs` ((B, K, n+1) arrays on one grid).
         config: :class:`forensic.observer.BankConfig` (model, gap, loss policy, noise options).
+        flags: what the whole batch decides, when ``inputs`` are a block of its runs
+            (default: ``inputs``'s own, :func:`batch_flags`).
 
     Returns:
         The residuals and thresholds (see :class:`ControlResidualResult`); the
@@ -164,6 +205,9 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     if not opts.noise_in_loop:
         accel = accel_true
     present = valid[:, :, 1:] & valid[:, :, :-1] & np.isfinite(gap[:, :, 1:])
+    if flags is None:
+        flags = BatchFlags(bool(valid.all()), bool(valid[:, :, :-1].all()), bool(present.all()),
+                           bool(np.isnan(inputs.u_rx_mps2[:, :, 1:]).any()))
     long_step = np.concatenate([[False], np.diff(t) > config.gap_s]) if K else np.zeros(0, bool)
     restart = present.copy()
     restart[:, 1:] &= ~present[:, :-1] | long_step[None, 1:, None]
@@ -171,7 +215,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     # The control received (isolators), held or dropped while messages are missing; before
     # the first message, the control recovered from the predecessor's acceleration.
     sig = model.engine_time_constant_s
-    u_rec = recovered_control(np.nan_to_num(accel), t, sig, valid, axis=1)[:, :, :-1]
+    u_rec = recovered_control(np.nan_to_num(accel), t, sig, valid, axis=1,
+                              whole=_whole_log(t, flags.valid, flags.missing))[:, :, :-1]
     u_rec[:, :, 0] = np.nan_to_num(accel[:, :, 0])  # the leader's u_0 = a_0 (paper)
     rx = inputs.u_rx_mps2[:, :, 1:]
     missing = np.isnan(rx)
@@ -180,13 +225,13 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     held = np.where(before_first, u_rec, held)
     dropped = np.where(before_first, u_rec, np.where(missing, 0.0, rx))
     received = {"hold": [held], "drop": [dropped], "either": [held, dropped]}[config.v2v_loss_resolved]
-    if not missing.any():
+    if not flags.missing:
         received = [held]
     pred_speed = speed[:, :, :-1] if opts.noise_in_loop else speed[:, :, :-1] - rel_bias[:, None, :]
     own = [gap[:, :, 1:], speed[:, :, 1:], pred_speed]
     steps = np.diff(t)
     uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0])  # to the ns
-    simple = uniform and bool(present.all())
+    simple = uniform and flags.present
     dt_med = float(np.median(steps)) if K > 1 else 0.1
     modes = np.asarray(inputs.mode)  # (B, K)
     change = np.zeros((B, K), dtype=bool)
@@ -423,9 +468,11 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         if payload == "control":
             lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
         a_send = np.nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
-        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1) - a_send  # da/dt
+        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1,
+                                  whole=_whole_log(t, flags.senders, flags.missing)) - a_send  # da/dt
         link = link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1],
-                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts)
+                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts,
+                          all_present=flags.present)
         for extra in (link.content_ratio, link.outage_ratio):
             if extra is not None:
                 statistic = np.fmax(statistic, extra)

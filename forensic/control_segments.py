@@ -9,6 +9,11 @@ processed as a log of its own, starting ``segment_overlap_s`` earlier so that it
 baseline and estimates are settled when its first sample is tested, and the results are
 put end to end. Memory is bounded by a segment and the outputs (``K x B x n`` arrays).
 
+A batch of many runs (a campaign's chunk) is cut the other way, into blocks of
+:data:`BLOCK_RUNS` runs (:func:`run_noise_aware`): each block is processed alone with what
+the whole batch decides (:class:`forensic.control_residual.BatchFlags`), so its values are
+those of one pass bit for bit, and only the bank's outputs are kept for the whole batch.
+
 Findings of a segmented log report the **noisiest** segment's noise at the top level (the
 one whose smallest detectable discrepancy is largest: what a warning about the log's noise
 must cite) and every segment's under ``segments`` (``start_s``, ``end_s``, its report).
@@ -16,14 +21,21 @@ must cite) and every segment's under ``segments`` (``start_s``, ``end_s``, its r
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
-from forensic.control_residual import ControlResidualResult, control_residuals
+from forensic.bank_types import BankOutputs
+from forensic.control_residual import BatchFlags, ControlResidualResult, batch_flags, control_residuals
 from forensic.link_tests import LinkResult
 
-__all__ = ["residuals_by_segment", "segment_bounds", "segmented_report"]
+__all__ = ["BLOCK_RUNS", "residuals_by_segment", "run_noise_aware", "segment_bounds", "segmented_report"]
+
+#: Runs per block of the noise-aware detector over a batch: its filter states and
+#: thresholds are about 60 arrays of a block's size (8 runs of 6,001 samples and 11
+#: followers: 4 MB each).
+BLOCK_RUNS = 8
 
 
 def segment_bounds(t_s: np.ndarray, segment_s: float | None, overlap_s: float) -> list[tuple[int, int, int]]:
@@ -74,12 +86,14 @@ def segmented_report(t: np.ndarray, bounds: list[tuple[int, int, int]], reports:
     return top
 
 
-def residuals_by_segment(inputs: Any, config: Any) -> ControlResidualResult:
+def residuals_by_segment(inputs: Any, config: Any, flags: BatchFlags | None = None) -> ControlResidualResult:
     """:func:`forensic.control_residual.control_residuals`, segment by segment on a long log.
 
     Args:
         inputs: :class:`forensic.observer.BankInputs` ((B, K, n+1) arrays on one grid).
         config: :class:`forensic.observer.BankConfig` (``noise.segment_s``, ``noise.segment_overlap_s``).
+        flags: what the whole batch decides, for a log of one segment that is a block of
+            a batch's runs (:func:`run_noise_aware`).
 
     Returns:
         The same result as for a short log, the segments' samples end to end; ``noise`` per
@@ -89,7 +103,7 @@ def residuals_by_segment(inputs: Any, config: Any) -> ControlResidualResult:
     t = np.asarray(inputs.t_s, dtype=float)
     bounds = segment_bounds(t, opts.segment_s, opts.segment_overlap_s)
     if len(bounds) == 1:
-        return control_residuals(inputs, config)
+        return control_residuals(inputs, config, flags)
     B, K, n = inputs.shape
     parts: list[tuple[int, int, int, ControlResidualResult]] = []
     names = ("deviation_mps2", "iso_deviation_mps2", "evaluated", "present", "restart", "statistic", "sequential",
@@ -125,3 +139,78 @@ def residuals_by_segment(inputs: Any, config: Any) -> ControlResidualResult:
     return ControlResidualResult(
         out["deviation_mps2"], out["iso_deviation_mps2"], out["evaluated"], out["present"], out["restart"],  # type: ignore[arg-type]
         out["statistic"], out.get("sequential"), out["j_det_mps2"], out["j_iso_mps2"], noise, link)  # type: ignore[arg-type]
+
+
+def _runs(inputs: Any, a: int, b: int) -> Any:
+    """Runs ``a`` to ``b`` (exclusive) of ``inputs`` (views)."""
+    truth = inputs.truth_u_mps2[a:b] if inputs.truth_u_mps2 is not None else None
+    return replace(inputs, gap_m=inputs.gap_m[a:b], speed_mps=inputs.speed_mps[a:b],
+                   accel_mps2=inputs.accel_mps2[a:b], u_rx_mps2=inputs.u_rx_mps2[a:b],
+                   mode=inputs.mode[a:b], valid=inputs.valid[a:b], truth_u_mps2=truth)
+
+
+def run_noise_aware(inputs: Any, config: Any, series: bool = True, block_runs: int = BLOCK_RUNS) -> BankOutputs:
+    """The noise-aware variant's bank outputs: equation errors over their derived thresholds.
+
+    A log of one segment with more than ``block_runs`` runs is processed block by block of
+    runs (the same values, bit for bit); a segmented log (:func:`residuals_by_segment`) as
+    one batch.
+
+    Args:
+        inputs: :class:`forensic.observer.BankInputs` (validated by the caller).
+        config: :class:`forensic.observer.BankConfig` of a noise-aware variant.
+        series: keep the residual series (``r_c``, ``psi_m``, ``deviation_mps2``).
+        block_runs: runs per block (>= 1).
+
+    Returns:
+        The outputs of :func:`forensic.observer.run_bank` (``r_m`` None).
+
+    Raises:
+        ValueError: ``block_runs`` < 1.
+    """
+    if block_runs < 1:
+        raise ValueError(f"a block needs at least one run, got {block_runs}")
+    B, K, n = inputs.shape
+    t = np.asarray(inputs.t_s, dtype=float)
+    if block_runs >= B or len(segment_bounds(t, config.noise.segment_s, config.noise.segment_overlap_s)) > 1:
+        blocks = [(0, B)]
+        flags = None
+    else:
+        blocks = [(a, min(a + block_runs, B)) for a in range(0, B, block_runs)]
+        flags = batch_flags(inputs)
+    r_c = np.empty((B, K, n)) if series else None
+    psi = np.empty((B, K, n)) if series else None
+    dev = np.empty((B, K, n)) if series else None
+    valid = np.empty((B, K, n), dtype=bool)
+    gaps = np.empty((B, K, n), dtype=bool)
+    detected = np.empty((B, n), dtype=np.int64)
+    isolated = np.empty((B, n), dtype=np.int64)
+    peak_rc = np.empty((B, n))
+    peak_psi = np.empty((B, n))
+    noise: list[dict[str, Any]] = []
+    for a, b in blocks:
+        res = residuals_by_segment(inputs if (a, b) == (0, B) else _runs(inputs, a, b), config, flags)
+        stat = res.statistic
+        over = np.nan_to_num(stat, nan=0.0) > config.j_ds
+        det = np.where(over.any(axis=0), over.argmax(axis=0), -1)
+        start = np.where(det < 0, K, det)[None]  # (1, b - a, n)
+        active = res.evaluated & (np.arange(K)[:, None, None] >= start)
+        p = np.where(active, res.iso_deviation_mps2 / res.j_iso_mps2, np.nan)
+        abs_p = np.abs(np.nan_to_num(p))
+        iso_over = abs_p > config.j_is
+        detected[a:b] = det
+        isolated[a:b] = np.where(iso_over.any(axis=0), iso_over.argmax(axis=0), -1)
+        seen_before = np.zeros_like(res.present)
+        seen_before[1:] = np.logical_or.accumulate(res.present[:-1], axis=0)
+        gaps[a:b] = np.swapaxes(res.restart & seen_before, 0, 1)
+        valid[a:b] = np.swapaxes(res.evaluated, 0, 1)
+        peak_rc[a:b] = np.nan_to_num(stat).max(axis=0)
+        peak_psi[a:b] = abs_p.max(axis=0)
+        if r_c is not None and psi is not None and dev is not None:
+            r_c[a:b] = np.swapaxes(stat, 0, 1)
+            psi[a:b] = np.swapaxes(p, 0, 1)
+            dev[a:b] = np.swapaxes(res.deviation_mps2, 0, 1)
+        noise.extend(res.noise)
+        del res, stat, over, active, p, abs_p, iso_over, seen_before
+    return BankOutputs(r_m=None, r_c=r_c, psi_m=psi, valid=valid, detected_k=detected, isolated_k=isolated,
+                       gap_starts=gaps, peak_r_c=peak_rc, peak_psi=peak_psi, deviation_mps2=dev, noise=noise)

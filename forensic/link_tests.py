@@ -178,7 +178,7 @@ def outage_threshold_messages(mean_burst_messages: float, bursts_per_h: float, r
 def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, sender_control: np.ndarray,
                sender_engine_s: np.ndarray, sender_accel_noise: np.ndarray, present: np.ndarray,
                restart: np.ndarray, tau_s: float, settle_s: float, rate_per_h: float, margin: float,
-               opts: LinkOptions) -> LinkResult:
+               opts: LinkOptions, all_present: bool | None = None) -> LinkResult:
     """Content and outage tests of every follower's V2V link.
 
     Args:
@@ -195,6 +195,8 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         rate_per_h: each test's share of the false-alarm rate per vehicle-hour.
         margin: factor on noise-derived thresholds (:class:`forensic.control_law.NoiseOptions`).
         opts: the settings.
+        all_present: whether ``present`` holds everywhere in the whole batch, when these
+            are a block of its runs (default: ``present.all()``).
     """
     B, K, n = received.shape
     tm = np.swapaxes
@@ -225,7 +227,8 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         svf = StateVariableFilter(tau_s)
         rs = tm(restart, 0, 1).reshape(K, B * n)
         W = np.concatenate([tm(fill, 0, 1).reshape(K, B * n), tm(sender_accel, 0, 1).reshape(K, B * n)], axis=1)
-        uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0]) and bool(present.all())
+        uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0]) and (
+            bool(present.all()) if all_present is None else all_present)
         X = (svf.run_uniform(W, float(steps[0]), first_order=True) if uniform
              else svf.run_compiled(W, t, np.tile(rs, (1, 2)), first_order=True)).reshape(K, 3, 2, B, n)
         f_rx = X[:, 0, 0]

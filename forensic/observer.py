@@ -313,28 +313,11 @@ def run_bank_reference(inputs: BankInputs, config: BankConfig) -> BankOutputs:
 
 
 def _run_control_residual(inputs: BankInputs, config: BankConfig, series: bool) -> BankOutputs:
-    """The noise-aware variant: equation errors over their derived thresholds."""
-    from forensic.control_segments import residuals_by_segment
+    """The noise-aware variant: equation errors over their derived thresholds
+    (:func:`forensic.control_segments.run_noise_aware`, block by block of runs)."""
+    from forensic.control_segments import run_noise_aware
 
-    res = residuals_by_segment(inputs, config)  # the whole log unless it is long
-    K = res.present.shape[0]
-    r_c = res.statistic
-    over = np.nan_to_num(r_c, nan=0.0) > config.j_ds
-    detected_k = np.where(over.any(axis=0), over.argmax(axis=0), -1)
-    start = np.where(detected_k < 0, K, detected_k)[None]  # (1, B, n)
-    active = res.evaluated & (np.arange(K)[:, None, None] >= start)
-    psi = np.where(active, res.iso_deviation_mps2 / res.j_iso_mps2, np.nan)
-    abs_psi = np.abs(np.nan_to_num(psi))
-    iso_over = abs_psi > config.j_is
-    isolated_k = np.where(iso_over.any(axis=0), iso_over.argmax(axis=0), -1)
-    seen_before = np.zeros_like(res.present)
-    seen_before[1:] = np.logical_or.accumulate(res.present[:-1], axis=0)
-    gaps = res.restart & seen_before
-    return BankOutputs(
-        r_m=None, r_c=_time_major(r_c) if series else None, psi_m=_time_major(psi) if series else None,
-        valid=_time_major(res.evaluated), detected_k=detected_k, isolated_k=isolated_k,
-        gap_starts=_time_major(gaps), peak_r_c=np.nan_to_num(r_c).max(axis=0), peak_psi=abs_psi.max(axis=0),
-        deviation_mps2=_time_major(res.deviation_mps2) if series else None, noise=res.noise)
+    return run_noise_aware(inputs, config, series)
 
 
 def _residuals(config: BankConfig, prep: _Prepared, h_det: np.ndarray, h_iso: np.ndarray,

@@ -10,7 +10,7 @@ import pytest
 from forensic.attacks import Attack
 from forensic.control_law import NoiseOptions
 from forensic.control_residual import control_residuals
-from forensic.control_segments import residuals_by_segment, segment_bounds
+from forensic.control_segments import residuals_by_segment, run_noise_aware, segment_bounds
 from forensic.errors import ConfigError
 from forensic.impairments import GRADES
 from forensic.observer import BankConfig, run_bank
@@ -74,3 +74,51 @@ def test_segment_options_are_checked() -> None:
     with pytest.raises(ConfigError, match="segment_overlap_s"):
         BankConfig(variant="control-residual", noise=NoiseOptions(segment_overlap_s=-1.0)).validate()
     assert NoiseOptions().to_json()["segment_s"] == 3600.0
+
+
+@pytest.fixture(scope="module")
+def mixed_batch():
+    """Three 40 s runs on one grid: clean; a V2V DoS (messages missing); a data gap."""
+    base = replace(BUILTIN_SCENARIOS["nominal-highway"], duration_s=40.0)
+    runs = [base, replace(base, attacks=(Attack("v2v", "dos", (3,), 15.0),)),
+            replace(base, attacks=(Attack("v2v", "fdi-offset", (5,), 20.0, value=0.3),))]
+    parts = [trace_to_inputs(simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=s), 1.0)[1]
+             for s, sc in enumerate(runs)]
+    K = min(p.shape[1] for p in parts)
+    parts = [p.window(0, K) for p in parts]
+
+    def stack(name: str) -> np.ndarray:
+        return np.concatenate([getattr(p, name) for p in parts], axis=0)
+
+    inp = replace(parts[0], **{f: stack(f) for f in ("gap_m", "speed_mps", "accel_mps2", "u_rx_mps2", "mode", "valid")},
+                  truth_u_mps2=None)
+    inp.valid[2, 900:950, 4] = False  # a data gap in the last run only
+    return inp
+
+
+def test_blocks_of_runs_give_the_whole_batch_bit_for_bit(mixed_batch) -> None:
+    """The batch processed run by run (each block with the whole batch's decisions) against
+    one pass: every output and every noise report the same."""
+    assert np.isnan(mixed_batch.u_rx_mps2[1, :, 1:]).any() and not np.isnan(mixed_batch.u_rx_mps2[0, :, 1:]).any()
+    cfg = BankConfig(variant="control-residual")
+    whole = run_noise_aware(mixed_batch, cfg, block_runs=3)
+    for block in (1, 2):
+        part = run_noise_aware(mixed_batch, cfg, block_runs=block)
+        for name in ("r_c", "psi_m", "deviation_mps2", "peak_r_c", "peak_psi"):
+            assert np.array_equal(getattr(part, name), getattr(whole, name), equal_nan=True), name
+        for name in ("valid", "gap_starts", "detected_k", "isolated_k"):
+            assert np.array_equal(getattr(part, name), getattr(whole, name)), name
+        assert part.noise == whole.noise
+    assert (whole.detected_k[2] >= 0).any()  # the attacked follower is flagged
+    lean = run_noise_aware(mixed_batch, cfg, series=False, block_runs=1)
+    assert lean.r_c is None and lean.deviation_mps2 is None
+    assert np.array_equal(lean.detected_k, whole.detected_k)
+    with pytest.raises(ValueError, match="at least one run"):
+        run_noise_aware(mixed_batch, cfg, block_runs=0)
+
+
+def test_run_bank_is_the_blocked_detector(mixed_batch) -> None:
+    cfg = BankConfig(variant="control-residual")
+    out = run_bank(mixed_batch, cfg)
+    ref = run_noise_aware(mixed_batch, cfg, block_runs=3)
+    assert np.array_equal(out.r_c, ref.r_c, equal_nan=True) and out.noise == ref.noise
