@@ -107,10 +107,12 @@ def run_compiled(inputs: BankInputs, config: BankConfig, series: bool = True,
         run_kernel(_kernel_arrays(prep, part, config), disc.C, cfg[a:b], tables, config.variant, config.j_ds,
                    config.j_is, config.isolator_start_resolved == "detector", sub, series,
                    out=(out[0][a:b], out[1][a:b], out[2][a:b]) if out is not None else None)
-        seen_before = np.zeros_like(prep.present)
-        seen_before[1:] = np.logical_or.accumulate(prep.present[:-1], axis=0)
-        valid[a:b] = _time_major(prep.present)
-        gaps[a:b] = _time_major(prep.restart & seen_before)
+        present = _time_major(prep.present)
+        valid[a:b] = present
+        # A restart after the follower's first evaluated sample is a data gap (a restart is
+        # always at an evaluated sample, so one that never is has none).
+        first = present.argmax(axis=1)
+        np.logical_and(_time_major(prep.restart), np.arange(K)[None, :, None] > first[:, None, :], out=gaps[a:b])
         for name in ("detected", "isolated", "peak_rc", "peak_psi"):
             getattr(state, name)[a:b] = getattr(sub, name)
 

@@ -38,6 +38,7 @@ def _mixed_batch() -> ob.BankInputs:
     drop = np.random.default_rng(5).random(inputs.u_rx_mps2.shape[1:]) < 0.3
     inputs.u_rx_mps2[2][drop] = np.nan
     inputs.valid[3, t > 25.0, 11] = False
+    inputs.valid[3, :, 9] = False  # a vehicle never seen in one run
     return inputs
 
 
