@@ -70,7 +70,7 @@ from forensic.sequential_test import (
     lagged_baseline_and_weights,
     slow_disturbance,
 )
-from forensic.state_filter import StateVariableFilter
+from forensic.state_filter import StateVariableFilter, filter_signals
 
 __all__ = ["ControlResidualResult", "LawCoefficients", "NoiseEstimate", "NoiseOptions", "StateVariableFilter",
            "blend_weights", "control_residuals", "estimate_noise", "kinematic_disturbance", "law_coefficients",
@@ -122,40 +122,6 @@ class ControlResidualResult:
 def _tm(x: np.ndarray) -> np.ndarray:
     """(B, K, ...) -> (K, B, ...) view."""
     return np.swapaxes(x, 0, 1)
-
-
-@dataclass
-class _Signals:
-    """Filtered signals of every follower, (K, 3, B, n) each: ``[x_f, x_f', x_f'']``."""
-
-    gap: np.ndarray
-    speed: np.ndarray
-    pred_speed: np.ndarray
-    accel: np.ndarray
-    pred_accel: np.ndarray
-    true_accel: np.ndarray  # bias removed: the estimate of what the engine did
-    true_pred_accel: np.ndarray
-    received: list[np.ndarray]  # one per loss hypothesis of the isolator
-
-
-def _filtered(svf: StateVariableFilter, foh: list[np.ndarray], zoh: list[np.ndarray], t: np.ndarray,
-              restart: np.ndarray, simple: bool) -> _Signals:
-    """Filter (B, K, n) signals (first-order hold ``foh``, zero-order hold ``zoh``)."""
-    B, K, n = foh[0].shape
-    N = B * n
-    W = np.concatenate([np.nan_to_num(_tm(x)).reshape(K, N) for x in foh], axis=1)
-    Z = np.concatenate([np.nan_to_num(_tm(x)).reshape(K, N) for x in zoh], axis=1)
-    rs = _tm(restart).reshape(K, N)
-    if simple:
-        dt = float(t[1] - t[0])
-        XF = svf.run_uniform(W, dt, first_order=True)
-        XZ = svf.run_uniform(Z, dt, first_order=False)
-    else:
-        XF = svf.run_compiled(W, t, np.tile(rs, (1, len(foh))), first_order=True)
-        XZ = svf.run_compiled(Z, t, np.tile(rs, (1, len(zoh))), first_order=False)
-    XF = XF.reshape(K, 3, len(foh), B, n)
-    XZ = XZ.reshape(K, 3, len(zoh), B, n)
-    return _Signals(*(XF[:, :, c] for c in range(len(foh))), received=[XZ[:, :, c] for c in range(len(zoh))])
 
 
 def _comb(X: np.ndarray, w: np.ndarray) -> np.ndarray:
@@ -217,8 +183,7 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
     if not missing.any():
         received = [held]
     pred_speed = speed[:, :, :-1] if opts.noise_in_loop else speed[:, :, :-1] - rel_bias[:, None, :]
-    foh = [gap[:, :, 1:], speed[:, :, 1:], pred_speed, accel[:, :, 1:], accel[:, :, :-1],
-           accel_true[:, :, 1:], accel_true[:, :, :-1]]
+    own = [gap[:, :, 1:], speed[:, :, 1:], pred_speed]
     steps = np.diff(t)
     uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0])  # to the ns
     simple = uniform and bool(present.all())
@@ -254,14 +219,8 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
         svf = StateVariableFilter(tau)
         # The leader's acceleration is its control u_0 (paper), an input that follower 1's
         # controller holds between samples like a message: zero-order hold, in column 0.
-        leader = np.zeros((B, K, n))
-        leader[:, :, 0] = np.nan_to_num(accel[:, :, 0])
-        leader_true = np.zeros((B, K, n))
-        leader_true[:, :, 0] = np.nan_to_num(accel_true[:, :, 0])
-        X = _filtered(svf, foh, [*received, leader, leader_true], t, restart, simple)
-        for name, Z in (("pred_accel", X.received[-2]), ("true_pred_accel", X.received[-1])):
-            getattr(X, name)[:, :, :, 0] = Z[:, :, :, 0]
-        X.received = X.received[:-2]
+        X = filter_signals(svf, own, [accel, accel_true], received, [accel[:, :, 0], accel_true[:, :, 0]], t, restart,
+                      simple)
         P, L1 = svf.stationary(dt_med, first_order=True)
         P_hold, L_hold = svf.hold_mismatch(dt_med)
         settled = (_tm(present) & (since_event >= opts.settle_for(tau) - 1e-9)
@@ -305,24 +264,25 @@ def control_residuals(inputs: Any, config: Any) -> ControlResidualResult:
                     continue
                 pa[:, :, i], pv[:, :, i], pq[:, :, i] = blend_weights(
                     ep[:, i], P, s_a[:, i], s_v[:, i], q_kin[:, i])
-            meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
-                    + _comb(X.gap, vec("gap")) + _comb(X.pred_speed, vec("pred_speed"))
-                    + _comb(X.pred_accel, vec("measured_pred_accel")) + coef[0].constant)
-            own_engine = _comb(X.true_accel, wa) + _comb(X.speed, wv)
-            pred_engine = _comb(X.true_pred_accel, pa) + _comb(X.pred_speed, pv)
-            out: dict[str, np.ndarray] = {}
+            # The residuals of a mode are kept where it is on and settled only: a mode the
+            # segment never tests (the usual second mode of a drive) has its thresholds, not them.
+            tested = bool(sel.any())
+            if tested:
+                meas = (_comb(X.accel, vec("measured_own_accel")) + _comb(X.speed, vec("own_speed"))
+                        + _comb(X.gap, vec("gap")) + _comb(X.pred_speed, vec("pred_speed"))
+                        + _comb(X.pred_accel, vec("measured_pred_accel")) + coef[0].constant)
+                own_engine = _comb(X.true_accel, wa) + _comb(X.speed, wv)
+                pred_engine = _comb(X.true_pred_accel, pa) + _comb(X.pred_speed, pv)
             for label in ("det", "iso"):
-                if label == "det":
-                    r = own_engine + meas + pred_engine
-                    target = r_t
-                else:
+                if tested and label == "det":
+                    r_t[sel] = (own_engine + meas + pred_engine)[sel]
+                elif tested:
                     ff_u = np.array([cf.ff_u for cf in coef])  # (n,): 0 for an ACC
                     cands = [own_engine + meas - ff_u * Xr[:, 0] for Xr in X.received]
                     r = cands[0]
                     for c in cands[1:]:
                         r = np.where(np.abs(c) < np.abs(r), c, r)
-                    target = ri_t
-                target[sel] = r[sel]
+                    ri_t[sel] = r[sel]
                 # Variance of the residual under the estimated white noise, and its lag-one
                 # correlation, channel by channel (B, n). In the loop (the controller acted on
                 # the recorded values) the measured terms cancel against what the controller

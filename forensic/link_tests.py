@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from forensic.noise_estimation import json_float, upcrossing_threshold
+from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
 __all__ = ["LinkOptions", "LinkResult", "link_tests", "outage_threshold_messages"]
@@ -126,9 +126,16 @@ def _shifted(x: np.ndarray, t: np.ndarray, lag_s: float) -> np.ndarray:
     q = t + lag_s
     j = np.searchsorted(t, q, side="right")
     inside = (j < t.size) & (q >= t[0])
-    j = np.clip(j, 1, t.size - 1)
-    w = ((q - t[j - 1]) / (t[j] - t[j - 1]))[:, None]
-    out = x[j - 1].reshape(t.size, -1) * (1.0 - w) + x[j].reshape(t.size, -1) * w
+    np.clip(j, 1, t.size - 1, out=j)
+    before = j - 1
+    t_before = t[before]
+    w = ((q - t_before) / (t[j] - t_before))[:, None]
+    rows = x.reshape(t.size, -1)
+    out = np.take(rows, before, axis=0)  # x[j - 1] (1 - w) + x[j] w, in place
+    out *= 1.0 - w
+    after = np.take(rows, j, axis=0)
+    after *= w
+    out += after
     out[~inside] = np.nan
     return out.reshape(x.shape)
 
@@ -137,8 +144,9 @@ def _robust_scale(x: np.ndarray, axis: int = 0) -> np.ndarray:
     """1.4826 MAD about the median along ``axis``, ignoring NaN (NaN when empty)."""
     with np.errstate(all="ignore"), warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns give NaN
-        med = np.nanmedian(x, axis=axis, keepdims=True)
-        return 1.4826 * np.nanmedian(np.abs(x - med), axis=axis)
+        xt = np.ascontiguousarray(np.moveaxis(x, axis, -1))  # each slice contiguous, once for both medians
+        med = nanmedian(xt, axis=-1, keepdims=True)
+        return 1.4826 * nanmedian(np.abs(xt - med), axis=-1)
 
 
 def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
