@@ -15,6 +15,8 @@ import numpy as np
 import polars as pl
 
 from forensic import __version__
+from forensic.bank_types import NOISE_AWARE_VARIANTS
+from forensic.model_judgement import judge, no_test
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
 from forensic.trace import SPEED_COMMAND_TIME_S, Trace, payload_of, summarize
@@ -150,6 +152,11 @@ def build_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
         events.sort(key=lambda e: (e["start_s"] if e["start_s"] is not None else -1.0, e["type"]))
         r_c = r_c_all[0, :, j]
         psi = psi_all[0, :, j]
+        # The noise-aware variant tests the control discrepancy (its r_c is a statistic, 0 until
+        # the first test); the observers test r_c.
+        tested = out.deviation_mps2[0, :, j] if cfg.variant in NOISE_AWARE_VARIANTS and \
+            out.deviation_mps2 is not None else r_c
+        untested = no_test(tested, det_s is not None)
         vehicles.append({
             "index": i, "id": result.vehicle_ids[i], "monitored": True, "verdict": verdict,
             "v2x_detected_s": det_s, "v2i_isolated_s": iso_s,
@@ -158,6 +165,7 @@ def build_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
             "evaluated_fraction": _round(float(out.valid[0, :, j].mean()), 4),
             "events": events,
             **({"noise": out.noise[0]["vehicles"][j]} if out.noise else {}),
+            **({"not_evaluated": untested} if untested else {}),
         })
         if det_s is not None:
             detected.append(i)
@@ -212,7 +220,7 @@ def build_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
                            if k in out.noise[0]}}
     if residuals_file is not None:
         doc["residuals"] = {"path": residuals_file.name, "sha256": sha256_file(residuals_file)}
-    return doc
+    return judge(doc, None)
 
 
 def payload_column(meta: dict[str, Any], columns: Iterable[str]) -> str:
@@ -505,5 +513,6 @@ def write_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
                                   "role": role})
     if model_info is not None:
         doc["model"] = model_info
+        judge(doc, model_info)
     out.write_text(dumps_deterministic(doc), encoding="utf-8")
     return doc

@@ -424,6 +424,7 @@ def load_model_file(path: str | os.PathLike[str]) -> tuple[PlatoonModel, dict]:
         raise ConfigError(f"{p}: not a JSON model file ({where}: {err.msg if hasattr(err, 'msg') else err})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: a model file holds a JSON object (modes, engine_time_constant_s, standstill_m, ...)")
+    top = data
     if "modes" not in data and isinstance(data.get("model"), dict):
         data = {**data["model"], **({"identification": data["identification"]} if "identification" in data else {})}
     try:
@@ -436,6 +437,12 @@ def load_model_file(path: str | os.PathLike[str]) -> tuple[PlatoonModel, dict]:
         reports = {str(k): v for k, v in (ident.get("followers") or {}).items() if isinstance(v, dict)}
         info["structures"] = {k: v.get("structure") for k, v in reports.items()}
         info["followers"] = {k: _fit_summary(v) for k, v in reports.items()}
+        from forensic.model_judgement import max_fit_error_ratio
+
+        info["max_fit_error_ratio"] = max_fit_error_ratio(top, str(p))
+        ids = ident.get("vehicle_ids")
+        if isinstance(ids, list) and len(ids) > 1:
+            info["n_followers"] = len(ids) - 1
     return model, info
 
 

@@ -217,6 +217,7 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
         vehicles.append({
             "index": i, "id": str(vrec.get("id")), "monitored": bool(vrec.get("monitored")),
             "verdict": verdict, "channel": verdict if verdict in ("v2v", "v2i") else None,
+            **({"not_evaluated": vrec["not_evaluated"]} if isinstance(vrec.get("not_evaluated"), dict) else {}),
             "detected_s": vrec.get("v2x_detected_s"), "isolated_s": vrec.get("v2i_isolated_s"),
             "peak_r_c": vrec.get("peak_r_c"), "peak_psi": vrec.get("peak_psi"),
             "corroboration": sorted({e["kind"] for e in events if e["category"] == "corroboration"}),
@@ -333,6 +334,29 @@ def identified_model_phrase(info: dict[str, Any]) -> str:
     return text + "."
 
 
+def not_evaluated_phrase(skipped: list[dict[str, Any]]) -> str:
+    """" Not evaluated: ..." for the followers the findings did not judge, by reason: the
+    identified law does not predict them (fit error against the smallest deviation to
+    detect), or no test was made."""
+    text = ""
+    model = [v for v in skipped if (v.get("not_evaluated") or {}).get("code") == "model_does_not_predict"]
+    if model:
+        errs = [v["not_evaluated"]["fit_error_mps2"] for v in model]
+        lims = [v["not_evaluated"]["smallest_detectable_mps2"] for v in model]
+        text += (f" Not evaluated: {_list([v['index'] for v in model])}, whose identified law does not predict "
+                 f"{'it' if len(model) == 1 else 'them'} (fit error {_span(errs)} m/s^2 against {_span(lims)} m/s^2, "
+                 "the smallest deviation to detect): their detector flags are not judged.")
+    rest = [v["index"] for v in skipped if v not in model]
+    if rest:
+        text += f" Not evaluated: {_list(rest)}, on which no test was made."
+    return text
+
+
+def _span(values: list[float]) -> str:
+    lo, hi = min(values), max(values)
+    return f"{lo:.2f}" + (f"-{hi:.2f}" if hi - lo >= 0.005 else "")
+
+
 def _list(ix: list[int]) -> str:
     return ("vehicle " if len(ix) == 1 else "vehicles ") + ", ".join(str(i) for i in ix)
 
@@ -348,6 +372,7 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
     evid = [e["t_s"] for v in vehicles if v["index"] in attacked for e in v["events"]
             if e["category"] == "corroboration"]
     monitored = sum(1 for v in vehicles if v["monitored"])
+    skipped = [v for v in vehicles if v["monitored"] and v["verdict"] == "not_evaluated"]
     verdict = findings_verdict(fnd)
     model_info = fnd.get("model") or {}
     if verdict is Verdict.MODEL_DEPARTURE:
@@ -363,6 +388,8 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         if v2v:
             parts.append(f"V2V attack on {_list(v2v)}")
         headline = f"The platoon was attacked: {'; '.join(parts)}; first detection at {fmt_s(first)}."
+    elif verdict is Verdict.NOT_EVALUATED and skipped:
+        headline = f"Not evaluated: none of the {monitored} monitored vehicles was judged."
     elif verdict is Verdict.NOT_EVALUATED:
         headline = (f"Not evaluated: none of the {monitored} monitored vehicles had a sample the observers "
                     "could evaluate.")
@@ -370,7 +397,9 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         phrase = verdict_phrase(integrity)
         headline = f"{phrase[0].upper()}{phrase[1:]} on the {monitored} monitored vehicles."
     else:
-        headline = f"No attack detected on the {monitored} monitored vehicles."
+        judged = f"{monitored - len(skipped)} of the {monitored}" if skipped else f"the {monitored}"
+        headline = f"No attack detected on {judged} monitored vehicles."
+    headline += not_evaluated_phrase(skipped)
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
     if model_info.get("source") == "default":
@@ -391,6 +420,7 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
         "integrity": integrity["status"],
         "readable_percent": integrity["readable_percent"],
         "attacked_vehicles": attacked,
+        "not_evaluated": [v["index"] for v in skipped],
         "v2i": v2i,
         "v2v": v2v,
         "first_detection_s": first,

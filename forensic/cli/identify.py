@@ -10,6 +10,7 @@ import typer
 from forensic.app.guard import write_text_atomic
 from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import ConfigError
+from forensic.model_judgement import DEFAULT_MAX_FIT_ERROR_RATIO
 from forensic.provenance import dumps_deterministic
 
 
@@ -65,6 +66,10 @@ def identify_command(
     vehicles: Annotated[str | None, typer.Option("--vehicles", help="Followers to identify: indices (1 = first follower) or vehicle ids, comma-separated; default all.")] = None,
     window: Annotated[str | None, typer.Option("--window", help="Fit only on T0:T1 (s from each log's first sample): a window known to be nominal.")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the model file's JSON on stdout.", metavar="")] = False,
+    max_fit_error_ratio: Annotated[float, typer.Option(
+        "--max-fit-error-ratio", help="Replays with this model do not judge a follower whose fit error in acceleration "
+        "exceeds this ratio times the smallest deviation to detect (0.2 m/s^2, or the log's noise-derived one): its "
+        "verdict is 'not evaluated' (written to the model file's judgement).")] = DEFAULT_MAX_FIT_ERROR_RATIO,
 ) -> None:
     """Identify each follower's control law (structure, gains, time headway, engine lag,
     standstill distance, V2V feed-forward) with intervals and fit quality."""
@@ -73,6 +78,9 @@ def identify_command(
     from forensic.trace import read_trace
 
     window_s = parse_window(window)
+    if not 0 < max_fit_error_ratio < float("inf"):
+        raise typer.BadParameter(f"expected a finite number > 0, got {max_fit_error_ratio}",
+                                 param_hint="--max-fit-error-ratio")
     output_guard(list(traces)).check("--out", out)
     logs, base, ids = [], None, None
     for path in traces:
@@ -93,7 +101,7 @@ def identify_command(
     with progress(f"identifying {len(followers) if followers else len(ids) - 1} followers", quiet=as_json):
         model, section = identify(logs, base, followers, window_s)
     section["vehicle_ids"] = ids
-    doc = {**model.to_json(), "identification": section}
+    doc = {**model.to_json(), "identification": section, "judgement": {"max_fit_error_ratio": max_fit_error_ratio}}
     text = dumps_deterministic(doc)
     write_text_atomic(out, text)
     if as_json:
