@@ -187,7 +187,8 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     ]
     # One gain per mode for every follower law of a heterogeneous platoon: the
     # specifications hold for each follower's A with a common Lyapunov matrix.
-    for A_i in follower_As(config.model, index):
+    laws = certified_laws(config.model, index, config.n_followers)
+    for A_i in laws.values():
         PAL = P @ A_i - Y @ C
         constraints += [
             lyapunov_lmi(PAL, P, s.decay_rate_per_s) << -eps * np.eye(4),
@@ -205,7 +206,7 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     Pv = _sym_value(P)
     L = np.linalg.solve(Pv, np.asarray(Y.value, dtype=float))
     gw, gs = scalar_value(gamma_w), scalar_value(gamma_s)
-    checks = [_recheck_synthesis(config, A_i, L, Pv, gw, gs) for A_i in follower_As(config.model, index)]
+    checks = [_recheck_synthesis(config, A_i, L, Pv, gw, gs) for A_i in laws.values()]
     recheck = checks[0] if len(checks) == 1 else {**checks[0], "followers": checks[1:],
                                                    "passed": all(c["passed"] for c in checks)}
     if not recheck["passed"]:
@@ -217,7 +218,10 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     loss = max(0.0, 1.0 - s.sensitivity_band_rad_s * gs)
     AL = A - L @ C
     eig = np.linalg.eigvals(AL)
+    slowest = max(float(np.linalg.eigvals(A_i - L @ C).real.max()) for A_i in laws.values())
     certificate: dict[str, Any] = {
+        "laws": list(laws),
+        "max_real_eig_over_laws": slowest,
         "solver": s.solver,
         "status": status,
         "objective": float(problem.value),
@@ -236,14 +240,29 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     return ModeDesign(index, name, L, certificate, seconds)
 
 
-def follower_As(model: PlatoonModel, index: int) -> list[np.ndarray]:
+def follower_As(model: PlatoonModel, index: int, n_followers: int | None = None) -> list[np.ndarray]:
     """The distinct ``A_alpha`` of mode ``index`` over the platoon's follower laws (the
-    platoon's own first)."""
-    out: list[np.ndarray] = []
-    for who in (None, *sorted(model.followers)):
+    platoon's own first, unless no follower runs it: :func:`certified_laws`)."""
+    return list(certified_laws(model, index, n_followers).values())
+
+
+def certified_laws(model: PlatoonModel, index: int, n_followers: int | None = None) -> dict[str, np.ndarray]:
+    """The distinct ``A_alpha`` of mode ``index`` the gain is certified for, by whose law
+    (``platoon``: the platoon's own; ``follower i``), the platoon's own first.
+
+    The platoon's own law is left out when ``n_followers`` is known and every follower
+    ``1..n_followers`` has its own law: no follower runs it, and requiring one gain for it
+    too can make the design infeasible (the OpenACC platoon, docs/identification.md). The
+    bank still checks at replay that the gain keeps every law it uses stable.
+    """
+    owners: list[int | None] = [None]
+    if n_followers is not None and all(i in model.followers for i in range(1, n_followers + 1)):
+        owners = []
+    out: dict[str, np.ndarray] = {}
+    for who in (*owners, *sorted(model.followers)):
         A_i = matrices_for(model, index, who).A
-        if not any(np.array_equal(A_i, x) for x in out):
-            out.append(A_i)
+        if not any(np.array_equal(A_i, x) for x in out.values()):
+            out["platoon" if who is None else f"follower {who}"] = A_i
     return out
 
 

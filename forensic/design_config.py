@@ -95,11 +95,16 @@ class DesignConfig:
         model: the platoon model (mode table, Sigma).
         C: output matrix (q, 4), ``y = C zeta`` with ``zeta = [h, v, a, u]``.
         settings: the LMI options.
+        n_followers: how many followers the gains are for (None: not known). When every one
+            of them has its own law (``model.followers``), the platoon's own law, which no
+            follower runs, is not certified (``forensic identify``'s model files say how many
+            followers their logs hold).
     """
 
     model: PlatoonModel = field(default_factory=PlatoonModel)
     C: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_C))
     settings: DesignSettings = field(default_factory=DesignSettings)
+    n_followers: int | None = None
 
     def __post_init__(self) -> None:
         C = np.asarray(self.C, dtype=float)
@@ -110,6 +115,8 @@ class DesignConfig:
         if np.linalg.matrix_rank(C) < C.shape[0]:
             raise ConfigError("observer.C: rows must be linearly independent")
         object.__setattr__(self, "C", C)
+        if self.n_followers is not None and (isinstance(self.n_followers, bool) or self.n_followers < 1):
+            raise ConfigError(f"n_followers: expected an integer >= 1, got {self.n_followers!r}")
 
     def with_mu(self, mu: float | None) -> DesignConfig:
         """A copy with ``settings.mu`` replaced (``None``: unchanged).
@@ -121,7 +128,7 @@ class DesignConfig:
             return self
         s = self.settings.to_json()
         s["mu"] = mu
-        return DesignConfig(self.model, self.C, DesignSettings(**s))
+        return DesignConfig(self.model, self.C, DesignSettings(**s), self.n_followers)
 
     def to_json(self) -> dict[str, Any]:
         return {"model": self.model.to_json(), "C": self.C.tolist(), "design": self.settings.to_json()}

@@ -39,7 +39,7 @@ def design_command(
         from forensic.model import load_model_file
 
         loaded, model_info = load_model_file(model)
-        cfg = replace(cfg, model=loaded)
+        cfg = replace(cfg, model=loaded, n_followers=model_info.get("n_followers"))
     result = design_gains(cfg)
     document = result.gains_document()
     if model_info is not None:

@@ -346,3 +346,40 @@ def test_cli_errors_are_one_line(tmp_path: Path) -> None:
     bad = runner.invoke(app, ["design", "--config", str(cfg)])
     assert bad.exit_code == EXIT_INPUT and "observer.C" in bad.output
     assert "Traceback" not in bad.output
+
+
+def test_a_law_no_follower_runs_is_not_certified(tmp_path: Path) -> None:
+    """Every follower of the platoon has its own law: the platoon's own law, which none
+    runs, is left out of the common-Lyapunov design (it made the OpenACC design infeasible:
+    docs/identification.md); a follower beyond the listed ones keeps it in."""
+    from forensic import identification as idf
+    from forensic.design import certified_laws
+    from forensic.observer import BankConfig
+
+    rng = np.random.default_rng(4)
+    model = PlatoonModel(followers={i: idf.random_follower_law("acc", rng)[0] for i in (1, 2)})
+    assert list(certified_laws(model, 1)) == ["platoon", "follower 1", "follower 2"]
+    assert list(certified_laws(model, 1, 2)) == ["follower 1", "follower 2"]
+    assert list(certified_laws(model, 1, 3)) == ["platoon", "follower 1", "follower 2"]
+    with pytest.raises(ConfigError, match="n_followers"):
+        DesignConfig(model=model, n_followers=0)
+    # A model file from `forensic identify` says how many followers its logs hold.
+    model_file = tmp_path / "MODEL.json"
+    model_file.write_text(json.dumps({**model.to_json(), "identification": {
+        "followers": {}, "vehicle_ids": ["lead", "f1", "f2"]}}))
+    gains = tmp_path / "gains.json"
+    res = CliRunner().invoke(app, ["design", "--model", str(model_file), "--out", str(gains)])
+    assert res.exit_code == 0, res.output
+    doc = json.loads(gains.read_text())
+    assert doc["model_source"]["n_followers"] == 2
+    for mode in doc["modes"].values():
+        cert = mode["certificate"]
+        assert cert["laws"] == ["follower 1", "follower 2"] and cert["lmi_recheck"]["passed"]
+        assert cert["max_real_eig_over_laws"] < 0
+    loaded = load_gains(gains, model)
+    cfg = BankConfig(variant="recovered-control", model=model, C=loaded.C,
+                     detector_gains={m: g[0] for m, g in loaded.gains.items()},
+                     isolator_gains={m: g[1] for m, g in loaded.gains.items()})
+    for m in model.modes:
+        for who in (1, 2):
+            assert np.linalg.eigvals(matrices_for(model, m, who).A - cfg.detector_gains[m] @ loaded.C).real.max() < 0
