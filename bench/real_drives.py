@@ -130,7 +130,7 @@ def cut(trace: Trace, t0_s: float, t1_s: float) -> Trace:
     return Trace(f, trace.meta)
 
 
-def _gains_file(model: PlatoonModel, folder: Path) -> Path | None:
+def _gains_file(model: PlatoonModel, model_file: Path, folder: Path) -> Path | None:
     """None when the paper's gains stabilise every observer of ``model``; else a gains file
     of ``forensic design --model`` (one certified gain per mode for every follower law)."""
     try:
@@ -138,13 +138,19 @@ def _gains_file(model: PlatoonModel, folder: Path) -> Path | None:
         return None
     except ForensicError:
         pass
-    model_file = folder / "unstable-model.json"
-    model_file.write_text(json.dumps(model.to_json()))
-    out = folder / "designed-gains.json"
-    p = subprocess.run([FORENSIC, "design", "--model", str(model_file), "--out", str(out)], capture_output=True, text=True)
-    if p.returncode != 0:
-        raise ForensicError(f"paper's gains unstable and design failed: {p.stderr.strip()[-300:]}")
-    return out
+    out, failed = folder / "designed-gains.json", ""
+    # The default design settings first; then a slower observer with a larger gain (every
+    # error mode still decays: the LMI needs A - L C stable, not the plant).
+    for settings in ("", "[design]\ndecay_rate_per_s = 0.0\ngain_bound = 200.0\n"):
+        cmd = [FORENSIC, "design", "--model", str(model_file), "--out", str(out)]
+        if settings:
+            (folder / "design.toml").write_text(settings)
+            cmd += ["--config", str(folder / "design.toml")]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode == 0:
+            return out
+        failed = p.stderr.strip()[-300:]
+    raise ForensicError(f"paper's gains unstable and design failed: {failed}")
 
 
 #: The pseudo-variant replayed with thresholds taken from the fit segment's own replay.
@@ -197,7 +203,14 @@ def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, 
                        rms_rho_mps2=round(float(np.sqrt(np.mean(u**2))), 3) if u.size else None,
                        threshold_mps2=mode1["threshold_mps2"], noise_sigma_rho_mps2=mode1["sigma_rho_mps2"])
         per[str(i)] = row
+    for v in d["vehicles"]:
+        if str(v["index"]) in per and v.get("not_evaluated"):
+            per[str(v["index"])]["not_evaluated"] = {k: v["not_evaluated"].get(k) for k in (
+                "code", "fit_error_mps2", "smallest_detectable_mps2", "detector_flagged_s", "detector_isolated_s")}
     return {"flagged": d["summary"]["v2x_detected"], "isolated": d["summary"]["v2i_isolated"],
+            "not_evaluated": d["summary"].get("not_evaluated", []),
+            "flagged_by_detector": sorted(d["summary"]["v2x_detected"] + [
+                int(i) for i, f in per.items() if (f.get("not_evaluated") or {}).get("detector_flagged_s") is not None]),
             "detected_s": {str(v["index"]): v["v2x_detected_s"] for v in d["vehicles"] if v["v2x_detected_s"] is not None},
             "verdict": d["summary"]["verdict"], "gains": "designed" if gains else "paper", "followers": per}
 
@@ -391,6 +404,7 @@ def _attack(trace: Trace, model: PlatoonModel, model_file: Path, j: int, t_a: fl
                         "flagged_before_onset": det is not None and det < onset,
                         "delay_s": None if det is None else round(det - onset, 2),
                         "isolated": j in v.get("isolated", []), "flagged": v.get("flagged"),
+                        "not_evaluated": j in v.get("not_evaluated", []),
                         "attacked_peak_over_nominal_peak": round(peak / base, 3) if peak and base else None,
                         **({"error": v["error"]} if "error" in v else {})}
     return out
@@ -423,14 +437,15 @@ def real_drives(data: Path, variants: tuple[str, ...], splits: tuple[str, ...], 
                     continue
                 seconds = time.perf_counter() - started
                 model_file = folder / f"model-{split}.json"
+                section["vehicle_ids"] = trace.vehicle_ids
                 model_file.write_text(json.dumps({**model.to_json(), "identification": section}))
+                design_error = None
                 try:
-                    gains = _gains_file(model, folder)
-                except ForensicError as err:
-                    entry[split] = {"error": str(err), "laws": _laws(section)}
+                    gains = _gains_file(model, model_file, folder)
+                except ForensicError as err:  # the observers cannot replay; control-residual needs no gain
+                    gains, design_error = None, str(err)
                     print(f"  {split}: {err}", flush=True)
-                    continue
-                res: dict = {"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
+                res: dict = {"design_error": design_error,"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
                              "identify_s": round(seconds, 1), "laws": _laws(section),
                              "best_linear_law": best_linear_law(fit_part, test_part), "replay": {}, "attacks": {}}
                 # Thresholds from the identified model's own error on the fit segment: the
@@ -490,14 +505,16 @@ def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
                 if "max_abs_rho_mps2" in f:
                     cell += f" |rho| {f['max_abs_rho_mps2']} / thr {f['threshold_mps2']:.2f}"
                 rows.append(cell)
-            print(f"    {variant:17s} {which:10s} ({v['gains']} gains) flagged {v['flagged']}: " + "; ".join(rows), flush=True)
+            print(f"    {variant:17s} {which:10s} ({v['gains']} gains) flagged {v['flagged']} not evaluated "
+                  f"{v['not_evaluated']} (detector flagged {v['flagged_by_detector']}): " + "; ".join(rows), flush=True)
     for kind, a in res["attacks"].items():
         if not a.get("applicable", True):
             print(f"    spliced {kind}: not applicable ({a['reason']})", flush=True)
             continue
         for how, r in a.items():
             print(f"    spliced {kind} ({how}) on {r['follower']} at {r['onset_s']} s: " + "; ".join(
-                f"{var} " + ("detected" if r[var]["detected"] else "flagged before onset" if r[var]["flagged_before_onset"]
+                f"{var} " + ("detected" if r[var]["detected"] else "not evaluated" if r[var].get("not_evaluated")
+                             else "flagged before onset" if r[var]["flagged_before_onset"]
                              else "flagged after onset, but also in the nominal replay" if r[var]["flagged_after_onset"]
                              else "missed") + f" delay {r[var]['delay_s']} isolated {r[var]['isolated']}"
                 f" peak/nominal peak {r[var]['attacked_peak_over_nominal_peak']}"
