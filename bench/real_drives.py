@@ -1,11 +1,7 @@
-"""Identification benchmark: simulations with known laws at the noise grades, and the real
-drives in ../shared/data (docs/identification.md records a run).
+"""Identification benchmark on the real drives in ../shared/data (docs/identification.md
+records a run; the simulations with known laws are bench/known_laws.py).
 
-1. Known laws: follower 2 of a 3-vehicle platoon runs a random law of each structure
-   (300 s of the urban drive at 10 Hz, light process noise, each impairment grade); the
-   known structure is fitted (coverage of the 95 % intervals, parameter by parameter) and
-   ``identify`` chooses the structure (how often it picks the true one).
-2. Real drives (NGSIM I-80 lanes 1-4, the OpenACC platoon) and simulated platoons led by the
+1. Real drives (NGSIM I-80 lanes 1-4, the OpenACC platoon) and simulated platoons led by the
    real UDDS and HWFET leaders with heterogeneous known laws (at ``--led-grades``): per
    follower the log's kinematic consistency (``a - v'``, ``h' - (v_p - v)``); identified on
    60 % of each log (``--splits``: the first 60 % or the last), replayed with ``forensic
@@ -14,7 +10,7 @@ drives in ../shared/data (docs/identification.md records a run).
    replay; the best static linear car-following law's error on both segments; the
    designed gains (``forensic design --model``) when the paper's do not stabilise an
    identified law.
-3. Attacks spliced into those drives from 30 % into the replayed segment: one follower runs
+2. Attacks spliced into those drives from 30 % into the replayed segment: one follower runs
    its urban law while the infrastructure says highway (V2I), or, for a follower whose law
    reads ``u_p``, receives ``u_p + 1 m/s^2`` (V2V FDI); it and the followers behind it go
    through their identified laws, written over the log (``replace``) or added to it as the
@@ -22,8 +18,7 @@ drives in ../shared/data (docs/identification.md records a run).
    the nominal replay does not flag), delay, isolation, and the attacked follower's peak
    against its nominal peak.
 
-Run: ``python bench/real_drives.py [--data ../shared/data] [--draws 2] [--skip-known]
-[--skip-real] [--grades clean,low,mid,high] [--variants ...] [--splits first,last]
+Run: ``python bench/real_drives.py [--data ../shared/data] [--variants ...] [--splits first,last]
 [--led-grades clean,mid] [--only NAME,...] [--json OUT]``.
 """
 
@@ -35,7 +30,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -45,45 +39,17 @@ from scipy.linalg import expm
 from forensic import identification as idf
 from forensic.app.options import ReplayOptions
 from forensic.errors import ForensicError
-from forensic.identification_run import LogSignals, follower_data, identify
+from forensic.identification_run import LogSignals, identify
 from forensic.impairments import GRADES
 from forensic.model import PlatoonModel, follower_matrices
 from forensic.observer import recovered_control
-from forensic.profiles import builtin_profile, profile_from_trace
+from forensic.profiles import profile_from_trace
 from forensic.replay import trace_to_inputs
 from forensic.scenarios import Scenario, Uncertainty
 from forensic.simulator import simulate
 from forensic.trace import Trace, read_trace, write_trace
 
 FORENSIC = str(Path(sys.executable).with_name("forensic"))
-SCALE = np.array([0.05, 0.01, 0.02])
-
-
-def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "high")) -> dict:
-    out: dict = {}
-    for grade in grades:
-        for structure in idf.STRUCTURES:
-            rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
-            inside = total = chosen = 0
-            for draw in range(draws):
-                law, true = idf.random_follower_law(structure, rng)
-                sc = Scenario("id", "", n_vehicles=3, mode=1, duration_s=300.0, rate_hz=10.0,
-                              uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers={2: law}),
-                              impairments=GRADES[grade])
-                trace = simulate(sc, builtin_profile("urban", 300.0), seed=draw)
-                logs = [LogSignals("sim", trace_to_inputs(trace, 1.0)[1])]
-                fit = idf.fit_structure(follower_data(logs, 2, PlatoonModel()), structure, SCALE, starts=2)
-                for name, value in fit.params[1].items():
-                    inside += abs(value - true[name]) <= 1.96 * fit.se[1][name]
-                    total += 1
-                if draw == 0:
-                    _, section = identify(logs, PlatoonModel(), followers=[2])
-                    chosen += section["followers"]["2"]["structure"] == structure
-            out[f"{grade}/{structure}"] = {"coverage_95": round(inside / total, 3), "pairs": total,
-                                           "structure_chosen_right": f"{chosen}/1"}
-            print(f"known laws {grade:5s} {structure:7s}: {inside}/{total} (draw, parameter) in the 95 % "
-                  f"interval; structure chosen right on draw 0: {bool(chosen)}", flush=True)
-    return out
 
 
 def ingest(data: Path, folder: Path, grades: tuple[str, ...] = ("clean",)) -> dict[str, Trace]:
@@ -507,10 +473,6 @@ def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    parser.add_argument("--draws", type=int, default=2)
-    parser.add_argument("--skip-known", action="store_true")
-    parser.add_argument("--skip-real", action="store_true")
-    parser.add_argument("--grades", default="clean,low,mid,high", help="impairment grades of the known-law runs")
     parser.add_argument("--variants", default="recovered-control,control-residual,combined",
                         help="variants the real drives are replayed with")
     parser.add_argument("--splits", default="first,last",
@@ -519,11 +481,9 @@ def main() -> None:
     parser.add_argument("--only", default="", help="only the logs whose name contains one of these (comma-separated)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    result = {} if args.skip_real else {"real": real_drives(
+    result = {"real": real_drives(
         args.data, tuple(args.variants.split(",")), tuple(args.splits.split(",")), tuple(args.led_grades.split(",")),
         tuple(x for x in args.only.split(",") if x))}
-    if not args.skip_known:
-        result["known_laws"] = known_laws(args.draws, tuple(args.grades.split(",")))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
 
