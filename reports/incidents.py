@@ -343,12 +343,13 @@ def not_evaluated_phrase(skipped: list[dict[str, Any]]) -> str:
     if model:
         errs = [v["not_evaluated"]["fit_error_mps2"] for v in model]
         lims = [v["not_evaluated"]["smallest_detectable_mps2"] for v in model]
-        text += (f" Not evaluated: {_list([v['index'] for v in model])}, whose identified law does not predict "
-                 f"{'it' if len(model) == 1 else 'them'} (fit error {_span(errs)} m/s^2 against {_span(lims)} m/s^2, "
-                 "the smallest deviation to detect): their detector flags are not judged.")
+        one = len(model) == 1
+        text += (f" {_list([v['index'] for v in model]).capitalize()} not evaluated: {'its' if one else 'their'} "
+                 f"identified law does not predict {'it' if one else 'them'} (fit error {_span(errs)} m/s^2 against "
+                 f"{_span(lims)} m/s^2, the smallest deviation to detect), so the detector's flags are not judged.")
     rest = [v["index"] for v in skipped if v not in model]
     if rest:
-        text += f" Not evaluated: {_list(rest)}, on which no test was made."
+        text += f" {_list(rest).capitalize()} not evaluated: no test was made."
     return text
 
 

@@ -154,7 +154,7 @@ def test_an_attack_on_a_well_predicted_cacc_follower_keeps_its_verdict(platoon: 
     assert doc["summary"]["verdict"] == "not_evaluated"
     text = _headline(fnd)
     assert text.startswith("Not evaluated: none of the 2 monitored vehicles was judged.")
-    assert "Not evaluated: vehicles 1, 2, whose identified law does not predict them" in text
+    assert "Vehicles 1, 2 not evaluated: their identified law does not predict them (fit error" in text
 
 
 def test_a_log_shorter_than_the_first_test_is_not_evaluated(platoon: dict[str, Path], tmp_path: Path) -> None:
@@ -171,7 +171,7 @@ def test_a_log_shorter_than_the_first_test_is_not_evaluated(platoon: dict[str, P
     for v in doc["vehicles"][1:]:
         assert v["verdict"] == "not_evaluated" and v["not_evaluated"]["code"] == mj.NO_TEST_CODE
     assert doc["summary"]["verdict"] == "not_evaluated"
-    assert "on which no test was made" in _headline(fnd)
+    assert "Vehicles 1, 2 not evaluated: no test was made." in _headline(fnd)
     # The full log is tested and judged.
     full = _replay(platoon["nominal"], platoon["model"], tmp_path / "n.json", "--variant", "control-residual")
     assert full["summary"]["not_evaluated"] == [] and full["summary"]["verdict"] != "not_evaluated"
