@@ -100,7 +100,7 @@ def _gains_file(model: PlatoonModel, model_file: Path, folder: Path) -> Path | N
     """None when the paper's gains stabilise every observer of ``model``; else a gains file
     of ``forensic design --model`` (one certified gain per mode for every follower law)."""
     try:
-        ReplayOptions().bank_config(model).validate()
+        ReplayOptions.parse("recovered-control").bank_config(model).validate()  # the observers need the gains
         return None
     except ForensicError:
         pass
