@@ -107,7 +107,10 @@ def _gains_file(model: PlatoonModel, model_file: Path, folder: Path) -> Path | N
     out, failed = folder / "designed-gains.json", ""
     # The default design settings first; then a slower observer with a larger gain (every
     # error mode still decays: the LMI needs A - L C stable, not the plant).
-    for settings in ("", "[design]\ndecay_rate_per_s = 0.0\ngain_bound = 200.0\n"):
+    # Last, mode 2 (urban, which a log without mode_ref never runs: the paper's urban law
+    # with each follower's own Sigma) at the default gain bound (OpenACC, docs/identification.md).
+    slow = "[design]\ndecay_rate_per_s = 0.0\ngain_bound = 200.0\n"
+    for settings in ("", slow, slow + "[design.modes.2]\ngain_bound = 20.0\n"):
         cmd = [FORENSIC, "design", "--model", str(model_file), "--out", str(out)]
         if settings:
             (folder / "design.toml").write_text(settings)

@@ -143,7 +143,9 @@ class DesignResult:
             k: {"name": d.name, "L": d.L, "M": d.L, "certificate": d.certificate}
             for k, d in self.modes.items()
         }
-        extra = {"design": self.config.settings.to_json(), "model": self.config.model.to_json()}
+        extra = {"design": self.config.settings.to_json(), "model": self.config.model.to_json(),
+                 **({"mode_settings": {str(k): v.to_json() for k, v in sorted(self.config.mode_settings.items())}}
+                    if self.config.mode_settings else {})}
         return gains_document(self.config.C, modes, extra)
 
     def to_json(self) -> dict[str, Any]:
@@ -170,7 +172,7 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
         ModelError: as :func:`design_gains`.
     """
     _require_identity_structure(config, index)
-    s = config.settings
+    s = config.settings_for(index)
     A = matrices_for(config.model, index).A
     C, q = config.C, config.C.shape[0]
     Bw, e1 = uncertainty_input(), np.eye(4)[:, :1]
@@ -206,7 +208,7 @@ def design_mode(config: DesignConfig, index: int) -> ModeDesign:
     Pv = _sym_value(P)
     L = np.linalg.solve(Pv, np.asarray(Y.value, dtype=float))
     gw, gs = scalar_value(gamma_w), scalar_value(gamma_s)
-    checks = [_recheck_synthesis(config, A_i, L, Pv, gw, gs) for A_i in laws.values()]
+    checks = [_recheck_synthesis(config, A_i, L, Pv, gw, gs, index) for A_i in laws.values()]
     recheck = checks[0] if len(checks) == 1 else {**checks[0], "followers": checks[1:],
                                                    "passed": all(c["passed"] for c in checks)}
     if not recheck["passed"]:
@@ -273,9 +275,10 @@ def _sym_value(var: cp.Variable) -> np.ndarray:
 
 def _recheck_synthesis(
     config: DesignConfig, A: np.ndarray, L: np.ndarray, P: np.ndarray, gamma_w: float, gamma_s: float,
+    index: int,
 ) -> dict[str, Any]:
     """Re-assemble the synthesis LMIs with numpy from ``P`` and the final ``L``."""
-    s = config.settings
+    s = config.settings_for(index)
     PAL = P @ (A - L @ config.C)
     Bw, e1 = uncertainty_input(), np.eye(4)[:, :1]
     out: dict[str, Any] = {
@@ -322,7 +325,7 @@ def analyse_gain(config: DesignConfig, index: int, L: np.ndarray) -> dict[str, A
         ``robustness`` (rho1), ``sensitivity_identity`` (rho2 by the identity bound),
         ``sensitivity_gkyp`` (rho2 exact on the band), ``measured``.
     """
-    s = config.settings
+    s = config.settings_for(index)
     A = matrices_for(config.model, index).A
     AL = A - L @ config.C
     eig = np.linalg.eigvals(AL)

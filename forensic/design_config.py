@@ -95,6 +95,8 @@ class DesignConfig:
         model: the platoon model (mode table, Sigma).
         C: output matrix (q, 4), ``y = C zeta`` with ``zeta = [h, v, a, u]``.
         settings: the LMI options.
+        mode_settings: LMI options of single modes (``[design.modes.N]``: the common
+            options with some replaced), e.g. a mode whose laws need a larger gain bound.
         n_followers: how many followers the gains are for (None: not known). When every one
             of them has its own law (``model.followers``), the platoon's own law, which no
             follower runs, is not certified (``forensic identify``'s model files say how many
@@ -105,6 +107,12 @@ class DesignConfig:
     C: np.ndarray = field(default_factory=lambda: np.array(DEFAULT_C))
     settings: DesignSettings = field(default_factory=DesignSettings)
     n_followers: int | None = None
+    mode_settings: dict[int, DesignSettings] = field(default_factory=dict)
+
+    def settings_for(self, index: int) -> DesignSettings:
+        """The LMI options of mode ``index``: its own (``[design.modes.N]``), else the
+        common ones."""
+        return self.mode_settings.get(int(index), self.settings)
 
     def __post_init__(self) -> None:
         C = np.asarray(self.C, dtype=float)
@@ -128,10 +136,13 @@ class DesignConfig:
             return self
         s = self.settings.to_json()
         s["mu"] = mu
-        return DesignConfig(self.model, self.C, DesignSettings(**s), self.n_followers)
+        return DesignConfig(self.model, self.C, DesignSettings(**s), self.n_followers, self.mode_settings)
 
     def to_json(self) -> dict[str, Any]:
-        return {"model": self.model.to_json(), "C": self.C.tolist(), "design": self.settings.to_json()}
+        out = {"model": self.model.to_json(), "C": self.C.tolist(), "design": self.settings.to_json()}
+        if self.mode_settings:
+            out["mode_settings"] = {str(k): v.to_json() for k, v in sorted(self.mode_settings.items())}
+        return out
 
 
 def load_design_config(path: str | Path | None) -> DesignConfig:
@@ -161,18 +172,28 @@ def design_config_from_dict(data: dict[str, Any]) -> DesignConfig:
     observer = table(data.get("observer", {}), "observer")
     no_unknown(observer, {"C"}, "observer")
     C = _parse_matrix(observer["C"], "observer.C") if "C" in observer else np.array(DEFAULT_C)
-    design = table(data.get("design", {}), "design")
-    known = set(DesignSettings().to_json())
-    no_unknown(design, known, "design")
+    design = dict(table(data.get("design", {}), "design"))
+    per_mode = table(design.pop("modes", {}), "design.modes")
+    values = _settings_values(design, "design")
+    settings = DesignSettings(**values)
+    mode_settings = {}
+    for key, sub in per_mode.items():
+        where = f"design.modes.{key}"
+        if not str(key).isdigit() or int(key) not in model.modes:
+            raise ConfigError(f"{where}: not a mode of the model ({sorted(model.modes)})")
+        mode_settings[int(key)] = DesignSettings(**{**values, **_settings_values(table(sub, where), where)})
+    return DesignConfig(model=model, C=C, settings=settings, mode_settings=mode_settings)
+
+
+def _settings_values(design: dict[str, Any], where: str) -> dict[str, Any]:
+    no_unknown(design, set(DesignSettings().to_json()), where)
     for key, value in design.items():
         if key == "solver":
             if not isinstance(value, str):
-                raise ConfigError(f"design.solver: expected a string, got {value!r}")
+                raise ConfigError(f"{where}.solver: expected a string, got {value!r}")
         elif isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"design.{key}: expected a number, got {value!r}")
-    values: dict[str, Any] = {k: (v if k == "solver" else float(v)) for k, v in design.items()}
-    settings = DesignSettings(**values)
-    return DesignConfig(model=model, C=C, settings=settings)
+            raise ConfigError(f"{where}.{key}: expected a number, got {value!r}")
+    return {k: (v if k == "solver" else float(v)) for k, v in design.items()}
 
 
 def _parse_matrix(value: Any, where: str) -> np.ndarray:

@@ -383,3 +383,24 @@ def test_a_law_no_follower_runs_is_not_certified(tmp_path: Path) -> None:
     for m in model.modes:
         for who in (1, 2):
             assert np.linalg.eigvals(matrices_for(model, m, who).A - cfg.detector_gains[m] @ loaded.C).real.max() < 0
+
+
+def test_mode_settings_replace_the_common_ones_for_one_mode(tmp_path: Path) -> None:
+    """``[design.modes.N]``: a mode with its own LMI options (the OpenACC platoon needs a
+    larger gain bound in mode 1 than its mode 2 can be solved at); recorded in the gains."""
+    cfg_file = tmp_path / "design.toml"
+    cfg_file.write_text("[design]\ndecay_rate_per_s = 0.4\n[design.modes.2]\ngain_bound = 30.0\n")
+    cfg = load_design_config(cfg_file)
+    assert cfg.settings_for(1) == cfg.settings and cfg.settings.gain_bound == 20.0
+    assert cfg.settings_for(2).gain_bound == 30.0 and cfg.settings_for(2).decay_rate_per_s == 0.4
+    result = design_gains(cfg)
+    doc = result.gains_document()
+    assert doc["mode_settings"]["2"]["gain_bound"] == 30.0 and "1" not in doc["mode_settings"]
+    assert result.modes[2].certificate["lmi_recheck"]["L_norm2"] <= 30.0 * (1 + 1e-6)
+    assert result.modes[1].certificate["lmi_recheck"]["L_norm2"] <= 20.0 * (1 + 1e-6)
+    for text, where in (("[design.modes.7]\ngain_bound = 3.0\n", "design.modes.7"),
+                        ("[design.modes.2]\nbogus = 1.0\n", "design.modes.2"),
+                        ("[design.modes.2]\ngain_bound = 'x'\n", "design.modes.2.gain_bound")):
+        cfg_file.write_text(text)
+        with pytest.raises(ConfigError, match=where.replace(".", r"\.")):
+            load_design_config(cfg_file)
