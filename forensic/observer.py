@@ -56,7 +56,7 @@ class WholeLog:
 
 def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
                       valid: np.ndarray | None = None, axis: int = 0,
-                      whole: WholeLog | None = None) -> np.ndarray:
+                      whole: WholeLog | None = None, compiled: bool = True) -> np.ndarray:
     """The control a vehicle applied, from its measured acceleration: ``u = a + Sigma da/dt``.
 
     Args:
@@ -68,6 +68,8 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
         whole: for a chunk of a longer log (a streamed replay), what the whole log decides:
             whether its steps are uniform (then its first step), and whether every sample
             is present; the chunk is then computed with the whole log's formulas.
+        compiled: (B, K, n+1) arrays with time on axis 1 take the compiled pass of
+            :mod:`forensic.recovered_kernel` (the same values); False: numpy's passes.
 
     Returns:
         Control in m/s^2, same shape (0 where absent). ``da/dt`` by central differences
@@ -78,8 +80,21 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
 
     ok = np.isfinite(accel_mps2) if valid is None else valid & np.isfinite(accel_mps2)
     all_ok = bool(ok.all()) if whole is None else whole.all_present
-    a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
     K = t_s.size
+    if (compiled and K >= 2 and accel_mps2.ndim == 3 and axis == 1 and accel_mps2.dtype == np.float64
+            and np.shape(sigma_s) in ((), (accel_mps2.shape[2],))):
+        # The bank's (B, K, n+1) arrays: the same formulas in one compiled pass.
+        from forensic.recovered_kernel import recovered_runs
+
+        gaps = np.diff(t_s)
+        if whole is None:
+            flat = bool(np.max(np.abs(gaps - gaps[0])) <= 1e-9 * gaps[0])
+            first_step = float(gaps[0])
+        else:
+            flat, first_step = whole.uniform, whole.step0
+        return recovered_runs(np.ascontiguousarray(accel_mps2), np.ascontiguousarray(ok), np.asarray(t_s, dtype=float),
+                              sigma_s, flat, first_step, all_ok)
+    a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
     if K < 2:
         return np.copy(a)
     shape = [1] * a.ndim
@@ -276,9 +291,9 @@ def run_bank(inputs: BankInputs, config: BankConfig, series: bool = True) -> Ban
         from forensic.bank_combined import run_combined
 
         return run_combined(inputs, config, series)
-    disc = _Discretizer(config)
-    prep = _prepare(inputs, config, disc.C)
-    return _run_compiled(inputs, config, disc, prep, series)
+    from forensic.bank_blocks import run_compiled
+
+    return run_compiled(inputs, config, series)
 
 
 def run_bank_reference(inputs: BankInputs, config: BankConfig) -> BankOutputs:
@@ -365,30 +380,11 @@ def _kernel_arrays(prep: _Prepared, inputs: BankInputs, config: BankConfig) -> d
     return arrays
 
 
-def _run_compiled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared,
-                  series: bool = True) -> BankOutputs:
-    """The fast path of every observer variant: the compiled recursion of
-    :mod:`forensic.bank_kernel` (the equations of :func:`_run_coupled`, in one pass)."""
-    from forensic.bank_kernel import KernelState, run_kernel
-
-    K, B, n = prep.h.shape
-    cfg, tables = _step_tables(disc, config, np.asarray(inputs.t_s, dtype=float), np.asarray(inputs.mode), n)
-    state = KernelState.empty(B, n)
-    if K:
-        state.x[:] = prep.init(0)[None]
-    out = run_kernel(_kernel_arrays(prep, inputs, config), disc.C, cfg, tables, config.variant,
-                     config.j_ds, config.j_is, config.isolator_start_resolved == "detector", state, series)
-    seen_before = np.zeros_like(prep.present)
-    seen_before[1:] = np.logical_or.accumulate(prep.present[:-1], axis=0)
-    r_m, r_c, psi = out if out is not None else (None, None, None)
-    return BankOutputs(r_m, r_c, psi, _time_major(prep.present), state.detected, state.isolated,
-                       _time_major(prep.restart & seen_before), state.peak_rc, state.peak_psi)
-
-
 def _run_coupled(inputs: BankInputs, config: BankConfig, disc: _Discretizer, prep: _Prepared):
     """The general path: observers fed with other observers' estimates (paper variants,
     measured-inputs). One step at a time; estimates enter with a zero-order hold. It runs
-    every observer variant step by step: the reference (test oracle) of :func:`_run_compiled`."""
+    every observer variant step by step: the reference (test oracle) of
+    :func:`forensic.bank_blocks.run_compiled`."""
     K, B, n = prep.h.shape
     t = np.asarray(inputs.t_s, dtype=float)
     dt = np.diff(t)
