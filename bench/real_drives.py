@@ -1,11 +1,7 @@
-"""Identification benchmark: simulations with known laws at the noise grades, and the real
-drives in ../shared/data (docs/identification.md records a run).
+"""Identification benchmark on the real drives in ../shared/data (docs/identification.md
+records a run; the simulations with known laws are bench/known_laws.py).
 
-1. Known laws: follower 2 of a 3-vehicle platoon runs a random law of each structure
-   (300 s of the urban drive at 10 Hz, light process noise, each impairment grade); the
-   known structure is fitted (coverage of the 95 % intervals, parameter by parameter) and
-   ``identify`` chooses the structure (how often it picks the true one).
-2. Real drives (NGSIM I-80 lanes 1-4, the OpenACC platoon) and simulated platoons led by the
+1. Real drives (NGSIM I-80 lanes 1-4, the OpenACC platoon) and simulated platoons led by the
    real UDDS and HWFET leaders with heterogeneous known laws (at ``--led-grades``): per
    follower the log's kinematic consistency (``a - v'``, ``h' - (v_p - v)``); identified on
    60 % of each log (``--splits``: the first 60 % or the last), replayed with ``forensic
@@ -14,7 +10,7 @@ drives in ../shared/data (docs/identification.md records a run).
    replay; the best static linear car-following law's error on both segments; the
    designed gains (``forensic design --model``) when the paper's do not stabilise an
    identified law.
-3. Attacks spliced into those drives from 30 % into the replayed segment: one follower runs
+2. Attacks spliced into those drives from 30 % into the replayed segment: one follower runs
    its urban law while the infrastructure says highway (V2I), or, for a follower whose law
    reads ``u_p``, receives ``u_p + 1 m/s^2`` (V2V FDI); it and the followers behind it go
    through their identified laws, written over the log (``replace``) or added to it as the
@@ -22,8 +18,7 @@ drives in ../shared/data (docs/identification.md records a run).
    the nominal replay does not flag), delay, isolation, and the attacked follower's peak
    against its nominal peak.
 
-Run: ``python bench/real_drives.py [--data ../shared/data] [--draws 2] [--skip-known]
-[--skip-real] [--grades clean,low,mid,high] [--variants ...] [--splits first,last]
+Run: ``python bench/real_drives.py [--data ../shared/data] [--variants ...] [--splits first,last]
 [--led-grades clean,mid] [--only NAME,...] [--json OUT]``.
 """
 
@@ -35,7 +30,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import zlib
 from pathlib import Path
 
 import numpy as np
@@ -45,45 +39,17 @@ from scipy.linalg import expm
 from forensic import identification as idf
 from forensic.app.options import ReplayOptions
 from forensic.errors import ForensicError
-from forensic.identification_run import LogSignals, follower_data, identify
+from forensic.identification_run import LogSignals, identify
 from forensic.impairments import GRADES
 from forensic.model import PlatoonModel, follower_matrices
 from forensic.observer import recovered_control
-from forensic.profiles import builtin_profile, profile_from_trace
+from forensic.profiles import profile_from_trace
 from forensic.replay import trace_to_inputs
 from forensic.scenarios import Scenario, Uncertainty
 from forensic.simulator import simulate
 from forensic.trace import Trace, read_trace, write_trace
 
 FORENSIC = str(Path(sys.executable).with_name("forensic"))
-SCALE = np.array([0.05, 0.01, 0.02])
-
-
-def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "high")) -> dict:
-    out: dict = {}
-    for grade in grades:
-        for structure in idf.STRUCTURES:
-            rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
-            inside = total = chosen = 0
-            for draw in range(draws):
-                law, true = idf.random_follower_law(structure, rng)
-                sc = Scenario("id", "", n_vehicles=3, mode=1, duration_s=300.0, rate_hz=10.0,
-                              uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers={2: law}),
-                              impairments=GRADES[grade])
-                trace = simulate(sc, builtin_profile("urban", 300.0), seed=draw)
-                logs = [LogSignals("sim", trace_to_inputs(trace, 1.0)[1])]
-                fit = idf.fit_structure(follower_data(logs, 2, PlatoonModel()), structure, SCALE, starts=2)
-                for name, value in fit.params[1].items():
-                    inside += abs(value - true[name]) <= 1.96 * fit.se[1][name]
-                    total += 1
-                if draw == 0:
-                    _, section = identify(logs, PlatoonModel(), followers=[2])
-                    chosen += section["followers"]["2"]["structure"] == structure
-            out[f"{grade}/{structure}"] = {"coverage_95": round(inside / total, 3), "pairs": total,
-                                           "structure_chosen_right": f"{chosen}/1"}
-            print(f"known laws {grade:5s} {structure:7s}: {inside}/{total} (draw, parameter) in the 95 % "
-                  f"interval; structure chosen right on draw 0: {bool(chosen)}", flush=True)
-    return out
 
 
 def ingest(data: Path, folder: Path, grades: tuple[str, ...] = ("clean",)) -> dict[str, Trace]:
@@ -130,21 +96,30 @@ def cut(trace: Trace, t0_s: float, t1_s: float) -> Trace:
     return Trace(f, trace.meta)
 
 
-def _gains_file(model: PlatoonModel, folder: Path) -> Path | None:
+def _gains_file(model: PlatoonModel, model_file: Path, folder: Path) -> Path | None:
     """None when the paper's gains stabilise every observer of ``model``; else a gains file
     of ``forensic design --model`` (one certified gain per mode for every follower law)."""
     try:
-        ReplayOptions().bank_config(model).validate()
+        ReplayOptions.parse("recovered-control").bank_config(model).validate()  # the observers need the gains
         return None
     except ForensicError:
         pass
-    model_file = folder / "unstable-model.json"
-    model_file.write_text(json.dumps(model.to_json()))
-    out = folder / "designed-gains.json"
-    p = subprocess.run([FORENSIC, "design", "--model", str(model_file), "--out", str(out)], capture_output=True, text=True)
-    if p.returncode != 0:
-        raise ForensicError(f"paper's gains unstable and design failed: {p.stderr.strip()[-300:]}")
-    return out
+    out, failed = folder / "designed-gains.json", ""
+    # The default design settings first; then a slower observer with a larger gain (every
+    # error mode still decays: the LMI needs A - L C stable, not the plant).
+    # Last, mode 2 (urban, which a log without mode_ref never runs: the paper's urban law
+    # with each follower's own Sigma) at the default gain bound (OpenACC, docs/identification.md).
+    slow = "[design]\ndecay_rate_per_s = 0.0\ngain_bound = 200.0\n"
+    for settings in ("", slow, slow + "[design.modes.2]\ngain_bound = 20.0\n"):
+        cmd = [FORENSIC, "design", "--model", str(model_file), "--out", str(out)]
+        if settings:
+            (folder / "design.toml").write_text(settings)
+            cmd += ["--config", str(folder / "design.toml")]
+        p = subprocess.run(cmd, capture_output=True, text=True)
+        if p.returncode == 0:
+            return out
+        failed = p.stderr.strip()[-300:]
+    raise ForensicError(f"paper's gains unstable and design failed: {failed}")
 
 
 #: The pseudo-variant replayed with thresholds taken from the fit segment's own replay.
@@ -197,7 +172,14 @@ def verdicts(trace: Trace, model_file: Path | None, variant: str, folder: Path, 
                        rms_rho_mps2=round(float(np.sqrt(np.mean(u**2))), 3) if u.size else None,
                        threshold_mps2=mode1["threshold_mps2"], noise_sigma_rho_mps2=mode1["sigma_rho_mps2"])
         per[str(i)] = row
+    for v in d["vehicles"]:
+        if str(v["index"]) in per and v.get("not_evaluated"):
+            per[str(v["index"])]["not_evaluated"] = {k: v["not_evaluated"].get(k) for k in (
+                "code", "fit_error_mps2", "smallest_detectable_mps2", "detector_flagged_s", "detector_isolated_s")}
     return {"flagged": d["summary"]["v2x_detected"], "isolated": d["summary"]["v2i_isolated"],
+            "not_evaluated": d["summary"].get("not_evaluated", []),
+            "flagged_by_detector": sorted(d["summary"]["v2x_detected"] + [
+                int(i) for i, f in per.items() if (f.get("not_evaluated") or {}).get("detector_flagged_s") is not None]),
             "detected_s": {str(v["index"]): v["v2x_detected_s"] for v in d["vehicles"] if v["v2x_detected_s"] is not None},
             "verdict": d["summary"]["verdict"], "gains": "designed" if gains else "paper", "followers": per}
 
@@ -391,6 +373,7 @@ def _attack(trace: Trace, model: PlatoonModel, model_file: Path, j: int, t_a: fl
                         "flagged_before_onset": det is not None and det < onset,
                         "delay_s": None if det is None else round(det - onset, 2),
                         "isolated": j in v.get("isolated", []), "flagged": v.get("flagged"),
+                        "not_evaluated": j in v.get("not_evaluated", []),
                         "attacked_peak_over_nominal_peak": round(peak / base, 3) if peak and base else None,
                         **({"error": v["error"]} if "error" in v else {})}
     return out
@@ -423,14 +406,15 @@ def real_drives(data: Path, variants: tuple[str, ...], splits: tuple[str, ...], 
                     continue
                 seconds = time.perf_counter() - started
                 model_file = folder / f"model-{split}.json"
+                section["vehicle_ids"] = trace.vehicle_ids
                 model_file.write_text(json.dumps({**model.to_json(), "identification": section}))
+                design_error = None
                 try:
-                    gains = _gains_file(model, folder)
-                except ForensicError as err:
-                    entry[split] = {"error": str(err), "laws": _laws(section)}
+                    gains = _gains_file(model, model_file, folder)
+                except ForensicError as err:  # the observers cannot replay; control-residual needs no gain
+                    gains, design_error = None, str(err)
                     print(f"  {split}: {err}", flush=True)
-                    continue
-                res: dict = {"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
+                res: dict = {"design_error": design_error,"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
                              "identify_s": round(seconds, 1), "laws": _laws(section),
                              "best_linear_law": best_linear_law(fit_part, test_part), "replay": {}, "attacks": {}}
                 # Thresholds from the identified model's own error on the fit segment: the
@@ -490,14 +474,16 @@ def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
                 if "max_abs_rho_mps2" in f:
                     cell += f" |rho| {f['max_abs_rho_mps2']} / thr {f['threshold_mps2']:.2f}"
                 rows.append(cell)
-            print(f"    {variant:17s} {which:10s} ({v['gains']} gains) flagged {v['flagged']}: " + "; ".join(rows), flush=True)
+            print(f"    {variant:17s} {which:10s} ({v['gains']} gains) flagged {v['flagged']} not evaluated "
+                  f"{v['not_evaluated']} (detector flagged {v['flagged_by_detector']}): " + "; ".join(rows), flush=True)
     for kind, a in res["attacks"].items():
         if not a.get("applicable", True):
             print(f"    spliced {kind}: not applicable ({a['reason']})", flush=True)
             continue
         for how, r in a.items():
             print(f"    spliced {kind} ({how}) on {r['follower']} at {r['onset_s']} s: " + "; ".join(
-                f"{var} " + ("detected" if r[var]["detected"] else "flagged before onset" if r[var]["flagged_before_onset"]
+                f"{var} " + ("detected" if r[var]["detected"] else "not evaluated" if r[var].get("not_evaluated")
+                             else "flagged before onset" if r[var]["flagged_before_onset"]
                              else "flagged after onset, but also in the nominal replay" if r[var]["flagged_after_onset"]
                              else "missed") + f" delay {r[var]['delay_s']} isolated {r[var]['isolated']}"
                 f" peak/nominal peak {r[var]['attacked_peak_over_nominal_peak']}"
@@ -507,10 +493,6 @@ def _print_split(split: str, res: dict, variants: tuple[str, ...]) -> None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "data")
-    parser.add_argument("--draws", type=int, default=2)
-    parser.add_argument("--skip-known", action="store_true")
-    parser.add_argument("--skip-real", action="store_true")
-    parser.add_argument("--grades", default="clean,low,mid,high", help="impairment grades of the known-law runs")
     parser.add_argument("--variants", default="recovered-control,control-residual,combined",
                         help="variants the real drives are replayed with")
     parser.add_argument("--splits", default="first,last",
@@ -519,11 +501,9 @@ def main() -> None:
     parser.add_argument("--only", default="", help="only the logs whose name contains one of these (comma-separated)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
-    result = {} if args.skip_real else {"real": real_drives(
+    result = {"real": real_drives(
         args.data, tuple(args.variants.split(",")), tuple(args.splits.split(",")), tuple(args.led_grades.split(",")),
         tuple(x for x in args.only.split(",") if x))}
-    if not args.skip_known:
-        result["known_laws"] = known_laws(args.draws, tuple(args.grades.split(",")))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
 
