@@ -1,60 +1,136 @@
 """Identification on simulations with known laws (docs/identification.md records a run).
 
-Follower 2 of a 3-vehicle platoon runs a random law of each structure (300 s of the urban
-drive at 10 Hz, light process noise, each impairment grade); the known structure is fitted
-(coverage of the 95 % intervals, parameter by parameter) and ``identify`` chooses the
-structure (how often it picks the true one).
+For each impairment grade and each true structure, ``--draws`` random follower laws
+(:func:`forensic.identification.random_follower_law`, parameters away from the paper's):
+follower 2 of a 3-vehicle platoon runs the drawn law (300 s of the urban drive at 10 Hz,
+process noise std 0.02, the grade's impairments on top). Per draw:
+
+- **coverage**: ``identify`` restricted to the true structure; is each true parameter in
+  its reported 95 % interval? Counted per parameter, and separately for the parameters the
+  report calls identified (``identified: true``) and those it calls not identified;
+- **structure**: ``identify`` over every structure; did it choose the true one?
+- **verdicts**: the nominal log and an attacked one (the same drive and seed; from 200 s
+  follower 2 runs its urban law while the infrastructure says highway, a V2I attack)
+  replayed in-process (``forensic replay``'s defaults, ``threshold_policy`` auto) with the
+  identified model and with the true one, for the default variant (control-residual) and
+  recovered-control: the same flagged followers and the same isolated ones?
 
 Run: ``python bench/known_laws.py [--draws 5] [--grades clean,low,mid,high]
-[--structures cacc-u,cacc-a,acc,human] [--json OUT]``.
+[--structures cacc-u,cacc-a,acc,human] [--variants control-residual,recovered-control]
+[--duration 300] [--json OUT]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
 import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from forensic import identification as idf
-from forensic.identification_run import LogSignals, follower_data, identify
+from forensic.app.options import ReplayOptions
+from forensic.attacks import Attack
+from forensic.errors import ForensicError
+from forensic.identification_run import LogSignals, identify
 from forensic.impairments import GRADES
 from forensic.model import PlatoonModel
 from forensic.profiles import builtin_profile
-from forensic.replay import trace_to_inputs
+from forensic.replay import replay, trace_to_inputs
 from forensic.scenarios import Scenario, Uncertainty
 from forensic.simulator import simulate
+from forensic.trace import Trace
 
-SCALE = np.array([0.05, 0.01, 0.02])
+#: Follower under identification, and the attack of the attacked run.
+FOLLOWER = 2
+ATTACK_S = 200.0
+
+
+def simulated(law_model: PlatoonModel, grade: str, seed: int, duration_s: float, attacked: bool = False) -> Trace:
+    attacks = (Attack("v2i", "fdi", (FOLLOWER,), min(ATTACK_S, 0.66 * duration_s), mode=2),) if attacked else ()
+    sc = Scenario("known-law", "", n_vehicles=3, mode=1, duration_s=duration_s, rate_hz=10.0,
+                  uncertainty=Uncertainty(std=0.02), model=law_model, impairments=GRADES[grade], attacks=attacks)
+    return simulate(sc, builtin_profile("urban", duration_s), seed=seed)
+
+
+def verdict(trace: Trace, model: PlatoonModel, variant: str) -> dict[str, Any]:
+    """Flagged and isolated followers of an in-process replay (the CLI's defaults)."""
+    opts = ReplayOptions.parse(variant=variant)
+    try:
+        res = replay(trace, opts.bank_config(model), None, calibration=opts.calibration())
+    except ForensicError as err:
+        return {"error": str(err)}
+    det, iso = res.outputs.detected_k[0], res.outputs.isolated_k[0]
+    return {"flagged": [i for i in range(1, det.size + 1) if det[i - 1] >= 0],
+            "isolated": [i for i in range(1, iso.size + 1) if iso[i - 1] >= 0]}
+
+
+def coverage(section: dict[str, Any], true: dict[str, float]) -> dict[str, dict[str, Any]]:
+    """Per parameter: in its 95 % interval, and whether the report calls it identified."""
+    rep = section["followers"][str(FOLLOWER)]
+    rows = {**rep["modes"]["1"], **rep["shared"]}
+    return {name: {"inside": bool(r["ci95"][0] <= true[name] <= r["ci95"][1]),
+                   "identified": bool(r.get("identified", True)),
+                   "z": None if not r["se"] else round((r["estimate"] - true[name]) / r["se"], 2)}
+            for name, r in rows.items() if name in true}
+
+
+def one_draw(grade: str, structure: str, draw: int, rng: np.random.Generator, duration_s: float,
+             variants: tuple[str, ...]) -> dict[str, Any]:
+    law, true = idf.random_follower_law(structure, rng)
+    true_model = PlatoonModel(followers={FOLLOWER: law})
+    nominal = simulated(true_model, grade, draw, duration_s)
+    logs = [LogSignals("sim", trace_to_inputs(nominal, 1.0)[1])]
+    started = time.perf_counter()
+    _, own = identify(logs, PlatoonModel(), followers=[FOLLOWER], structures=(structure,))
+    model, section = identify(logs, PlatoonModel(), followers=[FOLLOWER])
+    out: dict[str, Any] = {"true": {k: round(v, 4) for k, v in true.items()},
+                           "identify_s": round(time.perf_counter() - started, 1),
+                           "coverage": coverage(own, true),
+                           "chosen": section["followers"][str(FOLLOWER)]["structure"], "verdicts": {}}
+    attacked = simulated(true_model, grade, draw, duration_s, attacked=True)
+    for run, trace in (("nominal", nominal), ("v2i-attack", attacked)):
+        for variant in variants:
+            v_id, v_true = verdict(trace, model, variant), verdict(trace, true_model, variant)
+            out["verdicts"][f"{run}/{variant}"] = {"identified": v_id, "true": v_true,
+                                                  "same": "error" not in v_id and v_id == v_true}
+    return out
 
 
 def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "high"),
-               structures: tuple[str, ...] = idf.STRUCTURES) -> dict:
-    out: dict = {}
+               structures: tuple[str, ...] = idf.STRUCTURES, duration_s: float = 300.0,
+               variants: tuple[str, ...] = ("control-residual", "recovered-control")) -> dict[str, Any]:
+    out: dict[str, Any] = {}
     for grade in grades:
         for structure in structures:
             rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
-            inside = total = chosen = 0
-            for draw in range(draws):
-                law, true = idf.random_follower_law(structure, rng)
-                sc = Scenario("id", "", n_vehicles=3, mode=1, duration_s=300.0, rate_hz=10.0,
-                              uncertainty=Uncertainty(std=0.02), model=PlatoonModel(followers={2: law}),
-                              impairments=GRADES[grade])
-                trace = simulate(sc, builtin_profile("urban", 300.0), seed=draw)
-                logs = [LogSignals("sim", trace_to_inputs(trace, 1.0)[1])]
-                fit = idf.fit_structure(follower_data(logs, 2, PlatoonModel()), structure, SCALE, starts=2)
-                for name, value in fit.params[1].items():
-                    inside += abs(value - true[name]) <= 1.96 * fit.se[1][name]
-                    total += 1
-                if draw == 0:
-                    _, section = identify(logs, PlatoonModel(), followers=[2])
-                    chosen += section["followers"]["2"]["structure"] == structure
-            out[f"{grade}/{structure}"] = {"coverage_95": round(inside / total, 3), "pairs": total,
-                                           "structure_chosen_right": f"{chosen}/1"}
-            print(f"known laws {grade:5s} {structure:7s}: {inside}/{total} (draw, parameter) in the 95 % "
-                  f"interval; structure chosen right on draw 0: {bool(chosen)}", flush=True)
+            rows = [one_draw(grade, structure, d, rng, duration_s, variants) for d in range(draws)]
+            names = list(rows[0]["coverage"])
+            per = {n: sum(r["coverage"][n]["inside"] for r in rows) for n in names}
+            ident = [c for r in rows for c in r["coverage"].values() if c["identified"]]
+            unident = [c for r in rows for c in r["coverage"].values() if not c["identified"]]
+            runs = list(rows[0]["verdicts"])
+            same = {k: sum(r["verdicts"][k]["same"] for r in rows) for k in runs}
+            cell = {"draws": draws, "coverage_95": {n: f"{per[n]}/{draws}" for n in names},
+                    "inside": sum(per.values()), "pairs": draws * len(names),
+                    "identified_inside": f"{sum(c['inside'] for c in ident)}/{len(ident)}",
+                    "not_identified_inside": f"{sum(c['inside'] for c in unident)}/{len(unident)}",
+                    "structure_right": f"{sum(r['chosen'] == structure for r in rows)}/{draws}",
+                    "chosen": [r["chosen"] for r in rows], "same_verdicts": {k: f"{v}/{draws}" for k, v in same.items()},
+                    "draw_rows": rows}
+            out[f"{grade}/{structure}"] = cell
+            print(f"{grade:5s} {structure:7s}: {cell['inside']}/{cell['pairs']} in their 95 % intervals ("
+                  + ", ".join(f"{n} {c}" for n, c in cell["coverage_95"].items())
+                  + f"; identified {cell['identified_inside']}, not identified {cell['not_identified_inside']}); "
+                  f"structure right {cell['structure_right']} {cell['chosen']}; same verdicts "
+                  + ", ".join(f"{k} {v}" for k, v in cell["same_verdicts"].items()), flush=True)
+    inside = sum(c["inside"] for c in out.values())
+    pairs = sum(c["pairs"] for c in out.values())
+    print(f"total: {inside}/{pairs} ({inside / max(pairs, 1):.0%}) (draw, parameter) pairs in their 95 % intervals",
+          flush=True)
     return out
 
 
@@ -63,13 +139,15 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=5)
     parser.add_argument("--grades", default="clean,low,mid,high", help="impairment grades, comma-separated")
     parser.add_argument("--structures", default=",".join(idf.STRUCTURES), help="true structures, comma-separated")
+    parser.add_argument("--variants", default="control-residual,recovered-control", help="variants replayed")
+    parser.add_argument("--duration", type=float, default=300.0, help="length of each simulated log, s")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     grades, structures = tuple(args.grades.split(",")), tuple(args.structures.split(","))
     bad = [g for g in grades if g not in GRADES] + [s for s in structures if s not in idf.STRUCTURES]
-    if bad or args.draws < 1:
-        parser.error(f"unknown grade or structure {bad}" if bad else "--draws must be at least 1")
-    result = {"known_laws": known_laws(args.draws, grades, structures)}
+    if bad or args.draws < 1 or args.duration < 60:
+        parser.error(f"unknown grade or structure {bad}" if bad else "--draws must be >= 1 and --duration >= 60")
+    result = {"known_laws": known_laws(args.draws, grades, structures, args.duration, tuple(args.variants.split(",")))}
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
 

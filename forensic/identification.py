@@ -24,11 +24,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import expm
 from scipy.optimize import least_squares
 from scipy.stats import chi2
+from scipy.stats import t as student_t
 
 from forensic.errors import ModelError
 from forensic.model import URBAN, DrivingMode, FollowerModel, follower_matrices
@@ -39,6 +41,16 @@ HUMAN_TAU_S = 0.05
 #: Length of a simulation window, s (shorter on a short log, down to :data:`MIN_WINDOW_S`).
 WINDOW_S = 2.0
 MIN_WINDOW_S = 1.0
+#: Half-width of the local fit of a window's start, s; the longest a V2V payload is held, s.
+SMOOTH_S = 0.5
+HOLD_S = 1.0
+#: What the covariance is clustered by: ``block`` (errors correlated within a block of
+#: :data:`BLOCK_S`: slow disturbances, sensor drift) or ``window``.
+CLUSTER = "block"
+#: A parameter is reported identified when its 95 % interval is within +- this fraction of
+#: its estimate, or within this fraction of its search range (a parameter near zero).
+IDENTIFIED_REL = 0.5
+IDENTIFIED_RANGE = 0.05
 #: Length of a block (cross-validation, rejection), s.
 BLOCK_S = 30.0
 #: Robust z-score of a block's residual RMS above which it is rejected.
@@ -49,14 +61,14 @@ CHANNELS = ("gap_m", "speed_mps", "accel_mps2")
 #: Parameters of each mode, per structure; then the follower's shared ``s``, ``Sigma``.
 MODE_PARAMS = {"cacc-u": ("kp", "kd", "kdd", "T", "ff_u"), "cacc-a": ("kp", "kd", "kdd", "T", "ff_a"),
                "acc": ("kp", "kd", "T"), "human": ("kp", "kd", "T")}
-SHARED = ("standstill_m", "engine_time_constant_s")
+SHARED = ("standstill_m", "engine_time_constant_s", "accel_bias_mps2")
 BOUNDS = {"kp": (1e-4, 20.0), "kd": (-20.0, 20.0), "kdd": (-20.0, 20.0), "T": (0.05, 6.0),
           "ff_u": (-3.0, 3.0), "ff_a": (-3.0, 3.0), "standstill_m": (0.0, 40.0),
-          "engine_time_constant_s": (0.02, 3.0)}
+          "engine_time_constant_s": (0.02, 3.0), "accel_bias_mps2": (-0.5, 0.5)}
 STARTS = ({"kp": 0.2, "kd": 0.7, "kdd": 0.3, "T": 0.8, "ff_u": 0.8, "ff_a": 0.5, "standstill_m": 4.0,
-           "engine_time_constant_s": 0.2},
+           "engine_time_constant_s": 0.2, "accel_bias_mps2": 0.0},
           {"kp": 0.1, "kd": 0.4, "kdd": 0.0, "T": 1.6, "ff_u": 0.3, "ff_a": 0.2, "standstill_m": 2.0,
-           "engine_time_constant_s": 0.5})
+           "engine_time_constant_s": 0.5, "accel_bias_mps2": 0.0})
 
 
 @dataclass
@@ -66,7 +78,8 @@ class FitData:
     Attributes:
         y: (Nw, L, 3) measured ``[h, v, a]``.
         w: (Nw, L, 4) inputs ``[v_p, a_p, u_p, 1]``.
-        adot0: (Nw,) the acceleration's slope at each window's start (initial ``u``).
+        start: (Nw, 4) ``[h, v, a, da/dt]`` at each window's start, from a local fit (the
+            simulation's initial state, with ``u = a + Sigma da/dt``).
         dt_index: (Nw, L-1) step-length row of each step; ``dt_s`` (D,) the step lengths.
         mode: (Nw,) mode index; block: (Nw,) block number; t0_s, t1_s: (Nw,) window times;
         log: (Nw,) index of the log.
@@ -74,7 +87,7 @@ class FitData:
 
     y: np.ndarray
     w: np.ndarray
-    adot0: np.ndarray
+    start: np.ndarray
     dt_index: np.ndarray
     dt_s: np.ndarray
     mode: np.ndarray
@@ -84,7 +97,7 @@ class FitData:
     log: np.ndarray
 
     def subset(self, keep: np.ndarray) -> FitData:
-        return FitData(self.y[keep], self.w[keep], self.adot0[keep], self.dt_index[keep], self.dt_s,
+        return FitData(self.y[keep], self.w[keep], self.start[keep], self.dt_index[keep], self.dt_s,
                        self.mode[keep], self.block[keep], self.t0_s[keep], self.t1_s[keep], self.log[keep])
 
     @property
@@ -150,7 +163,11 @@ def _tables(layout: _Layout, x: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarra
         p = params[m]
         F = follower_matrices(driving_mode(layout.structure, m, p), p["engine_time_constant_s"])
         Bf = F.D[:, 1:3]
-        Bz = np.column_stack([F.D[:, 3], -F.H * p["standstill_m"]])
+        # The law reads the accelerometers, offset by ``accel_bias_mps2``: its own and its
+        # predecessor's (the inputs carry the offset taken off).
+        const = -F.H * p["standstill_m"]
+        const[3] += p["accel_bias_mps2"] * (F.A[3, 2] + F.D[3, 2])
+        Bz = np.column_stack([F.D[:, 3], const])
         for di, dt in enumerate(dt_s):
             big = np.zeros((10, 10))
             big[:4, :4] = F.A * dt
@@ -167,20 +184,28 @@ def _tables(layout: _Layout, x: np.ndarray, dt_s: np.ndarray) -> tuple[np.ndarra
 
 
 def simulate_windows(layout: _Layout, x: np.ndarray, data: FitData) -> np.ndarray:
-    """(Nw, L, 3) ``[h, v, a]`` of the law from each window's measured start (the control
-    there: ``a + Sigma da/dt`` from the measured slope), driven by the measured predecessor."""
+    """(Nw, L, 3) ``[h, v, a]`` of the law from each window's start (a local fit of the
+    measurements; the control there: ``a + Sigma da/dt``), driven by the measured
+    predecessor. ``accel_bias_mps2`` is the accelerometers' common offset (a road grade, a
+    sensor bias): taken off the measured accelerations (the follower's and its
+    predecessor's), added to the simulated one."""
     Phi, G0, G1 = _tables(layout, x, data.dt_s)
     mi = np.searchsorted(np.array(layout.modes), data.mode)
-    sigma = layout.unpack(x)[layout.modes[0]]["engine_time_constant_s"]
+    shared = layout.unpack(x)[layout.modes[0]]
+    sigma, bias = shared["engine_time_constant_s"], shared["accel_bias_mps2"]
     Nw, L, _ = data.y.shape
-    state = np.concatenate([data.y[:, 0, :], (data.y[:, 0, 2] + sigma * data.adot0)[:, None]], axis=1)
+    a0 = data.start[:, 2] - bias
+    state = np.concatenate([data.start[:, :2], a0[:, None], (a0 + sigma * data.start[:, 3])[:, None]], axis=1)
+    w = data.w.copy()
+    w[..., 1] -= bias
     out = np.empty((Nw, L, 3))
     out[:, 0] = state[:, :3]
     for k in range(L - 1):
         di = data.dt_index[:, k]
-        state = (np.einsum("nij,nj->ni", Phi[mi, di], state) + np.einsum("nij,nj->ni", G0[mi, di], data.w[:, k])
-                 + np.einsum("nij,nj->ni", G1[mi, di], data.w[:, k + 1]))
+        state = (np.einsum("nij,nj->ni", Phi[mi, di], state) + np.einsum("nij,nj->ni", G0[mi, di], w[:, k])
+                 + np.einsum("nij,nj->ni", G1[mi, di], w[:, k + 1]))
         out[:, k + 1] = state[:, :3]
+    out[..., 2] += bias
     return out
 
 
@@ -204,6 +229,22 @@ class Fit:
     scale: np.ndarray
     k: int
     x: np.ndarray
+    clusters: int = 0
+
+    def interval(self, mode: int, name: str) -> dict[str, Any]:
+        """The 95 % interval of one parameter: ``estimate +- t se`` (``t`` the 97.5 %
+        quantile of Student's t with ``clusters - 1`` degrees of freedom), clipped to the
+        search bounds; ``identified`` is False for a parameter at a bound of the search or
+        whose interval is wider than ``+-`` :data:`IDENTIFIED_REL` of its estimate (and
+        than :data:`IDENTIFIED_RANGE` of its search range): the data do not pin it down,
+        and the interval says so instead of a false precision."""
+        v, se = float(self.params[mode][name]), float(self.se[mode][name])
+        q = float(student_t.ppf(0.975, self.clusters - 1)) if self.clusters > 1 else 1.96
+        lo, hi = BOUNDS[name]
+        at = min(abs(v - lo), abs(v - hi)) <= 1e-6 * max(1.0, hi - lo)
+        half = q * se
+        ok = not at and math.isfinite(half) and half <= max(IDENTIFIED_REL * abs(v), IDENTIFIED_RANGE * (hi - lo))
+        return {"estimate": v, "se": se, "ci95": [max(v - half, lo), min(v + half, hi)], "identified": bool(ok)}
 
 
 def _residual(layout: _Layout, data: FitData, x: np.ndarray, scale: np.ndarray) -> np.ndarray:
@@ -239,18 +280,24 @@ def fit_structure(data: FitData, structure: str, scale: np.ndarray, huber: float
             best = sol
     assert best is not None
     r = _residual(layout, data, best.x, scale)
-    cov = _cluster_covariance(best.jac, r, data.n_windows, huber)
+    groups = data.block if CLUSTER == "block" else np.arange(data.n_windows)
+    cov = _cluster_covariance(best.jac, r, groups, huber)
     se_vec = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return Fit(structure, layout.unpack(best.x), layout.unpack(se_vec), r.reshape(data.y.shape) * scale,
-               scale, k, best.x)
+               scale, k, best.x, int(np.unique(groups).size))
 
 
-def _cluster_covariance(J: np.ndarray, r: np.ndarray, n_windows: int, huber: float | None) -> np.ndarray:
-    """Sandwich covariance clustered by window (errors inside a window are correlated; the
-    windows are taken as independent), with the small-sample factor ``G / (G - 1)``."""
+def _cluster_covariance(J: np.ndarray, r: np.ndarray, groups: np.ndarray, huber: float | None) -> np.ndarray:
+    """Sandwich covariance clustered by ``groups`` (one label per window: the errors of a
+    group are taken as correlated, the groups as independent), with the small-sample
+    factor ``G / (G - 1)``."""
     psi = r if not huber else np.clip(r, -huber, huber)
-    g = (J * psi[:, None]).reshape(n_windows, -1, J.shape[1]).sum(axis=1)
-    S = g.T @ g * n_windows / max(n_windows - 1, 1)
+    per_window = (J * psi[:, None]).reshape(groups.size, -1, J.shape[1]).sum(axis=1)
+    labels, index = np.unique(groups, return_inverse=True)
+    g = np.zeros((labels.size, J.shape[1]))
+    np.add.at(g, index, per_window)
+    G = labels.size
+    S = g.T @ g * G / max(G - 1, 1)
     d = np.ones_like(r) if not huber else (np.abs(r) <= huber).astype(float)
     bread = np.linalg.pinv((J * d[:, None]).T @ J)
     return bread @ S @ bread

@@ -49,7 +49,7 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
     spans = [float(log.inputs.t_s[-1] - log.inputs.t_s[0]) for log in logs if log.inputs.t_s.size > 1]
     window = window_length_s(sum(spans) if window_s is None else min(sum(spans), window_s[1] - window_s[0]))
     L = max(int(round(window / min(steps))) + 1, 3)
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("y", "w", "adot0", "dt", "mode", "block", "t0", "t1", "log")}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("y", "w", "start", "dt", "mode", "block", "t0", "t1", "log")}
     for li, log in enumerate(logs):
         x = log.inputs
         if x.gap_m.shape[2] <= follower:
@@ -66,13 +66,12 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
             up_rec = np.where(ok, ap, 0.0)
         else:
             up_rec = recovered_control(ap, t, base.for_follower(i - 1).engine_time_constant_s, ok)
-        rx = x.u_rx_mps2[0, :, i]
+        rx = held_payload(x.u_rx_mps2[0, :, i], t, idf.HOLD_S)
         up = np.where(np.isfinite(rx), rx, up_rec)
         mode = np.asarray(x.mode)[0]
         start = ok.copy()
         start[1:] &= ~ok[:-1] | (np.diff(t) > gap_s) | (mode[1:] != mode[:-1])
         run = np.cumsum(start)
-        slope = np.gradient(np.where(ok, a, 0.0), t) if t.size > 1 else np.zeros_like(t)
         span = float(t[ok][-1] - t[ok][0]) if ok.any() else 0.0
         block_s = block_length_s(span)
         for r in np.unique(run[ok]):
@@ -82,7 +81,7 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
                 sel = idx[k0:k0 + L]
                 cols["y"].append(np.column_stack([h[sel], v[sel], a[sel]]))
                 cols["w"].append(np.column_stack([vp[sel], ap[sel], up[sel], np.ones(L)]))
-                cols["adot0"].append(np.array([slope[sel[0]]]))
+                cols["start"].append(local_start(t, (h, v, a), idx, k0)[None, :])
                 cols["dt"].append(np.diff(t[sel]))
                 cols["mode"].append(np.array([mode[sel[0]]]))
                 cols["block"].append(np.array([[li, r, int((t[sel[0]] - t_run0) // block_s)]]))
@@ -96,10 +95,34 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
     dt_ms = np.round(dt * 1e3).astype(np.int64)  # step lengths tabulated to 1 ms
     uniq, dt_index = np.unique(dt_ms, return_inverse=True)
     _, block = np.unique(np.concatenate(cols["block"]), axis=0, return_inverse=True)  # (log, run, block)
-    return idf.FitData(np.array(cols["y"]), np.array(cols["w"]), np.concatenate(cols["adot0"]),
+    return idf.FitData(np.array(cols["y"]), np.array(cols["w"]), np.concatenate(cols["start"]),
                        dt_index.reshape(dt.shape), uniq / 1e3, np.concatenate(cols["mode"]).astype(np.int64),
                        block.reshape(-1).astype(np.int64), np.concatenate(cols["t0"]), np.concatenate(cols["t1"]),
                        np.concatenate(cols["log"]).astype(np.int64))
+
+
+def held_payload(rx: np.ndarray, t: np.ndarray, hold_s: float) -> np.ndarray:
+    """The V2V payload a controller uses: the last message received, held for at most
+    ``hold_s`` (NaN where none was received within that time)."""
+    have = np.isfinite(rx)
+    last = np.maximum.accumulate(np.where(have, np.arange(rx.size), -1))
+    out = np.where(last >= 0, rx[np.maximum(last, 0)], np.nan)
+    stale = (last < 0) | (t - t[np.maximum(last, 0)] > hold_s + 1e-9)
+    return np.where(stale, np.nan, out)
+
+
+def local_start(t: np.ndarray, series: tuple[np.ndarray, ...], idx: np.ndarray, k0: int) -> np.ndarray:
+    """``[h, v, a, da/dt]`` at sample ``idx[k0]`` from a local quadratic fit over the run's
+    samples within :data:`forensic.identification.SMOOTH_S` of it (sensor noise in the
+    window's start biases the fit: errors in variables)."""
+    j = idx[k0]
+    near = idx[np.abs(t[idx] - t[j]) <= idf.SMOOTH_S + 1e-9]
+    dt = t[near] - t[j]
+    X = np.column_stack([np.ones_like(dt), dt, dt**2]) if near.size >= 3 else np.column_stack([np.ones_like(dt), dt])
+    if near.size < 2:
+        return np.array([series[0][j], series[1][j], series[2][j], 0.0])
+    coef = np.linalg.lstsq(X, np.column_stack([s[near] for s in series]), rcond=None)[0]
+    return np.array([coef[0, 0], coef[0, 1], coef[0, 2], coef[1, 2]])
 
 
 def window_length_s(span_s: float) -> float:
@@ -129,8 +152,9 @@ def _blocks_report(data: idf.FitData, logs: Sequence[LogSignals], chosen: np.nda
     return out
 
 
-def _interval(v: float, se: float) -> dict[str, Any]:
-    return {"estimate": _r(v), "se": _r(se), "ci95": [_r(v - 1.96 * se), _r(v + 1.96 * se)]}
+def _interval(fit: idf.Fit, mode: int, name: str) -> dict[str, Any]:
+    row = fit.interval(mode, name)
+    return {**row, "estimate": _r(row["estimate"]), "se": _r(row["se"]), "ci95": [_r(x) for x in row["ci95"]]}
 
 
 def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
@@ -182,10 +206,15 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
                       "N log(RSS/n) + k log N, N windows, n normalised residuals; lowest wins"),
         "candidates": {s: {k: (_r(v) if isinstance(v, float) else v) for k, v in sc.items()}
                        for s, sc in scores.items()},
-        "modes": {str(m): {k: _interval(v, fit.se[m][k]) for k, v in p.items() if k not in idf.SHARED}
+        "modes": {str(m): {k: _interval(fit, m, k) for k in p if k not in idf.SHARED}
                   for m, p in fit.params.items()},
-        "shared": {k: _interval(fit.params[first][k], fit.se[first][k]) for k in idf.SHARED},
-        "intervals": "95 %: estimate +- 1.96 se; sandwich covariance of the Huber fit clustered by window",
+        "shared": {k: _interval(fit, first, k) for k in idf.SHARED},
+        "intervals": (f"95 %: estimate +- t se (Student's t, {fit.clusters - 1} degrees of freedom), clipped to the "
+                      f"search bounds; sandwich covariance of the Huber fit clustered by {idf.CLUSTER} "
+                      f"({fit.clusters} clusters); identified: false where the interval is wider than "
+                      f"+-{idf.IDENTIFIED_REL:g} x the estimate (and {idf.IDENTIFIED_RANGE:g} x the search range) "
+                      "or the estimate sits at a bound"),
+        "not_identified": not_identified(fit),
         "at_bound": at_bound(fit),
         "fit": {"residual_std": {c: _r(float(np.std(fit.residual[..., j]))) for j, c in enumerate(idf.CHANNELS)},
                 "residual_scale": {c: _r(float(fit.scale[j])) for j, c in enumerate(idf.CHANNELS)},
@@ -208,6 +237,13 @@ LAW_KIND = {"cacc-u": "a CACC law (V2V feed-forward of the predecessor's control
             "cacc-a": "a CACC law (V2V feed-forward of the predecessor's acceleration)",
             "acc": "not a CACC law: an ACC law, no V2V term",
             "human": "not a CACC law: linear car-following (a human driver), no V2V term"}
+
+
+def not_identified(fit: idf.Fit) -> list[str]:
+    """The parameters the report calls not identified (``"1.kdd"``; ``"standstill_m"``)."""
+    first = next(iter(fit.params))
+    return [name if name in idf.SHARED else f"{m}.{name}" for m, p in fit.params.items() for name in p
+            if not (name in idf.SHARED and m != first) and not fit.interval(m, name)["identified"]]
 
 
 def at_bound(fit: idf.Fit) -> list[str]:

@@ -269,3 +269,43 @@ def test_followers_not_identified_keep_the_recorded_law(traces: dict[str, Path],
     model, _ = load_model_file(out)
     assert model.followers[2] == recorded.followers[2]
     assert set(model.followers) == {1, 2} and model.modes == recorded.modes
+
+
+def test_the_held_payload_is_the_last_message_received_within_the_hold() -> None:
+    from forensic.identification_run import held_payload
+
+    t = np.arange(8) * 0.5
+    rx = np.array([np.nan, 1.0, np.nan, np.nan, 2.0, np.nan, np.nan, np.nan])
+    out = held_payload(rx, t, 1.0)
+    assert np.isnan(out[0]) and list(out[1:4]) == [1.0, 1.0, 1.0]
+    assert list(out[4:7]) == [2.0, 2.0, 2.0] and np.isnan(out[7])  # 1.5 s after the last message
+
+
+def test_a_windows_start_is_a_local_quadratic_fit() -> None:
+    """Exact on a quadratic (value and slope), and it averages white noise down."""
+    from forensic.identification_run import local_start
+
+    t = np.arange(0.0, 10.0, 0.1)
+    h, v = 20.0 + 0.5 * t, 10.0 - 0.2 * t
+    a = 0.3 + 0.1 * t - 0.02 * t**2
+    idx = np.arange(t.size)
+    start = local_start(t, (h, v, a), idx, 40)
+    assert start == pytest.approx([h[40], v[40], a[40], 0.1 - 0.04 * t[40]], abs=1e-9)
+    rng = np.random.default_rng(0)
+    errs = [local_start(t, (h, v, a + rng.normal(0.0, 0.1, t.size)), idx, 40)[2] - a[40] for _ in range(200)]
+    assert np.std(errs) < 0.06  # a raw sample: 0.1
+
+
+def test_an_interval_says_when_a_parameter_is_not_identified() -> None:
+    params = {1: {"kp": 0.3, "kd": 0.8, "T": 6.0, "standstill_m": 3.0, "engine_time_constant_s": 0.2,
+                  "accel_bias_mps2": 0.0}}
+    se = {1: {"kp": 0.01, "kd": 15.0, "T": 0.001, "standstill_m": 0.1, "engine_time_constant_s": 0.01,
+              "accel_bias_mps2": 0.005}}
+    fit = idf.Fit("acc", params, se, np.zeros((1, 2, 3)), np.ones(3), 6, np.zeros(6), clusters=10)
+    q = 2.262  # Student's t, 9 degrees of freedom
+    kp = fit.interval(1, "kp")
+    assert kp["identified"] and kp["ci95"] == pytest.approx([0.3 - q * 0.01, 0.3 + q * 0.01], abs=1e-3)
+    kd = fit.interval(1, "kd")
+    assert not kd["identified"] and kd["ci95"] == [idf.BOUNDS["kd"][0], idf.BOUNDS["kd"][1]]  # clipped
+    assert not fit.interval(1, "T")["identified"]  # at its bound
+    assert fit.interval(1, "accel_bias_mps2")["identified"]  # near zero, narrow against its range
