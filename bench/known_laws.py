@@ -85,18 +85,23 @@ def one_draw(grade: str, structure: str, draw: int, rng: np.random.Generator, du
     nominal = simulated(true_model, grade, draw, duration_s)
     logs = [LogSignals("sim", trace_to_inputs(nominal, 1.0)[1])]
     started = time.perf_counter()
-    _, own = identify(logs, PlatoonModel(), followers=[FOLLOWER], structures=(structure,))
     model, section = identify(logs, PlatoonModel(), followers=[FOLLOWER])
+    chosen = section["followers"][str(FOLLOWER)]["structure"]
+    # The true structure's fit is the same whether it is chosen or fitted alone.
+    own = section if chosen == structure else identify(logs, PlatoonModel(), followers=[FOLLOWER],
+                                                       structures=(structure,))[1]
     out: dict[str, Any] = {"true": {k: round(v, 4) for k, v in true.items()},
                            "identify_s": round(time.perf_counter() - started, 1),
-                           "coverage": coverage(own, true),
-                           "chosen": section["followers"][str(FOLLOWER)]["structure"], "verdicts": {}}
+                           "coverage": coverage(own, true), "chosen": chosen, "verdicts": {}}
     attacked = simulated(true_model, grade, draw, duration_s, attacked=True)
     for run, trace in (("nominal", nominal), ("v2i-attack", attacked)):
         for variant in variants:
             v_id, v_true = verdict(trace, model, variant), verdict(trace, true_model, variant)
             out["verdicts"][f"{run}/{variant}"] = {"identified": v_id, "true": v_true,
                                                   "same": "error" not in v_id and v_id == v_true}
+    missed = [n for n, c in out["coverage"].items() if not c["inside"]]
+    print(f"  {grade} {structure} draw {draw}: chose {chosen}; outside their intervals {missed or 'none'}; "
+          f"verdicts differ on {[k for k, v in out['verdicts'].items() if not v['same']] or 'none'}", flush=True)
     return out
 
 

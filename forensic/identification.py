@@ -7,9 +7,14 @@ speed and acceleration and its control (the V2V payload, else recovered) are exo
 inputs: the fit is an output-error (simulation-error) least squares, which stays
 consistent when noise drives the follower. The log is cut into short windows
 (:data:`WINDOW_S`); in each, the follower's law is simulated (exact discretisation, the
-bank's hold assumptions) from the window's measured start, driven by the measured
-predecessor, and compared with the measured ``[h, v, a]`` (each channel divided by its
-residual scale; Huber loss). Short windows keep the simulation from drifting.
+bank's hold assumptions) from the window's start, driven by the measured predecessor, and
+compared with the measured ``[h, v, a]`` (each channel divided by its residual scale; Huber
+loss). Short windows keep the simulation from drifting. The start is a local quadratic fit
+of the measurements (:data:`SMOOTH_S`): a raw sample's sensor noise, and the noise of its
+slope in ``u = a + Sigma da/dt``, would bias the fit (errors in variables; ``Sigma`` to
+zero). A shared ``accel_bias_mps2`` is the accelerometers' common offset (a road grade, a
+sensor bias), which the law reads in its own and its predecessor's acceleration: without it
+the offset shows as a wrong standstill distance.
 
 Candidate structures (:data:`STRUCTURES`): ``cacc-u`` (the paper's CACC, feed-forward of the
 predecessor's control ``u_p``, ``tau = T``), ``cacc-a`` (feed-forward of its acceleration,
@@ -17,7 +22,8 @@ predecessor's control ``u_p``, ``tau = T``), ``cacc-a`` (feed-forward of its acc
 car-following: a static law ``kp e + kd de/dt`` through the driver's lag ``Sigma``;
 ``tau`` = :data:`HUMAN_TAU_S`). The structure is chosen by BIC on held-out blocks (two-fold:
 fit on even blocks, evaluate on odd ones and back); intervals come from a sandwich
-covariance clustered by window.
+covariance clustered by block (:data:`CLUSTER`) with Student's t, and a parameter the data
+do not pin down is reported as not identified (:meth:`Fit.interval`).
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ MIN_WINDOW_S = 1.0
 #: Half-width of the local fit of a window's start, s; the longest a V2V payload is held, s.
 SMOOTH_S = 0.5
 HOLD_S = 1.0
+#: White acceleration noise (m/s^2) above which a window's start is smoothed.
+NOISY_ACCEL_MPS2 = 0.02
 #: What the covariance is clustered by: ``block`` (errors correlated within a block of
 #: :data:`BLOCK_S`: slow disturbances, sensor drift) or ``window``.
 CLUSTER = "block"
@@ -51,6 +59,10 @@ CLUSTER = "block"
 #: its estimate, or within this fraction of its search range (a parameter near zero).
 IDENTIFIED_REL = 0.5
 IDENTIFIED_RANGE = 0.05
+#: Systematic allowance of an interval, a fraction of the estimate added in quadrature to
+#: the statistical half-width: the discretisation's hold assumptions and the sampling leave
+#: errors of about 0.1 % on clean simulations, which the sandwich does not see.
+SYSTEMATIC_REL = 0.01
 #: Length of a block (cross-validation, rejection), s.
 BLOCK_S = 30.0
 #: Robust z-score of a block's residual RMS above which it is rejected.
@@ -232,9 +244,10 @@ class Fit:
     clusters: int = 0
 
     def interval(self, mode: int, name: str) -> dict[str, Any]:
-        """The 95 % interval of one parameter: ``estimate +- t se`` (``t`` the 97.5 %
-        quantile of Student's t with ``clusters - 1`` degrees of freedom), clipped to the
-        search bounds; ``identified`` is False for a parameter at a bound of the search or
+        """The 95 % interval of one parameter: ``estimate +- sqrt((t se)^2 + (r estimate)^2)``
+        (``t`` the 97.5 % quantile of Student's t with ``clusters - 1`` degrees of freedom;
+        ``r`` = :data:`SYSTEMATIC_REL`, the systematic allowance), clipped to the search
+        bounds; ``identified`` is False for a parameter at a bound of the search or
         whose interval is wider than ``+-`` :data:`IDENTIFIED_REL` of its estimate (and
         than :data:`IDENTIFIED_RANGE` of its search range): the data do not pin it down,
         and the interval says so instead of a false precision."""
@@ -242,9 +255,10 @@ class Fit:
         q = float(student_t.ppf(0.975, self.clusters - 1)) if self.clusters > 1 else 1.96
         lo, hi = BOUNDS[name]
         at = min(abs(v - lo), abs(v - hi)) <= 1e-6 * max(1.0, hi - lo)
-        half = q * se
+        half = math.hypot(q * se, SYSTEMATIC_REL * abs(v))
         ok = not at and math.isfinite(half) and half <= max(IDENTIFIED_REL * abs(v), IDENTIFIED_RANGE * (hi - lo))
-        return {"estimate": v, "se": se, "ci95": [max(v - half, lo), min(v + half, hi)], "identified": bool(ok)}
+        return {"estimate": v, "se": se, "ci95": [max(v - half, lo), min(v + half, hi)], "half_width": half,
+                "identified": bool(ok)}
 
 
 def _residual(layout: _Layout, data: FitData, x: np.ndarray, scale: np.ndarray) -> np.ndarray:

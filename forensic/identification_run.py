@@ -2,9 +2,10 @@
 
 For every follower: its own and its predecessor's signals on the log's grid (the replay's
 :func:`forensic.replay.trace_to_inputs`), the predecessor's control from the V2V payload
-where a message was received (else recovered from its acceleration, ``u = a + Sigma
-da/dt`` with the platoon model's ``Sigma``; the leader's ``u_0 = a_0``), filtered
-cut into short windows; outlier blocks rejected; the structure chosen by
+as the controller holds it (the last message received, for at most
+:data:`forensic.identification.HOLD_S`; else recovered from its acceleration, ``u = a + Sigma
+da/dt`` with the platoon model's ``Sigma``; the leader's ``u_0 = a_0``), cut into short
+windows; outlier blocks rejected; the structure chosen by
 held-out BIC; the chosen structure fitted on every kept block with Huber loss. The result is
 a :class:`forensic.model.PlatoonModel` whose ``followers`` hold the identified laws (modes
 the log never ran keep the base model's), plus an ``identification`` section.
@@ -73,6 +74,7 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
         start[1:] &= ~ok[:-1] | (np.diff(t) > gap_s) | (mode[1:] != mode[:-1])
         run = np.cumsum(start)
         span = float(t[ok][-1] - t[ok][0]) if ok.any() else 0.0
+        half_width = start_half_width(a[ok])
         block_s = block_length_s(span)
         for r in np.unique(run[ok]):
             idx = np.flatnonzero(ok & (run == r))
@@ -81,7 +83,7 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
                 sel = idx[k0:k0 + L]
                 cols["y"].append(np.column_stack([h[sel], v[sel], a[sel]]))
                 cols["w"].append(np.column_stack([vp[sel], ap[sel], up[sel], np.ones(L)]))
-                cols["start"].append(local_start(t, (h, v, a), idx, k0)[None, :])
+                cols["start"].append(local_start(t, (h, v, a), idx, k0, half_width)[None, :])
                 cols["dt"].append(np.diff(t[sel]))
                 cols["mode"].append(np.array([mode[sel[0]]]))
                 cols["block"].append(np.array([[li, r, int((t[sel[0]] - t_run0) // block_s)]]))
@@ -111,12 +113,26 @@ def held_payload(rx: np.ndarray, t: np.ndarray, hold_s: float) -> np.ndarray:
     return np.where(stale, np.nan, out)
 
 
-def local_start(t: np.ndarray, series: tuple[np.ndarray, ...], idx: np.ndarray, k0: int) -> np.ndarray:
+def start_half_width(accel: np.ndarray) -> float:
+    """Half-width of the local fit of a window's start, s: :data:`SMOOTH_S
+    <forensic.identification.SMOOTH_S>` when the acceleration carries white sensor noise
+    (third differences' robust std / sqrt(20) above :data:`NOISY_ACCEL_MPS2
+    <forensic.identification.NOISY_ACCEL_MPS2>`), else 0 (the raw sample and the central
+    slope: on a clean log a wider fit only adds its own bias)."""
+    if accel.size < 8:
+        return 0.0
+    noise = idf.robust_scale(np.diff(accel, 3)) / math.sqrt(20.0)
+    return idf.SMOOTH_S if noise > idf.NOISY_ACCEL_MPS2 else 0.0
+
+
+def local_start(t: np.ndarray, series: tuple[np.ndarray, ...], idx: np.ndarray, k0: int,
+                half_width_s: float) -> np.ndarray:
     """``[h, v, a, da/dt]`` at sample ``idx[k0]`` from a local quadratic fit over the run's
-    samples within :data:`forensic.identification.SMOOTH_S` of it (sensor noise in the
-    window's start biases the fit: errors in variables)."""
+    samples within ``half_width_s`` of it, and at least its two neighbours (sensor noise in
+    the window's start biases the fit: errors in variables)."""
     j = idx[k0]
-    near = idx[np.abs(t[idx] - t[j]) <= idf.SMOOTH_S + 1e-9]
+    reach = max(half_width_s, float(np.median(np.diff(t[idx]))) if idx.size > 1 else 0.0)
+    near = idx[np.abs(t[idx] - t[j]) <= reach + 1e-9]
     dt = t[near] - t[j]
     X = np.column_stack([np.ones_like(dt), dt, dt**2]) if near.size >= 3 else np.column_stack([np.ones_like(dt), dt])
     if near.size < 2:
@@ -154,7 +170,8 @@ def _blocks_report(data: idf.FitData, logs: Sequence[LogSignals], chosen: np.nda
 
 def _interval(fit: idf.Fit, mode: int, name: str) -> dict[str, Any]:
     row = fit.interval(mode, name)
-    return {**row, "estimate": _r(row["estimate"]), "se": _r(row["se"]), "ci95": [_r(x) for x in row["ci95"]]}
+    return {"estimate": _r(row["estimate"]), "se": _r(row["se"]), "ci95": [_r(x) for x in row["ci95"]],
+            "identified": row["identified"]}
 
 
 def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
@@ -209,8 +226,9 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
         "modes": {str(m): {k: _interval(fit, m, k) for k in p if k not in idf.SHARED}
                   for m, p in fit.params.items()},
         "shared": {k: _interval(fit, first, k) for k in idf.SHARED},
-        "intervals": (f"95 %: estimate +- t se (Student's t, {fit.clusters - 1} degrees of freedom), clipped to the "
-                      f"search bounds; sandwich covariance of the Huber fit clustered by {idf.CLUSTER} "
+        "intervals": (f"95 %: estimate +- sqrt((t se)^2 + ({idf.SYSTEMATIC_REL:g} estimate)^2) (Student's t, "
+                      f"{fit.clusters - 1} degrees of freedom; a systematic allowance of {idf.SYSTEMATIC_REL:.0%} of the "
+                      "estimate), clipped to the search bounds; sandwich covariance of the Huber fit clustered by {idf.CLUSTER} "
                       f"({fit.clusters} clusters); identified: false where the interval is wider than "
                       f"+-{idf.IDENTIFIED_REL:g} x the estimate (and {idf.IDENTIFIED_RANGE:g} x the search range) "
                       "or the estimate sits at a bound"),
@@ -319,9 +337,12 @@ def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence
         "format": IDENTIFICATION_FORMAT,
         "logs": [log.name for log in logs],
         "window_s": list(window_s) if window_s is not None else None,
-        "method": f"output error: the law simulated over windows of {idf.WINDOW_S:g} s (shorter on a short log) from their measured "
-                  "start, driven by the measured predecessor; [h, v, a] errors over their robust scales",
-        "u_p": "V2V payload where received, else recovered from the predecessor's acceleration "
+        "method": f"output error: the law simulated over windows of {idf.WINDOW_S:g} s (shorter on a short log) from their "
+                  f"start (a local quadratic fit of the measurements over +-{idf.SMOOTH_S:g} s), driven by the measured "
+                  "predecessor; [h, v, a] errors over their robust scales; accel_bias_mps2: the accelerometers' common "
+                  "offset, which the law reads",
+        "u_p": f"V2V payload as the controller holds it (the last message received, for at most {idf.HOLD_S:g} s), "
+               "else recovered from the predecessor's acceleration "
                "(u = a + Sigma da/dt, the base model's Sigma; the leader: u_0 = a_0)",
         "robust": f"blocks (up to {idf.BLOCK_S:g} s, shorter on a short log) rejected at a robust z-score of the residual RMS > "
                   f"{idf.REJECT_Z:g} (and > 2x the median); Huber loss on the kept blocks",

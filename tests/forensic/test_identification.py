@@ -39,18 +39,19 @@ def _simulated(model: PlatoonModel, seed: int, n_vehicles: int = 3, duration_s: 
 
 #: Parameters each structure identifies within its intervals on every draw. The CACC
 #: structures' gains and engine lag are weakly identified from a platoon that tracks its
-#: predecessor well (wide or, on some draws, wrong intervals: docs/identification.md).
+#: predecessor well, and their standstill distance trades against the accelerometer offset
+#: (both a constant in the law): often reported not identified (docs/identification.md).
 RELIABLE = {"acc": ("kp", "kd", "T", "standstill_m", "engine_time_constant_s"),
             "human": ("kp", "kd", "T", "standstill_m", "engine_time_constant_s"),
-            "cacc-a": ("T", "standstill_m"), "cacc-u": ("T", "standstill_m")}
+            "cacc-a": ("T",), "cacc-u": ("T",)}
 
 
 @pytest.mark.parametrize("structure", idf.STRUCTURES)
 def test_known_parameters_are_recovered_within_their_intervals(structure: str) -> None:
     """Five random laws per structure (follower 2 behind a paper follower, 300 s of the
-    urban drive at 10 Hz, light process noise): the reliable parameters lie within 3 se
-    (99.7 %) on every draw, and at least 85 % of all (draw, parameter) pairs lie in their
-    95 % intervals."""
+    urban drive at 10 Hz, light process noise): the reliable parameters are identified and
+    lie within 3 se (99.7 %) on every draw, and at least 85 % of all (draw, parameter) pairs
+    lie in their reported 95 % intervals."""
     rng = np.random.default_rng(idf.STRUCTURES.index(structure))
     inside, total = 0, 0
     for draw in range(5):
@@ -58,12 +59,16 @@ def test_known_parameters_are_recovered_within_their_intervals(structure: str) -
         trace = _simulated(PlatoonModel(followers={2: law}), seed=draw)
         data = follower_data([LogSignals("sim", trace_to_inputs(trace, 1.0)[1])], 2, PlatoonModel())
         fit = idf.fit_structure(data, structure, SCALE, starts=2)
-        for name, value in fit.params[1].items():
-            z = abs(value - true[name]) / max(fit.se[1][name], 1e-12)
-            inside += z <= 1.96
+        for name in fit.params[1]:
+            if name not in true:  # the accelerometer offset: zero here
+                assert abs(fit.params[1][name]) <= 3 * fit.se[1][name] + 1e-6
+                continue
+            row = fit.interval(1, name)
+            inside += row["ci95"][0] <= true[name] <= row["ci95"][1]
             total += 1
-            if name in RELIABLE[structure]:
-                assert z <= 3.0, (draw, name, value, true[name], fit.se[1][name])
+            if name in RELIABLE[structure]:  # within the 99.7 % analogue of the interval
+                z = abs(row["estimate"] - true[name]) / max(row["half_width"], 1e-12) * 1.96
+                assert row["identified"] and z <= 3.0, (draw, name, row, true[name])
     assert inside / total >= 0.85, inside / total
 
 
@@ -282,18 +287,23 @@ def test_the_held_payload_is_the_last_message_received_within_the_hold() -> None
 
 
 def test_a_windows_start_is_a_local_quadratic_fit() -> None:
-    """Exact on a quadratic (value and slope), and it averages white noise down."""
-    from forensic.identification_run import local_start
+    """Exact on a quadratic (value and slope), and it averages white noise down; a log
+    with white acceleration noise is smoothed, a clean one is not (raw sample, central slope)."""
+    from forensic.identification_run import local_start, start_half_width
 
     t = np.arange(0.0, 10.0, 0.1)
     h, v = 20.0 + 0.5 * t, 10.0 - 0.2 * t
     a = 0.3 + 0.1 * t - 0.02 * t**2
     idx = np.arange(t.size)
-    start = local_start(t, (h, v, a), idx, 40)
+    start = local_start(t, (h, v, a), idx, 40, idf.SMOOTH_S)
     assert start == pytest.approx([h[40], v[40], a[40], 0.1 - 0.04 * t[40]], abs=1e-9)
     rng = np.random.default_rng(0)
-    errs = [local_start(t, (h, v, a + rng.normal(0.0, 0.1, t.size)), idx, 40)[2] - a[40] for _ in range(200)]
+    errs = [local_start(t, (h, v, a + rng.normal(0.0, 0.1, t.size)), idx, 40, idf.SMOOTH_S)[2] - a[40]
+            for _ in range(200)]
     assert np.std(errs) < 0.06  # a raw sample: 0.1
+    assert start_half_width(a + rng.normal(0.0, 0.1, t.size)) == idf.SMOOTH_S and start_half_width(a) == 0.0
+    raw = local_start(t, (h, v, a), idx, 40, 0.0)
+    assert raw[2] == pytest.approx(a[40]) and raw[3] == pytest.approx((a[41] - a[39]) / 0.2)
 
 
 def test_an_interval_says_when_a_parameter_is_not_identified() -> None:
@@ -304,8 +314,66 @@ def test_an_interval_says_when_a_parameter_is_not_identified() -> None:
     fit = idf.Fit("acc", params, se, np.zeros((1, 2, 3)), np.ones(3), 6, np.zeros(6), clusters=10)
     q = 2.262  # Student's t, 9 degrees of freedom
     kp = fit.interval(1, "kp")
-    assert kp["identified"] and kp["ci95"] == pytest.approx([0.3 - q * 0.01, 0.3 + q * 0.01], abs=1e-3)
+    half = float(np.hypot(q * 0.01, idf.SYSTEMATIC_REL * 0.3))  # statistical and systematic, in quadrature
+    assert kp["identified"] and kp["ci95"] == pytest.approx([0.3 - half, 0.3 + half], abs=1e-3)
     kd = fit.interval(1, "kd")
     assert not kd["identified"] and kd["ci95"] == [idf.BOUNDS["kd"][0], idf.BOUNDS["kd"][1]]  # clipped
     assert not fit.interval(1, "T")["identified"]  # at its bound
     assert fit.interval(1, "accel_bias_mps2")["identified"]  # near zero, narrow against its range
+
+
+def _impaired(model: PlatoonModel, seed: int, grade: str, duration_s: float, attacks: tuple = ()) -> Trace:
+    from forensic.impairments import GRADES
+
+    sc = Scenario("id", "", n_vehicles=3, mode=1, duration_s=duration_s, rate_hz=10.0,
+                  uncertainty=Uncertainty(std=0.02), model=model, impairments=GRADES[grade], attacks=attacks)
+    return simulate(sc, builtin_profile("urban", duration_s), seed=seed)
+
+
+@pytest.mark.parametrize("structure", ["acc", "human"])
+def test_sensor_noise_leaves_the_identified_parameters_within_their_intervals(structure: str) -> None:
+    """At the mid grade (sensor noise and offsets, V2V loss, jitter), two draws, 200 s:
+    every parameter the report calls identified holds its true value in its 95 % interval,
+    the engine lag is not shrunk to zero (a raw window start biased it: errors in
+    variables), and the accelerometers' common offset (0.02 m/s^2) is recovered."""
+    rng = np.random.default_rng(30 + idf.STRUCTURES.index(structure))
+    for draw in range(2):
+        law, true = idf.random_follower_law(structure, rng)
+        data = follower_data([LogSignals("sim", trace_to_inputs(_impaired(PlatoonModel(followers={2: law}), draw, "mid",
+                                                                          200.0), 1.0)[1])], 2, PlatoonModel())
+        fit = idf.fit_structure(data, structure, idf.channel_scales(data), huber=1.345, starts=2)
+        for name, value in true.items():
+            if name not in fit.params[1]:
+                continue
+            row = fit.interval(1, name)
+            assert not row["identified"] or row["ci95"][0] <= value <= row["ci95"][1], (draw, name, row, value)
+        assert fit.interval(1, "engine_time_constant_s")["identified"]
+        bias = fit.interval(1, "accel_bias_mps2")
+        assert bias["ci95"][0] <= 0.02 <= bias["ci95"][1], bias
+
+
+def test_replay_with_the_identified_model_gives_the_true_models_verdicts() -> None:
+    """An ACC follower at the mid grade: identified on its nominal log; the nominal log and
+    one where it runs its urban law from 100 s (a V2I attack) replayed (recovered-control,
+    the CLI's defaults) with the identified model and with the true one: the same flagged
+    and isolated followers, and the attack flagged and isolated."""
+    from forensic.app.options import ReplayOptions
+    from forensic.attacks import Attack
+    from forensic.replay import replay
+
+    law, _ = idf.random_follower_law("acc", np.random.default_rng(41))
+    true = PlatoonModel(followers={2: law})
+    nominal = _impaired(true, 0, "mid", 160.0)
+    model, _ = identify([LogSignals("sim", trace_to_inputs(nominal, 1.0)[1])], PlatoonModel(), followers=[2],
+                        structures=("acc", "cacc-u"))
+    attacked = _impaired(true, 0, "mid", 160.0, (Attack("v2i", "fdi", (2,), 100.0, mode=2),))
+    opts = ReplayOptions.parse(variant="recovered-control")
+
+    def verdict(trace: Trace, m: PlatoonModel) -> tuple[list[int], list[int]]:
+        out = replay(trace, opts.bank_config(m), None, calibration=opts.calibration()).outputs
+        return (np.flatnonzero(out.detected_k[0] >= 0).tolist(), np.flatnonzero(out.isolated_k[0] >= 0).tolist())
+
+    for trace in (nominal, attacked):
+        assert verdict(trace, model) == verdict(trace, true)
+    flagged, isolated = verdict(attacked, model)
+    assert 1 in flagged and 1 in isolated  # follower 2 (column 1)
