@@ -3,6 +3,9 @@ derivatives without numeric differentiation, discretised exactly per step."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+
 import numpy as np
 from scipy import signal as sps
 from scipy.linalg import expm, solve_discrete_lyapunov
@@ -97,13 +100,15 @@ class StateVariableFilter:
         Phi, g0, g1 = self.step(dt_s, first_order)
         # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
         Bd = (Phi @ g1 + g0)[:, None]
-        out = np.empty((w.shape[0], 3, w.shape[1]))
+        nums, dens, inits = [], [], []
         for j in range(3):
             b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
             b = np.atleast_1d(np.squeeze(b))
-            zi = _zi_for_constant(b, a, w[0])  # steady state at the first value: [w_0, 0, 0]
-            out[:, j, :], _ = sps.lfilter(b, a, w, axis=0, zi=zi)
-        return out
+            b = np.concatenate([b, np.zeros(len(a) - len(b))]) if len(b) < len(a) else b
+            inits.append(_zi_for_constant(b, a, w[0]))  # steady state at the first value: [w_0, 0, 0]
+            nums.append(b / a[0])  # normalised as lfilter does
+            dens.append(a / a[0])
+        return lfilter_states(np.array(nums), np.array(dens), np.array(inits), w)
 
     def stationary(self, dt_s: float, first_order: bool) -> tuple[np.ndarray, np.ndarray]:
         """Covariance of the states for unit-variance white samples, and the lag-one
@@ -126,6 +131,124 @@ class StateVariableFilter:
         dB = (Phi @ g1f + g0f) - (Phi @ g1z + g0z)
         Q = solve_discrete_lyapunov(Phi, np.outer(dB, dB))
         return np.outer(d0, d0) + Q, np.outer(dB, d0) + Phi @ Q
+
+
+# --------------------------------------------------------------------------------------
+# The noise-aware detector's signals, filtered (forensic.control_residual)
+# --------------------------------------------------------------------------------------
+
+@dataclass
+class FilteredSignals:
+    """Filtered signals of every follower, (K, 3, B, n) each: ``[x_f, x_f', x_f'']``."""
+
+    gap: np.ndarray
+    speed: np.ndarray
+    pred_speed: np.ndarray
+    accel: np.ndarray
+    pred_accel: np.ndarray
+    true_accel: np.ndarray  # bias removed: the estimate of what the engine did
+    true_pred_accel: np.ndarray
+    received: list[np.ndarray]  # one per loss hypothesis of the isolator
+
+
+def filter_signals(svf: StateVariableFilter, own: list[np.ndarray], vehicles: list[np.ndarray],
+                   zoh: list[np.ndarray], lead: list[np.ndarray], t: np.ndarray, restart: np.ndarray,
+                   simple: bool) -> FilteredSignals:
+    """Filter the signals of :class:`FilteredSignals`.
+
+    Args:
+        own: (B, K, n) ``gap``, ``speed``, ``pred_speed`` (first-order hold).
+        vehicles: (B, K, n+1) accelerations of every vehicle, measured and bias removed:
+            their columns ``1:`` are ``accel``, ``true_accel``, their columns ``:-1``
+            ``pred_accel``, ``true_pred_accel`` (first-order hold).
+        zoh: (B, K, n) the received controls (zero-order hold).
+        lead: (B, K) the leader's accelerations, measured and bias removed: follower 1's
+            predecessor control, held like a message (zero-order hold), in column 0 of
+            ``pred_accel`` and ``true_pred_accel``.
+        restart: (B, K, n) where each follower's filters restart.
+        simple: a uniform grid with every sample present (no restart): each vehicle's
+            acceleration is filtered once, for itself and for its follower, and the leader's
+            signals on their own columns (each column is filtered alone: the same values).
+    """
+    B, K, n = own[0].shape
+    N = B * n
+
+    def cols(x: np.ndarray) -> np.ndarray:
+        return np.nan_to_num(np.swapaxes(x, 0, 1)).reshape(K, -1)
+
+    if simple:
+        dt = float(t[1] - t[0])
+        nv = B * (n + 1)
+        XU = svf.run_uniform(np.concatenate([cols(x) for x in (*own, *vehicles)], axis=1), dt, first_order=True)
+        XF = np.empty((K, 3, len(own) + 2 * len(vehicles), B, n))
+        XF[:, :, :len(own)] = XU[:, :, :len(own) * N].reshape(K, 3, len(own), B, n)
+        for c in range(len(vehicles)):
+            V = XU[:, :, len(own) * N + c * nv:len(own) * N + (c + 1) * nv].reshape(K, 3, B, n + 1)
+            XF[:, :, len(own) + 2 * c] = V[..., 1:]
+            XF[:, :, len(own) + 2 * c + 1] = V[..., :-1]
+        del XU
+        ZU = svf.run_uniform(np.concatenate([cols(x) for x in zoh] + [np.nan_to_num(x.T) for x in lead], axis=1), dt,
+                             first_order=False)
+        XZ = ZU[:, :, :len(zoh) * N].reshape(K, 3, len(zoh), B, n)
+        L = ZU[:, :, len(zoh) * N:].reshape(K, 3, len(lead), B)
+    else:
+        foh = [*own, *(v for x in vehicles for v in (x[:, :, 1:], x[:, :, :-1]))]
+        leaders = []
+        for x in lead:
+            col0 = np.zeros((B, K, n))
+            col0[:, :, 0] = np.nan_to_num(x)
+            leaders.append(col0)
+        rs = np.swapaxes(restart, 0, 1).reshape(K, N)
+        XF = svf.run_compiled(np.concatenate([cols(x) for x in foh], axis=1), t, np.tile(rs, (1, len(foh))),
+                              first_order=True).reshape(K, 3, len(foh), B, n)
+        Z = np.concatenate([cols(x) for x in (*zoh, *leaders)], axis=1)
+        XZ = svf.run_compiled(Z, t, np.tile(rs, (1, len(zoh) + len(lead))), first_order=False)
+        XZ = XZ.reshape(K, 3, len(zoh) + len(lead), B, n)
+        L = XZ[:, :, len(zoh):, :, 0]
+    for c in range(len(lead)):  # follower 1's predecessor control: the leader's, held
+        XF[:, :, len(own) + 2 * c + 1, :, 0] = L[:, :, c]
+    return FilteredSignals(*(XF[:, :, c] for c in range(XF.shape[2])), received=[XZ[:, :, c] for c in range(len(zoh))])
+
+
+def _lfilter_kernel(b, a, zi, w, out):  # pragma: no cover - compiled
+    """Three filters of :func:`scipy.signal.lfilter` (transposed direct form II, its
+    operations in its order) on the columns of ``w`` (K, N) in one pass: ``b``, ``a`` (3, L)
+    normalised, ``zi`` (3, L - 1, N) initial delays, ``out`` (K, 3, N) written."""
+    K, N = w.shape
+    L = b.shape[1]
+    z = zi.copy()
+    for k in range(K):
+        for c in range(N):
+            x = w[k, c]
+            for j in range(3):
+                y = z[j, 0, c] + b[j, 0] * x
+                for m in range(L - 2):
+                    z[j, m, c] = z[j, m + 1, c] + x * b[j, m + 1] - y * a[j, m + 1]
+                z[j, L - 2, c] = x * b[j, L - 1] - y * a[j, L - 1]
+                out[k, j, c] = y
+
+
+_LFILTER: Callable[..., None] | None = None
+
+
+def lfilter_states(b: np.ndarray, a: np.ndarray, zi: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``scipy.signal.lfilter(b[j], a[j], w, axis=0, zi=zi[j])`` for j = 0, 1, 2 as one
+    compiled pass (numba, no fast-math: the same operations in the same order, so the same
+    values bit for bit, tested), stacked (K, 3, N).
+
+    Args:
+        b, a: (3, L) numerators and denominators, normalised (``a[:, 0] == 1``), of one length.
+        zi: (3, L - 1, N) initial delays; ``w``: (K, N) the inputs.
+    """
+    global _LFILTER
+    if _LFILTER is None:
+        import numba
+
+        _LFILTER = numba.njit(cache=True, nogil=True)(_lfilter_kernel)
+    out = np.empty((w.shape[0], 3, w.shape[1]))
+    _LFILTER(np.ascontiguousarray(b, dtype=float), np.ascontiguousarray(a, dtype=float),
+             np.ascontiguousarray(zi, dtype=float), np.ascontiguousarray(w, dtype=float), out)
+    return out
 
 
 def _zi_for_constant(b: np.ndarray, a: np.ndarray, w0: np.ndarray) -> np.ndarray:
