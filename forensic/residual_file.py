@@ -17,7 +17,7 @@ import json
 import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import polars as pl
@@ -52,37 +52,69 @@ def _series(result: ReplayResult) -> tuple[np.ndarray, np.ndarray]:
 ROW_GROUP_ROWS = 1 << 20
 
 
-def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS) -> Iterator[pl.DataFrame]:
-    """The residual series in file order (follower, then time), at most ``rows`` rows a piece."""
+class _RowGroup(NamedTuple):
+    """One row group's slices of the bank's arrays: follower ``j`` (0-based), samples
+    ``k0:k1``; ``r_m`` and ``deviation`` None where the replay has none."""
+
+    vehicle: int
+    vehicle_id: str
+    t_ns: np.ndarray
+    t_s: np.ndarray
+    r_m: np.ndarray | None
+    r_c: np.ndarray
+    psi: np.ndarray
+    v2x_flag: np.ndarray
+    v2i_flag: np.ndarray
+    mode: np.ndarray
+    valid: np.ndarray
+    deviation: np.ndarray | None
+
+
+def _row_groups(result: ReplayResult, rows: int) -> Iterator[_RowGroup]:
+    """The residual series' row groups in file order (follower, then time), at most ``rows``
+    rows each."""
     out = result.outputs
     cfg = result.config
     r_c_all, psi_all = _series(result)
     K, n = r_c_all.shape[1], r_c_all.shape[2]
-    t_s = result.inputs.t_s
+    t_s = np.asarray(result.inputs.t_s, dtype=np.float64)
+    t_ns = np.asarray(result.t_ns, dtype=np.int64)
     mode = result.inputs.mode[0].astype(np.int8)
     step = max(1, min(K, rows))
     for j in range(n):
         vid = str(result.vehicle_ids[j + 1])
         for k0 in range(0, K, step):
             k1 = min(k0 + step, K)
-            r_c = r_c_all[0, k0:k1, j]
-            psi = psi_all[0, k0:k1, j]
-            frame = pl.DataFrame({
-                "t_ns": result.t_ns[k0:k1],
-                "t_s": t_s[k0:k1],
-                "vehicle": np.full(k1 - k0, j + 1, dtype=np.int16),
-                "r_m": out.r_m[0, k0:k1, j] if out.r_m is not None else np.full(k1 - k0, np.nan),
-                "r_c": r_c,
-                "psi_m": psi,
-                "v2x_flag": np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds,
-                "v2i_flag": np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is,
-                "mode_ref": mode[k0:k1],
-                "valid": np.asarray(out.valid[0, k0:k1, j], dtype=bool),
-            }).with_columns(pl.repeat(vid, k1 - k0, dtype=pl.String).alias("vehicle_id"))
-            if out.deviation_mps2 is not None:
-                frame = frame.with_columns(pl.Series("u_dev_mps2", out.deviation_mps2[0, k0:k1, j]).fill_nan(None))
-            yield frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
-                                     pl.col("psi_m").fill_nan(None))
+            r_c = np.asarray(r_c_all[0, k0:k1, j], dtype=np.float64)
+            psi = np.asarray(psi_all[0, k0:k1, j], dtype=np.float64)
+            yield _RowGroup(
+                j + 1, vid, t_ns[k0:k1], t_s[k0:k1],
+                out.r_m[0, k0:k1, j] if out.r_m is not None else None, r_c, psi,
+                np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds, np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is,
+                mode[k0:k1], np.asarray(out.valid[0, k0:k1, j], dtype=bool),
+                out.deviation_mps2[0, k0:k1, j] if out.deviation_mps2 is not None else None)
+
+
+def _residual_pieces(result: ReplayResult, rows: int = ROW_GROUP_ROWS) -> Iterator[pl.DataFrame]:
+    """The residual series in file order (follower, then time), at most ``rows`` rows a piece."""
+    for g in _row_groups(result, rows):
+        m = g.r_c.size
+        frame = pl.DataFrame({
+            "t_ns": g.t_ns,
+            "t_s": g.t_s,
+            "vehicle": np.full(m, g.vehicle, dtype=np.int16),
+            "r_m": g.r_m if g.r_m is not None else np.full(m, np.nan),
+            "r_c": g.r_c,
+            "psi_m": g.psi,
+            "v2x_flag": g.v2x_flag,
+            "v2i_flag": g.v2i_flag,
+            "mode_ref": g.mode,
+            "valid": g.valid,
+        }).with_columns(pl.repeat(g.vehicle_id, m, dtype=pl.String).alias("vehicle_id"))
+        if g.deviation is not None:
+            frame = frame.with_columns(pl.Series("u_dev_mps2", g.deviation).fill_nan(None))
+        yield frame.with_columns(pl.col("r_m").fill_nan(None), pl.col("r_c").fill_nan(None),
+                                 pl.col("psi_m").fill_nan(None))
 
 
 #: Columns written with dictionary pages (the others: none); the increasing ``t_ns`` is
@@ -112,38 +144,24 @@ def residual_tables(result: ReplayResult, rows: int = ROW_GROUP_ROWS) -> Iterato
     """:func:`_residual_pieces` as Arrow tables (the same columns, types and values)."""
     import pyarrow as pa
 
-    out = result.outputs
-    cfg = result.config
-    r_c_all, psi_all = _series(result)
-    K, n = r_c_all.shape[1], r_c_all.shape[2]
-    t_s = np.asarray(result.inputs.t_s, dtype=np.float64)
-    t_ns = np.asarray(result.t_ns, dtype=np.int64)
-    mode = result.inputs.mode[0].astype(np.int8)
-    step = max(1, min(K, rows))
-    for j in range(n):
-        vid = str(result.vehicle_ids[j + 1])
-        for k0 in range(0, K, step):
-            k1 = min(k0 + step, K)
-            m = k1 - k0
-            r_c = np.asarray(r_c_all[0, k0:k1, j], dtype=np.float64)
-            psi = np.asarray(psi_all[0, k0:k1, j], dtype=np.float64)
-            columns = {
-                "t_ns": pa.array(t_ns[k0:k1]),
-                "t_s": pa.array(t_s[k0:k1]),
-                "vehicle": pa.array(np.full(m, j + 1, dtype=np.int16)),
-                "r_m": _nullable(out.r_m[0, k0:k1, j]) if out.r_m is not None else pa.nulls(m, pa.float64()),
-                "r_c": _nullable(r_c),
-                "psi_m": _nullable(psi),
-                "v2x_flag": pa.array(np.nan_to_num(r_c, nan=-1.0) > cfg.j_ds),
-                "v2i_flag": pa.array(np.nan_to_num(np.abs(psi), nan=-1.0) > cfg.j_is),
-                "mode_ref": pa.array(mode[k0:k1]),
-                "valid": pa.array(np.asarray(out.valid[0, k0:k1, j], dtype=bool)),
-                "vehicle_id": _repeated(vid, m),
-            }
-            if out.deviation_mps2 is not None:
-                columns["u_dev_mps2"] = _nullable(out.deviation_mps2[0, k0:k1, j])
-            yield pa.table(columns)
-
+    for g in _row_groups(result, rows):
+        m = g.r_c.size
+        columns = {
+            "t_ns": pa.array(g.t_ns),
+            "t_s": pa.array(g.t_s),
+            "vehicle": pa.array(np.full(m, g.vehicle, dtype=np.int16)),
+            "r_m": _nullable(g.r_m) if g.r_m is not None else pa.nulls(m, pa.float64()),
+            "r_c": _nullable(g.r_c),
+            "psi_m": _nullable(g.psi),
+            "v2x_flag": pa.array(g.v2x_flag),
+            "v2i_flag": pa.array(g.v2i_flag),
+            "mode_ref": pa.array(g.mode),
+            "valid": pa.array(g.valid),
+            "vehicle_id": _repeated(g.vehicle_id, m),
+        }
+        if g.deviation is not None:
+            columns["u_dev_mps2"] = _nullable(g.deviation)
+        yield pa.table(columns)
 
 
 def residual_frame(result: ReplayResult) -> pl.DataFrame:
