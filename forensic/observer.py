@@ -54,6 +54,15 @@ class WholeLog:
     held: np.ndarray | None = None
 
 
+def _uniform_steps(t_s: np.ndarray, whole: WholeLog | None) -> tuple[bool, float]:
+    """Whether the grid's steps are uniform (to 1e-9 of the first) and its first step, s;
+    the whole log's when a chunk is given ``whole``. ``t_s``: (K,), K >= 2."""
+    if whole is not None:
+        return whole.uniform, whole.step0
+    steps = np.diff(t_s)
+    return bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0]), float(steps[0])
+
+
 def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
                       valid: np.ndarray | None = None, axis: int = 0,
                       whole: WholeLog | None = None, compiled: bool = True) -> np.ndarray:
@@ -86,12 +95,7 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
         # The bank's (B, K, n+1) arrays: the same formulas in one compiled pass.
         from forensic.recovered_kernel import recovered_runs
 
-        gaps = np.diff(t_s)
-        if whole is None:
-            flat = bool(np.max(np.abs(gaps - gaps[0])) <= 1e-9 * gaps[0])
-            first_step = float(gaps[0])
-        else:
-            flat, first_step = whole.uniform, whole.step0
+        flat, first_step = _uniform_steps(t_s, whole)
         return recovered_runs(np.ascontiguousarray(accel_mps2), np.ascontiguousarray(ok), np.asarray(t_s, dtype=float),
                               sigma_s, flat, first_step, all_ok)
     a = accel_mps2 if all_ok else _select(ok, accel_mps2, 0.0)
@@ -102,12 +106,7 @@ def recovered_control(accel_mps2: np.ndarray, t_s: np.ndarray, sigma_s: float,
     dt = np.diff(t_s).reshape(shape)
     first, last = along(slice(0, 1)), along(slice(-1, None))
     inner, head, tail = along(slice(1, -1)), along(slice(None, -1)), along(slice(1, None))
-    steps = np.diff(t_s)
-    if whole is None:
-        uniform = bool(np.max(np.abs(steps - steps[0])) <= 1e-9 * steps[0])
-        step0 = float(steps[0])
-    else:
-        uniform, step0 = whole.uniform, whole.step0
+    uniform, step0 = _uniform_steps(t_s, whole)
     # On a uniform grid (to rounding) the step is a scalar: no broadcast operand, which is
     # slow with a short inner axis.
     slope = np.subtract(a[tail], a[head])  # slope of step k -> k+1 (in place from here on)

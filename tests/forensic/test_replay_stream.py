@@ -127,9 +127,9 @@ def test_an_unsorted_or_failing_trace_takes_the_whole_log_path(tmp_path: Path) -
         replay_trace(bad, options, tmp_path / "c.json")
 
 
-def test_streamed_replay_of_a_jittered_heterogeneous_platoon_with_a_late_and_a_leaving_vehicle(tmp_path: Path) -> None:
-    """The regular grid of a jittered log, a follower law per vehicle, vehicle 9 from 5 s on,
-    vehicle 7 gone after 30 s; then the same log without mode_ref, replayed with a mode."""
+def jittered_heterogeneous_trace() -> Trace:
+    """A 40 s, 10 Hz paper-v2x-mixed drive with +-5 ms stamp jitter and a follower law per
+    vehicle (the heterogeneous bank's model); vehicle 9 from 5 s on, vehicle 7 gone after 30 s."""
     from dataclasses import replace
 
     from tests.forensic.test_bank_heterogeneous import heterogeneous_model
@@ -139,8 +139,16 @@ def test_streamed_replay_of_a_jittered_heterogeneous_platoon_with_a_late_and_a_l
     trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=1)
     f = trace.frame
     rel = pl.col("t_ns") - int(f["t_ns"].min())
-    f = f.filter(~((pl.col("vehicle") == 9) & (rel < 5_000_000_000)) & ~((pl.col("vehicle") == 7) & (rel > 30_000_000_000)))
-    path = write_trace(Trace(f, trace.meta), tmp_path / "het.parquet")
+    return Trace(f.filter(~((pl.col("vehicle") == 9) & (rel < 5_000_000_000))
+                          & ~((pl.col("vehicle") == 7) & (rel > 30_000_000_000))), trace.meta)
+
+
+def test_streamed_replay_of_a_jittered_heterogeneous_platoon_with_a_late_and_a_leaving_vehicle(tmp_path: Path) -> None:
+    """The regular grid of a jittered log, a follower law per vehicle, vehicle 9 from 5 s on,
+    vehicle 7 gone after 30 s; then the same log without mode_ref, replayed with a mode."""
+    trace = jittered_heterogeneous_trace()
+    f = trace.frame
+    path = write_trace(trace, tmp_path / "het.parquet")
     no_mode = write_trace(Trace(f.with_columns(pl.lit(None, dtype=pl.Int8).alias("mode_ref")), trace.meta),
                           tmp_path / "nomode.parquet")
     for p, options in ((path, ReplayOptions.parse(variant="paper")), (path, ReplayOptions.parse(variant="recovered-control")),

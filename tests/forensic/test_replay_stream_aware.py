@@ -85,21 +85,11 @@ def test_an_unsegmented_log_streamed_equals_the_whole_log(tmp_path: Path, varian
 
 def test_a_segmented_jittered_heterogeneous_platoon_streamed(tmp_path: Path) -> None:
     """The regular grid of a jittered log, a follower law per vehicle, a late and a leaving vehicle."""
-    import polars as pl
 
-    from forensic.profiles import builtin_profile
-    from forensic.scenarios import BUILTIN_SCENARIOS
-    from forensic.simulator import simulate
-    from forensic.trace import Trace, write_trace
-    from tests.forensic.test_bank_heterogeneous import heterogeneous_model
+    from forensic.trace import write_trace
+    from tests.forensic.test_replay_stream import jittered_heterogeneous_trace
 
-    sc = BUILTIN_SCENARIOS["paper-v2x-mixed"].with_options(duration_s=40.0, rate_hz=10.0)
-    sc = replace(sc, model=heterogeneous_model(), impairments=replace(sc.impairments, jitter_s=0.005))
-    trace = simulate(sc, builtin_profile(sc.profile, sc.duration_s), seed=1)
-    f = trace.frame
-    rel = pl.col("t_ns") - int(f["t_ns"].min())
-    f = f.filter(~((pl.col("vehicle") == 9) & (rel < 5_000_000_000)) & ~((pl.col("vehicle") == 7) & (rel > 30_000_000_000)))
-    path = write_trace(Trace(f, trace.meta), tmp_path / "het.parquet")
+    path = write_trace(jittered_heterogeneous_trace(), tmp_path / "het.parquet")
     doc = _both(path, ReplayOptions.parse(variant="control-residual"), tmp_path, **SEGMENTS)
     assert doc["config"]["thresholds_source"]["grid"]["kind"] == "regular"
     assert len(doc["noise"]["segments"]) >= 2
