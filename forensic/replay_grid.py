@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from forensic.clock_fit import equal_steps, line_deviation, sample_numbers
 from forensic.trace import Trace, vehicle_rows
 from forensic.trace_values import NS_PER_S
 
@@ -40,13 +41,15 @@ def vehicle_period(tv: np.ndarray) -> tuple[float, float] | None:
     samples (or no positive period). ``tv`` sorted."""
     if tv.size < 3:
         return None
+    if equal_steps(tv):  # on its line exactly (forensic.clock_fit)
+        P = float(tv[1] - tv[0])
+        return (P, 0.0) if P > 0 else None
     d = np.diff(tv).astype(float)
     P = float(np.median(d))
     if P <= 0:
         return None
-    k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(d / P), 1.0))])  # missing samples skip
-    fit = np.polyfit(k, tv - tv[0], 1)
-    return P, float(np.max(np.abs((tv - tv[0]) - np.polyval(fit, k)))) / P
+    dev = line_deviation(sample_numbers(d, P), (tv - tv[0]).astype(float))  # missing samples skip
+    return P, float(np.max(np.abs(dev))) / P
 
 
 def grid_of(union: np.ndarray, vehicle_periods: list[tuple[float, float] | None]) -> tuple[np.ndarray, dict[str, Any]]:

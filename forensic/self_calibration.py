@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import polars as pl
 
+from forensic.clock_fit import equal_steps, line_deviation, sample_numbers
 from forensic.control_residual import robust_sigma
 from forensic.errors import ConfigError
 from forensic.impairments import CLEAN, Impairments, with_fields
@@ -138,12 +139,14 @@ def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
         return None
     out: dict[str, Any] = {"sigma": {}}
     dt = np.diff(t_ns) / NS_PER_S
-    period = float(np.median(dt))
-    out["period"] = period
-    k = np.concatenate([[0.0], np.cumsum(np.maximum(np.round(dt / period), 1.0))])  # missing samples skip
-    rel = (t_ns - t_ns[0]) / NS_PER_S
-    dev = rel - np.polyval(np.polyfit(k, rel, 1), k)
-    out["jitter"] = float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev), overwrite_input=True))  # uniform half-width
+    if equal_steps(t_ns):  # a clock on its line exactly (forensic.clock_fit): no jitter
+        out["period"] = float(dt[0])
+        out["jitter"] = 0.0
+    else:
+        period = float(np.median(dt))
+        out["period"] = period
+        dev = line_deviation(sample_numbers(dt, period), (t_ns - t_ns[0]) / NS_PER_S)  # missing samples skip
+        out["jitter"] = float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev), overwrite_input=True))  # uniform half-width
     cols = {c: _floats(rows[c]) for c in ("gap_m", "speed_mps", "accel_mps2")}
     for c, x in cols.items():
         if np.isfinite(x).sum() >= 12:
@@ -163,7 +166,7 @@ def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
         edges = np.diff(np.concatenate([[0], (~after).astype(np.int8), [0]]))
         lengths = np.nonzero(edges == -1)[0] - np.nonzero(edges == 1)[0]
         if lengths.size:
-            out["burst"] = float(lengths.mean()) * period
+            out["burst"] = float(lengths.mean()) * out["period"]
     return out
 
 
