@@ -17,9 +17,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.integrate import quad
-from scipy.optimize import brentq
-from scipy.special import ndtr
 
 #: Robust scale of a Gaussian from the median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
@@ -166,6 +163,10 @@ def upcrossing_threshold(rate_per_h: float, dt_s: float, lag1_corr: float) -> fl
 def _upcrossing_threshold(rate_per_h: float, dt_s: float, c: float) -> float:
     """:func:`upcrossing_threshold` with the correlation rounded down to 1e-3 (conservative:
     less correlation, more crossings)."""
+    from scipy.integrate import quad  # imported here: `forensic replay` of other variants never needs them
+    from scipy.optimize import brentq
+    from scipy.special import ndtr
+
     per_sample = rate_per_h * dt_s / 3600.0
     c = min(max(c, -0.999), 0.999999)
     s = np.sqrt(1.0 - c * c)

@@ -36,7 +36,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from scipy.optimize import brentq
 
 __all__ = ["SequentialOptions", "correlation_samples", "cusum_statistic", "cusum_threshold", "detrended_disturbance",
            "lagged_baseline", "lagged_baseline_and_weights", "slow_disturbance"]
@@ -117,6 +116,8 @@ def cusum_threshold(rate_per_h: float, dt_s: float, drift: float, variance_rate:
         drift: the reference value ``nu`` (> 0), per sample.
         variance_rate: ``s2``, variance of the sum per sample (> 0).
     """
+    from scipy.optimize import brentq  # imported here: not on the import path of `forensic replay`
+
     arl_target = 2.0 * 3600.0 / (rate_per_h * dt_s)  # samples, one side
 
     def arl(h: float) -> float:

@@ -7,7 +7,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import signal as sps
 from scipy.linalg import expm, solve_discrete_lyapunov
 
 from forensic.trace_values import NS_PER_S, ns_to_s, s_to_ns
@@ -97,6 +96,8 @@ class StateVariableFilter:
         Returns:
             (K, 3, N), equal to :meth:`run` with a restart at sample 0 only (to rounding).
         """
+        from scipy import signal as sps  # imported here: 0.6-1 s, not on the import path of `forensic replay`
+
         Phi, g0, g1 = self.step(dt_s, first_order)
         # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
         Bd = (Phi @ g1 + g0)[:, None]
