@@ -18,18 +18,7 @@ import sys
 # The results are the same bits (gemm splits over threads by output blocks).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-from forensic.cli import audit as _audit  # noqa: F401,E402
-from forensic.cli import calibrate as _calibrate  # noqa: F401,E402
-from forensic.cli import design as _design  # noqa: F401,E402
-from forensic.cli import evaluate as _evaluate  # noqa: F401,E402
-from forensic.cli import identify as _identify  # noqa: F401,E402
-from forensic.cli import ingest as _ingest  # noqa: F401,E402
-from forensic.cli import inspect as _inspect  # noqa: F401,E402
-from forensic.cli import replay as _replay  # noqa: F401,E402
-from forensic.cli import report as _report  # noqa: F401,E402
-
-# Command modules register themselves on import.
-from forensic.cli import simulate as _simulate  # noqa: F401,E402
+# Each command's module is imported when the command is looked up (forensic.cli.app.COMMAND_MODULES).
 from forensic.cli.app import app, console_err  # noqa: F401  (re-exported)
 
 

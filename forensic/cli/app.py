@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping, MutableMapping
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
 
@@ -45,6 +45,70 @@ def _flags_without_metavar() -> None:
 
 _flags_without_metavar()
 
+#: Each command and the module of this package that defines it (it registers itself on
+#: import). A command's module is imported when the command is looked up, so ``forensic
+#: replay`` does not import what the other commands need (cvxpy for ``design``, the
+#: ingesters for ``audit`` and ``ingest``, scipy.stats for ``calibrate``...: about 1 s of a
+#: replay's start); ``forensic --help`` and anything that lists the commands imports them all.
+COMMAND_MODULES = {
+    "audit": "audit", "calibrate": "calibrate", "design": "design", "evaluate": "evaluate",
+    "identify": "identify", "ingest": "ingest", "inspect": "inspect", "replay": "replay",
+    "report": "report", "scenarios": "simulate", "simulate": "simulate",
+}
+
+
+class _CommandTable(MutableMapping[str, Any]):
+    """The Click commands of the application by name, each built the first time it is looked
+    up (:data:`COMMAND_MODULES`); iterating lists every command, in the table's order."""
+
+    def __init__(self, built: Mapping[str, Any]) -> None:
+        self._built = dict(built)
+
+    def _load(self, name: str) -> None:
+        import importlib
+
+        import typer.main
+
+        importlib.import_module(f"forensic.cli.{COMMAND_MODULES[name]}")
+        for info in app.registered_commands:
+            assert info.callback is not None
+            command_name = info.name or typer.main.get_command_name(info.callback.__name__)
+            if command_name not in self._built:
+                self._built[command_name] = typer.main.get_command_from_info(
+                    info, pretty_exceptions_short=app.pretty_exceptions_short, rich_markup_mode=app.rich_markup_mode)
+
+    def __getitem__(self, name: str) -> Any:
+        if name not in self._built and name in COMMAND_MODULES:
+            self._load(name)
+        return self._built[name]
+
+    def __setitem__(self, name: str, command: Any) -> None:
+        self._built[name] = command
+
+    def __delitem__(self, name: str) -> None:
+        del self._built[name]
+
+    def _names(self) -> list[str]:
+        return [*COMMAND_MODULES, *(n for n in self._built if n not in COMMAND_MODULES)]
+
+    def __iter__(self) -> Iterator[str]:
+        names = self._names()
+        for name in names:
+            self.get(name)
+        return iter([n for n in names if n in self._built])
+
+    def __len__(self) -> int:
+        return len(list(iter(self)))
+
+
+class _Commands(typer.core.TyperGroup):
+    """The application's group: its commands built when looked up (:class:`_CommandTable`)."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.commands = _CommandTable(self.commands)
+
+
 app = typer.Typer(
     name="forensic",
     help="Offline log forensics for CAV platoons: was the platoon attacked, which vehicles, "
@@ -53,6 +117,7 @@ app = typer.Typer(
     add_completion=True,
     rich_markup_mode="markdown",
     pretty_exceptions_enable=False,
+    cls=_Commands,
 )
 
 F = TypeVar("F", bound=Callable[..., Any])
