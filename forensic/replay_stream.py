@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import tempfile
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any, cast
 
@@ -48,6 +49,7 @@ from forensic.errors import ConfigError
 from forensic.findings import TraceFacts, _round, model_warnings, payload_column, write_findings
 from forensic.memory import release_freed_memory
 from forensic.observer import BankConfig, BankInputs
+from forensic.prefetch import prefetched
 from forensic.replay import (
     DERIVED_NOTE,
     ReplayResult,
@@ -334,7 +336,6 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
                  batch_rows: int) -> dict[str, Any]:
     """Pass 2: check, summarise and estimate each vehicle, and spool its signals on the grid."""
     grid = scan.grid
-    K = grid.size
     kind = payload_of(meta)["kind"]
     column = payload_column(meta, columns)
     wanted = {"t_ns", "vehicle", "vehicle_id", *NON_NULL_COLUMNS, *FLOAT_COLUMNS, "truth_v2v", "truth_v2i",
@@ -342,37 +343,30 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
     read = [c for c in columns if c in wanted]
     gap_ns = int(config.gap_s * NS_PER_S)
     grid_f: dict[str, np.ndarray] = {}
-    ids, dt_medians, estimates, onsets = [], [], [], []
+    ids, dt_medians, onsets = [], [], []
+    estimates: list[Future[dict[str, Any] | None]] = []
     all_present, any_missing, follower_rows, follower_nulls = True, False, 0, 0
     t0 = int(scan.union[0])
-    for v, rows in _by_vehicle(pf, read, batch_rows):
-        if _problem(rows):
-            raise _Whole(f"vehicle {v} fails a check")
-        ids.append(rows["vehicle_id"][0])
-        dt_medians.append(rows.select(pl.col("t_ns").diff().median()).item())
-        if v > 0:
-            follower_rows += rows.height
-            follower_nulls += rows[column].null_count()
-        for col, channel in (("truth_v2v", "v2v"), ("truth_v2i", "v2i")):
-            if col in rows.columns:
-                hit = rows.filter(pl.col(col))
-                if hit.height:
-                    onsets.append({"vehicle": v, "channel": channel,
-                                   "from_s": _round(ns_to_s(int(hit["t_ns"].min()) - t0))})  # type: ignore[arg-type]
-        if estimate:
-            estimates.append(vehicle_estimate(rows))
-        out = {name: np.full(K, np.nan) for name in ("gap_m", "speed_mps", "accel_mps2", "u_rx")}
-        out["valid"] = np.zeros(K, dtype=bool)
-        if truth:
-            out["truth_u"] = np.full(K, np.nan)
-        vehicle_on_grid(rows, grid, gap_ns, kind, out, grid_f)
-        del rows
-        all_present = all_present and bool((out["valid"] & np.isfinite(out["speed_mps"])
-                                            & np.isfinite(out["accel_mps2"])).all())
-        if v > 0:
-            any_missing = any_missing or bool(np.isnan(out["u_rx"]).any())
-        for name, values in out.items():
-            spool.put(name, v, values)
+    # The next vehicle's rows are read (pyarrow decodes outside the interpreter lock) and the
+    # previous vehicle's impairments estimated (numpy's partitions, outside it too) while
+    # this one is checked and put on the grid: at most three vehicles' rows held.
+    with ThreadPoolExecutor(max_workers=1) as estimator:
+        for v, rows in prefetched(_by_vehicle(pf, read, batch_rows)):
+            if estimates and not estimates[-1].done():
+                estimates[-1].result()  # one estimate pending at most
+            one = _vehicle_on_spool(v, rows, grid, spool, gap_ns, kind, column, truth, t0, grid_f)
+            if estimate:
+                estimates.append(estimator.submit(vehicle_estimate, rows))
+            del rows
+            ids.append(one["id"])
+            dt_medians.append(one["dt_median"])
+            onsets.extend(one["onsets"])
+            if v > 0:
+                follower_rows += one["rows"]
+                follower_nulls += one["nulls"]
+                any_missing = any_missing or one["missing"]
+            all_present = all_present and one["present"]
+        done = [f.result() for f in estimates]
     dt = pl.Series(dt_medians, dtype=pl.Float64).drop_nulls()
     dt_med = float(cast(float, dt.median())) if len(dt) else 0.0
     has_truth = "truth_v2v" in columns
@@ -380,5 +374,36 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
                        model_warnings(trace_path, meta, column, follower_rows > 0 and follower_nulls == follower_rows,
                                       scan.mode_nulls == scan.rows),
                        sorted(onsets, key=lambda d: (d["vehicle"], d["channel"])) if has_truth else None)
-    return {"facts": facts, "vehicle_ids": ids, "estimates": estimates, "all_present": all_present,
+    return {"facts": facts, "vehicle_ids": ids, "estimates": done, "all_present": all_present,
             "any_missing": any_missing, "payload_kind": kind}
+
+
+def _vehicle_on_spool(v: int, rows: pl.DataFrame, grid: np.ndarray, spool: Spool, gap_ns: int, kind: str,
+                      column: str, truth: bool, t0: int, grid_f: dict[str, np.ndarray]) -> dict[str, Any]:
+    """One vehicle of pass 2: checked, summarised, its signals put on the grid and spooled.
+
+    Raises:
+        _Whole: the vehicle fails a check (the whole-log reader names the problem).
+    """
+    if _problem(rows):
+        raise _Whole(f"vehicle {v} fails a check")
+    onsets = []
+    for col, channel in (("truth_v2v", "v2v"), ("truth_v2i", "v2i")):
+        if col in rows.columns:
+            hit = rows.filter(pl.col(col))
+            if hit.height:
+                onsets.append({"vehicle": v, "channel": channel,
+                               "from_s": _round(ns_to_s(int(hit["t_ns"].min()) - t0))})  # type: ignore[arg-type]
+    K = grid.size
+    out = {name: np.full(K, np.nan) for name in ("gap_m", "speed_mps", "accel_mps2", "u_rx")}
+    out["valid"] = np.zeros(K, dtype=bool)
+    if truth:
+        out["truth_u"] = np.full(K, np.nan)
+    vehicle_on_grid(rows, grid, gap_ns, kind, out, grid_f)
+    facts = {"id": rows["vehicle_id"][0], "dt_median": rows.select(pl.col("t_ns").diff().median()).item(),
+             "rows": rows.height, "nulls": rows[column].null_count(), "onsets": onsets,
+             "present": bool((out["valid"] & np.isfinite(out["speed_mps"]) & np.isfinite(out["accel_mps2"])).all()),
+             "missing": bool(np.isnan(out["u_rx"]).any())}
+    for name, values in out.items():
+        spool.put(name, v, values)
+    return facts
