@@ -5,6 +5,8 @@ run over chunks of grid times from it (:func:`run_chunks`)."""
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -13,6 +15,7 @@ import numpy as np
 from forensic.bank_kernel import KernelState, run_kernel
 from forensic.observer import BankConfig, BankInputs, BankOutputs, WholeLog, _kernel_arrays, _prepare
 from forensic.observer_steps import _Discretizer, _step_tables
+from forensic.prefetch import prefetched
 from forensic.trace_values import NS_PER_S
 
 __all__ = ["CHUNK_SAMPLES", "Spool", "SpoolView", "run_chunks"]
@@ -113,42 +116,51 @@ def run_chunks(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankCon
     truth = config.variant == "paper-truth"
     disc = _Discretizer(config)
     state = KernelState.empty(1, n)
-    seen = np.zeros(n, dtype=bool)
-    held = np.full(n, np.nan)
     from_detector = config.isolator_start_resolved == "detector"
     chunk = max(2, int(chunk_samples))
-    for k0 in range(0, K, chunk):
-        k1 = min(k0 + chunk, K)
-        e0, e1 = max(k0 - 1, 0), min(k1 + 2, K)  # one sample before, two after (the look-ahead's neighbour)
-        blk = {name: spool.block(name, e0, e1)[None] for name in
-               ("gap_m", "speed_mps", "accel_mps2", "u_rx", "valid", *(["truth_u"] if truth else []))}
-        inputs = BankInputs(t_s[e0:e1], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
-                            mode[None, e0:e1], blk["valid"], blk.get("truth_u"), payload_kind=facts["payload_kind"])
-        whole = WholeLog(uniform, step0, facts["all_present"], facts["any_missing"], held if e0 < k0 else None)
-        prep = _prepare(inputs, config, disc.C, whole)
-        s, L, m = k0 - e0, min(k1 + 1, K) - k0, k1 - k0
-        arrays = {name: a[:, s:s + L] for name, a in _kernel_arrays(prep, inputs, config).items()}
-        if k0 == 0:
-            state.x[:] = prep.init(0)[None]
+    whole = WholeLog(uniform, step0, facts["all_present"], facts["any_missing"])
+
+    def prepared() -> Iterator[tuple[int, int, dict[str, np.ndarray], np.ndarray, Any, np.ndarray | None]]:
+        """Each chunk's kernel inputs, in order: what needs no kernel state (the chunk's
+        signals, its step tables, ``present`` and ``gaps``, spooled here)."""
+        seen = np.zeros(n, dtype=bool)
+        held = np.full(n, np.nan)
+        for k0 in range(0, K, chunk):
+            k1 = min(k0 + chunk, K)
+            e0, e1 = max(k0 - 1, 0), min(k1 + 2, K)  # one sample before, two after (the look-ahead's neighbour)
+            blk = {name: spool.block(name, e0, e1)[None] for name in
+                   ("gap_m", "speed_mps", "accel_mps2", "u_rx", "valid", *(["truth_u"] if truth else []))}
+            inputs = BankInputs(t_s[e0:e1], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
+                                mode[None, e0:e1], blk["valid"], blk.get("truth_u"), payload_kind=facts["payload_kind"])
+            prep = _prepare(inputs, config, disc.C, replace(whole, held=held if e0 < k0 else None))
+            s, L, m = k0 - e0, min(k1 + 1, K) - k0, k1 - k0
+            arrays = {name: a[:, s:s + L] for name, a in _kernel_arrays(prep, inputs, config).items()}
+            cfg, tables = _step_tables(disc, config, t_s[k0:k0 + L], mode[None, k0:k0 + L], n)
+            present = prep.present[s:s + m, 0]
+            cum = np.logical_or.accumulate(present, axis=0)
+            before = np.empty_like(present)
+            before[0] = seen
+            before[1:] = cum[:-1] | seen
+            seen = seen | cum[-1]
+            spool.put_block("present", k0, present)
+            spool.put_block("gaps", k0, prep.restart[s:s + m, 0] & before)
+            rx = blk["u_rx"][0, s:s + m, 1:]  # the message held at the chunk's last sample
+            has = ~np.isnan(rx)
+            last = m - 1 - np.argmax(has[::-1], axis=0)
+            held = np.where(has.any(axis=0), rx[last, np.arange(n)], held)
+            yield k0, k1, arrays, cfg, tables, prep.init(0)[None] if k0 == 0 else None
+
+    # The next chunk is prepared on a thread while the compiled recursion (outside the
+    # interpreter lock) advances this one.
+    for k0, k1, arrays, cfg, tables, init in prefetched(prepared()):
+        if init is not None:
+            state.x[:] = init
         state.offset = k0
-        cfg, tables = _step_tables(disc, config, t_s[k0:k0 + L], mode[None, k0:k0 + L], n)
         series = run_kernel(arrays, disc.C, cfg, tables, config.variant, config.j_ds, config.j_is, from_detector,
                             state, True, last_chunk=k1 == K)
         assert series is not None
         for name, values in zip(("r_m", "r_c", "psi_m"), series, strict=True):
             spool.put_block(name, k0, values[0])
-        present = prep.present[s:s + m, 0]
-        cum = np.logical_or.accumulate(present, axis=0)
-        before = np.empty_like(present)
-        before[0] = seen
-        before[1:] = cum[:-1] | seen
-        seen = seen | cum[-1]
-        spool.put_block("present", k0, present)
-        spool.put_block("gaps", k0, prep.restart[s:s + m, 0] & before)
-        rx = blk["u_rx"][0, s:s + m, 1:]  # the message held at the chunk's last sample
-        has = ~np.isnan(rx)
-        last = m - 1 - np.argmax(has[::-1], axis=0)
-        held = np.where(has.any(axis=0), rx[last, np.arange(n)], held)
     return BankOutputs(cast(np.ndarray, SpoolView(spool, "r_m")), cast(np.ndarray, SpoolView(spool, "r_c")),
                        cast(np.ndarray, SpoolView(spool, "psi_m")), cast(np.ndarray, SpoolView(spool, "present")),
                        state.detected, state.isolated, cast(np.ndarray, SpoolView(spool, "gaps")), state.peak_rc,
