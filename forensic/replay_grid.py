@@ -13,6 +13,7 @@ import numpy as np
 import polars as pl
 
 from forensic.clock_fit import equal_steps, line_deviation, sample_numbers
+from forensic.order_stats import median_in_place
 from forensic.trace import Trace, vehicle_rows
 from forensic.trace_values import NS_PER_S
 
@@ -45,7 +46,7 @@ def vehicle_period(tv: np.ndarray) -> tuple[float, float] | None:
         P = float(tv[1] - tv[0])
         return (P, 0.0) if P > 0 else None
     d = np.diff(tv).astype(float)
-    P = float(np.median(d))
+    P = median_in_place(d.copy())  # np.median's value (forensic.order_stats)
     if P <= 0:
         return None
     dev = line_deviation(sample_numbers(d, P), (tv - tv[0]).astype(float))  # missing samples skip

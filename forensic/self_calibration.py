@@ -38,6 +38,7 @@ from forensic.control_residual import robust_sigma
 from forensic.errors import ConfigError
 from forensic.impairments import CLEAN, Impairments, with_fields
 from forensic.noise_estimation import _D3_GAIN, _MAD_TO_SIGMA
+from forensic.order_stats import median_in_place
 from forensic.trace_values import NS_PER_S
 
 #: Threshold policies: ``auto`` (calibrate when the log is noisier than the clean limits),
@@ -143,10 +144,10 @@ def vehicle_estimate(rows: pl.DataFrame) -> dict[str, Any] | None:
         out["period"] = float(dt[0])
         out["jitter"] = 0.0
     else:
-        period = float(np.median(dt))
+        period = median_in_place(dt.copy())
         out["period"] = period
         dev = line_deviation(sample_numbers(dt, period), (t_ns - t_ns[0]) / NS_PER_S)  # missing samples skip
-        out["jitter"] = float(np.sqrt(3.0) * 1.4826 * np.median(np.abs(dev), overwrite_input=True))  # uniform half-width
+        out["jitter"] = float(np.sqrt(3.0) * 1.4826 * median_in_place(np.abs(dev)))  # uniform half-width
     cols = {c: _floats(rows[c]) for c in ("gap_m", "speed_mps", "accel_mps2")}
     for c, x in cols.items():
         if np.isfinite(x).sum() >= 12:
@@ -184,9 +185,9 @@ def _robust_sigma_1d(x: np.ndarray) -> float:
     d3 = np.diff(x, n=3)
     if d3.size < 600 or bool(np.isnan(d3).any()):  # short or with gaps: nanmedian's own paths
         return float(robust_sigma(x[None, :])[0])
-    med = np.median(d3)
+    med = median_in_place(d3)  # np.median's values, one selection each (forensic.order_stats)
     d3 -= med
-    mad = np.median(np.abs(d3, out=d3), overwrite_input=True)
+    mad = median_in_place(np.abs(d3, out=d3))
     return float(mad * _MAD_TO_SIGMA / _D3_GAIN)
 
 
