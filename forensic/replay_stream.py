@@ -43,6 +43,7 @@ import polars as pl
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from forensic import kernel_warmup
 from forensic.bank_kernel import VARIANT_CODES
 from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.errors import ConfigError
@@ -249,6 +250,7 @@ def replay_streamed(trace_path: Path, meta: dict[str, Any], config: BankConfig, 
     config.validate()
     if stream_reason(config, calibration) is not None:
         return None
+    warmup = kernel_warmup.start(config.variant)  # numba's first use, while the trace is read
     try:
         pf = _open(trace_path)
         columns = _schema_ok(pf)
@@ -274,7 +276,7 @@ def replay_streamed(trace_path: Path, meta: dict[str, Any], config: BankConfig, 
         spool = Spool(Path(folder), grid.size)
         try:
             return _replay(pf, columns, scan, mode, spool, trace_path, meta, config, default_mode, calibration,
-                           findings_out, extra_inputs, trace_sha256, model_info, chunk_samples, batch_rows)
+                           findings_out, extra_inputs, trace_sha256, model_info, chunk_samples, batch_rows, warmup)
         except _Whole:
             return None
         finally:
@@ -285,7 +287,8 @@ def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarra
             trace_path: Path, meta: dict[str, Any], config: BankConfig, default_mode: int | None,
             calibration: SelfCalibrationOptions | None, findings_out: Path,
             extra_inputs: list[Any] | None, trace_sha256: Any,
-            model_info: dict[str, Any] | None, chunk_samples: int, batch_rows: int) -> dict[str, Any]:
+            model_info: dict[str, Any] | None, chunk_samples: int, batch_rows: int,
+            warmup: kernel_warmup.Warmup) -> dict[str, Any]:
     """Passes 2 to 4 of :func:`replay_streamed` (raises :class:`_Whole` to fall back)."""
     grid = scan.grid
     n1 = len(scan.vehicles)
@@ -315,6 +318,7 @@ def _replay(pf: pq.ParquetFile, columns: list[str], scan: _Scan, mode: np.ndarra
             raise _Whole("a noisy log: thresholds calibrated on it")
         source["note"] = "the log is as clean as a simulation: the variant's fixed thresholds"
     source["grid"] = scan.choice
+    warmup.wait()
     if config.variant in NOISE_AWARE_VARIANTS:
         outputs = run_aware(spool, grid, mode, config, facts["payload_kind"])
     elif config.variant == "combined":
