@@ -44,7 +44,11 @@ class Spool:
     def put(self, name: str, j: int, values: np.ndarray, k0: int = 0) -> None:
         """Column ``j`` from sample ``k0`` on."""
         fd, dt, _ = self._files[name]
-        os.pwrite(fd, np.ascontiguousarray(values, dtype=dt).tobytes(), (j * self.K + k0) * dt.itemsize)
+        data = np.ascontiguousarray(values, dtype=dt).reshape(-1).data.cast("B")  # no copy of a contiguous column
+        offset = (j * self.K + k0) * dt.itemsize
+        while data.nbytes:  # a write may take fewer bytes than given
+            done = os.pwrite(fd, data, offset)
+            data, offset = data[done:], offset + done
 
     def put_block(self, name: str, k0: int, block: np.ndarray) -> None:
         """Samples ``k0..`` of every column: ``block`` (samples, columns)."""
