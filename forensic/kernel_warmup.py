@@ -2,7 +2,8 @@
 
 A process's first use of numba costs 0.4-0.7 s before any sample is processed: importing
 numba (0.25-0.4 s), its first dispatch (LLVM's initialisation) and loading each kernel's
-cached machine code. A streamed replay spends its first second reading row groups (pyarrow
+cached machine code; scipy.linalg (the discretisation's ``expm``, 0.15-0.25 s to import) is
+imported here too. A streamed replay spends its first second reading row groups (pyarrow
 decodes outside the interpreter lock), so :func:`start` pays that cost on a thread then, by
 running the kernels of the variant's bank once on a two-vehicle, four-sample input (the
 argument types of the replay's own calls: it then finds them loaded). The replay
@@ -21,6 +22,8 @@ from forensic.bank_types import NOISE_AWARE_VARIANTS, BankConfig, BankInputs
 
 
 def _warm(variant: str) -> None:
+    import scipy.linalg  # noqa: F401 - the discretisation's expm, imported at its first use otherwise
+
     from forensic import observer
 
     # Two followers (the step tables are then a broadcast view, as a platoon's) with every

@@ -31,7 +31,6 @@ from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
-from scipy.linalg import expm
 
 from forensic.errors import ConfigError
 
@@ -376,6 +375,8 @@ def discretize(A: np.ndarray, B: np.ndarray, dt_s: float) -> tuple[np.ndarray, n
     Returns:
         ``(Ad, Bd)`` of shapes (n, n) and (n, m): ``x[k+1] = Ad x[k] + Bd w[k]``.
     """
+    from scipy.linalg import expm  # imported at first use (a replay: on a thread)
+
     n, m = A.shape[0], B.shape[1]
     M = np.zeros((n + m, n + m))
     M[:n, :n] = A

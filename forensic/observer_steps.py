@@ -9,7 +9,6 @@ kernel and the reference path (:mod:`forensic.observer` re-exports both).
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
 
 from forensic.bank_types import BankConfig
 from forensic.model import matrices_for
@@ -93,6 +92,8 @@ class _Discretizer:
         big[:4, 4 + nf:4 + 2 * nf] = 0.0
         big[4:4 + nf, 4 + nf:4 + 2 * nf] = np.eye(nf)  # ramp: w(t) = w_k + (t/dt)(w_{k+1} - w_k)
         big[:4, 4 + 2 * nf:] = Bz * dt_s
+        from scipy.linalg import expm  # imported at first use (a replay: on a thread, forensic.kernel_warmup)
+
         E = expm(big)
         Phi = E[:4, :4]
         G1 = E[:4, 4:4 + nf]  # integral of e^{A s} B over the step (constant part)

@@ -7,7 +7,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import expm, solve_discrete_lyapunov
 
 from forensic.trace_values import NS_PER_S, ns_to_s, s_to_ns
 
@@ -38,6 +37,8 @@ class StateVariableFilter:
             big[:3, :3] = self.A * dt_s
             big[:3, 3] = self.B * dt_s
             big[3, 4] = 1.0
+            from scipy.linalg import expm  # imported at first use, off the import path of `forensic replay`
+
             E = expm(big)
             Phi, g_const, g_ramp = E[:3, :3], E[:3, 3], E[:3, 4]
             hit = (Phi, g_const - g_ramp, g_ramp) if first_order else (Phi, g_const, np.zeros(3))
@@ -116,6 +117,8 @@ class StateVariableFilter:
         covariance ``Cov(x_{k+1}, x_k)``: (3, 3) each."""
         Phi, g0, g1 = self.step(dt_s, first_order)
         Bd = Phi @ g1 + g0
+        from scipy.linalg import solve_discrete_lyapunov  # imported at first use
+
         P_xi = solve_discrete_lyapunov(Phi, np.outer(Bd, Bd))
         P = P_xi + np.outer(g1, g1)
         lag1 = Phi @ P_xi + np.outer(Bd, g1)
@@ -130,6 +133,8 @@ class StateVariableFilter:
         _, g0z, g1z = self.step(dt_s, False)
         d0 = g1f - g1z
         dB = (Phi @ g1f + g0f) - (Phi @ g1z + g0z)
+        from scipy.linalg import solve_discrete_lyapunov  # imported at first use
+
         Q = solve_discrete_lyapunov(Phi, np.outer(dB, dB))
         return np.outer(d0, d0) + Q, np.outer(dB, d0) + Phi @ Q
 

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from forensic.cli.app import COMMAND_MODULES
 
 #: Modules a replay of an observer variant does not need (each costs 0.1-0.9 s to import).
-HEAVY = ("cvxpy", "scipy.signal", "scipy.stats", "scipy.integrate", "scipy.optimize", "jinja2",
+HEAVY = ("cvxpy", "scipy.linalg", "scipy.signal", "scipy.stats", "scipy.integrate", "scipy.optimize", "jinja2",
          "ingest.registry", "forensic.calibration", "forensic.design", "forensic.simulator")
 
 _PROBE = """
