@@ -199,7 +199,7 @@ class _Scan:
         self.rows = 0
         self.mode_nulls = 0
         self.vehicles: list[int] = []
-        for v, rows in _by_vehicle(pf, ["vehicle", "t_ns", "mode_ref"], batch_rows):
+        for v, rows in prefetched(_by_vehicle(pf, ["vehicle", "t_ns", "mode_ref"], batch_rows)):  # read ahead
             if rows["t_ns"].null_count():
                 raise _Whole("a null t_ns")
             t = rows["t_ns"].to_numpy()
