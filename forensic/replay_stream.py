@@ -149,14 +149,15 @@ def _batches(pf: pq.ParquetFile, columns: list[str], batch_rows: int) -> Iterato
             raise _Whole(f"row group {i}: {type(err).__name__}") from None
 
 
-def _open(path: Path) -> pq.ParquetFile:
-    """The file, opened for reading row groups.
+def _open(path: Path, read_dictionary: list[str] | None = None) -> pq.ParquetFile:
+    """The file, opened for reading row groups (``read_dictionary``: columns read as
+    dictionary arrays).
 
     Raises:
         _Whole: it does not open as Parquet (the whole-log reader names the problem).
     """
     try:
-        return pq.ParquetFile(path)
+        return pq.ParquetFile(path, read_dictionary=read_dictionary)
     except MemoryError:
         raise
     except Exception as err:
@@ -354,8 +355,11 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
     # The next vehicle's rows are read (pyarrow decodes outside the interpreter lock) and the
     # previous vehicle's impairments estimated (numpy's partitions, outside it too) while
     # this one is checked and put on the grid: at most three vehicles' rows held.
+    # ``vehicle_id`` read as a dictionary column (polars: categorical): its one string per
+    # row group is decoded once, not once a row (half of this pass's reading and checking).
+    by_id = _open(trace_path, read_dictionary=["vehicle_id"])
     with ThreadPoolExecutor(max_workers=1) as estimator:
-        for v, rows in prefetched(_by_vehicle(pf, read, batch_rows)):
+        for v, rows in prefetched(_by_vehicle(by_id, read, batch_rows)):
             if estimates and not estimates[-1].done():
                 estimates[-1].result()  # one estimate pending at most
             one = _vehicle_on_spool(v, rows, grid, spool, gap_ns, kind, column, truth, t0, grid_f)
@@ -404,7 +408,7 @@ def _vehicle_on_spool(v: int, rows: pl.DataFrame, grid: np.ndarray, spool: Spool
     if truth:
         out["truth_u"] = np.full(K, np.nan)
     vehicle_on_grid(rows, grid, gap_ns, kind, out, grid_f)
-    facts = {"id": rows["vehicle_id"][0], "dt_median": rows.select(pl.col("t_ns").diff().median()).item(),
+    facts = {"id": str(rows["vehicle_id"][0]), "dt_median": rows.select(pl.col("t_ns").diff().median()).item(),
              "rows": rows.height, "nulls": rows[column].null_count(), "onsets": onsets,
              "present": bool((out["valid"] & np.isfinite(out["speed_mps"]) & np.isfinite(out["accel_mps2"])).all()),
              "missing": bool(np.isnan(out["u_rx"]).any())}
