@@ -12,10 +12,23 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import os
 
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
+
+
+@functools.lru_cache(maxsize=1)
+def _libc() -> ctypes.CDLL | None:
+    """The C library, looked up once (``find_library`` runs ``ldconfig``: 10-15 ms a call)."""
+    name = ctypes.util.find_library("c")
+    if not name:
+        return None
+    try:
+        return ctypes.CDLL(name)
+    except OSError:
+        return None
 
 
 def reuse_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
@@ -29,13 +42,9 @@ def reuse_freed_memory(threshold_bytes: int = 1 << 30) -> bool:
     """
     os.environ.setdefault("MALLOC_MMAP_THRESHOLD_", str(int(threshold_bytes)))
     os.environ.setdefault("MALLOC_TRIM_THRESHOLD_", str(2 * int(threshold_bytes)))
-    name = ctypes.util.find_library("c")
-    if not name:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    libc = _libc()
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
         return False
     ok = mallopt(_M_MMAP_THRESHOLD, int(threshold_bytes)) == 1
     ok = mallopt(_M_TRIM_THRESHOLD, 2 * int(threshold_bytes)) == 1 and ok
@@ -51,11 +60,7 @@ def release_freed_memory() -> bool:
     whose own allocators (polars', pyarrow's) cannot reuse glibc's heap, so the two peaks do
     not add up. Does nothing where glibc's ``malloc_trim`` is absent.
     """
-    name = ctypes.util.find_library("c")
-    if not name:
-        return False
-    try:
-        trim = ctypes.CDLL(name).malloc_trim
-    except (OSError, AttributeError):
+    trim = getattr(_libc(), "malloc_trim", None)
+    if trim is None:
         return False
     return bool(trim(0))
