@@ -16,6 +16,7 @@ import polars as pl
 from forensic import __version__
 from forensic.bank_types import NOISE_AWARE_VARIANTS
 from forensic.model_judgement import judge, no_test
+from forensic.prefetch import prefetched
 from forensic.provenance import dumps_deterministic, sha256_file
 from forensic.replay import ReplayResult, excursions
 from forensic.residual_file import (  # noqa: F401 - re-exported: the residual file's writer
@@ -404,9 +405,10 @@ def write_findings(result: ReplayResult, trace: Trace | TraceFacts, trace_path: 
             "variant": result.config.variant, "tool_version": __version__, "inputs": inputs,
             "sorted_by": list(SORTED_BY), "vehicle_ids": [str(v) for v in result.vehicle_ids]}
     # The residual file is written (pyarrow, outside the interpreter lock) while the findings
-    # are built from the same arrays; its hash is taken once it is complete.
+    # are built from the same arrays, each row group's arrays made on a third thread while
+    # the one before is encoded; its hash is taken once it is complete.
     with ThreadPoolExecutor(max_workers=1) as writer:
-        written = writer.submit(write_residual_pieces, residual_tables(result), res_path, meta)
+        written = writer.submit(write_residual_pieces, prefetched(residual_tables(result)), res_path, meta)
         doc = build_findings(result, trace, trace_path, None, trace_sha256=trace_sha256)
         written.result()
     doc["residuals"] = {"path": res_path.name, "sha256": sha256_file(res_path)}
