@@ -164,7 +164,9 @@ def vehicle_on_grid(rows: pl.DataFrame, t_ns: np.ndarray, gap_ns: int, kind: str
     # k-th sample is at the k-th grid point.
     every_point = tv.size == K and bool(np.array_equal(tv, t_ns))
     names = ("gap_m", "speed_mps", "accel_mps2")
-    cols = {name: rows[name].to_numpy().astype(float) for name in names}
+    # On a grid of the vehicle's own stamps the columns are only read (no copy of a float
+    # column); the compiled placement takes writable float arrays.
+    cols = {name: rows[name].to_numpy().astype(float, copy=not every_point) for name in names}
     good = {name: ~np.isnan(col) for name, col in cols.items()}
     complete = {name: bool(g.all()) for name, g in good.items()}
     pos: np.ndarray | None = None
@@ -228,12 +230,13 @@ def feedforward_mps2(rows: pl.DataFrame, kind: str) -> np.ndarray:
     from the same message. NaN where no message (or an unavailable value) was received.
 
     Returns:
-        (rows,) float array.
+        (rows,) float array (a read-only view of the column's memory when it holds
+        float64 without nulls).
     """
     def col(name: str) -> np.ndarray:
         if name not in rows.columns:
             return np.full(rows.height, np.nan)
-        return rows[name].cast(pl.Float64).to_numpy().astype(float)
+        return rows[name].cast(pl.Float64).to_numpy().astype(float, copy=False)  # may be read-only: only read
 
     if kind == "acceleration":
         return col(PAYLOAD_COLUMNS["acceleration"])
