@@ -7,6 +7,7 @@ line on stderr and exit code 3 (input errors) in :func:`main`; usage errors exit
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 
@@ -19,7 +20,7 @@ import sys
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 # Each command's module is imported when the command is looked up (forensic.cli.app.COMMAND_MODULES).
-from forensic.cli.app import app, console_err  # noqa: F401  (re-exported)
+from forensic.cli.app import app, console_err, skip_teardown_requested  # noqa: F401  (re-exported)
 
 
 def main() -> None:
@@ -31,6 +32,24 @@ def main() -> None:
 
     try:
         app(standalone_mode=True)
+    except SystemExit as done:
+        if skip_teardown_requested():
+            _exit_now(done.code)
+        raise
     except ForensicError as err:  # pragma: no cover - app already handles these
         console_err.print(f"error: {err}", markup=False, highlight=False)
         sys.exit(3)
+
+
+def _exit_now(code: object) -> None:
+    """End the process with ``code`` (as ``sys.exit`` takes it) without the interpreter's
+    teardown: the command's outputs are complete (files closed, threads joined, temporary
+    folders removed), stdout and stderr are flushed here. The teardown of a process that
+    loaded numba and LLVM (their objects and modules freed one by one) took 0.3-0.6 s."""
+    if code is not None and not isinstance(code, int):
+        print(code, file=sys.stderr)
+        code = 1
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(OSError, ValueError):  # a closed or broken pipe: nothing more to say
+            stream.flush()
+    os._exit(code or 0)

@@ -122,6 +122,20 @@ app = typer.Typer(
 
 F = TypeVar("F", bound=Callable[..., Any])
 
+_skip_teardown = False
+
+
+def skip_teardown() -> None:
+    """Let the console script end this process without the interpreter's teardown once the
+    command returns (:func:`forensic.cli.main`): a command calls it when everything it
+    wrote is complete and no thread or child process of its is left (``forensic replay``)."""
+    global _skip_teardown
+    _skip_teardown = True
+
+
+def skip_teardown_requested() -> bool:
+    return _skip_teardown
+
 
 def _version(value: bool) -> None:
     if value:

@@ -11,7 +11,15 @@ from rich.table import Table
 
 from forensic.app.flags import REPLAY_FLAGS
 from forensic.app.options import DEFAULT_GAP_S
-from forensic.cli.app import app, console_err, flag_errors, handle_errors, output_guard, write_stdout
+from forensic.cli.app import (
+    app,
+    console_err,
+    flag_errors,
+    handle_errors,
+    output_guard,
+    skip_teardown,
+    write_stdout,
+)
 from forensic.cli.replay_options import (
     FalseAlarmsOpt,
     GainsOpt,
@@ -74,6 +82,7 @@ def replay_command(
         f"wrote {out}: {len(s['v2x_detected'])} vehicle(s) detected, {len(s['v2i_isolated'])} isolated "
         f"(variant {replayed.config.variant}; verdict {replayed.verdict})", markup=False
     )
+    skip_teardown()  # the findings and residual file are closed; the replay's threads are joined
 
 
 def print_verdicts(doc: dict, console: Console) -> None:
