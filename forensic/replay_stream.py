@@ -200,6 +200,8 @@ class _Scan:
         self.rows = 0
         self.mode_nulls = 0
         self.vehicles: list[int] = []
+        first: np.ndarray | None = None
+        same = True  # every vehicle stamped at the first vehicle's times
         for v, rows in prefetched(_by_vehicle(pf, ["vehicle", "t_ns", "mode_ref"], batch_rows)):  # read ahead
             if rows["t_ns"].null_count():
                 raise _Whole("a null t_ns")
@@ -210,6 +212,10 @@ class _Scan:
             self.rows += rows.height
             self.mode_nulls += rows["mode_ref"].null_count()
             periods.append(vehicle_period(t))
+            if first is None:
+                first = t
+            else:
+                same = same and bool(np.array_equal(t, first))
             times.add(t, t)
             known = rows.filter(pl.col("mode_ref").is_not_null())
             modes.add(known["t_ns"].to_numpy(), known["mode_ref"].to_numpy().astype(np.int64))
@@ -218,6 +224,9 @@ class _Scan:
         self.union = times.result()[0]
         self.grid, self.choice = grid_of(self.union, periods)
         self.mt, self.mv = modes.result()
+        #: Every vehicle's stamps are the grid's times (the usual log): pass 2 takes them from
+        #: the grid instead of decoding the column again.
+        self.times_are_grid = same and self.choice["kind"] == "union" and self.grid.size == self.union.size
 
     def mode_assumed(self, default_mode: int | None) -> dict[str, Any] | None:
         """:func:`forensic.replay.mode_assumed` from the scan."""
@@ -345,7 +354,7 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
     column = payload_column(meta, columns)
     wanted = {"t_ns", "vehicle", "vehicle_id", *NON_NULL_COLUMNS, *FLOAT_COLUMNS, "truth_v2v", "truth_v2i",
               *PAYLOAD_COLUMNS.values(), column, *(["truth_u_mps2"] if truth else [])}
-    read = [c for c in columns if c in wanted]
+    read = [c for c in columns if c in wanted and not (c == "t_ns" and scan.times_are_grid)]
     gap_ns = int(config.gap_s * NS_PER_S)
     grid_f: dict[str, np.ndarray] = {}
     ids, dt_medians, onsets = [], [], []
@@ -360,6 +369,10 @@ def _put_on_grid(pf: pq.ParquetFile, columns: list[str], scan: _Scan, spool: Spo
     by_id = _open(trace_path, read_dictionary=["vehicle_id"])
     with ThreadPoolExecutor(max_workers=1) as estimator:
         for v, rows in prefetched(_by_vehicle(by_id, read, batch_rows)):
+            if scan.times_are_grid:  # the stamps pass 1 read: the grid's times, checked there
+                if rows.height != grid.size:
+                    raise _Whole(f"vehicle {v}: rows changed between the passes")
+                rows.insert_column(0, pl.Series("t_ns", grid, dtype=pl.Int64))
             if estimates and not estimates[-1].done():
                 estimates[-1].result()  # one estimate pending at most
             one = _vehicle_on_spool(v, rows, grid, spool, gap_ns, kind, column, truth, t0, grid_f)

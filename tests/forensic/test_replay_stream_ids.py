@@ -65,3 +65,21 @@ def test_an_id_that_changes_in_a_later_row_group_fails_the_check(tmp_path: Path)
     assert _streamed(bad, tmp_path / "out" / "bad.json") is None  # to the whole-log reader
     with pytest.raises(TraceFormatError, match="vehicle_id"):
         replay_trace(bad, ReplayOptions.parse(variant="recovered-control"), tmp_path / "out" / "bad2.json")
+
+
+def test_stamps_taken_from_the_grid_give_the_whole_logs_findings(tmp_path: Path) -> None:
+    """Every vehicle on the same stamps (pass 2 then takes ``t_ns`` from the grid): the streamed
+    findings and residual series are the whole-log replay's."""
+    from forensic.app.pipeline import replay_trace
+    from forensic.trace import read_trace
+
+    path = _small_row_groups(_trace(tmp_path))
+    options = ReplayOptions.parse(variant="recovered-control")
+    streamed = replay_trace(path, options, tmp_path / "s" / "f.json").findings
+    whole = replay_trace(path, options, tmp_path / "w" / "f.json", trace=read_trace(path)).findings
+    for doc in (streamed, whole):
+        doc.pop("generated_at")
+        doc["residuals"].pop("path")
+    assert streamed == whole
+    a, b = (pl.read_parquet(tmp_path / d / "f.residuals.parquet") for d in ("s", "w"))
+    assert a.equals(b)
