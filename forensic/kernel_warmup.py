@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+from dataclasses import replace
 
 import numpy as np
 
@@ -24,7 +25,7 @@ from forensic.bank_types import NOISE_AWARE_VARIANTS, BankConfig, BankInputs
 def _warm(variant: str) -> None:
     import scipy.linalg  # noqa: F401 - the discretisation's expm, imported at its first use otherwise
 
-    from forensic import observer
+    from forensic import grid_kernel, observer
 
     # Two followers (the step tables are then a broadcast view, as a platoon's) with every
     # message received: the argument types of a log without losses, the usual one (a log
@@ -35,9 +36,20 @@ def _warm(variant: str) -> None:
     inputs = BankInputs(t, signal + 20.0, signal + 25.0, signal.copy(), signal.copy(),
                         np.ones((1, K), dtype=np.int64), np.ones((1, K, n1), dtype=bool), payload_kind="control")
     observer.recovered_control(inputs.accel_mps2, t, 0.5, inputs.valid, axis=1)
+    # A vehicle on a grid not of its own stamps (a jittered log's regular grid): its kernel
+    # takes fresh contiguous arrays, one type whatever the log.
+    stamps = np.array([0, 150_000_000], dtype=np.int64)
+    stamps.setflags(write=False)  # as a column's memory seen from polars
+    grid_ns = np.arange(K, dtype=np.int64) * 100_000_000
+    grid_kernel.on_grid(stamps, grid_ns, grid_ns.astype(float), 1_000_000_000, [np.array([1.0, 2.0])], 1e8)
     if variant in NOISE_AWARE_VARIANTS or variant in ("combined", "paper-truth"):
         return  # numba and LLVM are up; these variants' own kernels load at their first use
     observer.run_bank(inputs, BankConfig(variant=variant))
+    # A log with a sample missing somewhere (a jittered log's regular grid starts before most
+    # vehicles' first stamps): the bank's signals are then copies, another type.
+    gap = inputs.gap_m.copy()
+    gap[0, 0, 1] = np.nan
+    observer.run_bank(replace(inputs, gap_m=gap), BankConfig(variant=variant))
 
 
 class Warmup:
