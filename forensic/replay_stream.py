@@ -25,9 +25,18 @@ How it goes, for a trace in ``(vehicle, t_ns)`` order (the rows of a vehicle tog
    as the whole-log replay cuts a long log); the residual series go to the spool;
 4. the findings and the residual file are built follower by follower from the spool.
 
-What is held in memory: one vehicle's rows of the columns read, the grid and the mode
-(one int64 each per grid time), one chunk of the bank or one segment of the noise-aware
-detector, one follower's series.
+What is held in memory: a few vehicles' rows of the columns read, the grid and the mode
+(one int64 each per grid time), two chunks of the bank or one segment of the noise-aware
+detector, two followers' series.
+
+Both cores (docs/observer-bank.md, "Whole-process path, session 7"): numba and the variant's
+kernels are loaded on a thread from the start (:mod:`forensic.kernel_warmup`); each pass reads
+the next vehicle on a thread (:mod:`forensic.prefetch`; pyarrow decodes outside the
+interpreter lock), and pass 2 estimates the previous vehicle's impairments on another; the
+bank's next chunk is prepared while the compiled recursion advances the current one; the
+residual file's next row group is built while the writer encodes the current one. Pass 2
+reads ``vehicle_id`` as a dictionary column, and takes ``t_ns`` from the grid when every
+vehicle is stamped at the grid's times (checked in pass 1).
 """
 
 from __future__ import annotations
