@@ -20,6 +20,7 @@ from dataclasses import replace
 import numpy as np
 
 from forensic.bank_types import NOISE_AWARE_VARIANTS, BankConfig, BankInputs
+from forensic.trace_values import NS_PER_S
 
 
 def _warm(variant: str) -> None:
@@ -41,7 +42,7 @@ def _warm(variant: str) -> None:
     stamps = np.array([0, 150_000_000], dtype=np.int64)
     stamps.setflags(write=False)  # as a column's memory seen from polars
     grid_ns = np.arange(K, dtype=np.int64) * 100_000_000
-    grid_kernel.on_grid(stamps, grid_ns, grid_ns.astype(float), 1_000_000_000, [np.array([1.0, 2.0])], 1e8)
+    grid_kernel.on_grid(stamps, grid_ns, grid_ns.astype(float), NS_PER_S, [np.array([1.0, 2.0])], 1e8)
     if variant in NOISE_AWARE_VARIANTS or variant in ("combined", "paper-truth"):
         return  # numba and LLVM are up; these variants' own kernels load at their first use
     observer.run_bank(inputs, BankConfig(variant=variant))
