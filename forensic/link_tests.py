@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from forensic.link_kernel import latency_spreads, spreads_of
 from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
@@ -249,15 +250,12 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         stride = max(1, K // 20000)
         lag_k = max(1, int(round(2.0 / dt)))
 
-        def spread_of_differences(ell: np.ndarray) -> np.ndarray:
-            d = np.full_like(ell, np.nan)
-            d[lag_k:] = ell[lag_k:] - ell[:-lag_k]
-            return _robust_scale(d[::stride]) / math.sqrt(2.0)  # (B, n)
-
+        # The spread of each link's 2 s differences at every shift, in one compiled pass
+        # (:mod:`forensic.link_kernel`: the numpy code's values, :func:`spreads_reference`).
+        spreads = latency_spreads(t, f_rx, f_u, tested, lags, lag_k, stride)  # (L, B, n)
         best_scale = np.full((B, n), np.inf)
         best_lag = np.full((B, n), np.nan)
-        for lag in lags:
-            sc = spread_of_differences(np.where(tested, f_rx - _shifted(f_u, t, -float(lag)), np.nan))
+        for lag, sc in zip(lags, spreads, strict=True):
             better = np.isfinite(sc) & (sc < best_scale - 1e-12)
             best_scale = np.where(better, sc, best_scale)
             best_lag = np.where(better, lag, best_lag)
@@ -276,7 +274,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         w = np.stack([np.ones(n), sender_engine_s, np.zeros(n)])  # (3, n)
         v0 = sender_accel_noise**2 * np.einsum("jn,jk,kn->n", w, P, w)[None, :]
         v1 = sender_accel_noise**2 * np.einsum("jn,jk,kn->n", w, L1, w)[None, :]
-        s_link = spread_of_differences(ell)
+        s_link = spreads_of(ell, lag_k, stride)
         s_platoon = _nanmedian(np.where(np.isfinite(s_link), s_link, np.nan), axis=1)  # (B,)
         s_platoon = np.where(np.isfinite(s_platoon), s_platoon, 0.0)
         sigma = np.maximum(np.sqrt(v0), s_platoon[:, None])

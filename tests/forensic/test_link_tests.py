@@ -250,3 +250,32 @@ def test_the_fast_nanmedian_gives_numpys_values() -> None:
                     warnings.simplefilter("ignore", RuntimeWarning)
                     want = np.nanmedian(x, axis=axis, keepdims=keepdims)
                 np.testing.assert_array_equal(nanmedian(x, axis=axis, keepdims=keepdims), want)
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_the_compiled_latency_search_gives_the_numpy_codes_values(stride) -> None:
+    """:func:`forensic.link_kernel.latency_spreads` against its numpy oracle bit for bit: a
+    jittered grid, gaps in what is tested, ties, an infinity, long slices (bracketed
+    selections) and short ones, two runs; ``spreads_of`` against the oracle's last shift."""
+    from forensic.link_kernel import latency_spreads, spreads_of, spreads_reference
+
+    rng = np.random.default_rng(3)
+    for K in (50, 900, 7000):
+        t = np.cumsum(rng.uniform(0.09, 0.11, K))
+        f_u = np.cumsum(rng.normal(size=(K, 2, 3)), axis=0) * 0.05
+        f_rx = np.roll(f_u, 2, axis=0) + rng.normal(0, 0.02, (K, 2, 3))
+        f_rx[:, 1, 2] = np.round(f_rx[:, 1, 2], 1)  # ties
+        tested = rng.random((K, 2, 3)) > 0.05
+        tested[: K // 3, 0, 1] = False
+        tested[:, 1, 0] = False  # never tested: NaN
+        f_rx[K // 2, 0, 2] = np.inf
+        lags = np.arange(0.0, 0.3 + 1e-12, 0.01)
+        want = spreads_reference(t, f_rx, f_u, tested, lags, 20, stride)
+        got = latency_spreads(t, f_rx, f_u, tested, lags, 20, stride)
+        assert got.shape == (31, 2, 3)
+        np.testing.assert_array_equal(got, want)
+        assert np.isnan(got[:, 1, 0]).all() and np.isfinite(got[:, 0, 0]).all()
+        from forensic.link_tests import _shifted
+
+        ell = np.where(tested, f_rx - _shifted(f_u, t, -0.3), np.nan)
+        np.testing.assert_array_equal(spreads_of(ell, 20, stride), want[-1])
