@@ -217,15 +217,21 @@ def _lfilter_kernel(b, a, zi, w, out):  # pragma: no cover - compiled
     K, N = w.shape
     L = b.shape[1]
     z = zi.copy()
-    for k in range(K):
-        for c in range(N):
-            x = w[k, c]
-            for j in range(3):
-                y = z[j, 0, c] + b[j, 0] * x
-                for m in range(L - 2):
-                    z[j, m, c] = z[j, m + 1, c] + x * b[j, m + 1] - y * a[j, m + 1]
-                z[j, L - 2, c] = x * b[j, L - 1] - y * a[j, L - 1]
-                out[k, j, c] = y
+    for k in range(K):  # the columns innermost (in SIMD lanes): each column's operations unchanged
+        x = w[k]
+        for j in range(3):
+            y = out[k, j]
+            zj = z[j]
+            b0 = b[j, 0]
+            for c in range(N):
+                y[c] = zj[0, c] + b0 * x[c]
+            for m in range(L - 2):
+                bm, am = b[j, m + 1], a[j, m + 1]
+                for c in range(N):
+                    zj[m, c] = zj[m + 1, c] + x[c] * bm - y[c] * am
+            bl, al = b[j, L - 1], a[j, L - 1]
+            for c in range(N):
+                zj[L - 2, c] = x[c] * bl - y[c] * al
 
 
 _LFILTER: Callable[..., None] | None = None
