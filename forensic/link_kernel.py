@@ -21,6 +21,7 @@ bracket misses (rarely: it is 3.5 sample standard deviations wide), it selects a
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Callable
 from typing import Any
 
@@ -208,19 +209,21 @@ def _spreads_kernel(ell, lag_k, stride, out):  # pragma: no cover - compiled
 
 
 _KERNELS: dict[str, Any] = {}
+_COMPILING = threading.Lock()  # segments run on threads (forensic.replay_stream_aware)
 
 
 def _kernel(name: str) -> Callable[..., None]:
     """The kernel ``name``, compiled (or loaded from numba's cache) on first use."""
-    if not _KERNELS:
-        import numba
+    with _COMPILING:
+        if not _KERNELS:
+            import numba
 
-        jit = numba.njit(cache=True, nogil=True)
-        g = globals()
-        for fn in ("_select", "_middle", "_median", "_robust_spread", "_spread", "_shift_weights"):
-            g[fn] = jit(g[fn])
-        _KERNELS["latency"] = jit(_latency_kernel)
-        _KERNELS["spreads"] = jit(_spreads_kernel)
+            jit = numba.njit(cache=True, nogil=True)
+            g = globals()
+            for fn in ("_select", "_middle", "_median", "_robust_spread", "_spread", "_shift_weights"):
+                g[fn] = jit(g[fn])
+            _KERNELS["latency"] = jit(_latency_kernel)
+            _KERNELS["spreads"] = jit(_spreads_kernel)
     return _KERNELS[name]
 
 

@@ -95,6 +95,26 @@ def test_a_segmented_jittered_heterogeneous_platoon_streamed(tmp_path: Path) -> 
     assert len(doc["noise"]["segments"]) >= 2
 
 
+@pytest.mark.parametrize("workers", [1, 3])
+def test_the_segments_on_threads_or_one_after_the_other_give_the_whole_logs_findings(
+        tmp_path: Path, workers: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Four segments computed one after the other, or three at a time (each folded in time
+    order when its turn comes): the whole log's findings and series either way."""
+    import forensic.replay_stream_aware as rsa
+
+    calls: list[int] = []
+    real = rsa._in_order
+
+    def spy(work, bounds, n):  # type: ignore[no-untyped-def]
+        calls.append(n)
+        return real(work, bounds, n)
+
+    monkeypatch.setattr(rsa, "_segment_workers", lambda: workers)
+    monkeypatch.setattr(rsa, "_in_order", spy)
+    doc = _both(_trace(tmp_path), ReplayOptions.parse(variant="control-residual"), tmp_path, **SEGMENTS)
+    assert len(doc["noise"]["segments"]) == 4 and calls == [workers]
+
+
 def test_the_flags_folded_block_by_block_are_the_whole_logs() -> None:
     """Detection at the first crossing, the isolator from there on, peaks and data gaps, over
     blocks of 1 to 50 samples, against one block of the whole series."""
