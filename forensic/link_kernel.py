@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["latency_spreads", "spreads_of", "spreads_reference"]
+__all__ = ["latency_spreads", "nanmedian_rows", "spreads_of", "spreads_reference"]
 
 #: The sample of the bracketed selection, and its half-width in sample ranks (3 standard
 #: deviations of a sample rank: 8 at most).
@@ -208,6 +208,21 @@ def _spreads_kernel(ell, lag_k, stride, out):  # pragma: no cover - compiled
         out[c] = _spread(ell[c], K, lag_k, stride, v, work, sample)
 
 
+def _nanmedian_kernel(rows, out):  # pragma: no cover - compiled
+    """``out[r]``: the median of row ``r``'s values other than NaN (NaN when none)."""
+    R, L = rows.shape
+    v = np.empty(L)
+    work = np.empty(2 * L)
+    sample = np.empty(_SAMPLE)
+    for r in range(R):
+        m = 0
+        for i in range(L):
+            x = rows[r, i]
+            v[m] = x
+            m += not np.isnan(x)  # without a branch
+        out[r] = _median(v, m, work, sample)
+
+
 _KERNELS: dict[str, Any] = {}
 _COMPILING = threading.Lock()  # segments run on threads (forensic.replay_stream_aware)
 
@@ -224,6 +239,7 @@ def _kernel(name: str) -> Callable[..., None]:
                 g[fn] = jit(g[fn])
             _KERNELS["latency"] = jit(_latency_kernel)
             _KERNELS["spreads"] = jit(_spreads_kernel)
+            _KERNELS["nanmedian"] = jit(_nanmedian_kernel)
     return _KERNELS[name]
 
 
@@ -263,6 +279,14 @@ def spreads_of(ell: np.ndarray, lag_k: int, stride: int) -> np.ndarray:
     out = np.empty(int(np.prod(ell.shape[1:], dtype=np.int64)))
     _kernel("spreads")(_columns(ell), int(lag_k), int(stride), out)
     return out.reshape(ell.shape[1:])
+
+
+def nanmedian_rows(rows: np.ndarray) -> np.ndarray:
+    """(R, L) -> (R,): each row's median ignoring NaN (NaN for an all-NaN row), as
+    ``np.nanmedian(rows, axis=1)`` gives it (but for the sign of a zero median)."""
+    out = np.empty(rows.shape[0])
+    _kernel("nanmedian")(np.ascontiguousarray(rows, dtype=float), out)
+    return out
 
 
 def spreads_reference(t: np.ndarray, f_rx: np.ndarray, f_u: np.ndarray, tested: np.ndarray, lags: np.ndarray,

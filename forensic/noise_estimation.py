@@ -59,8 +59,9 @@ _LONG_SLICE = 600
 
 def nanmedian(x: np.ndarray, axis: int, keepdims: bool = False) -> np.ndarray:
     """``np.nanmedian(x, axis, keepdims=keepdims)``, the same values (NaN for an all-NaN
-    slice, without a warning), faster on long slices: each slice's finite values, its middle
-    order statistics by one ``np.partition``, their mean as ``np.median`` takes it. (A
+    slice, without a warning), faster on long slices: each slice's values other than NaN,
+    its middle order statistics by a compiled selection
+    (:func:`forensic.link_kernel.nanmedian_rows`), their mean as ``np.median`` takes it. (A
     median of zeros may differ from numpy's in the sign of the zero, which no caller sees:
     each takes absolute values or squares of differences from it.)"""
     x = np.asarray(x, dtype=float)
@@ -68,23 +69,10 @@ def nanmedian(x: np.ndarray, axis: int, keepdims: bool = False) -> np.ndarray:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             return np.nanmedian(x, axis=axis, keepdims=keepdims)
+    from forensic.link_kernel import nanmedian_rows
+
     rows = np.ascontiguousarray(np.moveaxis(x, axis, -1))
-    flat = rows.reshape(-1, rows.shape[-1])
-    out = np.empty(flat.shape[0])
-    for i, row in enumerate(flat):
-        v = row[~np.isnan(row)]
-        m = v.size
-        if m == 0:
-            out[i] = np.nan
-            continue
-        lo, hi = (m - 1) // 2, m // 2
-        if lo == hi:
-            v.partition(lo)
-            out[i] = v[lo]
-        else:
-            v.partition([lo, hi])
-            out[i] = (v[lo] + v[hi]) / 2.0
-    result = out.reshape(rows.shape[:-1])
+    result = nanmedian_rows(rows.reshape(-1, rows.shape[-1])).reshape(rows.shape[:-1])
     return np.expand_dims(result, axis) if keepdims else result
 
 
