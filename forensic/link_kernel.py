@@ -82,16 +82,14 @@ def _middle(v, m, lo, hi):  # pragma: no cover - compiled
     return (x + y) / 2.0
 
 
-def _median(v, m, work, sample):  # pragma: no cover - compiled
-    """The median of ``v[:m]`` (no NaN; NaN when ``m`` is 0), as ``np.median`` gives it;
-    ``v`` is left as it was, ``work`` (2 m) and ``sample`` (``_SAMPLE``) are scratch.
+def _order_mean(v, m, lo, hi, work, sample):  # pragma: no cover - compiled
+    """The mean of the ``lo``-th and ``hi``-th smallest (``hi`` is ``lo`` or ``lo + 1``) of
+    ``v[:m]`` (no NaN); ``v`` is left as it was, ``work`` (2 m) and ``sample``
+    (``_SAMPLE``) are scratch.
 
     While many values are left, the two order statistics are bracketed between values of
     an evenly spaced sample and one pass without branches keeps what lies between (into
     the other half of ``work``); then a selection among the few left."""
-    if m == 0:
-        return np.nan
-    lo, hi = (m - 1) // 2, m // 2
     src = v
     half = work.size // 2
     into = 0
@@ -99,9 +97,7 @@ def _median(v, m, work, sample):  # pragma: no cover - compiled
         for i in range(_SAMPLE):
             sample[i] = src[(i * m) // _SAMPLE]
         sample.sort()
-        ra, rb = (lo * _SAMPLE) // m - _HALF_WIDTH, (hi * _SAMPLE) // m + _HALF_WIDTH + 1
-        low = sample[ra] if ra > 0 else -np.inf
-        high = sample[rb] if rb < _SAMPLE else np.inf
+        low, high = _bracket(sample, _SAMPLE, lo, hi, m)
         dst = work[into * half:(into + 1) * half]
         below = 0
         c = 0
@@ -123,9 +119,31 @@ def _median(v, m, work, sample):  # pragma: no cover - compiled
     return _middle(dst, m, lo, hi)
 
 
+def _bracket(sample, n_s, lo, hi, m):  # pragma: no cover - compiled
+    """Values of the sorted ``sample[:n_s]`` (of ``m`` values) that bracket their ``lo``-th
+    and ``hi``-th smallest but for a miss of about 3 standard deviations of a sample rank
+    (infinite when the sample's end is reached)."""
+    ra, rb = (lo * n_s) // m - _HALF_WIDTH, (hi * n_s) // m + _HALF_WIDTH + 1
+    low = sample[ra] if ra > 0 else -np.inf
+    high = sample[rb] if rb < n_s else np.inf
+    return low, high
+
+
+def _median(v, m, work, sample):  # pragma: no cover - compiled
+    """The median of ``v[:m]`` (no NaN; NaN when ``m`` is 0), as ``np.median`` gives it;
+    ``v`` is left as it was (:func:`_order_mean`)."""
+    if m == 0:
+        return np.nan
+    return _order_mean(v, m, (m - 1) // 2, m // 2, work, sample)
+
+
 def _robust_spread(v, m, work, sample):  # pragma: no cover - compiled
     """1.4826 MAD / sqrt 2 of ``v[:m]`` (no NaN; NaN when empty); ``v`` is overwritten."""
-    med = _median(v, m, work, sample)
+    return _deviations_spread(v, m, _median(v, m, work, sample), work, sample)
+
+
+def _deviations_spread(v, m, med, work, sample):  # pragma: no cover - compiled
+    """:func:`_robust_spread` of ``v[:m]`` given its median ``med``."""
     n_dev = 0
     for i in range(m):
         x = abs(v[i] - med)
@@ -136,15 +154,71 @@ def _robust_spread(v, m, work, sample):  # pragma: no cover - compiled
 
 def _spread(ell, n_k, lag_k, stride, v, work, sample):  # pragma: no cover - compiled
     """1.4826 MAD / sqrt 2 of the ``lag_k``-sample differences of ``ell[:n_k]`` taken every
-    ``stride``-th sample, ignoring NaN (NaN when there are none)."""
-    m = 0
+    ``stride``-th sample, ignoring NaN (NaN when there are none): :func:`_robust_spread` of
+    them, with the first pass of each median in the pass that makes what it selects from.
+
+    The differences' median is bracketed by a sample of them taken before (every
+    ``n / _SAMPLE``-th), and the pass that gathers them keeps what lies between; the
+    absolute deviations' median by a sample of those, in the pass that makes them. A
+    bracket that misses falls back to :func:`_order_mean` of all. ``work``: 3 ``n_k``."""
     k0 = ((lag_k + stride - 1) // stride) * stride
-    for i in range((n_k - k0 + stride - 1) // stride if n_k > k0 else 0):
+    n_d = (n_k - k0 + stride - 1) // stride if n_k > k0 else 0
+    if n_d <= _SHORT:
+        m = 0
+        for i in range(n_d):
+            k = k0 + i * stride
+            x = ell[k] - ell[k - lag_k]
+            v[m] = x
+            m += not np.isnan(x)  # without a branch
+        return _robust_spread(v, m, work, sample)
+    kept = work[2 * n_k:]
+    scratch = work[:2 * n_k]
+    n_s = 0
+    for i in range(_SAMPLE):
+        k = k0 + ((i * n_d) // _SAMPLE) * stride
+        x = ell[k] - ell[k - lag_k]
+        sample[n_s] = x
+        n_s += not np.isnan(x)
+    sample[:n_s].sort()
+    # The sample's middle ranks stand for the median's (the count is known after the pass).
+    low, high = _bracket(sample, n_s, (n_s - 1) // 2, n_s // 2, n_s) if n_s >= 2 * _HALF_WIDTH else (np.inf, -np.inf)
+    m = 0
+    below = 0
+    c = 0
+    for i in range(n_d):
         k = k0 + i * stride
         x = ell[k] - ell[k - lag_k]
         v[m] = x
         m += not np.isnan(x)  # without a branch
-    return _robust_spread(v, m, work, sample)
+        kept[c] = x
+        below += x < low
+        c += (x >= low) & (x <= high)
+    if m == 0:
+        return np.nan
+    lo, hi = (m - 1) // 2, m // 2
+    if below <= lo and hi < below + c:
+        med = _order_mean(kept, c, lo - below, hi - below, scratch, sample)
+    else:
+        med = _order_mean(v, m, lo, hi, scratch, sample)
+    if not np.isfinite(med) or m <= _SHORT:  # deviations from an infinite median may be NaN
+        return _deviations_spread(v, m, med, scratch, sample)
+    for i in range(_SAMPLE):
+        sample[i] = abs(v[(i * m) // _SAMPLE] - med)
+    sample.sort()
+    low, high = _bracket(sample, _SAMPLE, lo, hi, m)
+    below = 0
+    c = 0
+    for i in range(m):
+        x = abs(v[i] - med)
+        v[i] = x
+        kept[c] = x
+        below += x < low
+        c += (x >= low) & (x <= high)
+    if below <= lo and hi < below + c:
+        mad = _order_mean(kept, c, lo - below, hi - below, scratch, sample)
+    else:
+        mad = _order_mean(v, m, lo, hi, scratch, sample)
+    return 1.4826 * mad / math.sqrt(2.0)
 
 
 def _shift_weights(t, lags, before, weight):  # pragma: no cover - compiled
@@ -180,7 +254,7 @@ def _latency_kernel(t, f_rx, f_u, tested, lags, lag_k, stride, out):  # pragma: 
     _shift_weights(t, lags, before, weight)
     ell = np.empty(K)
     v = np.empty(K)
-    work = np.empty(2 * K)
+    work = np.empty(3 * K)
     sample = np.empty(_SAMPLE)
     for c in range(C):
         for li in range(L):
@@ -202,7 +276,7 @@ def _spreads_kernel(ell, lag_k, stride, out):  # pragma: no cover - compiled
     """``out[c]``: the spread of ``ell[c]`` ((C, K) contiguous)."""
     C, K = ell.shape
     v = np.empty(K)
-    work = np.empty(2 * K)
+    work = np.empty(3 * K)
     sample = np.empty(_SAMPLE)
     for c in range(C):
         out[c] = _spread(ell[c], K, lag_k, stride, v, work, sample)
@@ -235,7 +309,8 @@ def _kernel(name: str) -> Callable[..., None]:
 
             jit = numba.njit(cache=True, nogil=True)
             g = globals()
-            for fn in ("_select", "_middle", "_median", "_robust_spread", "_spread", "_shift_weights"):
+            for fn in ("_select", "_middle", "_bracket", "_order_mean", "_median", "_deviations_spread",
+                       "_robust_spread", "_spread", "_shift_weights"):
                 g[fn] = jit(g[fn])
             _KERNELS["latency"] = jit(_latency_kernel)
             _KERNELS["spreads"] = jit(_spreads_kernel)
