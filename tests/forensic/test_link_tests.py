@@ -279,3 +279,31 @@ def test_the_compiled_latency_search_gives_the_numpy_codes_values(stride) -> Non
 
         ell = np.where(tested, f_rx - _shifted(f_u, t, -0.3), np.nan)
         np.testing.assert_array_equal(spreads_of(ell, 20, stride), want[-1])
+
+
+def test_the_compiled_spread_is_exact_when_its_sample_misleads_its_brackets() -> None:
+    """Differences whose evenly spaced sample is all outliers (both brackets miss: the
+    fallback selects among all), whose middle is one repeated value (ties), or mostly NaN:
+    numpy's robust spread, bit for bit."""
+    from forensic.link_kernel import _SAMPLE, spreads_of
+    from forensic.link_tests import _robust_scale
+
+    rng = np.random.default_rng(11)
+    lag_k, K = 20, 8000
+    k0, n_d = lag_k, K - lag_k
+    sampled = k0 + (np.arange(_SAMPLE) * n_d) // _SAMPLE
+    cases = []
+    d = rng.normal(size=K)
+    d[sampled] = 1e3 + rng.normal(size=_SAMPLE)  # the sample: all far above the median
+    cases.append(d)
+    d = np.round(rng.normal(size=K), 0)  # three values hold nearly all
+    cases.append(d)
+    cases.append(rng.normal(size=K))
+    ell = np.zeros((K, len(cases)))
+    for c, d in enumerate(cases):
+        for k in range(lag_k, K):
+            ell[k, c] = ell[k - lag_k, c] + d[k]
+    ell[rng.random(K) < 0.3, 2] = np.nan  # about half the differences
+    diffs = np.full_like(ell, np.nan)
+    diffs[lag_k:] = ell[lag_k:] - ell[:-lag_k]
+    np.testing.assert_array_equal(spreads_of(ell, lag_k, 1), _robust_scale(diffs) / math.sqrt(2.0))
