@@ -16,6 +16,14 @@ from forensic.trace_values import NS_PER_S, ns_to_s, s_to_ns
 # The state-variable filter
 # --------------------------------------------------------------------------------------
 
+#: Steps discretised (matrix exponential) and their transfer functions, shared by every
+#: filter of the process: (tau, step, hold) -> step; (Phi, Bd, g1) -> the three filters'
+#: (b, a). The same values as computed anew; at most ``_CACHED`` of each.
+_STEPS: dict[tuple[float, float, bool], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_TRANSFER: dict[tuple[bytes, bytes, bytes], list[tuple[np.ndarray, np.ndarray]]] = {}
+_CACHED = 4096
+
+
 class StateVariableFilter:
     """``F(s) = 1 / (tau s + 1)^3`` with states ``[x_f, x_f', x_f'']``, discretised exactly.
 
@@ -35,13 +43,18 @@ class StateVariableFilter:
         key = (s_to_ns(dt_s), first_order)
         hit = self._cache.get(key)
         if hit is None:
-            big = np.zeros((5, 5))
-            big[:3, :3] = self.A * dt_s
-            big[:3, 3] = self.B * dt_s
-            big[3, 4] = 1.0
-            E = expm(big)
-            Phi, g_const, g_ramp = E[:3, :3], E[:3, 3], E[:3, 4]
-            hit = (Phi, g_const - g_ramp, g_ramp) if first_order else (Phi, g_const, np.zeros(3))
+            exact = (self.tau_s, float(dt_s), first_order)  # the same step of every filter of this tau
+            hit = _STEPS.get(exact)
+            if hit is None:
+                big = np.zeros((5, 5))
+                big[:3, :3] = self.A * dt_s
+                big[:3, 3] = self.B * dt_s
+                big[3, 4] = 1.0
+                E = expm(big)
+                Phi, g_const, g_ramp = E[:3, :3], E[:3, 3], E[:3, 4]
+                hit = (Phi, g_const - g_ramp, g_ramp) if first_order else (Phi, g_const, np.zeros(3))
+                if len(_STEPS) < _CACHED:
+                    _STEPS[exact] = hit
             self._cache[key] = hit
         return hit
 
@@ -100,11 +113,18 @@ class StateVariableFilter:
         Phi, g0, g1 = self.step(dt_s, first_order)
         # xi_{k+1} = Phi xi_k + (Phi g1 + g0) w_k,  x_k = xi_k + g1 w_k.
         Bd = (Phi @ g1 + g0)[:, None]
+        key = (Phi.tobytes(), Bd.tobytes(), g1.tobytes())
+        tf = _TRANSFER.get(key)
+        if tf is None:
+            tf = []
+            for j in range(3):
+                b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
+                b = np.atleast_1d(np.squeeze(b))
+                tf.append((np.concatenate([b, np.zeros(len(a) - len(b))]) if len(b) < len(a) else b, a))
+            if len(_TRANSFER) < _CACHED:
+                _TRANSFER[key] = tf
         nums, dens, inits = [], [], []
-        for j in range(3):
-            b, a = sps.ss2tf(Phi, Bd, np.eye(3)[j:j + 1], np.array([[g1[j]]]))
-            b = np.atleast_1d(np.squeeze(b))
-            b = np.concatenate([b, np.zeros(len(a) - len(b))]) if len(b) < len(a) else b
+        for b, a in tf:
             inits.append(_zi_for_constant(b, a, w[0]))  # steady state at the first value: [w_0, 0, 0]
             nums.append(b / a[0])  # normalised as lfilter does
             dens.append(a / a[0])
@@ -180,17 +200,20 @@ def filter_signals(svf: StateVariableFilter, own: list[np.ndarray], vehicles: li
         dt = float(t[1] - t[0])
         nv = B * (n + 1)
         XU = svf.run_uniform(np.concatenate([cols(x) for x in (*own, *vehicles)], axis=1), dt, first_order=True)
-        XF = np.empty((K, 3, len(own) + 2 * len(vehicles), B, n))
-        XF[:, :, :len(own)] = XU[:, :, :len(own) * N].reshape(K, 3, len(own), B, n)
+        # Views of the filtered columns (no copies): a vehicle's acceleration is its own
+        # (columns 1:) and its follower's predecessor's (columns :-1); the leader's column
+        # 0 of the latter is only the predecessor's, replaced by its held control below.
+        parts = [XU[:, :, c * N:(c + 1) * N].reshape(K, 3, B, n) for c in range(len(own))]
         for c in range(len(vehicles)):
             V = XU[:, :, len(own) * N + c * nv:len(own) * N + (c + 1) * nv].reshape(K, 3, B, n + 1)
-            XF[:, :, len(own) + 2 * c] = V[..., 1:]
-            XF[:, :, len(own) + 2 * c + 1] = V[..., :-1]
-        del XU
+            parts += [V[..., 1:], V[..., :-1]]
         ZU = svf.run_uniform(np.concatenate([cols(x) for x in zoh] + [np.nan_to_num(x.T) for x in lead], axis=1), dt,
                              first_order=False)
         XZ = ZU[:, :, :len(zoh) * N].reshape(K, 3, len(zoh), B, n)
         L = ZU[:, :, len(zoh) * N:].reshape(K, 3, len(lead), B)
+        for c in range(len(lead)):  # follower 1's predecessor control: the leader's, held
+            parts[len(own) + 2 * c + 1][:, :, :, 0] = L[:, :, c]
+        return FilteredSignals(*parts, received=[XZ[:, :, c] for c in range(len(zoh))])
     else:
         foh = [*own, *(v for x in vehicles for v in (x[:, :, 1:], x[:, :, :-1]))]
         leaders = []
