@@ -49,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
+from forensic.link_kernel import since_last
 from forensic.link_tests import LinkResult, link_tests
 from forensic.model import PlatoonModel
 from forensic.noise_estimation import (
@@ -237,12 +238,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     change = np.zeros((B, K), dtype=bool)
     change[:, 1:] = modes[:, 1:] != modes[:, :-1]
     event = _tm(restart) | _tm(change)[:, :, None]
-    last_event = np.where(event, t[:, None, None], -np.inf)
-    np.maximum.accumulate(last_event, axis=0, out=last_event)
-    since_event = t[:, None, None] - last_event
-    last_change = np.where(_tm(change)[:, :, None], t[:, None, None], -np.inf)
-    np.maximum.accumulate(last_change, axis=0, out=last_change)
-    since_change = t[:, None, None] - last_change  # (K, B, 1)
+    since_event = since_last(t, event)
+    since_change = since_last(t, _tm(change)[:, :, None])  # (K, B, 1)
     s_gap, s_v, s_a = est.gap_m[:, 1:], est.speed_mps, est.accel_mps2
     seq_on = opts.sequential.enabled
     rate = opts.false_alarm_rate_per_h / (len(opts.taus) + int(seq_on) + opts.link.tests)

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["latency_spreads", "nanmedian_rows", "spreads_of", "spreads_reference"]
+__all__ = ["latency_spreads", "nanmedian_rows", "since_last", "spreads_of", "spreads_reference"]
 
 #: The sample of the bracketed selection, and its half-width in sample ranks (3 standard
 #: deviations of a sample rank: 8 at most).
@@ -297,6 +297,18 @@ def _nanmedian_kernel(rows, out):  # pragma: no cover - compiled
         out[r] = _median(v, m, work, sample)
 
 
+def _since_kernel(t, event, out):  # pragma: no cover - compiled
+    """``out[k, m]``: ``t[k]`` less the latest ``t`` up to ``k`` where ``event`` (-inf: none)."""
+    K, M = event.shape
+    last = np.full(M, -np.inf)
+    for k in range(K):
+        tk = t[k]
+        for m in range(M):
+            if event[k, m] and tk > last[m]:
+                last[m] = tk
+            out[k, m] = tk - last[m]
+
+
 _KERNELS: dict[str, Any] = {}
 _COMPILING = threading.Lock()  # segments run on threads (forensic.replay_stream_aware)
 
@@ -315,6 +327,7 @@ def _kernel(name: str) -> Callable[..., None]:
             _KERNELS["latency"] = jit(_latency_kernel)
             _KERNELS["spreads"] = jit(_spreads_kernel)
             _KERNELS["nanmedian"] = jit(_nanmedian_kernel)
+            _KERNELS["since"] = jit(_since_kernel)
     return _KERNELS[name]
 
 
@@ -361,6 +374,17 @@ def nanmedian_rows(rows: np.ndarray) -> np.ndarray:
     ``np.nanmedian(rows, axis=1)`` gives it (but for the sign of a zero median)."""
     out = np.empty(rows.shape[0])
     _kernel("nanmedian")(np.ascontiguousarray(rows, dtype=float), out)
+    return out
+
+
+def since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:
+    """(K, ...) time since the last True of ``event`` (K, ...) (inclusive), inf before the
+    first: ``t - maximum.accumulate(where(event, t, -inf))`` along time, compiled (the
+    same values)."""
+    K = event.shape[0]
+    out = np.empty(event.shape)
+    _kernel("since")(np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(event.reshape(K, -1), dtype=np.bool_),
+                     out.reshape(K, -1))
     return out
 
 

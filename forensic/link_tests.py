@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from forensic.link_kernel import latency_spreads, spreads_of
+from forensic.link_kernel import latency_spreads, since_last, spreads_of
 from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
@@ -158,10 +158,9 @@ def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
 
 
 def _since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:
-    """(K, B, n) time since the last True of ``event`` (inclusive), inf before the first."""
-    last = np.where(event, t[:, None, None], -np.inf)
-    np.maximum.accumulate(last, axis=0, out=last)
-    return t[:, None, None] - last
+    """(K, B, n) time since the last True of ``event`` (inclusive), inf before the first
+    (compiled: :func:`forensic.link_kernel.since_last`)."""
+    return since_last(t, event)
 
 
 def outage_threshold_messages(mean_burst_messages: float, bursts_per_h: float, rate_per_h: float,

@@ -307,3 +307,23 @@ def test_the_compiled_spread_is_exact_when_its_sample_misleads_its_brackets() ->
     diffs = np.full_like(ell, np.nan)
     diffs[lag_k:] = ell[lag_k:] - ell[:-lag_k]
     np.testing.assert_array_equal(spreads_of(ell, lag_k, 1), _robust_scale(diffs) / math.sqrt(2.0))
+
+
+def test_the_compiled_time_since_the_last_event_is_numpys() -> None:
+    """:func:`forensic.link_kernel.since_last` against the running maximum of numpy: events
+    at the first sample, never, everywhere, on a jittered grid, (K, B, n) and (K, B, 1)."""
+    from forensic.link_kernel import since_last
+
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.05, 0.15, 500))
+    for shape in ((500, 2, 4), (500, 3, 1)):
+        event = rng.random(shape) < 0.02
+        event[0, 0] = True
+        event[:, -1, -1] = False
+        event[:, 1, 0] = True
+        last = np.where(event, t.reshape(-1, *([1] * (len(shape) - 1))), -np.inf)
+        np.maximum.accumulate(last, axis=0, out=last)
+        want = t.reshape(-1, *([1] * (len(shape) - 1))) - last
+        got = since_last(t, np.swapaxes(np.swapaxes(event, 0, 1).copy(), 0, 1))  # a strided view
+        np.testing.assert_array_equal(got, want)
+        assert np.isinf(got[:, -1, -1]).all() and (got[:, 1, 0] == 0).all()
