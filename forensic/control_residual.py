@@ -49,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
-from forensic.link_kernel import since_last
+from forensic.link_kernel import nan_to_num, since_last
 from forensic.link_tests import LinkResult, link_tests
 from forensic.model import PlatoonModel
 from forensic.noise_estimation import (
@@ -216,7 +216,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     # The control received (isolators), held or dropped while messages are missing; before
     # the first message, the control recovered from the predecessor's acceleration.
     sig = model.engine_time_constant_s
-    u_rec = recovered_control(np.nan_to_num(accel), t, sig, valid, axis=1,
+    u_rec = recovered_control(nan_to_num(accel), t, sig, valid, axis=1,
                               whole=_whole_log(t, flags.valid, flags.missing))[:, :, :-1]
     u_rec[:, :, 0] = np.nan_to_num(accel[:, :, 0])  # the leader's u_0 = a_0 (paper)
     rx = inputs.u_rx_mps2[:, :, 1:]
@@ -421,8 +421,9 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
                 gd_t[sel] = np.broadcast_to(gamma[None], (K, B, n))[sel]
         scales.append(scale)
         ratio = np.abs(r_test) / jd_t
-        take = np.nan_to_num(ratio, nan=-np.inf) > best_ratio
-        best_ratio = np.where(take, np.nan_to_num(ratio, nan=-np.inf), best_ratio)
+        finite_ratio = nan_to_num(ratio, nan=-np.inf)
+        take = finite_ratio > best_ratio
+        best_ratio = np.where(take, finite_ratio, best_ratio)
         # The isolator's statistic: the smallest ratio over filters that are settled (a V2I
         # flag needs every filter to miss the received control).
         iso_ratio = np.abs(ri_t) / ji_t
@@ -464,7 +465,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         lags = np.zeros(n)
         if payload == "control":
             lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
-        a_send = np.nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
+        a_send = nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
         slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1,
                                   whole=_whole_log(t, flags.senders, flags.missing)) - a_send  # da/dt
         link = link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1],

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["latency_spreads", "nanmedian_rows", "since_last", "spreads_of", "spreads_reference"]
+__all__ = ["latency_spreads", "nan_to_num", "nanmedian_rows", "since_last", "spreads_of", "spreads_reference"]
 
 #: The sample of the bracketed selection, and its half-width in sample ranks (3 standard
 #: deviations of a sample rank: 8 at most).
@@ -309,6 +309,22 @@ def _since_kernel(t, event, out):  # pragma: no cover - compiled
             out[k, m] = tk - last[m]
 
 
+def _finite_kernel(x, nan, big, out):  # pragma: no cover - compiled
+    """``np.nan_to_num(x, nan=nan)`` of a 3-d ``x`` (any strides) into ``out`` (C order)."""
+    n0, n1, n2 = x.shape
+    for i in range(n0):
+        for j in range(n1):
+            for m in range(n2):
+                v = x[i, j, m]
+                if np.isnan(v):
+                    v = nan
+                elif v == np.inf:
+                    v = big
+                elif v == -np.inf:
+                    v = -big
+                out[i, j, m] = v
+
+
 _KERNELS: dict[str, Any] = {}
 _COMPILING = threading.Lock()  # segments run on threads (forensic.replay_stream_aware)
 
@@ -328,6 +344,7 @@ def _kernel(name: str) -> Callable[..., None]:
             _KERNELS["spreads"] = jit(_spreads_kernel)
             _KERNELS["nanmedian"] = jit(_nanmedian_kernel)
             _KERNELS["since"] = jit(_since_kernel)
+            _KERNELS["finite"] = jit(_finite_kernel)
     return _KERNELS[name]
 
 
@@ -385,6 +402,20 @@ def since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:
     out = np.empty(event.shape)
     _kernel("since")(np.ascontiguousarray(t, dtype=float), np.ascontiguousarray(event.reshape(K, -1), dtype=np.bool_),
                      out.reshape(K, -1))
+    return out
+
+
+def nan_to_num(x: np.ndarray, nan: float = 0.0) -> np.ndarray:
+    """``np.nan_to_num(x, nan=nan)`` of a float array of up to 3 dimensions (any strides),
+    as a new C-ordered array in one compiled pass (the same values: infinities to the
+    largest finite values)."""
+    x = np.asarray(x)
+    if x.dtype != np.float64 or x.ndim > 3 or x.size == 0:
+        return np.ascontiguousarray(np.nan_to_num(x, nan=nan))
+    out = np.empty(x.shape)
+    shape3 = (1,) * (3 - x.ndim) + x.shape
+    _kernel("finite")(x.reshape(shape3) if x.ndim < 3 else x, float(nan), float(np.finfo(np.float64).max),
+                      out.reshape(shape3))
     return out
 
 

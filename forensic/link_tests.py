@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from forensic.link_kernel import latency_spreads, since_last, spreads_of
+from forensic.link_kernel import latency_spreads, nan_to_num, since_last, spreads_of
 from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
@@ -221,9 +221,9 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
                     link_period[b, i] = float(np.median(np.diff(tk)))
         last = np.where(have, np.arange(K)[None, :, None], -1)
         np.maximum.accumulate(last, axis=1, out=last)
-        held = np.take_along_axis(np.nan_to_num(received), np.maximum(last, 0), axis=1)
+        held = np.take_along_axis(nan_to_num(received), np.maximum(last, 0), axis=1)
         on_time = (last >= 0) & (tm(since_msg, 0, 1) <= link_period[:, None, :] - 0.5 * dt + 1e-9)
-        fill = np.where(have, received, np.where(on_time, held, np.nan_to_num(sender_control)))
+        fill = np.where(have, received, np.where(on_time, held, nan_to_num(sender_control)))
         svf = StateVariableFilter(tau_s)
         rs = tm(restart, 0, 1).reshape(K, B * n)
         W = np.concatenate([tm(fill, 0, 1).reshape(K, B * n), tm(sender_accel, 0, 1).reshape(K, B * n)], axis=1)

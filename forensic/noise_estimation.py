@@ -21,6 +21,8 @@ from scipy.integrate import quad
 from scipy.optimize import brentq
 from scipy.special import ndtr
 
+from forensic.link_kernel import nan_to_num
+
 #: Robust scale of a Gaussian from the median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
 _INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
@@ -104,8 +106,8 @@ def _integral_slope(rate: np.ndarray, level: np.ndarray, t_s: np.ndarray) -> np.
     ok = np.isfinite(rate) & np.isfinite(level)
     pair = ok[:, 1:] & ok[:, :-1]
     dt = np.diff(t_s)[None, :, None]
-    r = np.nan_to_num(rate)
-    lv = np.nan_to_num(level)
+    r = nan_to_num(rate)
+    lv = nan_to_num(level)
     span = np.where(pair, dt, 0.0).sum(axis=1)
     integral = np.where(pair, 0.5 * (r[:, 1:] + r[:, :-1]) * dt, 0.0).sum(axis=1)
     change = np.where(pair, lv[:, 1:] - lv[:, :-1], 0.0).sum(axis=1)

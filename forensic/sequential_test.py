@@ -38,6 +38,8 @@ from typing import Any
 import numpy as np
 from scipy.optimize import brentq
 
+from forensic.link_kernel import nan_to_num
+
 __all__ = ["SequentialOptions", "correlation_samples", "cusum_statistic", "cusum_threshold", "detrended_disturbance",
            "lagged_baseline", "lagged_baseline_and_weights", "slow_disturbance"]
 
@@ -260,7 +262,7 @@ def lagged_baseline_and_weights(x: np.ndarray, ok: np.ndarray, restart: np.ndarr
     noise of integral time ``n_c`` samples its variance is about ``min(1, n_c w2)`` times
     the signal's."""
     shape = x.shape
-    X = _flat(np.nan_to_num(x), float)
+    X = _flat(nan_to_num(x), float)
     out = np.empty_like(X)
     w2 = np.empty_like(X)
     guard = int(round(opts.guard_s / dt_s))
@@ -278,7 +280,7 @@ def cusum_statistic(z: np.ndarray, ok: np.ndarray, restart: np.ndarray, drift: f
     """
     shape = z.shape
     out = np.empty(_flat(z, float).shape)
-    _compiled("cusum")(_flat(np.nan_to_num(z), float), _flat(ok & np.isfinite(z), bool), _flat(restart, bool),
+    _compiled("cusum")(_flat(nan_to_num(z), float), _flat(ok & np.isfinite(z), bool), _flat(restart, bool),
                        float(drift), out)
     return out.reshape(shape)
 

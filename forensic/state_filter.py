@@ -10,6 +10,7 @@ import numpy as np
 from scipy import signal as sps
 from scipy.linalg import expm, solve_discrete_lyapunov
 
+from forensic.link_kernel import nan_to_num
 from forensic.trace_values import NS_PER_S, ns_to_s, s_to_ns
 
 # --------------------------------------------------------------------------------------
@@ -194,7 +195,7 @@ def filter_signals(svf: StateVariableFilter, own: list[np.ndarray], vehicles: li
     N = B * n
 
     def cols(x: np.ndarray) -> np.ndarray:
-        return np.nan_to_num(np.swapaxes(x, 0, 1)).reshape(K, -1)
+        return nan_to_num(np.swapaxes(x, 0, 1)).reshape(K, -1)
 
     if simple:
         dt = float(t[1] - t[0])
@@ -207,7 +208,7 @@ def filter_signals(svf: StateVariableFilter, own: list[np.ndarray], vehicles: li
         for c in range(len(vehicles)):
             V = XU[:, :, len(own) * N + c * nv:len(own) * N + (c + 1) * nv].reshape(K, 3, B, n + 1)
             parts += [V[..., 1:], V[..., :-1]]
-        ZU = svf.run_uniform(np.concatenate([cols(x) for x in zoh] + [np.nan_to_num(x.T) for x in lead], axis=1), dt,
+        ZU = svf.run_uniform(np.concatenate([cols(x) for x in zoh] + [nan_to_num(x.T) for x in lead], axis=1), dt,
                              first_order=False)
         XZ = ZU[:, :, :len(zoh) * N].reshape(K, 3, len(zoh), B, n)
         L = ZU[:, :, len(zoh) * N:].reshape(K, 3, len(lead), B)

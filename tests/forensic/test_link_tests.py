@@ -327,3 +327,18 @@ def test_the_compiled_time_since_the_last_event_is_numpys() -> None:
         got = since_last(t, np.swapaxes(np.swapaxes(event, 0, 1).copy(), 0, 1))  # a strided view
         np.testing.assert_array_equal(got, want)
         assert np.isinf(got[:, -1, -1]).all() and (got[:, 1, 0] == 0).all()
+
+
+def test_the_compiled_nan_to_num_is_numpys() -> None:
+    """NaN and both infinities, 1 to 3 dimensions, strided views, another value for NaN."""
+    from forensic.link_kernel import nan_to_num
+
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(2, 300, 5))
+    x[rng.random(x.shape) < 0.1] = np.nan
+    x[0, 5, 3], x[1, 6, 2] = np.inf, -np.inf
+    for v in (x, np.swapaxes(x, 0, 1), x[:, :, 1:], x[0], x[0, :, 2]):
+        for nan in (0.0, -np.inf):
+            got = nan_to_num(v, nan=nan)
+            assert got.flags.c_contiguous and got.shape == v.shape
+            np.testing.assert_array_equal(got, np.nan_to_num(v, nan=nan))
