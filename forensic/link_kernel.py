@@ -8,14 +8,18 @@ arrays and sorts each link's differences twice (their median, then the median of
 absolute deviations from it): 31 shifts, each with two ``np.partition`` per link, about
 half of a one-hour segment's time.
 
-Here one pass per shift computes the interpolation weights once, and per link the
-deviation and its differences in place, with the two medians by selection. The values
+Here the interpolation weights of every shift are computed once, and per link and shift
+one pass makes the deviation, one its differences, each median is found by selection. The values
 are those of the numpy code bit for bit (tested against it, :func:`spreads_reference`):
 the same operations in the same order (no fused multiply-adds), and a median is an order
 statistic (or the mean of two), which any selection finds exactly. The selection first
 brackets the order statistic between two values of an evenly spaced sample, so that one
 pass over the data counts what lies below and collects what lies between; when the
-bracket misses (rarely: it is 3.5 sample standard deviations wide), it selects among all.
+bracket misses (rarely: it is 3 sample standard deviations wide), it selects among all.
+
+The same selection gives :func:`nanmedian_rows` (the noise estimates' medians); and two
+passes of the noise-aware detector are here compiled as well: :func:`since_last` (the
+time since an event, for settling) and :func:`nan_to_num` (numpy's, into C order).
 """
 
 from __future__ import annotations
