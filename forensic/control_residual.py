@@ -359,6 +359,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
                 pending.append((m, label, sel, np.abs(c_law), v0, v1))
                 if label == "det":
                     c_t[sel] = np.broadcast_to(c_law[None, None, :], (K, B, n))[sel]
+            if tested:  # the mode's residual terms: kept in r_t and ri_t
+                del meas, own_engine, pred_engine, cands, r
         if sigma_d is None:
             # The slow disturbance, from the platoon's own equation errors (in units of d).
             est_d = slow_disturbance(r_t / c_t, settled, dt_med, opts.sequential.disturbance_tau_s)
@@ -444,6 +446,13 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
             # The sequential test's noise scale is the threshold test's (margin and floor
             # included): sigma = j / gamma.
             seq_in = (r_test * gd_t / jd_t, settled & np.isfinite(base), hs_t)
+        # This filter's states and series, once taken: not kept under the link tests' peak
+        # (a segment's memory, twice when two segments are computed at once).
+        del X, r_t, ri_t, jd_t, ji_t, gd_t, hs_t, c_t, sd_t, ratio, finite_ratio, take, iso_ratio, r_test, settled
+        del pending
+        if seq_on:
+            del base, w2
+    del own, received, dropped, u_rec, held, since_event, since_change
 
     statistic = np.where(np.isfinite(best_ratio), best_ratio, np.nan)
     sequential = None
