@@ -43,6 +43,7 @@ user's ``J_DS`` scales the derived thresholds).
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -171,7 +172,8 @@ def _whole_log(t: np.ndarray, all_present: bool, missing: bool) -> Any:
     return WholeLog(uniform, float(steps[0]), all_present, missing)
 
 
-def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None) -> ControlResidualResult:
+def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None,
+                      link_pool: Executor | None = None) -> ControlResidualResult:
     """Equation errors of every follower of every run, with their thresholds.
 
     One residual per filter time constant (``NoiseOptions.filter_tau_s``), each against its
@@ -183,6 +185,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         config: :class:`forensic.observer.BankConfig` (model, gap, loss policy, noise options).
         flags: what the whole batch decides, when ``inputs`` are a block of its runs
             (default: ``inputs``'s own, :func:`batch_flags`).
+        link_pool: runs the link tests beside the detector (they need none of its
+            results; the same values), else they run after it.
 
     Returns:
         The residuals and thresholds (see :class:`ControlResidualResult`); the
@@ -257,6 +261,26 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     evaluated = np.zeros((K, B, n), dtype=bool)
     per_tau: list[dict[str, Any]] = []
     kin_report: list[np.ndarray] = []
+
+    def run_link() -> LinkResult | None:
+        """The V2V link tests: what each follower received against its sender's own log (the
+        control it applied, or its acceleration for an acceleration payload; a speed
+        command is not a state of the sender: its content is not tested)."""
+        payload = getattr(inputs, "payload_kind", "control")
+        link_opts = opts.link if payload != "speed_command" else replace(opts.link, content=False)
+        if not (link_opts.tests and K > 1):
+            return None
+        lags = np.zeros(n)
+        if payload == "control":
+            lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
+        a_send = nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
+        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1,
+                                  whole=_whole_log(t, flags.senders, flags.missing)) - a_send  # da/dt
+        return link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1], present,
+                          restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts,
+                          all_present=flags.present)
+
+    link_job = link_pool.submit(run_link) if link_pool is not None else None
     for tau in opts.taus:
         svf = StateVariableFilter(tau)
         # The leader's acceleration is its control u_0 (paper), an input that follower 1's
@@ -464,22 +488,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         seq_report = {"tau_s": tau_seq, "correlation_samples": json_float(correlation_samples(tau_seq, dt_med)),
                       "drift_sigma": opts.sequential.drift_sigma, "false_alarm_rate_per_h": json_float(rate)}
 
-    link: LinkResult | None = None
-    payload = getattr(inputs, "payload_kind", "control")
-    link_opts = opts.link if payload != "speed_command" else replace(opts.link, content=False)
-    if link_opts.tests and K > 1:
-        # The V2V link tests: what each follower received against its sender's own log (the
-        # control it applied, or its acceleration for an acceleration payload; a speed
-        # command is not a state of the sender: its content is not tested).
-        lags = np.zeros(n)
-        if payload == "control":
-            lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
-        a_send = nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
-        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1,
-                                  whole=_whole_log(t, flags.senders, flags.missing)) - a_send  # da/dt
-        link = link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1],
-                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts,
-                          all_present=flags.present)
+    link = link_job.result() if link_job is not None else run_link()
+    if link is not None:
         for extra in (link.content_ratio, link.outage_ratio):
             if extra is not None:
                 statistic = np.fmax(statistic, extra)

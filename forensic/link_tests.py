@@ -151,10 +151,9 @@ def _robust_scale(x: np.ndarray, axis: int = 0) -> np.ndarray:
 
 
 def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
-    """``np.nanmedian`` that gives NaN for all-NaN slices without a warning."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
+    """``np.nanmedian`` that gives NaN for all-NaN slices without a warning (and without a
+    filter of warnings: safe in threads)."""
+    return nanmedian(x, axis=axis)
 
 
 def _since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:

@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import functools
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -54,23 +53,16 @@ class NoiseEstimate:
     rel_speed_bias_mps: np.ndarray
 
 
-#: Slices at least this long take :func:`nanmedian`'s own path (shorter ones numpy's, which
-#: takes another algorithm for them: masked arrays).
-_LONG_SLICE = 600
-
-
 def nanmedian(x: np.ndarray, axis: int, keepdims: bool = False) -> np.ndarray:
     """``np.nanmedian(x, axis, keepdims=keepdims)``, the same values (NaN for an all-NaN
-    slice, without a warning), faster on long slices: each slice's values other than NaN,
-    its middle order statistics by a compiled selection
+    slice, without a warning, so with no filter of warnings: safe in threads), faster: each
+    slice's values other than NaN, its middle order statistics by a compiled selection
     (:func:`forensic.link_kernel.nanmedian_rows`), their mean as ``np.median`` takes it. (A
     median of zeros may differ from numpy's in the sign of the zero, which no caller sees:
     each takes absolute values or squares of differences from it.)"""
     x = np.asarray(x, dtype=float)
-    if x.ndim == 0 or x.shape[axis] < _LONG_SLICE:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(x, axis=axis, keepdims=keepdims)
+    if x.ndim == 0:
+        return x.copy() if not np.isnan(x) else np.array(np.nan)
     from forensic.link_kernel import nanmedian_rows
 
     rows = np.ascontiguousarray(np.moveaxis(x, axis, -1))
@@ -227,14 +219,16 @@ def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok
         (B, m) variance (0 when the measurement noise explains it all).
     """
     k = np.where(ok, speed_states[:, 1] - accel_states[:, 0], np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = nanmedian(k, axis=0)
-        # The root mean square about the median, not a robust scale: the disturbance of a
-        # real drive is intermittent (large while the vehicle accelerates hard), and its tails
-        # are what a residual leaning on the speed's derivative must allow for. No attack on a
-        # controller breaks v' = a, so nothing here needs to be robust to one.
-        sd = np.sqrt(np.nanmean((k - med) ** 2, axis=0))
+    med = nanmedian(k, axis=0)
+    # The root mean square about the median, not a robust scale: the disturbance of a
+    # real drive is intermittent (large while the vehicle accelerates hard), and its tails
+    # are what a residual leaning on the speed's derivative must allow for. No attack on a
+    # controller breaks v' = a, so nothing here needs to be robust to one. (``np.nanmean``
+    # as numpy computes it, without its warning for an empty column: NaN.)
+    sq = (k - med) ** 2
+    gone = np.isnan(sq)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd = np.sqrt(np.sum(np.where(gone, 0.0, sq), axis=0) / np.sum(~gone, axis=0))
     predicted = sigma_speed**2 * P[1, 1] + sigma_accel**2 * P[0, 0]
     return np.nan_to_num(np.maximum(sd**2 - predicted, 0.0) / P[0, 0])
 

@@ -23,10 +23,8 @@ combines them follower by follower with :func:`forensic.bank_combined.combine_ou
 from __future__ import annotations
 
 import os
-import warnings
-from collections import deque
-from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import replace
 from typing import Any, cast
 
@@ -40,13 +38,10 @@ from forensic.memory import release_freed_memory
 from forensic.replay_spool import Spool, SpoolView, run_chunks
 from forensic.trace_values import NS_PER_S
 
-__all__ = ["AWARE_VARIANTS", "SEGMENT_WORKERS", "run_aware", "run_combined_chunks"]
+__all__ = ["AWARE_VARIANTS", "run_aware", "run_combined_chunks"]
 
 #: The variants of this module.
 AWARE_VARIANTS = ("control-residual", "combined")
-#: The most threads computing segments at once (each holds a segment's temporaries, about
-#: 170 MB for an hour of 12 vehicles at 10 Hz).
-SEGMENT_WORKERS = 2
 
 _INPUTS = ("gap_m", "speed_mps", "accel_mps2", "u_rx", "valid")
 
@@ -86,49 +81,27 @@ class _Flags:
         return psi, restart & seen_before
 
 
-def _segment_workers() -> int:
-    """Threads for the segments: the process's cores, at most :data:`SEGMENT_WORKERS`."""
+def _cores() -> int:
+    """The cores this process may run on."""
     try:
-        cores = len(os.sched_getaffinity(0))
+        return len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, min(SEGMENT_WORKERS, cores))
+        return os.cpu_count() or 1
 
 
 def _segment(spool: Spool, t_s: np.ndarray, mode: np.ndarray, config: BankConfig, payload_kind: str,
-             bounds: tuple[int, int, int]) -> tuple[int, ControlResidualResult]:
+             bounds: tuple[int, int, int], link_pool: Executor | None) -> tuple[int, ControlResidualResult]:
     """One segment's :func:`forensic.control_residuals.control_residuals` from its spooled
     inputs (its warm-up included), and the offset of its first tested sample."""
     warm, a, b = bounds
     blk = {name: spool.block(name, warm, b)[None] for name in _INPUTS}
     inputs = BankInputs(t_s[warm:b], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
                         mode[None, warm:b], blk["valid"], payload_kind=payload_kind)
-    return a - warm, control_residuals(inputs, config)
-
-
-def _in_order(work: Callable[[tuple[int, int, int]], Any], bounds: list[tuple[int, int, int]],
-              workers: int) -> Iterator[Any]:
-    """``work`` of each segment, in order: on ``workers`` threads, at most ``workers``
-    segments computed ahead of the one taken (memory: that many segments at once)."""
-    if workers <= 1 or len(bounds) == 1:
-        yield from map(work, bounds)
-        return
-    with ThreadPoolExecutor(max_workers=workers) as pool, warnings.catch_warnings():
-        # The noise estimates silence numpy's warnings of empty slices each in its own
-        # catch_warnings, which threads may leave in any order: kept inside this one.
-        warnings.simplefilter("ignore", RuntimeWarning)
-        pending = deque(pool.submit(work, seg) for seg in bounds[:workers])
-        rest = iter(bounds[workers:])
-        while pending:
-            done = pending.popleft().result()
-            nxt = next(rest, None)
-            if nxt is not None:
-                pending.append(pool.submit(work, nxt))
-            yield done
+    return a - warm, control_residuals(inputs, config, link_pool=link_pool)
 
 
 def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConfig, payload_kind: str,
-              prefix: str = "", workers: int | None = None) -> BankOutputs:
+              prefix: str = "", link_thread: bool | None = None) -> BankOutputs:
     """``control-residual`` over the spooled inputs, segment by segment: the outputs of
     :func:`forensic.observer.run_bank` on the whole log, with the series in the spool.
 
@@ -139,9 +112,8 @@ def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConf
         payload_kind: the trace's V2V payload (:attr:`forensic.bank_types.BankInputs.payload_kind`).
         prefix: of the names of the spooled outputs (``r_c``, ``psi_m``, ``evaluated``,
             ``gaps``, ``deviation``).
-        workers: threads computing segments (default: the process's cores, at most
-            :data:`SEGMENT_WORKERS`; 1: one after the other). The segments are independent
-            and folded in time order whatever the threads: the same outputs.
+        link_thread: run each segment's link tests on a thread of their own beside its
+            detector (default: when the process has two cores or more). The same outputs.
     """
     K, n = grid.size, spool.columns("valid") - 1
     t_s = (grid - grid[0]) / NS_PER_S
@@ -153,18 +125,18 @@ def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConf
     flags = _Flags(n, config.j_ds, config.j_is)
     reports = []
 
-    def work(seg: tuple[int, int, int]) -> tuple[int, ControlResidualResult]:
-        return _segment(spool, t_s, mode, config, payload_kind, seg)
-
-    for (s, res), (_, a, _) in zip(_in_order(work, bounds, _segment_workers() if workers is None else workers),
-                                   bounds, strict=True):
-        psi, gaps = flags.block(a, res.statistic[s:], res.evaluated[s:], res.iso_deviation_mps2[s:],
-                                res.j_iso_mps2[s:], res.present[s:], res.restart[s:])
-        for name, values in (("r_c", res.statistic[s:]), ("psi_m", psi), ("evaluated", res.evaluated[s:]),
-                             ("gaps", gaps), ("deviation", res.deviation_mps2[s:])):
-            spool.put_block(prefix + name, a, values[:, 0])
-        reports.append(res.noise[0])
-        del res, psi, gaps
+    threaded = _cores() >= 2 if link_thread is None else link_thread
+    with ThreadPoolExecutor(max_workers=1) if threaded else nullcontext() as pool:
+        for seg in bounds:
+            a = seg[1]
+            s, res = _segment(spool, t_s, mode, config, payload_kind, seg, pool)
+            psi, gaps = flags.block(a, res.statistic[s:], res.evaluated[s:], res.iso_deviation_mps2[s:],
+                                    res.j_iso_mps2[s:], res.present[s:], res.restart[s:])
+            for name, values in (("r_c", res.statistic[s:]), ("psi_m", psi), ("evaluated", res.evaluated[s:]),
+                                 ("gaps", gaps), ("deviation", res.deviation_mps2[s:])):
+                spool.put_block(prefix + name, a, values[:, 0])
+            reports.append(res.noise[0])
+            del res, psi, gaps
     noise = [reports[0] if len(bounds) == 1 else segmented_report(t_s, bounds, reports)]
     release_freed_memory()  # the segments' temporaries: not kept resident under the findings' peak
 

@@ -95,24 +95,25 @@ def test_a_segmented_jittered_heterogeneous_platoon_streamed(tmp_path: Path) -> 
     assert len(doc["noise"]["segments"]) >= 2
 
 
-@pytest.mark.parametrize("workers", [1, 3])
-def test_the_segments_on_threads_or_one_after_the_other_give_the_whole_logs_findings(
-        tmp_path: Path, workers: int, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Four segments computed one after the other, or three at a time (each folded in time
-    order when its turn comes): the whole log's findings and series either way."""
+@pytest.mark.parametrize("cores", [1, 2])
+def test_the_link_tests_beside_the_detector_or_after_it_give_the_whole_logs_findings(
+        tmp_path: Path, cores: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each segment's link tests on a thread of their own (two cores) or after its detector
+    (one core): the whole log's findings and series either way."""
     import forensic.replay_stream_aware as rsa
 
-    calls: list[int] = []
-    real = rsa._in_order
+    pools: list[object] = []
+    real = rsa.control_residuals
 
-    def spy(work, bounds, n):  # type: ignore[no-untyped-def]
-        calls.append(n)
-        return real(work, bounds, n)
+    def spy(inputs, config, flags=None, link_pool=None):  # type: ignore[no-untyped-def]
+        pools.append(link_pool)
+        return real(inputs, config, flags, link_pool=link_pool)
 
-    monkeypatch.setattr(rsa, "_segment_workers", lambda: workers)
-    monkeypatch.setattr(rsa, "_in_order", spy)
+    monkeypatch.setattr(rsa, "_cores", lambda: cores)
+    monkeypatch.setattr(rsa, "control_residuals", spy)
     doc = _both(_trace(tmp_path), ReplayOptions.parse(variant="control-residual"), tmp_path, **SEGMENTS)
-    assert len(doc["noise"]["segments"]) == 4 and calls == [workers]
+    assert len(doc["noise"]["segments"]) == 4 and len(pools) == 4
+    assert all((p is not None) == (cores > 1) for p in pools)
 
 
 def test_the_flags_folded_block_by_block_are_the_whole_logs() -> None:
