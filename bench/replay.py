@@ -48,6 +48,7 @@ from forensic.memory import reuse_freed_memory  # noqa: E402
 from forensic.profiles import builtin_profile  # noqa: E402
 from forensic.replay import replay, trace_to_inputs  # noqa: E402
 from forensic.replay_stream import stream_reason  # noqa: E402
+from forensic.replay_stream_aware import AWARE_VARIANTS, _cores  # noqa: E402
 from forensic.scenarios import BUILTIN_SCENARIOS  # noqa: E402
 from forensic.self_calibration import SelfCalibrationOptions  # noqa: E402
 from forensic.simulator import simulate  # noqa: E402
@@ -221,6 +222,10 @@ def long_trace(duration_s: float, tmp: Path) -> None:
               f"target >= 50x: {'met' if ratio >= 50 else 'NOT met'}; peak RSS under 1 GB: "
               f"{'met' if rss < 1024 else 'NOT met'}")
         print(f"      findings and residual file identical to the whole-log replay's: {_same_findings(whole_out, out)}")
+        if variant in AWARE_VARIANTS:
+            segments = len((doc.get("noise") or {}).get("segments") or [None])
+            print(f"      noise-aware segments: {segments}; each one's link tests on a thread beside its detector: "
+                  f"{'yes' if _cores() >= 2 else 'no'} ({_cores()} cores)")
 
 
 def _jitter_traces(duration_s: float):
