@@ -471,7 +471,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None,
             # included): sigma = j / gamma.
             seq_in = (r_test * gd_t / jd_t, settled & np.isfinite(base), hs_t)
         # This filter's states and series, once taken: not kept under the link tests' peak
-        # (a segment's memory, twice when two segments are computed at once).
+        # (which may run beside the detector, on ``link_pool``).
         del X, r_t, ri_t, jd_t, ji_t, gd_t, hs_t, c_t, sd_t, ratio, finite_ratio, take, iso_ratio, r_test, settled
         del pending
         if seq_on:
