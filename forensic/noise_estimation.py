@@ -248,6 +248,8 @@ def noise_scale(x: np.ndarray, ok: np.ndarray, min_samples: int = 100) -> np.nda
         ``x`` (median absolute deviation), or 1 where it is below 1 or no follower counts.
         A minority of attacked followers does not move it.
     """
+    from forensic.link_kernel import nanmedian_rows  # np.median's values (no NaN here), compiled
+
     K, B, n = x.shape
     out = np.ones(B)
     use = ok & np.isfinite(x)
@@ -256,7 +258,8 @@ def noise_scale(x: np.ndarray, ok: np.ndarray, min_samples: int = 100) -> np.nda
         for i in range(n):
             v = x[use[:, b, i], b, i]
             if v.size >= min_samples:
-                sds.append(_MAD_TO_SIGMA * float(np.median(np.abs(v - np.median(v)))))
+                med = nanmedian_rows(v[None])[0]
+                sds.append(_MAD_TO_SIGMA * float(nanmedian_rows(np.abs(v - med)[None])[0]))
         if sds:
             out[b] = max(1.0, float(np.median(sds)))
     return out

@@ -342,3 +342,25 @@ def test_the_compiled_nan_to_num_is_numpys() -> None:
             got = nan_to_num(v, nan=nan)
             assert got.flags.c_contiguous and got.shape == v.shape
             np.testing.assert_array_equal(got, np.nan_to_num(v, nan=nan))
+
+
+def test_the_noise_scale_by_compiled_medians_is_numpys() -> None:
+    """:func:`forensic.noise_estimation.noise_scale` against the same with ``np.median``:
+    followers with too few samples, NaN, ties, two runs."""
+    from forensic.noise_estimation import _MAD_TO_SIGMA, noise_scale
+
+    rng = np.random.default_rng(13)
+    K, B, n = 3000, 2, 5
+    x = rng.normal(0, 1.7, (K, B, n))
+    x[:, 0, 1] = np.round(x[:, 0, 1])
+    x[rng.random(x.shape) < 0.05] = np.nan
+    ok = rng.random(x.shape) < 0.9
+    ok[:, 1, 3] = False
+    want = np.ones(B)
+    use = ok & np.isfinite(x)
+    for b in range(B):
+        sds = [_MAD_TO_SIGMA * float(np.median(np.abs(v - np.median(v))))
+               for v in (x[use[:, b, i], b, i] for i in range(n)) if v.size >= 100]
+        want[b] = max(1.0, float(np.median(sds)))
+    np.testing.assert_array_equal(noise_scale(x, ok), want)
+    assert (want > 1.0).all()
