@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
-from forensic.link_kernel import nan_to_num, since_last
+from forensic.link_kernel import median_of, nan_to_num, since_last
 from forensic.link_tests import LinkResult, link_tests
 from forensic.model import PlatoonModel
 from forensic.noise_estimation import (
@@ -237,7 +237,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None,
     steps = np.diff(t)
     uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0])  # to the ns
     simple = uniform and flags.present
-    dt_med = float(np.median(steps)) if K > 1 else 0.1
+    dt_med = median_of(steps) if K > 1 else 0.1
     modes = np.asarray(inputs.mode)  # (B, K)
     change = np.zeros((B, K), dtype=bool)
     change[:, 1:] = modes[:, 1:] != modes[:, :-1]

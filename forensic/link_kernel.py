@@ -31,7 +31,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["latency_spreads", "nan_to_num", "nanmedian_rows", "since_last", "spreads_of", "spreads_reference"]
+__all__ = ["latency_spreads", "median_of", "nan_to_num", "nanmedian_rows", "since_last", "spreads_of",
+           "spreads_reference"]
 
 #: The sample of the bracketed selection, and its half-width in sample ranks (3 standard
 #: deviations of a sample rank: 8 at most).
@@ -396,6 +397,12 @@ def nanmedian_rows(rows: np.ndarray) -> np.ndarray:
     out = np.empty(rows.shape[0])
     _kernel("nanmedian")(np.ascontiguousarray(rows, dtype=float), out)
     return out
+
+
+def median_of(x: np.ndarray) -> float:
+    """``float(np.median(x))`` of values without NaN (grid steps, message intervals), compiled
+    (:func:`nanmedian_rows`: the same value)."""
+    return float(nanmedian_rows(np.asarray(x, dtype=float).reshape(1, -1))[0])
 
 
 def since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:

@@ -41,7 +41,7 @@ from typing import Any
 
 import numpy as np
 
-from forensic.link_kernel import latency_spreads, nan_to_num, since_last, spreads_of
+from forensic.link_kernel import latency_spreads, median_of, nan_to_num, since_last, spreads_of
 from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
@@ -204,7 +204,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
     seen = np.logical_or.accumulate(have_t, axis=0)
     since_msg = _since_last(t, have_t)
     steps = np.diff(t)
-    dt = float(np.median(steps)) if K > 1 else 0.1
+    dt = median_of(steps) if K > 1 else 0.1
     report: list[dict[str, Any]] = [{} for _ in range(B)]
     content = deviation = outage = None
 
@@ -217,7 +217,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
             for i in range(n):
                 tk = t[have[b, :, i]]
                 if tk.size >= 2:
-                    link_period[b, i] = float(np.median(np.diff(tk)))
+                    link_period[b, i] = median_of(np.diff(tk))
         last = np.where(have, np.arange(K)[None, :, None], -1)
         np.maximum.accumulate(last, axis=1, out=last)
         held = np.take_along_axis(nan_to_num(received), np.maximum(last, 0), axis=1)
@@ -306,7 +306,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
                 report[b]["outage"] = None
                 continue
             g = np.concatenate(gaps)
-            period = float(np.median(g))
+            period = median_of(g)
             lost = np.round(g / period) - 1.0  # messages lost in each interval
             bursts = lost[(lost >= 1) & (g <= opts.estimate_below_s)]
             mean_burst = float(bursts.mean()) if bursts.size else 1.0
