@@ -43,12 +43,14 @@ user's ``J_DS`` scales the derived thresholds).
 
 from __future__ import annotations
 
+from concurrent.futures import Executor
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
 from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
+from forensic.link_kernel import median_of, nan_to_num, since_last
 from forensic.link_tests import LinkResult, link_tests
 from forensic.model import PlatoonModel
 from forensic.noise_estimation import (
@@ -170,7 +172,8 @@ def _whole_log(t: np.ndarray, all_present: bool, missing: bool) -> Any:
     return WholeLog(uniform, float(steps[0]), all_present, missing)
 
 
-def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None) -> ControlResidualResult:
+def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None,
+                      link_pool: Executor | None = None) -> ControlResidualResult:
     """Equation errors of every follower of every run, with their thresholds.
 
     One residual per filter time constant (``NoiseOptions.filter_tau_s``), each against its
@@ -182,6 +185,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         config: :class:`forensic.observer.BankConfig` (model, gap, loss policy, noise options).
         flags: what the whole batch decides, when ``inputs`` are a block of its runs
             (default: ``inputs``'s own, :func:`batch_flags`).
+        link_pool: runs the link tests beside the detector (they need none of its
+            results; the same values), else they run after it.
 
     Returns:
         The residuals and thresholds (see :class:`ControlResidualResult`); the
@@ -215,7 +220,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     # The control received (isolators), held or dropped while messages are missing; before
     # the first message, the control recovered from the predecessor's acceleration.
     sig = model.engine_time_constant_s
-    u_rec = recovered_control(np.nan_to_num(accel), t, sig, valid, axis=1,
+    u_rec = recovered_control(nan_to_num(accel), t, sig, valid, axis=1,
                               whole=_whole_log(t, flags.valid, flags.missing))[:, :, :-1]
     u_rec[:, :, 0] = np.nan_to_num(accel[:, :, 0])  # the leader's u_0 = a_0 (paper)
     rx = inputs.u_rx_mps2[:, :, 1:]
@@ -232,17 +237,13 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     steps = np.diff(t)
     uniform = K > 1 and bool(np.max(np.abs(steps - steps[0])) <= 1e-6 * steps[0])  # to the ns
     simple = uniform and flags.present
-    dt_med = float(np.median(steps)) if K > 1 else 0.1
+    dt_med = median_of(steps) if K > 1 else 0.1
     modes = np.asarray(inputs.mode)  # (B, K)
     change = np.zeros((B, K), dtype=bool)
     change[:, 1:] = modes[:, 1:] != modes[:, :-1]
     event = _tm(restart) | _tm(change)[:, :, None]
-    last_event = np.where(event, t[:, None, None], -np.inf)
-    np.maximum.accumulate(last_event, axis=0, out=last_event)
-    since_event = t[:, None, None] - last_event
-    last_change = np.where(_tm(change)[:, :, None], t[:, None, None], -np.inf)
-    np.maximum.accumulate(last_change, axis=0, out=last_change)
-    since_change = t[:, None, None] - last_change  # (K, B, 1)
+    since_event = since_last(t, event)
+    since_change = since_last(t, _tm(change)[:, :, None])  # (K, B, 1)
     s_gap, s_v, s_a = est.gap_m[:, 1:], est.speed_mps, est.accel_mps2
     seq_on = opts.sequential.enabled
     rate = opts.false_alarm_rate_per_h / (len(opts.taus) + int(seq_on) + opts.link.tests)
@@ -260,6 +261,26 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     evaluated = np.zeros((K, B, n), dtype=bool)
     per_tau: list[dict[str, Any]] = []
     kin_report: list[np.ndarray] = []
+
+    def run_link() -> LinkResult | None:
+        """The V2V link tests: what each follower received against its sender's own log (the
+        control it applied, or its acceleration for an acceleration payload; a speed
+        command is not a state of the sender: its content is not tested)."""
+        payload = getattr(inputs, "payload_kind", "control")
+        link_opts = opts.link if payload != "speed_command" else replace(opts.link, content=False)
+        if not (link_opts.tests and K > 1):
+            return None
+        lags = np.zeros(n)
+        if payload == "control":
+            lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
+        a_send = nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
+        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1,
+                                  whole=_whole_log(t, flags.senders, flags.missing)) - a_send  # da/dt
+        return link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1], present,
+                          restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts,
+                          all_present=flags.present)
+
+    link_job = link_pool.submit(run_link) if link_pool is not None else None
     for tau in opts.taus:
         svf = StateVariableFilter(tau)
         # The leader's acceleration is its control u_0 (paper), an input that follower 1's
@@ -362,6 +383,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
                 pending.append((m, label, sel, np.abs(c_law), v0, v1))
                 if label == "det":
                     c_t[sel] = np.broadcast_to(c_law[None, None, :], (K, B, n))[sel]
+            if tested:  # the mode's residual terms: kept in r_t and ri_t
+                del meas, own_engine, pred_engine, cands, r
         if sigma_d is None:
             # The slow disturbance, from the platoon's own equation errors (in units of d).
             est_d = slow_disturbance(r_t / c_t, settled, dt_med, opts.sequential.disturbance_tau_s)
@@ -424,8 +447,9 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
                 gd_t[sel] = np.broadcast_to(gamma[None], (K, B, n))[sel]
         scales.append(scale)
         ratio = np.abs(r_test) / jd_t
-        take = np.nan_to_num(ratio, nan=-np.inf) > best_ratio
-        best_ratio = np.where(take, np.nan_to_num(ratio, nan=-np.inf), best_ratio)
+        finite_ratio = nan_to_num(ratio, nan=-np.inf)
+        take = finite_ratio > best_ratio
+        best_ratio = np.where(take, finite_ratio, best_ratio)
         # The isolator's statistic: the smallest ratio over filters that are settled (a V2I
         # flag needs every filter to miss the received control).
         iso_ratio = np.abs(ri_t) / ji_t
@@ -446,6 +470,13 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
             # The sequential test's noise scale is the threshold test's (margin and floor
             # included): sigma = j / gamma.
             seq_in = (r_test * gd_t / jd_t, settled & np.isfinite(base), hs_t)
+        # This filter's states and series, once taken: not kept under the link tests' peak
+        # (which may run beside the detector, on ``link_pool``).
+        del X, r_t, ri_t, jd_t, ji_t, gd_t, hs_t, c_t, sd_t, ratio, finite_ratio, take, iso_ratio, r_test, settled
+        del pending
+        if seq_on:
+            del base, w2
+    del own, received, dropped, u_rec, held, since_event, since_change
 
     statistic = np.where(np.isfinite(best_ratio), best_ratio, np.nan)
     sequential = None
@@ -457,22 +488,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         seq_report = {"tau_s": tau_seq, "correlation_samples": json_float(correlation_samples(tau_seq, dt_med)),
                       "drift_sigma": opts.sequential.drift_sigma, "false_alarm_rate_per_h": json_float(rate)}
 
-    link: LinkResult | None = None
-    payload = getattr(inputs, "payload_kind", "control")
-    link_opts = opts.link if payload != "speed_command" else replace(opts.link, content=False)
-    if link_opts.tests and K > 1:
-        # The V2V link tests: what each follower received against its sender's own log (the
-        # control it applied, or its acceleration for an acceleration payload; a speed
-        # command is not a state of the sender: its content is not tested).
-        lags = np.zeros(n)
-        if payload == "control":
-            lags[1:] = [model.for_follower(i).engine_time_constant_s for i in range(1, n)]
-        a_send = np.nan_to_num((accel_true if payload == "control" else accel)[:, :, :-1])  # a message carries the raw reading
-        slope = recovered_control(a_send, t, 1.0, valid[:, :, :-1], axis=1,
-                                  whole=_whole_log(t, flags.senders, flags.missing)) - a_send  # da/dt
-        link = link_tests(t, inputs.u_rx_mps2[:, :, 1:], a_send, a_send + lags * slope, lags, s_a[:, :-1],
-                          present, restart, tau_seq, opts.settle_for(tau_seq), rate, opts.threshold_margin, link_opts,
-                          all_present=flags.present)
+    link = link_job.result() if link_job is not None else run_link()
+    if link is not None:
         for extra in (link.content_ratio, link.outage_ratio):
             if extra is not None:
                 statistic = np.fmax(statistic, extra)

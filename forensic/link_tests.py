@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from forensic.link_kernel import latency_spreads, median_of, nan_to_num, since_last, spreads_of
 from forensic.noise_estimation import json_float, nanmedian, upcrossing_threshold
 from forensic.state_filter import StateVariableFilter
 
@@ -150,17 +151,15 @@ def _robust_scale(x: np.ndarray, axis: int = 0) -> np.ndarray:
 
 
 def _nanmedian(x: np.ndarray, axis: int) -> np.ndarray:
-    """``np.nanmedian`` that gives NaN for all-NaN slices without a warning."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmedian(x, axis=axis)
+    """``np.nanmedian`` that gives NaN for all-NaN slices without a warning (and without a
+    filter of warnings: safe in threads)."""
+    return nanmedian(x, axis=axis)
 
 
 def _since_last(t: np.ndarray, event: np.ndarray) -> np.ndarray:
-    """(K, B, n) time since the last True of ``event`` (inclusive), inf before the first."""
-    last = np.where(event, t[:, None, None], -np.inf)
-    np.maximum.accumulate(last, axis=0, out=last)
-    return t[:, None, None] - last
+    """(K, B, n) time since the last True of ``event`` (inclusive), inf before the first
+    (compiled: :func:`forensic.link_kernel.since_last`)."""
+    return since_last(t, event)
 
 
 def outage_threshold_messages(mean_burst_messages: float, bursts_per_h: float, rate_per_h: float,
@@ -205,7 +204,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
     seen = np.logical_or.accumulate(have_t, axis=0)
     since_msg = _since_last(t, have_t)
     steps = np.diff(t)
-    dt = float(np.median(steps)) if K > 1 else 0.1
+    dt = median_of(steps) if K > 1 else 0.1
     report: list[dict[str, Any]] = [{} for _ in range(B)]
     content = deviation = outage = None
 
@@ -218,12 +217,12 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
             for i in range(n):
                 tk = t[have[b, :, i]]
                 if tk.size >= 2:
-                    link_period[b, i] = float(np.median(np.diff(tk)))
+                    link_period[b, i] = median_of(np.diff(tk))
         last = np.where(have, np.arange(K)[None, :, None], -1)
         np.maximum.accumulate(last, axis=1, out=last)
-        held = np.take_along_axis(np.nan_to_num(received), np.maximum(last, 0), axis=1)
+        held = np.take_along_axis(nan_to_num(received), np.maximum(last, 0), axis=1)
         on_time = (last >= 0) & (tm(since_msg, 0, 1) <= link_period[:, None, :] - 0.5 * dt + 1e-9)
-        fill = np.where(have, received, np.where(on_time, held, np.nan_to_num(sender_control)))
+        fill = np.where(have, received, np.where(on_time, held, nan_to_num(sender_control)))
         svf = StateVariableFilter(tau_s)
         rs = tm(restart, 0, 1).reshape(K, B * n)
         W = np.concatenate([tm(fill, 0, 1).reshape(K, B * n), tm(sender_accel, 0, 1).reshape(K, B * n)], axis=1)
@@ -249,15 +248,12 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         stride = max(1, K // 20000)
         lag_k = max(1, int(round(2.0 / dt)))
 
-        def spread_of_differences(ell: np.ndarray) -> np.ndarray:
-            d = np.full_like(ell, np.nan)
-            d[lag_k:] = ell[lag_k:] - ell[:-lag_k]
-            return _robust_scale(d[::stride]) / math.sqrt(2.0)  # (B, n)
-
+        # The spread of each link's 2 s differences at every shift, in one compiled pass
+        # (:mod:`forensic.link_kernel`: the numpy code's values, :func:`spreads_reference`).
+        spreads = latency_spreads(t, f_rx, f_u, tested, lags, lag_k, stride)  # (L, B, n)
         best_scale = np.full((B, n), np.inf)
         best_lag = np.full((B, n), np.nan)
-        for lag in lags:
-            sc = spread_of_differences(np.where(tested, f_rx - _shifted(f_u, t, -float(lag)), np.nan))
+        for lag, sc in zip(lags, spreads, strict=True):
             better = np.isfinite(sc) & (sc < best_scale - 1e-12)
             best_scale = np.where(better, sc, best_scale)
             best_lag = np.where(better, lag, best_lag)
@@ -276,7 +272,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
         w = np.stack([np.ones(n), sender_engine_s, np.zeros(n)])  # (3, n)
         v0 = sender_accel_noise**2 * np.einsum("jn,jk,kn->n", w, P, w)[None, :]
         v1 = sender_accel_noise**2 * np.einsum("jn,jk,kn->n", w, L1, w)[None, :]
-        s_link = spread_of_differences(ell)
+        s_link = spreads_of(ell, lag_k, stride)
         s_platoon = _nanmedian(np.where(np.isfinite(s_link), s_link, np.nan), axis=1)  # (B,)
         s_platoon = np.where(np.isfinite(s_platoon), s_platoon, 0.0)
         sigma = np.maximum(np.sqrt(v0), s_platoon[:, None])
@@ -310,7 +306,7 @@ def link_tests(t: np.ndarray, received: np.ndarray, sender_accel: np.ndarray, se
                 report[b]["outage"] = None
                 continue
             g = np.concatenate(gaps)
-            period = float(np.median(g))
+            period = median_of(g)
             lost = np.round(g / period) - 1.0  # messages lost in each interval
             bursts = lost[(lost >= 1) & (g <= opts.estimate_below_s)]
             mean_burst = float(bursts.mean()) if bursts.size else 1.0

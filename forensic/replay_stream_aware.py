@@ -22,6 +22,9 @@ combines them follower by follower with :func:`forensic.bank_combined.combine_ou
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import Executor, ThreadPoolExecutor
+from contextlib import nullcontext
 from dataclasses import replace
 from typing import Any, cast
 
@@ -29,7 +32,7 @@ import numpy as np
 
 from forensic.bank_combined import combine_outputs
 from forensic.bank_types import COMBINED_PARTS, BankConfig, BankInputs, BankOutputs
-from forensic.control_residual import control_residuals
+from forensic.control_residual import ControlResidualResult, control_residuals
 from forensic.control_segments import segment_bounds, segmented_report
 from forensic.memory import release_freed_memory
 from forensic.replay_spool import Spool, SpoolView, run_chunks
@@ -78,8 +81,27 @@ class _Flags:
         return psi, restart & seen_before
 
 
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
+
+
+def _segment(spool: Spool, t_s: np.ndarray, mode: np.ndarray, config: BankConfig, payload_kind: str,
+             bounds: tuple[int, int, int], link_pool: Executor | None) -> tuple[int, ControlResidualResult]:
+    """One segment's :func:`forensic.control_residuals.control_residuals` from its spooled
+    inputs (its warm-up included), and the offset of its first tested sample."""
+    warm, a, b = bounds
+    blk = {name: spool.block(name, warm, b)[None] for name in _INPUTS}
+    inputs = BankInputs(t_s[warm:b], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
+                        mode[None, warm:b], blk["valid"], payload_kind=payload_kind)
+    return a - warm, control_residuals(inputs, config, link_pool=link_pool)
+
+
 def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConfig, payload_kind: str,
-              prefix: str = "") -> BankOutputs:
+              prefix: str = "", link_thread: bool | None = None) -> BankOutputs:
     """``control-residual`` over the spooled inputs, segment by segment: the outputs of
     :func:`forensic.observer.run_bank` on the whole log, with the series in the spool.
 
@@ -90,6 +112,8 @@ def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConf
         payload_kind: the trace's V2V payload (:attr:`forensic.bank_types.BankInputs.payload_kind`).
         prefix: of the names of the spooled outputs (``r_c``, ``psi_m``, ``evaluated``,
             ``gaps``, ``deviation``).
+        link_thread: run each segment's link tests on a thread of their own beside its
+            detector (default: when the process has two cores or more). The same outputs.
     """
     K, n = grid.size, spool.columns("valid") - 1
     t_s = (grid - grid[0]) / NS_PER_S
@@ -100,20 +124,19 @@ def run_aware(spool: Spool, grid: np.ndarray, mode: np.ndarray, config: BankConf
     bounds = segment_bounds(t_s, config.noise.segment_s, config.noise.segment_overlap_s)
     flags = _Flags(n, config.j_ds, config.j_is)
     reports = []
-    for warm, a, b in bounds:
-        blk = {name: spool.block(name, warm, b)[None] for name in _INPUTS}
-        inputs = BankInputs(t_s[warm:b], blk["gap_m"], blk["speed_mps"], blk["accel_mps2"], blk["u_rx"],
-                            mode[None, warm:b], blk["valid"], payload_kind=payload_kind)
-        res = control_residuals(inputs, config)
-        del blk, inputs
-        s = a - warm
-        psi, gaps = flags.block(a, res.statistic[s:], res.evaluated[s:], res.iso_deviation_mps2[s:],
-                                res.j_iso_mps2[s:], res.present[s:], res.restart[s:])
-        for name, values in (("r_c", res.statistic[s:]), ("psi_m", psi), ("evaluated", res.evaluated[s:]),
-                             ("gaps", gaps), ("deviation", res.deviation_mps2[s:])):
-            spool.put_block(prefix + name, a, values[:, 0])
-        reports.append(res.noise[0])
-        del res, psi, gaps
+
+    threaded = _cores() >= 2 if link_thread is None else link_thread
+    with ThreadPoolExecutor(max_workers=1) if threaded else nullcontext() as pool:
+        for seg in bounds:
+            a = seg[1]
+            s, res = _segment(spool, t_s, mode, config, payload_kind, seg, pool)
+            psi, gaps = flags.block(a, res.statistic[s:], res.evaluated[s:], res.iso_deviation_mps2[s:],
+                                    res.j_iso_mps2[s:], res.present[s:], res.restart[s:])
+            for name, values in (("r_c", res.statistic[s:]), ("psi_m", psi), ("evaluated", res.evaluated[s:]),
+                                 ("gaps", gaps), ("deviation", res.deviation_mps2[s:])):
+                spool.put_block(prefix + name, a, values[:, 0])
+            reports.append(res.noise[0])
+            del res, psi, gaps
     noise = [reports[0] if len(bounds) == 1 else segmented_report(t_s, bounds, reports)]
     release_freed_memory()  # the segments' temporaries: not kept resident under the findings' peak
 

@@ -250,3 +250,117 @@ def test_the_fast_nanmedian_gives_numpys_values() -> None:
                     warnings.simplefilter("ignore", RuntimeWarning)
                     want = np.nanmedian(x, axis=axis, keepdims=keepdims)
                 np.testing.assert_array_equal(nanmedian(x, axis=axis, keepdims=keepdims), want)
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_the_compiled_latency_search_gives_the_numpy_codes_values(stride) -> None:
+    """:func:`forensic.link_kernel.latency_spreads` against its numpy oracle bit for bit: a
+    jittered grid, gaps in what is tested, ties, an infinity, long slices (bracketed
+    selections) and short ones, two runs; ``spreads_of`` against the oracle's last shift."""
+    from forensic.link_kernel import latency_spreads, spreads_of, spreads_reference
+
+    rng = np.random.default_rng(3)
+    for K in (50, 900, 7000):
+        t = np.cumsum(rng.uniform(0.09, 0.11, K))
+        f_u = np.cumsum(rng.normal(size=(K, 2, 3)), axis=0) * 0.05
+        f_rx = np.roll(f_u, 2, axis=0) + rng.normal(0, 0.02, (K, 2, 3))
+        f_rx[:, 1, 2] = np.round(f_rx[:, 1, 2], 1)  # ties
+        tested = rng.random((K, 2, 3)) > 0.05
+        tested[: K // 3, 0, 1] = False
+        tested[:, 1, 0] = False  # never tested: NaN
+        f_rx[K // 2, 0, 2] = np.inf
+        lags = np.arange(0.0, 0.3 + 1e-12, 0.01)
+        want = spreads_reference(t, f_rx, f_u, tested, lags, 20, stride)
+        got = latency_spreads(t, f_rx, f_u, tested, lags, 20, stride)
+        assert got.shape == (31, 2, 3)
+        np.testing.assert_array_equal(got, want)
+        assert np.isnan(got[:, 1, 0]).all() and np.isfinite(got[:, 0, 0]).all()
+        from forensic.link_tests import _shifted
+
+        ell = np.where(tested, f_rx - _shifted(f_u, t, -0.3), np.nan)
+        np.testing.assert_array_equal(spreads_of(ell, 20, stride), want[-1])
+
+
+def test_the_compiled_spread_is_exact_when_its_sample_misleads_its_brackets() -> None:
+    """Differences whose evenly spaced sample is all outliers (both brackets miss: the
+    fallback selects among all), whose middle is one repeated value (ties), or mostly NaN:
+    numpy's robust spread, bit for bit."""
+    from forensic.link_kernel import _SAMPLE, spreads_of
+    from forensic.link_tests import _robust_scale
+
+    rng = np.random.default_rng(11)
+    lag_k, K = 20, 8000
+    k0, n_d = lag_k, K - lag_k
+    sampled = k0 + (np.arange(_SAMPLE) * n_d) // _SAMPLE
+    cases = []
+    d = rng.normal(size=K)
+    d[sampled] = 1e3 + rng.normal(size=_SAMPLE)  # the sample: all far above the median
+    cases.append(d)
+    d = np.round(rng.normal(size=K), 0)  # three values hold nearly all
+    cases.append(d)
+    cases.append(rng.normal(size=K))
+    ell = np.zeros((K, len(cases)))
+    for c, d in enumerate(cases):
+        for k in range(lag_k, K):
+            ell[k, c] = ell[k - lag_k, c] + d[k]
+    ell[rng.random(K) < 0.3, 2] = np.nan  # about half the differences
+    diffs = np.full_like(ell, np.nan)
+    diffs[lag_k:] = ell[lag_k:] - ell[:-lag_k]
+    np.testing.assert_array_equal(spreads_of(ell, lag_k, 1), _robust_scale(diffs) / math.sqrt(2.0))
+
+
+def test_the_compiled_time_since_the_last_event_is_numpys() -> None:
+    """:func:`forensic.link_kernel.since_last` against the running maximum of numpy: events
+    at the first sample, never, everywhere, on a jittered grid, (K, B, n) and (K, B, 1)."""
+    from forensic.link_kernel import since_last
+
+    rng = np.random.default_rng(5)
+    t = np.cumsum(rng.uniform(0.05, 0.15, 500))
+    for shape in ((500, 2, 4), (500, 3, 1)):
+        event = rng.random(shape) < 0.02
+        event[0, 0] = True
+        event[:, -1, -1] = False
+        event[:, 1, 0] = True
+        last = np.where(event, t.reshape(-1, *([1] * (len(shape) - 1))), -np.inf)
+        np.maximum.accumulate(last, axis=0, out=last)
+        want = t.reshape(-1, *([1] * (len(shape) - 1))) - last
+        got = since_last(t, np.swapaxes(np.swapaxes(event, 0, 1).copy(), 0, 1))  # a strided view
+        np.testing.assert_array_equal(got, want)
+        assert np.isinf(got[:, -1, -1]).all() and (got[:, 1, 0] == 0).all()
+
+
+def test_the_compiled_nan_to_num_is_numpys() -> None:
+    """NaN and both infinities, 1 to 3 dimensions, strided views, another value for NaN."""
+    from forensic.link_kernel import nan_to_num
+
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(2, 300, 5))
+    x[rng.random(x.shape) < 0.1] = np.nan
+    x[0, 5, 3], x[1, 6, 2] = np.inf, -np.inf
+    for v in (x, np.swapaxes(x, 0, 1), x[:, :, 1:], x[0], x[0, :, 2]):
+        for nan in (0.0, -np.inf):
+            got = nan_to_num(v, nan=nan)
+            assert got.flags.c_contiguous and got.shape == v.shape
+            np.testing.assert_array_equal(got, np.nan_to_num(v, nan=nan))
+
+
+def test_the_noise_scale_by_compiled_medians_is_numpys() -> None:
+    """:func:`forensic.noise_estimation.noise_scale` against the same with ``np.median``:
+    followers with too few samples, NaN, ties, two runs."""
+    from forensic.noise_estimation import _MAD_TO_SIGMA, noise_scale
+
+    rng = np.random.default_rng(13)
+    K, B, n = 3000, 2, 5
+    x = rng.normal(0, 1.7, (K, B, n))
+    x[:, 0, 1] = np.round(x[:, 0, 1])
+    x[rng.random(x.shape) < 0.05] = np.nan
+    ok = rng.random(x.shape) < 0.9
+    ok[:, 1, 3] = False
+    want = np.ones(B)
+    use = ok & np.isfinite(x)
+    for b in range(B):
+        sds = [_MAD_TO_SIGMA * float(np.median(np.abs(v - np.median(v))))
+               for v in (x[use[:, b, i], b, i] for i in range(n)) if v.size >= 100]
+        want[b] = max(1.0, float(np.median(sds)))
+    np.testing.assert_array_equal(noise_scale(x, ok), want)
+    assert (want > 1.0).all()
