@@ -196,9 +196,14 @@ def one_line(text: str) -> str:
 # ---- local workers: long-lived processes, one log at a time each, with limits ------------
 
 
-#: Modules the fork server imports once, so that each worker starts with them loaded.
+#: Modules the fork server imports once, so that each worker starts with them loaded. The
+#: scipy modules the replay imports at their first use (off the import path of a single
+#: `forensic replay`, docs/observer-bank.md "Whole-process path, session 7") are among them:
+#: a worker's first log would otherwise pay 0.5-1 s of imports inside its time limit.
 PRELOAD = ["forensic.app.audit", "forensic.app.pipeline", "forensic.findings", "forensic.replay", "forensic.trace",
-           "ingest.registry", *INGESTER_MODULES, "reports.incidents", "reports.html", "reports.sources"]
+           "ingest.registry", *INGESTER_MODULES, "reports.incidents", "reports.html", "reports.sources",
+           "forensic.control_residual", "scipy.linalg", "scipy.signal", "scipy.integrate", "scipy.optimize",
+           "scipy.special"]
 
 
 def _mp_context() -> multiprocessing.context.ForkServerContext | multiprocessing.context.SpawnContext:
