@@ -20,6 +20,7 @@ processed in chunks of time with exactly the result of one call over the whole l
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -58,16 +59,21 @@ class KernelState:
 
 
 _KERNEL: Any = None
+#: Serialises the first compilation of each kernel: threads (the campaign's bank blocks, a
+#: replay's warm-up) may ask for a kernel at once, and ``_one_run`` is rebound when compiled.
+_COMPILE_LOCK = threading.Lock()
 
 
 def _compiled() -> Callable[..., None]:
     """The numba kernel, compiled (or loaded from the cache) on first use."""
     global _KERNEL, _one_run
     if _KERNEL is None:
-        import numba
+        with _COMPILE_LOCK:
+            if _KERNEL is None:
+                import numba
 
-        _one_run = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_one_run)
-        _KERNEL = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_bank_kernel)
+                _one_run = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_one_run)
+                _KERNEL = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_bank_kernel)
     return _KERNEL
 
 
@@ -414,9 +420,11 @@ def svf_run(w: np.ndarray, dt_index: np.ndarray, tables: tuple[np.ndarray, np.nd
     ``dt_index`` (K,) (last entry unused). Returns (K, 3, N) states."""
     global _SVF
     if _SVF is None:
-        import numba
+        with _COMPILE_LOCK:
+            if _SVF is None:
+                import numba
 
-        _SVF = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_svf_kernel)
+                _SVF = numba.njit(cache=True, nogil=True, fastmath={"contract"})(_svf_kernel)
     K, N = w.shape
     out = np.empty((K, 3, N))
     _SVF(np.ascontiguousarray(w, dtype=float), np.ascontiguousarray(dt_index, dtype=np.int64),
@@ -443,9 +451,11 @@ _HOLD: Callable[..., None] | None = None
 def _hold() -> Callable[..., None]:
     global _HOLD
     if _HOLD is None:
-        import numba
+        with _COMPILE_LOCK:
+            if _HOLD is None:
+                import numba
 
-        _HOLD = numba.njit(cache=True, nogil=True)(_hold_kernel)
+                _HOLD = numba.njit(cache=True, nogil=True)(_hold_kernel)
     return _HOLD
 
 
