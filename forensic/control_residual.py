@@ -51,6 +51,7 @@ import numpy as np
 from forensic.control_law import LawCoefficients, NoiseOptions, law_coefficients
 from forensic.link_tests import LinkResult, link_tests
 from forensic.model import PlatoonModel
+from forensic.model_uncertainty import model_uncertainty_terms
 from forensic.noise_estimation import (
     NoiseEstimate,
     blend_weights,
@@ -104,6 +105,10 @@ class ControlResidualResult:
         noise: per run, the estimated noise and the derived thresholds (JSON-ready).
         link: the V2V link tests (:mod:`forensic.link_tests`; their ratios are in
             ``statistic``), or None when both are off.
+        tested_mps2: (K, B, n) what the shortest filter's threshold test compares with its
+            threshold (``rho`` minus its lagged baseline, rescaled, with the sequential test
+            on; NaN where not tested): :mod:`forensic.model_uncertainty` measures a law's
+            model error on it.
     """
 
     deviation_mps2: np.ndarray
@@ -117,6 +122,7 @@ class ControlResidualResult:
     j_iso_mps2: np.ndarray
     noise: list[dict[str, Any]]
     link: LinkResult | None = None
+    tested_mps2: np.ndarray | None = None
 
 
 def _tm(x: np.ndarray) -> np.ndarray:
@@ -252,6 +258,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     scales: list[np.ndarray] = []
     sigma_d: np.ndarray | None = None if fixed_d is None else np.full(B, float(fixed_d))
 
+    m_var, m_cov, m_rate = model_uncertainty_terms(model, n, dt_med, opts.sequential.baseline_s)
     best_ratio = np.full((K, B, n), -np.inf)
     rho = np.full((K, B, n), np.nan)
     rho_iso_best = np.full((K, B, n), np.nan)
@@ -259,6 +266,7 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
     j_iso = np.full((K, B, n), np.nan)
     evaluated = np.zeros((K, B, n), dtype=bool)
     per_tau: list[dict[str, Any]] = []
+    tested_stat: np.ndarray | None = None
     kin_report: list[np.ndarray] = []
     for tau in opts.taus:
         svf = StateVariableFilter(tau)
@@ -388,7 +396,10 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
             # tests with the sequential test on), all of it otherwise.
             f_var, f_rate = detrended_disturbance(dt_med, opts.sequential) if seq_on and label == "det" else (1.0, 0.0)
             z2 = (c_abs[None, :] * sigma_d[:, None]) ** 2  # (B, n)
-            return v0 + z2 * f_var, v1 + z2 * f_var, z2 * f_rate
+            # The identified law's stated model uncertainty (forensic.model_uncertainty): its
+            # equation error beyond the noise, with its correlation, enters like noise.
+            return (v0 + z2 * f_var + m_var[None, :], v1 + z2 * f_var + m_cov[None, :],
+                    z2 * f_rate + m_rate[None, :])
 
         # What the noise model misses (the engine's response within a step to a controller
         # acting on noisy readings, model error): the detector's residual against its modelled
@@ -442,6 +453,8 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         j_det = np.where(take, jd_t, j_det)
         evaluated |= settled
         per_tau.append({"tau_s": tau, "thresholds": thresholds})
+        if tau == tau_seq:
+            tested_stat = np.where(settled, r_test, np.nan)
         if seq_on and tau == tau_seq:
             # The sequential test's noise scale is the threshold test's (margin and floor
             # included): sigma = j / gamma.
@@ -488,4 +501,4 @@ def control_residuals(inputs: Any, config: Any, flags: BatchFlags | None = None)
         if link is not None:
             run["link"] = link.report[b]
     return ControlResidualResult(rho, rho_iso_best, evaluated, _tm(present), _tm(restart), statistic, sequential,
-                                 j_det, j_iso, noise, link)
+                                 j_det, j_iso, noise, link, tested_stat)

@@ -144,11 +144,19 @@ class FollowerModel:
         modes: its mode table (the same mode indices as the platoon's).
         engine_time_constant_s: its engine lag ``Sigma_i`` in s.
         standstill_m: its standstill distance ``s_i`` in m.
+        model_error_mps2: the standard deviation of the law's equation error on the
+            segment it was identified on, beyond the log's noise, m/s^2 (what the law does
+            not explain, as the noise-aware detector sees it, :mod:`forensic.model_uncertainty`);
+            the detector takes it as model uncertainty in its thresholds. None: none stated
+            (0: stated, and the noise explains the whole error).
+        model_error_lag1: its lag-one correlation per grid sample (in [0, 1)).
     """
 
     modes: dict[int, DrivingMode]
     engine_time_constant_s: float
     standstill_m: float
+    model_error_mps2: float | None = None
+    model_error_lag1: float = 0.0
 
     def __post_init__(self) -> None:
         _check_modes(self.modes, "follower model")
@@ -156,13 +164,20 @@ class FollowerModel:
             raise ConfigError("follower model: engine_time_constant_s must be > 0")
         if not (np.isfinite(self.standstill_m) and self.standstill_m >= 0):
             raise ConfigError("follower model: standstill_m must be >= 0")
+        if self.model_error_mps2 is not None and not (np.isfinite(self.model_error_mps2) and self.model_error_mps2 >= 0):
+            raise ConfigError("follower model: model_error.std_mps2 must be >= 0")
+        if not (np.isfinite(self.model_error_lag1) and 0 <= self.model_error_lag1 < 1):
+            raise ConfigError("follower model: model_error.lag1 must be in [0, 1)")
 
     def to_json(self) -> dict:
-        return {
+        out: dict = {
             "modes": [m.to_json() for m in self.modes.values()],
             "engine_time_constant_s": self.engine_time_constant_s,
             "standstill_m": self.standstill_m,
         }
+        if self.model_error_mps2 is not None:  # written only when stated: older files keep their bytes
+            out["model_error"] = {"std_mps2": self.model_error_mps2, "lag1": self.model_error_lag1}
+        return out
 
 
 @dataclass(frozen=True)
@@ -214,6 +229,12 @@ class PlatoonModel:
                                 self.vehicle_length_m)
         return PlatoonModel(f.modes, f.engine_time_constant_s, f.standstill_m, self.vehicle_length_m)
 
+    def model_error(self, i: int) -> tuple[float, float]:
+        """Follower ``i``'s stated model uncertainty ``(std m/s^2, lag-one correlation)``
+        (:attr:`FollowerModel.model_error_mps2`; ``(0, 0)`` when none is stated)."""
+        f = self.followers.get(int(i))
+        return (0.0, 0.0) if f is None or f.model_error_mps2 is None else (f.model_error_mps2, f.model_error_lag1)
+
     def mode(self, index: int) -> DrivingMode:
         """Return the mode with this index.
 
@@ -263,7 +284,7 @@ class PlatoonModel:
         """
         where = "platoon model"
         try:
-            modes = _modes_from_json(data["modes"])
+            platoon_modes = _modes_from_json(data["modes"])
             followers = {}
             raw = data.get("followers") or {}
             if not isinstance(raw, dict):
@@ -272,12 +293,18 @@ class PlatoonModel:
                 where = f"platoon model: followers.{key}"
                 if not str(key).isdigit():
                     raise ConfigError(f"{where}: the follower index must be an integer >= 1")
-                followers[int(key)] = FollowerModel(_modes_from_json(f["modes"]),
-                                                    float(f["engine_time_constant_s"]),
-                                                    float(f["standstill_m"]))
+                me = f.get("model_error") or {}
+                modes = _modes_from_json(f["modes"])
+                try:
+                    followers[int(key)] = FollowerModel(modes, float(f["engine_time_constant_s"]),
+                                                        float(f["standstill_m"]),
+                                                        None if "std_mps2" not in me else float(me["std_mps2"]),
+                                                        float(me.get("lag1", 0.0)))
+                except ConfigError as bad:
+                    raise ConfigError(f"{where}: {bad}") from None
             where = "platoon model"
             return cls(
-                modes=modes,
+                modes=platoon_modes,
                 engine_time_constant_s=float(data["engine_time_constant_s"]),
                 standstill_m=float(data["standstill_m"]),
                 vehicle_length_m=float(data.get("vehicle_length_m", 0.0)),
@@ -437,9 +464,15 @@ def load_model_file(path: str | os.PathLike[str]) -> tuple[PlatoonModel, dict]:
         reports = {str(k): v for k, v in (ident.get("followers") or {}).items() if isinstance(v, dict)}
         info["structures"] = {k: v.get("structure") for k, v in reports.items()}
         info["followers"] = {k: _fit_summary(v) for k, v in reports.items()}
-        from forensic.model_judgement import max_fit_error_ratio
+        from forensic.model_judgement import max_fit_error_ratio, max_smallest_detectable
 
         info["max_fit_error_ratio"] = max_fit_error_ratio(top, str(p))
+        stated = {i: f for i, f in sorted(model.followers.items()) if f.model_error_mps2 is not None}
+        for i, f in stated.items():  # the model uncertainty the noise-aware detector takes (model_uncertainty)
+            info["followers"].setdefault(str(i), {})["model_error"] = {"std_mps2": f.model_error_mps2,
+                                                                       "lag1": f.model_error_lag1}
+        if stated:
+            info["max_smallest_detectable_mps2"] = max_smallest_detectable(top, str(p))
         ids = ident.get("vehicle_ids")
         if isinstance(ids, list) and len(ids) > 1:
             info["n_followers"] = len(ids) - 1

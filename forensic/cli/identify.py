@@ -10,7 +10,7 @@ import typer
 from forensic.app.guard import write_text_atomic
 from forensic.cli.app import app, console_err, handle_errors, output_guard, write_stdout
 from forensic.errors import ConfigError
-from forensic.model_judgement import DEFAULT_MAX_FIT_ERROR_RATIO
+from forensic.model_judgement import DEFAULT_MAX_FIT_ERROR_RATIO, DEFAULT_MAX_SMALLEST_DETECTABLE_MPS2
 from forensic.provenance import dumps_deterministic
 
 
@@ -70,6 +70,14 @@ def identify_command(
         "--max-fit-error-ratio", help="Replays with this model do not judge a follower whose fit error in acceleration "
         "exceeds this ratio times the smallest deviation to detect (0.2 m/s^2, or the log's noise-derived one): its "
         "verdict is 'not evaluated' (written to the model file's judgement).")] = DEFAULT_MAX_FIT_ERROR_RATIO,
+    model_uncertainty: Annotated[bool, typer.Option(
+        "--model-uncertainty/--no-model-uncertainty", help="State each law's equation error on the fit data beyond the "
+        "log's noise as its model uncertainty (followers.N.model_error): the control-residual detector then judges the "
+        "follower at that lower, stated sensitivity instead of flagging the law's own error.")] = True,
+    max_smallest_detectable: Annotated[float, typer.Option(
+        "--max-smallest-detectable", help="Replays with this model do not judge a follower whose smallest detectable "
+        "deviation, with its model uncertainty, exceeds this (m/s^2; written to the model file's judgement).",
+        metavar="MPS2")] = DEFAULT_MAX_SMALLEST_DETECTABLE_MPS2,
 ) -> None:
     """Identify each follower's control law (structure, gains, time headway, engine lag,
     standstill distance, V2V feed-forward) with intervals and fit quality."""
@@ -78,9 +86,9 @@ def identify_command(
     from forensic.trace import read_trace
 
     window_s = parse_window(window)
-    if not 0 < max_fit_error_ratio < float("inf"):
-        raise typer.BadParameter(f"expected a finite number > 0, got {max_fit_error_ratio}",
-                                 param_hint="--max-fit-error-ratio")
+    for value, flag in ((max_fit_error_ratio, "--max-fit-error-ratio"), (max_smallest_detectable, "--max-smallest-detectable")):
+        if not 0 < value < float("inf"):
+            raise typer.BadParameter(f"expected a finite number > 0, got {value}", param_hint=flag)
     output_guard(list(traces)).check("--out", out)
     logs, base, ids = [], None, None
     for path in traces:
@@ -100,8 +108,20 @@ def identify_command(
 
     with progress(f"identifying {len(followers) if followers else len(ids) - 1} followers", quiet=as_json):
         model, section = identify(logs, base, followers, window_s)
+        if model_uncertainty:
+            from forensic.model_uncertainty import measure, with_model_error
+
+            measured = measure(logs, model, followers, window_s,
+                               rejected={int(i): r["segments_rejected"] for i, r in section["followers"].items()})
+            model = with_model_error(model, measured)
+            for i, m in measured.items():
+                if str(i) in section["followers"]:
+                    section["followers"][str(i)]["fit"]["equation_error"] = m
     section["vehicle_ids"] = ids
-    doc = {**model.to_json(), "identification": section, "judgement": {"max_fit_error_ratio": max_fit_error_ratio}}
+    judgement: dict[str, float] = {"max_fit_error_ratio": max_fit_error_ratio}
+    if model_uncertainty:
+        judgement["max_smallest_detectable_mps2"] = max_smallest_detectable
+    doc = {**model.to_json(), "identification": section, "judgement": judgement}
     text = dumps_deterministic(doc)
     write_text_atomic(out, text)
     if as_json:
@@ -119,6 +139,8 @@ def identify_command(
             f"{rep['fit']['windows']} windows, {len(rep['segments_rejected'])} blocks rejected; "
             f"fit error {rep['fit']['residual_std']['accel_mps2']:.3g} m/s^2 in acceleration"
             + (f"; at a bound of the search (not identified): {', '.join(rep['at_bound'])}" if rep["at_bound"] else "")
-            + ("" if rep["v2v_term"] else "; no V2V term: not a CACC law"),
+            + ("" if rep["v2v_term"] else "; no V2V term: not a CACC law")
+            + (f"; model uncertainty {rep['fit']['equation_error']['std_mps2']:.3g} m/s^2 (equation error beyond the "
+               "noise, taken into the control-residual thresholds)" if "equation_error" in rep["fit"] else ""),
             markup=False)
     console_err.print(f"wrote {out}", markup=False)
