@@ -218,6 +218,7 @@ def build_incidents(bundle: Bundle, options: EvidenceOptions | None = None,
             "index": i, "id": str(vrec.get("id")), "monitored": bool(vrec.get("monitored")),
             "verdict": verdict, "channel": verdict if verdict in ("v2v", "v2i") else None,
             **({"not_evaluated": vrec["not_evaluated"]} if isinstance(vrec.get("not_evaluated"), dict) else {}),
+            **({"sensitivity": vrec["sensitivity"]} if isinstance(vrec.get("sensitivity"), dict) else {}),
             "detected_s": vrec.get("v2x_detected_s"), "isolated_s": vrec.get("v2i_isolated_s"),
             "peak_r_c": vrec.get("peak_r_c"), "peak_psi": vrec.get("peak_psi"),
             "corroboration": sorted({e["kind"] for e in events if e["category"] == "corroboration"}),
@@ -347,10 +348,28 @@ def not_evaluated_phrase(skipped: list[dict[str, Any]]) -> str:
         text += (f" {_list([v['index'] for v in model]).capitalize()} not evaluated: {'its' if one else 'their'} "
                  f"identified law does not predict {'it' if one else 'them'} (fit error {_span(errs)} m/s^2 against "
                  f"{_span(lims)} m/s^2, the smallest deviation to detect), so the detector's flags are not judged.")
-    rest = [v["index"] for v in skipped if v not in model]
+    weak = [v for v in skipped if (v.get("not_evaluated") or {}).get("code") == "sensitivity_too_low"]
+    if weak:
+        lims = [v["not_evaluated"]["smallest_detectable_mps2"] for v in weak]
+        bound = weak[0]["not_evaluated"].get("max_smallest_detectable_mps2")
+        text += (f" {_list([v['index'] for v in weak]).capitalize()} not evaluated: with the identified law's model "
+                 f"uncertainty the smallest detectable deviation is {_span(lims)} m/s^2, above {bound:g} m/s^2.")
+    rest = [v["index"] for v in skipped if v not in model and v not in weak]
     if rest:
         text += f" {_list(rest).capitalize()} not evaluated: no test was made."
     return text
+
+
+def sensitivity_phrase(vehicles: list[dict[str, Any]]) -> str:
+    """" Judged at a stated sensitivity: ..." for the followers judged with their identified
+    law's model uncertainty (``sensitivity``, forensic/model_judgement.py)."""
+    judged = [v for v in vehicles if v.get("monitored") and v.get("verdict") != "not_evaluated"
+              and isinstance(v.get("sensitivity"), dict)]
+    if not judged:
+        return ""
+    lims = [v["sensitivity"]["smallest_detectable_mps2"] for v in judged]
+    return (f" {_list([v['index'] for v in judged]).capitalize()} judged at a stated sensitivity: smallest detectable "
+            f"deviation {_span(lims)} m/s^2, with the identified law's model uncertainty.")
 
 
 def _span(values: list[float]) -> str:
@@ -400,7 +419,7 @@ def _summary(fnd: dict[str, Any], vehicles: list[dict[str, Any]], counts: dict[s
     else:
         judged = f"{monitored - len(skipped)} of the {monitored}" if skipped else f"the {monitored}"
         headline = f"No attack detected on {judged} monitored vehicles."
-    headline += not_evaluated_phrase(skipped)
+    headline += not_evaluated_phrase(skipped) + sensitivity_phrase(vehicles)
     if unexplained:
         headline += f" Log evidence without a detection on {_list(unexplained)}."
     if model_info.get("source") == "default":
