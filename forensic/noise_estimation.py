@@ -12,7 +12,6 @@
 from __future__ import annotations
 
 import functools
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -20,6 +19,8 @@ import numpy as np
 from scipy.integrate import quad
 from scipy.optimize import brentq
 from scipy.special import ndtr
+
+from forensic.link_kernel import nan_to_num
 
 #: Robust scale of a Gaussian from the median absolute deviation.
 _MAD_TO_SIGMA = 1.4826
@@ -52,39 +53,20 @@ class NoiseEstimate:
     rel_speed_bias_mps: np.ndarray
 
 
-#: Slices at least this long take :func:`nanmedian`'s own path (shorter ones numpy's, which
-#: takes another algorithm for them: masked arrays).
-_LONG_SLICE = 600
-
-
 def nanmedian(x: np.ndarray, axis: int, keepdims: bool = False) -> np.ndarray:
     """``np.nanmedian(x, axis, keepdims=keepdims)``, the same values (NaN for an all-NaN
-    slice, without a warning), faster on long slices: each slice's finite values, its middle
-    order statistics by one ``np.partition``, their mean as ``np.median`` takes it. (A
+    slice, without a warning, so with no filter of warnings: safe in threads), faster: each
+    slice's values other than NaN, its middle order statistics by a compiled selection
+    (:func:`forensic.link_kernel.nanmedian_rows`), their mean as ``np.median`` takes it. (A
     median of zeros may differ from numpy's in the sign of the zero, which no caller sees:
     each takes absolute values or squares of differences from it.)"""
     x = np.asarray(x, dtype=float)
-    if x.ndim == 0 or x.shape[axis] < _LONG_SLICE:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            return np.nanmedian(x, axis=axis, keepdims=keepdims)
+    if x.ndim == 0:
+        return x.copy() if not np.isnan(x) else np.array(np.nan)
+    from forensic.link_kernel import nanmedian_rows
+
     rows = np.ascontiguousarray(np.moveaxis(x, axis, -1))
-    flat = rows.reshape(-1, rows.shape[-1])
-    out = np.empty(flat.shape[0])
-    for i, row in enumerate(flat):
-        v = row[~np.isnan(row)]
-        m = v.size
-        if m == 0:
-            out[i] = np.nan
-            continue
-        lo, hi = (m - 1) // 2, m // 2
-        if lo == hi:
-            v.partition(lo)
-            out[i] = v[lo]
-        else:
-            v.partition([lo, hi])
-            out[i] = (v[lo] + v[hi]) / 2.0
-    result = out.reshape(rows.shape[:-1])
+    result = nanmedian_rows(rows.reshape(-1, rows.shape[-1])).reshape(rows.shape[:-1])
     return np.expand_dims(result, axis) if keepdims else result
 
 
@@ -116,8 +98,8 @@ def _integral_slope(rate: np.ndarray, level: np.ndarray, t_s: np.ndarray) -> np.
     ok = np.isfinite(rate) & np.isfinite(level)
     pair = ok[:, 1:] & ok[:, :-1]
     dt = np.diff(t_s)[None, :, None]
-    r = np.nan_to_num(rate)
-    lv = np.nan_to_num(level)
+    r = nan_to_num(rate)
+    lv = nan_to_num(level)
     span = np.where(pair, dt, 0.0).sum(axis=1)
     integral = np.where(pair, 0.5 * (r[:, 1:] + r[:, :-1]) * dt, 0.0).sum(axis=1)
     change = np.where(pair, lv[:, 1:] - lv[:, :-1], 0.0).sum(axis=1)
@@ -237,14 +219,16 @@ def kinematic_disturbance(speed_states: np.ndarray, accel_states: np.ndarray, ok
         (B, m) variance (0 when the measurement noise explains it all).
     """
     k = np.where(ok, speed_states[:, 1] - accel_states[:, 0], np.nan)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = nanmedian(k, axis=0)
-        # The root mean square about the median, not a robust scale: the disturbance of a
-        # real drive is intermittent (large while the vehicle accelerates hard), and its tails
-        # are what a residual leaning on the speed's derivative must allow for. No attack on a
-        # controller breaks v' = a, so nothing here needs to be robust to one.
-        sd = np.sqrt(np.nanmean((k - med) ** 2, axis=0))
+    med = nanmedian(k, axis=0)
+    # The root mean square about the median, not a robust scale: the disturbance of a
+    # real drive is intermittent (large while the vehicle accelerates hard), and its tails
+    # are what a residual leaning on the speed's derivative must allow for. No attack on a
+    # controller breaks v' = a, so nothing here needs to be robust to one. (``np.nanmean``
+    # as numpy computes it, without its warning for an empty column: NaN.)
+    sq = (k - med) ** 2
+    gone = np.isnan(sq)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd = np.sqrt(np.sum(np.where(gone, 0.0, sq), axis=0) / np.sum(~gone, axis=0))
     predicted = sigma_speed**2 * P[1, 1] + sigma_accel**2 * P[0, 0]
     return np.nan_to_num(np.maximum(sd**2 - predicted, 0.0) / P[0, 0])
 
@@ -264,6 +248,8 @@ def noise_scale(x: np.ndarray, ok: np.ndarray, min_samples: int = 100) -> np.nda
         ``x`` (median absolute deviation), or 1 where it is below 1 or no follower counts.
         A minority of attacked followers does not move it.
     """
+    from forensic.link_kernel import nanmedian_rows  # np.median's values (no NaN here), compiled
+
     K, B, n = x.shape
     out = np.ones(B)
     use = ok & np.isfinite(x)
@@ -272,7 +258,8 @@ def noise_scale(x: np.ndarray, ok: np.ndarray, min_samples: int = 100) -> np.nda
         for i in range(n):
             v = x[use[:, b, i], b, i]
             if v.size >= min_samples:
-                sds.append(_MAD_TO_SIGMA * float(np.median(np.abs(v - np.median(v)))))
+                med = nanmedian_rows(v[None])[0]
+                sds.append(_MAD_TO_SIGMA * float(nanmedian_rows(np.abs(v - med)[None])[0]))
         if sds:
             out[b] = max(1.0, float(np.median(sds)))
     return out
