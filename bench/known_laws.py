@@ -35,7 +35,7 @@ from forensic import identification as idf
 from forensic.app.options import ReplayOptions
 from forensic.attacks import Attack
 from forensic.errors import ForensicError
-from forensic.identification_run import LogSignals, identify
+from forensic.identification_run import LogSignals, identification_grid, identify
 from forensic.impairments import GRADES
 from forensic.model import PlatoonModel
 from forensic.profiles import builtin_profile
@@ -78,18 +78,18 @@ def coverage(section: dict[str, Any], true: dict[str, float]) -> dict[str, dict[
             for name, r in rows.items() if name in true}
 
 
-def one_draw(grade: str, structure: str, draw: int, rng: np.random.Generator, duration_s: float,
-             variants: tuple[str, ...]) -> dict[str, Any]:
-    law, true = idf.random_follower_law(structure, rng)
+def one_draw(task: tuple[str, str, int, Any, dict[str, float], float, tuple[str, ...]]) -> dict[str, Any]:
+    grade, structure, draw, law, true, duration_s, variants = task
     true_model = PlatoonModel(followers={FOLLOWER: law})
     nominal = simulated(true_model, grade, draw, duration_s)
-    logs = [LogSignals("sim", trace_to_inputs(nominal, 1.0)[1])]
+    logs = [LogSignals("sim", trace_to_inputs(nominal, 1.0, grid=identification_grid(nominal))[1])]
     started = time.perf_counter()
     model, section = identify(logs, PlatoonModel(), followers=[FOLLOWER])
     chosen = section["followers"][str(FOLLOWER)]["structure"]
     # The true structure's fit is the same whether it is chosen or fitted alone.
     own = section if chosen == structure else identify(logs, PlatoonModel(), followers=[FOLLOWER],
                                                        structures=(structure,))[1]
+    true = {**true, "accel_bias_mps2": GRADES[grade].bias_accel_mps2}
     out: dict[str, Any] = {"true": {k: round(v, 4) for k, v in true.items()},
                            "identify_s": round(time.perf_counter() - started, 1),
                            "coverage": coverage(own, true), "chosen": chosen, "verdicts": {}}
@@ -107,19 +107,33 @@ def one_draw(grade: str, structure: str, draw: int, rng: np.random.Generator, du
 
 def known_laws(draws: int, grades: tuple[str, ...] = ("clean", "low", "mid", "high"),
                structures: tuple[str, ...] = idf.STRUCTURES, duration_s: float = 300.0,
-               variants: tuple[str, ...] = ("control-residual", "recovered-control")) -> dict[str, Any]:
+               variants: tuple[str, ...] = ("control-residual", "recovered-control"), workers: int = 1
+               ) -> dict[str, Any]:
     out: dict[str, Any] = {}
+    tasks = []
     for grade in grades:
         for structure in structures:
             rng = np.random.default_rng(zlib.crc32(f"{grade}/{structure}".encode()))
-            rows = [one_draw(grade, structure, d, rng, duration_s, variants) for d in range(draws)]
+            for d in range(draws):
+                law, true = idf.random_follower_law(structure, rng)
+                tasks.append((grade, structure, d, law, true, duration_s, variants))
+    if workers > 1:
+        import multiprocessing
+
+        with multiprocessing.get_context("spawn").Pool(workers) as pool:
+            results = pool.map(one_draw, tasks, chunksize=1)
+    else:
+        results = [one_draw(task) for task in tasks]
+    for grade in grades:
+        for structure in structures:
+            rows = [r for task, r in zip(tasks, results, strict=True) if task[:2] == (grade, structure)]
             names = list(rows[0]["coverage"])
             per = {n: sum(r["coverage"][n]["inside"] for r in rows) for n in names}
             ident = [c for r in rows for c in r["coverage"].values() if c["identified"]]
             unident = [c for r in rows for c in r["coverage"].values() if not c["identified"]]
             runs = list(rows[0]["verdicts"])
             same = {k: sum(r["verdicts"][k]["same"] for r in rows) for k in runs}
-            cell = {"draws": draws, "coverage_95": {n: f"{per[n]}/{draws}" for n in names},
+            cell: dict[str, Any] = {"draws": draws, "coverage_95": {n: f"{per[n]}/{draws}" for n in names},
                     "inside": sum(per.values()), "pairs": draws * len(names),
                     "identified_inside": f"{sum(c['inside'] for c in ident)}/{len(ident)}",
                     "not_identified_inside": f"{sum(c['inside'] for c in unident)}/{len(unident)}",
@@ -146,13 +160,15 @@ def main() -> None:
     parser.add_argument("--structures", default=",".join(idf.STRUCTURES), help="true structures, comma-separated")
     parser.add_argument("--variants", default="control-residual,recovered-control", help="variants replayed")
     parser.add_argument("--duration", type=float, default=300.0, help="length of each simulated log, s")
+    parser.add_argument("--workers", type=int, default=1, help="processes (each draw is one task)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     grades, structures = tuple(args.grades.split(",")), tuple(args.structures.split(","))
     bad = [g for g in grades if g not in GRADES] + [s for s in structures if s not in idf.STRUCTURES]
     if bad or args.draws < 1 or args.duration < 60:
         parser.error(f"unknown grade or structure {bad}" if bad else "--draws must be >= 1 and --duration >= 60")
-    result = {"known_laws": known_laws(args.draws, grades, structures, args.duration, tuple(args.variants.split(",")))}
+    result = {"known_laws": known_laws(args.draws, grades, structures, args.duration, tuple(args.variants.split(",")),
+                                       max(args.workers, 1))}
     if args.json:
         args.json.write_text(json.dumps(result, indent=2, sort_keys=True))
 

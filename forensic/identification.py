@@ -76,7 +76,8 @@ MODE_PARAMS = {"cacc-u": ("kp", "kd", "kdd", "T", "ff_u"), "cacc-a": ("kp", "kd"
 SHARED = ("standstill_m", "engine_time_constant_s", "accel_bias_mps2")
 BOUNDS = {"kp": (1e-4, 20.0), "kd": (-20.0, 20.0), "kdd": (-20.0, 20.0), "T": (0.05, 6.0),
           "ff_u": (-3.0, 3.0), "ff_a": (-3.0, 3.0), "standstill_m": (0.0, 40.0),
-          "engine_time_constant_s": (0.02, 3.0), "accel_bias_mps2": (-0.5, 0.5)}
+          "engine_time_constant_s": (0.02, 3.0), "accel_bias_mps2": (-0.5, 0.5),
+          "innovation_gain": (0.0, 1.0)}  # the noise model of forensic.identification_law
 STARTS = ({"kp": 0.2, "kd": 0.7, "kdd": 0.3, "T": 0.8, "ff_u": 0.8, "ff_a": 0.5, "standstill_m": 4.0,
            "engine_time_constant_s": 0.2, "accel_bias_mps2": 0.0},
           {"kp": 0.1, "kd": 0.4, "kdd": 0.0, "T": 1.6, "ff_u": 0.3, "ff_a": 0.2, "standstill_m": 2.0,

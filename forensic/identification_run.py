@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from forensic import identification as idf
+from forensic import identification_law as law
 from forensic.errors import ConfigError, ModelError
 from forensic.model import FollowerModel, PlatoonModel
 from forensic.observer import BankInputs, recovered_control
@@ -103,6 +104,112 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
                        np.concatenate(cols["log"]).astype(np.int64))
 
 
+def law_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
+             window_s: tuple[float, float] | None = None, gap_s: float = 1.0) -> law.LawData:
+    """The logged signals of follower ``follower`` (1-based) over every log, for the law
+    driven by them (:mod:`forensic.identification_law`): runs of contiguous samples in one
+    mode, each counted after its burn-in, cut into blocks.
+
+    Raises:
+        ModelError: the follower has no run long enough.
+    """
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("q", "rho", "dt", "start", "a", "use", "mode", "block",
+                                                          "t", "log", "kin", "len")}
+    for li, log in enumerate(logs):
+        x = log.inputs
+        if x.gap_m.shape[2] <= follower:
+            continue
+        t = np.asarray(x.t_s, dtype=float)
+        i = follower
+        h, v, a = x.gap_m[0, :, i], x.speed_mps[0, :, i], x.accel_mps2[0, :, i]
+        vp, ap = x.speed_mps[0, :, i - 1], x.accel_mps2[0, :, i - 1]
+        ok = x.valid[0, :, i] & x.valid[0, :, i - 1]
+        ok &= np.isfinite(h) & np.isfinite(v) & np.isfinite(a) & np.isfinite(vp) & np.isfinite(ap)
+        if i == 1:
+            up_rec = np.where(ok, ap, 0.0)
+        else:
+            up_rec = recovered_control(ap, t, base.for_follower(i - 1).engine_time_constant_s, ok)
+        # The controller holds the last message until the next one (a gap of any length): so
+        # does the law here; only before the first message is the control recovered.
+        rx = held_payload(x.u_rx_mps2[0, :, i], t, math.inf)
+        up = np.where(np.isfinite(rx), rx, up_rec)
+        mode = np.asarray(x.mode)[0]
+        inside = np.ones(t.size, dtype=bool) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
+        ok &= inside
+        start = ok.copy()
+        start[1:] &= ~ok[:-1] | (np.diff(t) > gap_s) | (mode[1:] != mode[:-1])
+        run = np.cumsum(start)
+        smooth = start_half_width(a[ok]) > 0
+        span = float(t[ok][-1] - t[ok][0]) if ok.any() else 0.0
+        block_s = block_length_s(span)
+        for r in np.unique(run[ok]):
+            idx = np.flatnonzero(ok & (run == r))
+            tt = t[idx]
+            if idx.size < 3 or tt[-1] - tt[0] <= 2 * law.BURN_S:
+                continue
+            q = np.column_stack([h[idx], v[idx], a[idx], vp[idx], ap[idx], up[idx], np.ones(idx.size)])
+            rho = law.step_changes(tt, q, smooth)
+            cols["q"].append(q)
+            cols["rho"].append(rho)
+            cols["dt"].append(np.append(np.diff(tt), tt[1] - tt[0]))
+            cols["start"].append(local_start(t, (h, v, a), idx, 0, idf.SMOOTH_S if smooth else 0.0)[None, 2:])
+            cols["a"].append(a[idx])
+            cols["use"].append(tt >= tt[0] + law.BURN_S)
+            cols["mode"].append(np.full(idx.size, mode[idx[0]], dtype=np.int64))
+            b = ((tt - tt[0]) // block_s).astype(np.int64)
+            cols["block"].append(np.column_stack([np.full(idx.size, li), np.full(idx.size, r), b]))
+            cols["t"].append(tt)
+            cols["log"].append(np.full(idx.size, li, dtype=np.int64))
+            cols["len"].append(np.array([idx.size]))
+            for bb, est, se in zip(*law.kinematic_offsets(tt, v[idx], a[idx], b), strict=True):
+                cols["kin"].append(np.array([[li, r, bb, est, 1.0 / se]]))
+    if not cols["q"]:
+        raise ModelError(f"follower {follower}: no run of more than {2 * law.BURN_S:g} s with its own and its "
+                         "predecessor's kinematics")
+    dt = np.concatenate(cols["dt"])
+    uniq, dt_index = np.unique(np.round(dt * 1e3).astype(np.int64), return_inverse=True)  # tabulated to 1 ms
+    triples = np.concatenate(cols["block"])
+    kin = np.concatenate(cols["kin"]) if cols["kin"] else np.zeros((0, 5))
+    if kin.shape[0] >= 3:
+        # What the sensor noise does not explain (the process noise between speed and
+        # acceleration, on a clean log all of it) shows as the blocks' spread.
+        spread = idf.robust_scale(kin[:, 3])
+        kin[:, 4] = np.minimum(kin[:, 4], 1.0 / spread)
+    labels, block = np.unique(np.concatenate([triples, kin[:, :3].astype(np.int64)]), axis=0, return_inverse=True)
+    block = block.reshape(-1)
+    n = triples.shape[0]
+    run0 = np.concatenate([[0], np.cumsum(np.concatenate(cols["len"]))[:-1]]).astype(np.int64)
+    return law.LawData(np.concatenate(cols["q"]), np.concatenate(cols["rho"]), dt_index.reshape(-1).astype(np.int64),
+                       uniq / 1e3, run0, np.concatenate(cols["start"]), np.concatenate(cols["a"]),
+                       np.concatenate(cols["use"]), np.concatenate(cols["mode"]), block[:n].astype(np.int64),
+                       np.concatenate(cols["t"]), np.concatenate(cols["log"]),
+                       np.column_stack([block[n:], kin[:, 3], kin[:, 4]]) if kin.size else np.zeros((0, 3)))
+
+
+def identification_grid(trace: Any) -> np.ndarray | None:
+    """The log's nominal sample clock, when every vehicle samples on it: ``t0 + k P`` (ns)
+    from a least-squares fit of every stamp against its sample count, if each stamp is
+    within a quarter period of it; else None (the replay's grid). On a jittered log the
+    replay's regular grid takes the median step as its period and drifts across the samples,
+    so its values blend neighbouring readings; a controller acts on each reading."""
+    frame = trace.frame.select("vehicle", "t_ns")
+    stamps = [np.sort(rows["t_ns"].to_numpy()) for _, rows in frame.group_by("vehicle", maintain_order=True)]
+    stamps = [s for s in stamps if s.size >= 3]
+    if not stamps:
+        return None
+    P0 = float(np.median([np.median(np.diff(s)) for s in stamps]))
+    if not P0 > 0:
+        return None
+    ref = min(int(s[0]) for s in stamps)
+    ks = np.concatenate([np.round((s[0] - ref) / P0) + np.concatenate(
+        [[0.0], np.cumsum(np.maximum(np.round(np.diff(s) / P0), 1.0))]) for s in stamps])
+    tt = np.concatenate([(s - ref).astype(float) for s in stamps])
+    P, c = np.polyfit(ks, tt, 1)
+    if not (P > 0 and np.max(np.abs(tt - (P * ks + c))) <= 0.25 * P):
+        return None
+    return ref + np.round(c + np.arange(int(ks.max()) + 1) * P).astype(np.int64)
+
+
 def held_payload(rx: np.ndarray, t: np.ndarray, hold_s: float) -> np.ndarray:
     """The V2V payload a controller uses: the last message received, held for at most
     ``hold_s`` (NaN where none was received within that time)."""
@@ -153,7 +260,7 @@ def block_length_s(span_s: float) -> float:
     return min(idf.BLOCK_S, max(2 * idf.WINDOW_S, span_s / 6))
 
 
-def _blocks_report(data: idf.FitData, logs: Sequence[LogSignals], chosen: np.ndarray | None = None,
+def _blocks_report(data: Any, logs: Sequence[LogSignals], chosen: np.ndarray | None = None,
                    rms: dict[int, float] | None = None) -> list[dict[str, Any]]:
     out = []
     for b in np.unique(data.block if chosen is None else chosen):
@@ -174,7 +281,7 @@ def _interval(fit: idf.Fit, mode: int, name: str) -> dict[str, Any]:
             "identified": row["identified"]}
 
 
-def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
+def identify_follower(data: idf.FitData | law.LawData, logs: Sequence[LogSignals],
                       structures: Sequence[str] = idf.STRUCTURES) -> tuple[idf.Fit, dict[str, Any]]:
     """Rejection, structure choice and the final fit of one follower.
 
@@ -184,11 +291,13 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
     Raises:
         ModelError: too few windows.
     """
-    scale = idf.channel_scales(data)
+    by_law = isinstance(data, law.LawData)
+    m: Any = law if by_law else idf
+    scale: Any = law.channel_scale(data) if isinstance(data, law.LawData) else idf.channel_scales(data)
     huber = 1.345
     window = float(data.t1_s[0] - data.t0_s[0]) if data.n_windows else 0.0
     if np.unique(data.block).size >= 4:
-        keep, rejected = idf.reject_blocks(data, scale, huber)
+        keep, rejected = m.reject_blocks(data, scale, huber)
     else:
         keep, rejected = np.ones(data.n_windows, dtype=bool), {}
     kept = data.subset(keep)
@@ -196,18 +305,22 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
     fits: dict[str, idf.Fit] = {}
     for s in structures:
         try:
-            fits[s] = idf.fit_structure(kept, s, scale, huber, starts=2)
+            fits[s] = m.fit_structure(kept, s, scale, huber, starts=2)
         except ModelError as err:
             scores[s] = {"bic": math.inf, "error": str(err)}
     held = True
+    extra: dict[str, Any] = {}
+    if by_law and fits:  # the errors' correlation time, from the fit with the most parameters
+        widest = max(fits, key=lambda s: fits[s].k)
+        extra["corr_samples"] = law.correlation_time(fits[widest].residual)
     for s in fits:
         try:
-            scores[s] = idf.heldout_bic(kept, s, scale, huber, fits[s].x)
+            scores[s] = m.heldout_bic(kept, s, scale, huber, fits[s].x, **extra)
         except ModelError:
             held = False  # a half too short for a structure: every structure on its own data
             break
     if not held:
-        scores.update({s: idf.insample_bic(kept, f) for s, f in fits.items()})
+        scores.update({s: m.insample_bic(kept, f) for s, f in fits.items()})
     best = min(structures, key=lambda s: (scores[s]["bic"], structures.index(s)))
     if not math.isfinite(scores[best]["bic"]):
         raise ModelError(f"no structure could be fitted on the held-out blocks: {scores[best].get('error')}")
@@ -218,14 +331,16 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
         "v2v_term": best in V2V_STRUCTURES,
         "law": LAW_KIND[best],
         "criterion": (f"BIC on held-out blocks (two-fold: even/odd blocks of up to {idf.BLOCK_S:g} s): "
-                      "N log(RSS/n) + k log N, N windows, n normalised residuals; lowest wins") if held else
+                      "N log(RSS/n) + k log N, "
+                      + ("n acceleration errors, N = n / their correlation time (samples), common to every structure"
+                         if by_law else "N windows, n normalised residuals") + "; lowest wins") if held else
                      ("BIC in sample (the log is too short for two halves of every structure): "
                       "N log(RSS/n) + k log N, N windows, n normalised residuals; lowest wins"),
         "candidates": {s: {k: (_r(v) if isinstance(v, float) else v) for k, v in sc.items()}
                        for s, sc in scores.items()},
-        "modes": {str(m): {k: _interval(fit, m, k) for k in p if k not in idf.SHARED}
+        "modes": {str(m): {k: _interval(fit, m, k) for k in p if k not in idf.SHARED and k != law.GAIN}
                   for m, p in fit.params.items()},
-        "shared": {k: _interval(fit, first, k) for k in idf.SHARED},
+        "shared": {k: _interval(fit, first, k) for k in (*idf.SHARED, *((law.GAIN,) if by_law else ()))},
         "intervals": (f"95 %: estimate +- sqrt((t se)^2 + ({idf.SYSTEMATIC_REL:g} estimate)^2) (Student's t, "
                       f"{fit.clusters - 1} degrees of freedom; a systematic allowance of {idf.SYSTEMATIC_REL:.0%} of the "
                       "estimate), clipped to the search bounds; sandwich covariance of the Huber fit clustered by {idf.CLUSTER} "
@@ -234,20 +349,43 @@ def identify_follower(data: idf.FitData, logs: Sequence[LogSignals],
                       "or the estimate sits at a bound"),
         "not_identified": not_identified(fit),
         "at_bound": at_bound(fit),
-        "fit": {"residual_std": {c: _r(float(np.std(fit.residual[..., j]))) for j, c in enumerate(idf.CHANNELS)},
-                "residual_scale": {c: _r(float(fit.scale[j])) for j, c in enumerate(idf.CHANNELS)},
-                "residual_units": "simulation error over a window from its measured start (m, m/s, m/s^2)",
-                "windows": int(kept.n_windows), "window_s": round(window, 3), "parameters": int(fit.k),
-                "windows_per_mode": {str(m): int(np.sum(kept.mode == m)) for m in fit.params},
-                "whiteness": {"test": "Ljung-Box on the one-step increments of the acceleration error",
-                              **{k: _r(v) if isinstance(v, float) else v
-                                 for k, v in idf.ljung_box(fit.residual[..., 2]).items()}}},
+        "fit": _fit_quality(fit, kept, window, by_law),
         "segments_used": _blocks_report(kept, logs),
         "segments_rejected": _blocks_report(data, logs, np.array(sorted(rejected), dtype=np.int64), rejected),
     }
     return fit, report
 
 
+def _fit_quality(fit: Any, kept: Any, window: float, by_law: bool) -> dict[str, Any]:
+    """The report's ``fit``: residual std and scale, the units counted, whiteness."""
+    if by_law:
+        white = law.ljung_box(fit.residual)
+        return {"residual_std": {"accel_mps2": _r(float(np.std(fit.residual)))},
+                "residual_scale": {"accel_mps2": _r(float(fit.scale))},
+                "residual_units": "measured acceleration minus the engine lag's answer to the law's control, the law "
+                                  "driven by the logged signals (m/s^2)",
+                "windows": int(kept.n_windows), "units": "samples", "parameters": int(fit.k),
+                "windows_per_mode": {str(m): int(np.sum(kept.mode[kept.use] == m)) for m in fit.params},
+                "whiteness": {"test": "Ljung-Box on the acceleration error",
+                              **{k: _r(v) if isinstance(v, float) else v for k, v in white.items()}}}
+    return {"residual_std": {c: _r(float(np.std(fit.residual[..., j]))) for j, c in enumerate(idf.CHANNELS)},
+            "residual_scale": {c: _r(float(fit.scale[j])) for j, c in enumerate(idf.CHANNELS)},
+            "residual_units": "simulation error over a window from its measured start (m, m/s, m/s^2)",
+            "windows": int(kept.n_windows), "window_s": round(window, 3), "parameters": int(fit.k),
+            "windows_per_mode": {str(m): int(np.sum(kept.mode == m)) for m in fit.params},
+            "whiteness": {"test": "Ljung-Box on the one-step increments of the acceleration error",
+                          **{k: _r(v) if isinstance(v, float) else v
+                             for k, v in idf.ljung_box(fit.residual[..., 2]).items()}}}
+
+
+#: The identification methods, as the report states them.
+METHODS = {
+    "logged-inputs": "the law driven by the logged signals (own gap, speed and acceleration, the predecessor's speed "
+                     "and acceleration, the V2V payload held), each run from its start with a burn-in of "
+                     f"{law.BURN_S:g} s; its control through the engine lag against the measured acceleration; "
+                     "accel_bias_mps2 pinned by the kinematics (mean acceleration against the change of speed, per block)",
+    "output-error": "output error over short windows",
+}
 #: Structures whose law has a V2V term (the predecessor's control or acceleration, received).
 V2V_STRUCTURES = ("cacc-u", "cacc-a")
 #: What each structure's law is, as a report states it.
@@ -261,7 +399,7 @@ def not_identified(fit: idf.Fit) -> list[str]:
     """The parameters the report calls not identified (``"1.kdd"``; ``"standstill_m"``)."""
     first = next(iter(fit.params))
     return [name if name in idf.SHARED else f"{m}.{name}" for m, p in fit.params.items() for name in p
-            if not (name in idf.SHARED and m != first) and not fit.interval(m, name)["identified"]]
+            if name != law.GAIN and not (name in idf.SHARED and m != first) and not fit.interval(m, name)["identified"]]
 
 
 def at_bound(fit: idf.Fit) -> list[str]:
@@ -271,7 +409,7 @@ def at_bound(fit: idf.Fit) -> list[str]:
     first = next(iter(fit.params))
     for m, p in fit.params.items():
         for name, value in p.items():
-            if name in idf.SHARED and m != first:
+            if name == law.GAIN or (name in idf.SHARED and m != first):
                 continue
             lo, hi = idf.BOUNDS[name]
             if min(abs(value - lo), abs(value - hi)) <= 1e-6 * max(1.0, abs(hi - lo)):
@@ -298,7 +436,8 @@ def follower_model(fit: idf.Fit, base: PlatoonModel) -> FollowerModel:
 
 def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence[int] | None = None,
              window_s: tuple[float, float] | None = None,
-             structures: Sequence[str] = idf.STRUCTURES) -> tuple[PlatoonModel, dict[str, Any]]:
+             structures: Sequence[str] = idf.STRUCTURES, method: str = "logged-inputs"
+             ) -> tuple[PlatoonModel, dict[str, Any]]:
     """Identify the followers of a platoon from its logs.
 
     Args:
@@ -307,6 +446,11 @@ def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence
         followers: 1-based follower indices (default: every follower).
         window_s: only samples in ``[t0, t1]`` s from each log's first sample.
         structures: the candidate structures.
+        method: ``logged-inputs`` (the law driven by the logged signals, its control through
+            the engine lag compared with the measured acceleration:
+            :mod:`forensic.identification_law`; right when the log holds what the
+            controller read) or ``output-error`` (the law simulated over short windows
+            from their measured start, driven by the predecessor only).
 
     Returns:
         ``(model, identification section)``.
@@ -314,6 +458,8 @@ def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence
     Raises:
         ConfigError: an unknown structure or follower; ModelError: a follower cannot be fitted.
     """
+    if method not in METHODS:
+        raise ConfigError(f"unknown identification method {method!r}; known: {', '.join(METHODS)}")
     unknown = sorted(set(structures) - set(idf.STRUCTURES))
     if unknown:
         raise ConfigError(f"unknown structure(s) {unknown}; known: {', '.join(idf.STRUCTURES)}")
@@ -326,7 +472,7 @@ def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence
     reports: dict[str, Any] = {}
     for i in wanted:
         try:
-            data = follower_data(logs, i, base, window_s)
+            data = (law_data if method == "logged-inputs" else follower_data)(logs, i, base, window_s)
             fit, report = identify_follower(data, logs, structures)
         except ModelError as err:
             raise ModelError(f"follower {i}: {err}") from None
@@ -337,7 +483,7 @@ def identify(logs: Sequence[LogSignals], base: PlatoonModel, followers: Sequence
         "format": IDENTIFICATION_FORMAT,
         "logs": [log.name for log in logs],
         "window_s": list(window_s) if window_s is not None else None,
-        "method": f"output error: the law simulated over windows of {idf.WINDOW_S:g} s (shorter on a short log) from their "
+        "method": METHODS[method] if method == "logged-inputs" else f"output error: the law simulated over windows of {idf.WINDOW_S:g} s (shorter on a short log) from their "
                   f"start (a local quadratic fit of the measurements over +-{idf.SMOOTH_S:g} s), driven by the measured "
                   "predecessor; [h, v, a] errors over their robust scales; accel_bias_mps2: the accelerometers' common "
                   "offset, which the law reads",

@@ -73,7 +73,7 @@ def identify_command(
 ) -> None:
     """Identify each follower's control law (structure, gains, time headway, engine lag,
     standstill distance, V2V feed-forward) with intervals and fit quality."""
-    from forensic.identification_run import LogSignals, identify
+    from forensic.identification_run import LogSignals, identification_grid, identify
     from forensic.replay import model_of, trace_to_inputs
     from forensic.trace import read_trace
 
@@ -90,7 +90,7 @@ def identify_command(
         ids = ids or list(trace.meta.get("platoon", {}).get("vehicle_ids") or [str(i) for i in range(trace.n_vehicles)])
         try:
             inputs = trace_to_inputs(trace, 1.0, default_mode=None if trace.frame["mode_ref"].null_count()
-                                     < trace.frame.height else min(model.modes))[1]
+                                     < trace.frame.height else min(model.modes), grid=identification_grid(trace))[1]
         except ConfigError as err:
             raise ConfigError(f"{path}: {err}") from None
         logs.append(LogSignals(str(path), inputs))
