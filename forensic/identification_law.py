@@ -289,6 +289,37 @@ def predict(layout: _Layout, x: np.ndarray, data: LawData) -> np.ndarray:
     return _compiled()(Phi.reshape(-1, 2, 2), drive, flat, first, z0, data.a - bias, shared[GAIN]) + bias
 
 
+def free_run_error(fit: LawFit, data: LawData, window_s: float = idf.WINDOW_S) -> np.ndarray:
+    """(n,) measured minus predicted acceleration on the samples counted, m/s^2: the fitted
+    law's answer through the engine lag with its noise model's gain set to 0 (never
+    corrected by the accelerometer), restarted from the measured acceleration (and its
+    local slope, a line over +-0.5 s) every ``window_s`` seconds, as the output-error fit's
+    windows were. This is the law's own prediction error, which the fit's one-step residual
+    hides when its gain is near 1; the judgement compares it (forensic.model_judgement)."""
+    layout = _Layout(fit.structure, tuple(sorted(fit.params)))
+    x = fit.x.copy()
+    x[-1] = 0.0
+    t = data.t_s
+    k = data.a.size
+    run_of = np.zeros(k, dtype=np.int64)
+    run_of[data.run0[1:]] = 1
+    run_of = np.cumsum(run_of)
+    since = t - t[data.run0][run_of]
+    window = np.floor(since / window_s).astype(np.int64)
+    new = np.flatnonzero((np.diff(window, prepend=-1) != 0) | (np.diff(run_of, prepend=-1) != 0))
+    old = {int(i): j for j, i in enumerate(data.run0)}
+    start = np.empty((new.size, 2))
+    for j, i in enumerate(new):
+        if int(i) in old:
+            start[j] = data.start[old[int(i)]]
+            continue
+        near = (np.abs(t - t[i]) <= 0.5) & (run_of == run_of[i])
+        slope = np.polyfit(t[near] - t[i], data.a[near], 1)[0] if near.sum() >= 3 else 0.0
+        start[j] = (data.a[i], slope)
+    windows = replace(data, run0=new, start=start)
+    return (data.a - predict(layout, x, windows))[data.use]
+
+
 def _kin_residual(data: LawData, bias: float) -> np.ndarray:
     return (data.kin[:, 1] - bias) * data.kin[:, 2]
 

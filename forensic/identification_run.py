@@ -361,6 +361,9 @@ def _fit_quality(fit: Any, kept: Any, window: float, by_law: bool) -> dict[str, 
     if by_law:
         white = law.ljung_box(fit.residual)
         return {"residual_std": {"accel_mps2": _r(float(np.std(fit.residual)))},
+                "free_run_std": {"accel_mps2": _r(float(np.std(law.free_run_error(fit, kept))))},
+                "free_run_units": "measured acceleration minus the law's answer through the engine lag, the noise "
+                                  "model's gain set to 0 (m/s^2): the fit error the judgement compares",
                 "residual_scale": {"accel_mps2": _r(float(fit.scale))},
                 "residual_units": "measured acceleration minus the engine lag's answer to the law's control, the law "
                                   "driven by the logged signals (m/s^2)",

@@ -491,6 +491,7 @@ def _fit_summary(report: dict) -> dict:
     v2v = report.get("v2v_term", structure in ("cacc-u", "cacc-a"))
     return {"structure": structure, "cacc_law": bool(v2v),
             "law": report.get("law"), "residual_std": fit.get("residual_std"),
+            **({"free_run_std": fit["free_run_std"]} if "free_run_std" in fit else {}),
             "windows": fit.get("windows"), "whiteness_p": white.get("p_value"),
             "criterion": "in sample" if "in sample" in str(report.get("criterion", "")) else "held-out blocks",
             "at_bound": report.get("at_bound", [])}

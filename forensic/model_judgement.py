@@ -6,7 +6,8 @@ deviations it is meant to detect. Two cases are not judged:
 
 - ``model_does_not_predict``: the follower's law was identified (the replay's model file
   holds an ``identification`` section), and the identified law's fit error in acceleration
-  ``E`` (the RMS of the output-error fit, ``fit.residual_std.accel_mps2``) exceeds
+  ``E`` (the law's free-run error over 2 s windows, ``fit.free_run_std.accel_mps2``, for
+  the logged-inputs fit; the output-error fit's ``fit.residual_std.accel_mps2``) exceeds
   ``max_fit_error_ratio`` times the smallest deviation the detector is meant to detect on
   that vehicle, ``D = max(SPECIFIED_DEVIATION_MPS2, the log's noise-derived smallest
   detectable deviation)``. The noise-derived value is the noise-aware detector's lowest
@@ -120,9 +121,13 @@ def _smallest_detectable(vehicle: dict[str, Any]) -> tuple[float, str]:
 
 
 def fit_error(model_info: dict[str, Any], index: int) -> float | None:
-    """Follower ``index``'s identified fit error in acceleration (m/s^2), or None."""
+    """Follower ``index``'s identified fit error in acceleration (m/s^2), or None: the law's
+    free-run error (``free_run_std``, the logged-inputs fit) where the fit states it, else
+    its residual's (the output-error fit's simulation error)."""
     rec = (model_info.get("followers") or {}).get(str(index))
-    std = rec.get("residual_std") if isinstance(rec, dict) else None
+    std = None
+    if isinstance(rec, dict):
+        std = rec.get("free_run_std") if isinstance(rec.get("free_run_std"), dict) else rec.get("residual_std")
     value = std.get("accel_mps2") if isinstance(std, dict) else None
     return float(value) if isinstance(value, int | float) and np.isfinite(value) else None
 

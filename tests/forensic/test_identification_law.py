@@ -170,3 +170,25 @@ def test_the_output_error_method_is_still_available_and_unknown_methods_are_refu
     assert section["method"] == __import__("forensic.identification_run", fromlist=["METHODS"]).METHODS["logged-inputs"]
     with pytest.raises(ConfigError, match="unknown identification method"):
         identify(logs, PlatoonModel(), followers=[2], method="nope")
+
+
+def test_the_fit_states_the_laws_free_run_error_which_the_one_step_residual_hides() -> None:
+    """On a clean log the noise model's gain goes to 1, so the fit's one-step residual is the
+    accelerometer's next sample against its last one: small for any structure. The free-run
+    error (gain 0, restarted from the measured acceleration every 2 s, as the output-error
+    fit's windows) is the law's own: a CACC follower fitted with an ACC law (no V2V term)
+    shows it, the right structure does not; the judgement reads it (model_judgement.fit_error)."""
+    from forensic.model_judgement import fit_error
+
+    lw, _ = idf.random_follower_law("cacc-u", np.random.default_rng(zlib_seed("clean/acc")))
+    logs = _logs(_trace(PlatoonModel(followers={2: lw}), 0, "clean"))
+    _, wrong = identify(logs, PlatoonModel(), followers=[2], structures=("acc",))
+    _, right = identify(logs, PlatoonModel(), followers=[2], structures=("cacc-u",))
+    w, r = wrong["followers"]["2"]["fit"], right["followers"]["2"]["fit"]
+    assert w["residual_std"]["accel_mps2"] < 0.06 and r["residual_std"]["accel_mps2"] < 0.06
+    assert w["free_run_std"]["accel_mps2"] > 2.5 * w["residual_std"]["accel_mps2"]
+    assert w["free_run_std"]["accel_mps2"] > 2.5 * r["free_run_std"]["accel_mps2"]
+    assert r["free_run_std"]["accel_mps2"] < 0.1
+    assert fit_error({"followers": {"2": {"residual_std": w["residual_std"], "free_run_std": w["free_run_std"]}}}, 2) \
+        == w["free_run_std"]["accel_mps2"]
+    assert fit_error({"followers": {"2": {"residual_std": {"accel_mps2": 0.5}}}}, 2) == 0.5

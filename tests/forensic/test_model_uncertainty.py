@@ -130,12 +130,14 @@ def test_the_measured_error_is_small_for_the_true_law_and_large_for_a_wrong_one(
 
 @pytest.fixture(scope="module")
 def driver(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
-    """One ACC follower behind the leader, disturbed like a driver (0.5 m/s^2, held 1 s):
+    """One ACC follower behind the leader, disturbed like a driver (0.5 m/s^2, held 2 s; held
+    1 s, the law driven by the logged signals states a model uncertainty whose X is 1.09 m/s^2,
+    just above the default bound, and the follower is not judged):
     identified on one log; a second nominal log (disjoint); the same with a V2I attack from
     150 s (the follower runs its urban law)."""
     folder = tmp_path_factory.mktemp("driver")
     model = PlatoonModel(followers={1: _law()})
-    kw = {"std": 0.5, "hold_s": 1.0, "n_vehicles": 2}
+    kw = {"std": 0.5, "hold_s": 2.0, "n_vehicles": 2}
     logs = {"fit": _run(folder, model, 0, **kw), "nominal": _run(folder, model, 1, **kw),
             "attacked": _run(folder, model, 2, (Attack("v2i", "fdi", (1,), 150.0, mode=2),), **kw)}
     for flag in ("--model-uncertainty", "--no-model-uncertainty"):
