@@ -138,7 +138,8 @@ def study(data: Path, only: tuple[str, ...], multiples: tuple[float, ...], grade
                 test = cut(trace, *test_w)
                 res: dict = {"fit_s": [round(w, 1) for w in fit_w], "test_s": [round(w, 1) for w in test_w],
                              "identify_s": round(time.perf_counter() - started, 1),
-                             "laws": {i: {"structure": r["structure"], "fit_error_mps2": r["fit"]["residual_std"]["accel_mps2"],
+                             "laws": {i: {"structure": r["structure"], "fit_error_mps2": r["fit"].get("free_run_std", r["fit"]["residual_std"])["accel_mps2"],
+                                          "one_step_error_mps2": r["fit"]["residual_std"]["accel_mps2"],
                                           **{k: r["fit"].get("equation_error", {}).get(k) for k in (
                                               "estimate_mps2", "std_mps2", "lag1", "effective_samples", "total_std_mps2",
                                               "noise_std_mps2")}}
