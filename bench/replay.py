@@ -138,19 +138,26 @@ def _timed_process(args: list[str]) -> tuple[float, float, float, int]:
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024, proc.returncode
 
 
-def _naive_rate(inputs: ob.BankInputs, config: ob.BankConfig, samples: int) -> float:
-    """Vehicle-steps/s of :func:`naive_bank` on the first ``samples`` samples."""
+def _naive_rate(inputs: ob.BankInputs, config: ob.BankConfig, samples: int, repeats: int = 5) -> float:
+    """Vehicle-steps/s of :func:`naive_bank` on the first ``samples`` samples: the fastest of
+    ``repeats`` runs (the strictest baseline: a slower run, on a shared machine, would make
+    every ratio look better; one run of 0.5-0.9 s read 38-65 k/s on the same quiet machine)."""
     sub = ob.BankInputs(inputs.t_s[:samples], *(getattr(inputs, f)[:, :samples] for f in
                                                 ("gap_m", "speed_mps", "accel_mps2", "u_rx_mps2", "mode", "valid")))
-    t0 = time.perf_counter()
-    naive_rc, _ = naive_bank(sub, config)
-    dt = time.perf_counter() - t0
+    times = []
+    for _ in range(max(repeats, 1)):
+        t0 = time.perf_counter()
+        naive_rc, _ = naive_bank(sub, config)
+        times.append(time.perf_counter() - t0)
+    dt = min(times)
     fast = ob.run_bank(sub, config)
     diff = float(np.nanmax(np.abs(naive_rc - fast.r_c)))
     B, K, n = sub.shape
-    print(f"    baseline, plain per-step loop: {B * K * n} vehicle-steps in {dt:.2f} s = "
-          f"{B * K * n / dt / 1e3:.1f} k/s (max |r_c - compiled r_c| {diff:.1e})")
-    return B * K * n / dt
+    steps = B * K * n
+    print(f"    baseline, plain per-step loop: {steps} vehicle-steps, fastest of {len(times)} runs {dt:.2f} s = "
+          f"{steps / dt / 1e3:.1f} k/s (median {steps / float(np.median(times)) / 1e3:.1f} k/s; "
+          f"max |r_c - compiled r_c| {diff:.1e})")
+    return steps / dt
 
 
 #: The whole-log replay of a trace (``argv``: trace, findings), as ``forensic replay`` ran it
