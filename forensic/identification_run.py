@@ -38,6 +38,18 @@ class LogSignals:
     inputs: BankInputs
 
 
+def _follower_signals(x: Any, i: int) -> tuple[np.ndarray, ...]:
+    """Follower ``i``'s logged signals of one log's bank inputs ``x``: ``(t, h, v, a, v_p,
+    a_p, ok)`` (s, m, m/s, m/s^2, predecessor's m/s and m/s^2; ``ok`` where both vehicles'
+    samples are valid and finite)."""
+    t = np.asarray(x.t_s, dtype=float)
+    h, v, a = x.gap_m[0, :, i], x.speed_mps[0, :, i], x.accel_mps2[0, :, i]
+    vp, ap = x.speed_mps[0, :, i - 1], x.accel_mps2[0, :, i - 1]
+    ok = x.valid[0, :, i] & x.valid[0, :, i - 1]
+    ok &= np.isfinite(h) & np.isfinite(v) & np.isfinite(a) & np.isfinite(vp) & np.isfinite(ap)
+    return t, h, v, a, vp, ap, ok
+
+
 def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
                   window_s: tuple[float, float] | None = None, gap_s: float = 1.0) -> idf.FitData:
     """The windows of follower ``follower`` (1-based) over every log.
@@ -56,12 +68,8 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
         x = log.inputs
         if x.gap_m.shape[2] <= follower:
             continue
-        t = np.asarray(x.t_s, dtype=float)
         i = follower
-        h, v, a = x.gap_m[0, :, i], x.speed_mps[0, :, i], x.accel_mps2[0, :, i]
-        vp, ap = x.speed_mps[0, :, i - 1], x.accel_mps2[0, :, i - 1]
-        ok = x.valid[0, :, i] & x.valid[0, :, i - 1]
-        ok &= np.isfinite(h) & np.isfinite(v) & np.isfinite(a) & np.isfinite(vp) & np.isfinite(ap)
+        t, h, v, a, vp, ap, ok = _follower_signals(x, i)
         if window_s is not None:
             ok &= (t >= window_s[0]) & (t <= window_s[1])
         if i == 1:
@@ -119,12 +127,8 @@ def law_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
         x = log.inputs
         if x.gap_m.shape[2] <= follower:
             continue
-        t = np.asarray(x.t_s, dtype=float)
         i = follower
-        h, v, a = x.gap_m[0, :, i], x.speed_mps[0, :, i], x.accel_mps2[0, :, i]
-        vp, ap = x.speed_mps[0, :, i - 1], x.accel_mps2[0, :, i - 1]
-        ok = x.valid[0, :, i] & x.valid[0, :, i - 1]
-        ok &= np.isfinite(h) & np.isfinite(v) & np.isfinite(a) & np.isfinite(vp) & np.isfinite(ap)
+        t, h, v, a, vp, ap, ok = _follower_signals(x, i)
         if i == 1:
             up_rec = np.where(ok, ap, 0.0)
         else:
