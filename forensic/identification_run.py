@@ -50,6 +50,19 @@ def _follower_signals(x: Any, i: int) -> tuple[np.ndarray, ...]:
     return t, h, v, a, vp, ap, ok
 
 
+def _predecessor_control(x: Any, i: int, t: np.ndarray, ap: np.ndarray, ok: np.ndarray, base: PlatoonModel,
+                         hold_s: float) -> np.ndarray:
+    """(N,) the predecessor's control as follower ``i`` had it, m/s^2: the V2V payload held
+    for ``hold_s`` s, else recovered from the predecessor's acceleration ``ap`` on ``ok``
+    samples (the leader's acceleration itself for the first follower)."""
+    if i == 1:
+        up_rec = np.where(ok, ap, 0.0)
+    else:
+        up_rec = recovered_control(ap, t, base.for_follower(i - 1).engine_time_constant_s, ok)
+    rx = held_payload(x.u_rx_mps2[0, :, i], t, hold_s)
+    return np.where(np.isfinite(rx), rx, up_rec)
+
+
 def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
                   window_s: tuple[float, float] | None = None, gap_s: float = 1.0) -> idf.FitData:
     """The windows of follower ``follower`` (1-based) over every log.
@@ -72,12 +85,7 @@ def follower_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
         t, h, v, a, vp, ap, ok = _follower_signals(x, i)
         if window_s is not None:
             ok &= (t >= window_s[0]) & (t <= window_s[1])
-        if i == 1:
-            up_rec = np.where(ok, ap, 0.0)
-        else:
-            up_rec = recovered_control(ap, t, base.for_follower(i - 1).engine_time_constant_s, ok)
-        rx = held_payload(x.u_rx_mps2[0, :, i], t, idf.HOLD_S)
-        up = np.where(np.isfinite(rx), rx, up_rec)
+        up = _predecessor_control(x, i, t, ap, ok, base, idf.HOLD_S)
         mode = np.asarray(x.mode)[0]
         start = ok.copy()
         start[1:] &= ~ok[:-1] | (np.diff(t) > gap_s) | (mode[1:] != mode[:-1])
@@ -129,14 +137,9 @@ def law_data(logs: Sequence[LogSignals], follower: int, base: PlatoonModel,
             continue
         i = follower
         t, h, v, a, vp, ap, ok = _follower_signals(x, i)
-        if i == 1:
-            up_rec = np.where(ok, ap, 0.0)
-        else:
-            up_rec = recovered_control(ap, t, base.for_follower(i - 1).engine_time_constant_s, ok)
         # The controller holds the last message until the next one (a gap of any length): so
         # does the law here; only before the first message is the control recovered.
-        rx = held_payload(x.u_rx_mps2[0, :, i], t, math.inf)
-        up = np.where(np.isfinite(rx), rx, up_rec)
+        up = _predecessor_control(x, i, t, ap, ok, base, math.inf)
         mode = np.asarray(x.mode)[0]
         inside = np.ones(t.size, dtype=bool) if window_s is None else (t >= window_s[0]) & (t <= window_s[1])
         ok &= inside
