@@ -308,13 +308,17 @@ def free_run_error(fit: LawFit, data: LawData, window_s: float = idf.WINDOW_S) -
     window = np.floor(since / window_s).astype(np.int64)
     new = np.flatnonzero((np.diff(window, prepend=-1) != 0) | (np.diff(run_of, prepend=-1) != 0))
     old = {int(i): j for j, i in enumerate(data.run0)}
+    steps = np.diff(t)[np.diff(run_of) == 0]
+    shortest = float(steps[steps > 0].min()) if np.any(steps > 0) else 0.5
+    reach = int(np.ceil(0.5 / shortest)) + 1  # samples within +-0.5 s of a restart lie this close
     start = np.empty((new.size, 2))
     for j, i in enumerate(new):
         if int(i) in old:
             start[j] = data.start[old[int(i)]]
             continue
-        near = (np.abs(t - t[i]) <= 0.5) & (run_of == run_of[i])
-        slope = np.polyfit(t[near] - t[i], data.a[near], 1)[0] if near.sum() >= 3 else 0.0
+        lo, hi = max(int(i) - reach, 0), min(int(i) + reach + 1, k)  # a run's samples are consecutive
+        near = (np.abs(t[lo:hi] - t[i]) <= 0.5) & (run_of[lo:hi] == run_of[i])
+        slope = np.polyfit(t[lo:hi][near] - t[i], data.a[lo:hi][near], 1)[0] if near.sum() >= 3 else 0.0
         start[j] = (data.a[i], slope)
     windows = replace(data, run0=new, start=start)
     return (data.a - predict(layout, x, windows))[data.use]
